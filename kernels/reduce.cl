@@ -1,0 +1,177 @@
+/* prcl: per-node loop and exclusion sums of the ICM update (SPEC.md section 2).
+ *
+ * OpenCL C 1.2, float32 only. Register-blocked for CPU devices (PoCL): each work-item owns
+ * PRCL_ROWS rows x PRCL_VEC columns of the output and keeps their sums in private vectors,
+ * so every D / Q value is read once per PRCL_VEC outputs and every P vector once per
+ * PRCL_ROWS outputs. No __local memory; the tiling is a per-device choice (see prcl/reduce.py).
+ *
+ * Compile-time constants (-D):
+ *   PRCL_VEC    2, 4, 8 or 16: columns per work-item (vector width)
+ *   PRCL_ROWS   rows per work-item
+ *   PRCL_MIN    0: `mul` exclusion, 1: `min` exclusion
+ *   PRCL_FIRST  1: this side writes num/den, 0: it adds to what the other side wrote
+ *
+ * Grid guards: the last column block may load up to PRCL_VEC-1 floats past a row end
+ * (every matrix buffer carries that much zeroed slack); those lanes are never stored.
+ * Rows past M are clamped for loading and never stored.
+ *
+ * Outputs, per node (i, j):
+ *   num_ij = s_hat_ij + c_loop * loop_ij                 (-b/2 without the seq term)
+ *   den_ij = 1 + a_loop + c_excl * excl_ij                (a without the seq term)
+ * and with PRCL_FIRST == 0 these are added to num/den (without the prior terms).
+ */
+
+#define PRCL_CAT_(a, b) a##b
+#define PRCL_CAT(a, b) PRCL_CAT_(a, b)
+#define PRCL_FLOATV PRCL_CAT(float, PRCL_VEC)
+#define PRCL_LOADV(p) PRCL_CAT(vload, PRCL_VEC)(0, (p))
+#define PRCL_STOREV(v, p) PRCL_CAT(vstore, PRCL_VEC)((v), 0, (p))
+
+/* Write one PRCL_VEC-wide block of num/den, guarded against the right border. */
+inline void prcl_store_block(__global float *num, __global float *den,
+                             __global const float *shat, const size_t off, const int lanes,
+                             const PRCL_FLOATV n, const PRCL_FLOATV d)
+{
+    float nv[PRCL_VEC], dv[PRCL_VEC];
+    PRCL_STOREV(n, nv);
+    PRCL_STOREV(d, dv);
+    for (int t = 0; t < lanes; ++t) {
+#if PRCL_FIRST
+        num[off + t] = shat[off + t] + nv[t];
+        den[off + t] = 1.0f + dv[t];
+#else
+        num[off + t] += nv[t];
+        den[off + t] += dv[t];
+#endif
+    }
+}
+
+/* Database side: loop_ij = sum_k D0_ik p_kj,
+ *   mul: excl_ij = sum_{k!=i} (1 - D_ik) p_kj^2 = colsum(P^2)_j - p_ij^2 - sum_k D0_ik p_kj^2
+ *   min: excl_ij = sum_{k: p_ij < p_kj} (1 - D_ik)
+ * D0 is the normalised S_db with zero diagonal; a_row[i] = c_loop * rowsum(D0)_i.
+ * Global size: (ceil(N / PRCL_VEC), ceil(M / PRCL_ROWS)). */
+__kernel void prcl_reduce_db(const int M, const int N,
+                             __global const float *restrict D0,
+                             __global const float *restrict P,
+                             __global const float *restrict shat,
+                             __global const float *restrict a_row,
+                             const float c_loop, const float c_excl,
+                             __global float *restrict num, __global float *restrict den)
+{
+    const int j0 = (int)get_global_id(0) * PRCL_VEC;
+    const int i0 = (int)get_global_id(1) * PRCL_ROWS;
+    if (j0 >= N || i0 >= M)
+        return;
+
+    __global const float *drow[PRCL_ROWS];
+    PRCL_FLOATV self[PRCL_ROWS], acc_loop[PRCL_ROWS], acc_excl[PRCL_ROWS];
+    for (int r = 0; r < PRCL_ROWS; ++r) {
+        const int i = min(i0 + r, M - 1);
+        drow[r] = D0 + (size_t)i * M;
+        self[r] = PRCL_LOADV(P + (size_t)i * N + j0);
+        acc_loop[r] = (PRCL_FLOATV)(0.0f);
+        acc_excl[r] = (PRCL_FLOATV)(0.0f);
+    }
+#if !PRCL_MIN
+    PRCL_FLOATV acc_sq = (PRCL_FLOATV)(0.0f);
+#endif
+    for (int k = 0; k < M; ++k) {
+        const PRCL_FLOATV pk = PRCL_LOADV(P + (size_t)k * N + j0);
+#if !PRCL_MIN
+        const PRCL_FLOATV p2 = pk * pk;
+        acc_sq += p2;
+#endif
+        for (int r = 0; r < PRCL_ROWS; ++r) {
+            const float d = drow[r][k];
+            acc_loop[r] = fma((PRCL_FLOATV)(d), pk, acc_loop[r]);
+#if PRCL_MIN
+            acc_excl[r] += select((PRCL_FLOATV)(0.0f), (PRCL_FLOATV)(1.0f - d), isless(self[r], pk));
+#else
+            acc_excl[r] = fma((PRCL_FLOATV)(d), p2, acc_excl[r]);
+#endif
+        }
+    }
+    const int lanes = min(PRCL_VEC, N - j0);
+    for (int r = 0; r < PRCL_ROWS; ++r) {
+        const int i = i0 + r;
+        if (i >= M)
+            break;
+#if PRCL_MIN
+        const PRCL_FLOATV excl = acc_excl[r];
+#else
+        const PRCL_FLOATV excl = acc_sq - self[r] * self[r] - acc_excl[r];
+#endif
+        prcl_store_block(num, den, shat, (size_t)i * N + j0, lanes, c_loop * acc_loop[r],
+                         (PRCL_FLOATV)(a_row[i]) + c_excl * excl);
+    }
+}
+
+/* Query side: loop_ij = sum_l Q0_jl p_il,
+ *   mul: excl_ij = sum_{l!=j} (1 - Q_jl) p_il^2 = rowsum(P^2)_i - p_ij^2 - sum_l Q0_jl p_il^2
+ *   min: excl_ij = sum_{l: p_ij < p_il} (1 - Q_jl)
+ * QT is the transpose of the normalised S_q with zero diagonal (QT[l, j] = Q0[j, l]);
+ * a_col[j] = c_loop * rowsum(Q0)_j. Global size as for prcl_reduce_db. */
+__kernel void prcl_reduce_q(const int M, const int N,
+                            __global const float *restrict QT,
+                            __global const float *restrict P,
+                            __global const float *restrict shat,
+                            __global const float *restrict a_col,
+                            const float c_loop, const float c_excl,
+                            __global float *restrict num, __global float *restrict den)
+{
+    const int j0 = (int)get_global_id(0) * PRCL_VEC;
+    const int i0 = (int)get_global_id(1) * PRCL_ROWS;
+    if (j0 >= N || i0 >= M)
+        return;
+
+    __global const float *prow[PRCL_ROWS];
+    PRCL_FLOATV self[PRCL_ROWS], acc_loop[PRCL_ROWS], acc_excl[PRCL_ROWS];
+#if !PRCL_MIN
+    float acc_sq[PRCL_ROWS];
+#endif
+    for (int r = 0; r < PRCL_ROWS; ++r) {
+        const int i = min(i0 + r, M - 1);
+        prow[r] = P + (size_t)i * N;
+        self[r] = PRCL_LOADV(prow[r] + j0);
+        acc_loop[r] = (PRCL_FLOATV)(0.0f);
+        acc_excl[r] = (PRCL_FLOATV)(0.0f);
+#if !PRCL_MIN
+        acc_sq[r] = 0.0f;
+#endif
+    }
+    for (int l = 0; l < N; ++l) {
+        const PRCL_FLOATV q = PRCL_LOADV(QT + (size_t)l * N + j0);
+#if PRCL_MIN
+        const PRCL_FLOATV one_minus_q = 1.0f - q;
+#endif
+        for (int r = 0; r < PRCL_ROWS; ++r) {
+            const float p = prow[r][l];
+            acc_loop[r] = fma((PRCL_FLOATV)(p), q, acc_loop[r]);
+#if PRCL_MIN
+            acc_excl[r] += select((PRCL_FLOATV)(0.0f), one_minus_q, isless(self[r], (PRCL_FLOATV)(p)));
+#else
+            const float p2 = p * p;
+            acc_sq[r] += p2;
+            acc_excl[r] = fma((PRCL_FLOATV)(p2), q, acc_excl[r]);
+#endif
+        }
+    }
+    const int lanes = min(PRCL_VEC, N - j0);
+    float acol_lanes[PRCL_VEC];
+    for (int t = 0; t < PRCL_VEC; ++t)
+        acol_lanes[t] = a_col[min(j0 + t, N - 1)];
+    const PRCL_FLOATV acol = PRCL_LOADV(acol_lanes);
+    for (int r = 0; r < PRCL_ROWS; ++r) {
+        const int i = i0 + r;
+        if (i >= M)
+            break;
+#if PRCL_MIN
+        const PRCL_FLOATV excl = acc_excl[r];
+#else
+        const PRCL_FLOATV excl = (PRCL_FLOATV)(acc_sq[r]) - self[r] * self[r] - acc_excl[r];
+#endif
+        prcl_store_block(num, den, shat, (size_t)i * N + j0, lanes, c_loop * acc_loop[r],
+                         acol + c_excl * excl);
+    }
+}

@@ -1,0 +1,16 @@
+"""prcl: robust visual place recognition by ICM graph optimization, in portable OpenCL.
+
+Schubert, Neubert, Protzel: "Fast and Memory Efficient Graph Optimization via ICM for Visual
+Place Recognition", RSS 2021. SPEC.md (shipped with the sources) fixes every number.
+"""
+from .errors import (BuildError, DeviceError, DeviceMemoryError, DivergenceError, InputError,
+                     PrclError)
+from .device import devices
+from .optimize import Result, optimize
+from .seqconv import seqconv
+from . import metrics
+
+__version__ = "0.1.0"
+
+__all__ = ["optimize", "seqconv", "devices", "metrics", "Result", "PrclError", "InputError",
+           "DeviceError", "BuildError", "DeviceMemoryError", "DivergenceError", "__version__"]

@@ -1,0 +1,206 @@
+"""The ICM host loop (SPEC.md section 4) and the OpenCL backend behind it.
+
+Every matrix stays on the device between iterations; one float (max |S - P|) is read back
+per iteration. The loop itself is shared by the OpenCL and the numpy backends.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import DivergenceError, InputError, DeviceMemoryError
+from .params import DIVERGENCE_THRESHOLD, Params, backoff, make_params
+from .reduce import DenseReducer, SLACK_FLOATS, device_matrix, empty_matrix
+from .seqconv import KERNEL_FILE as SEQ_FILE, geometry_buffers, seq_defines
+from .validate import check_inputs, normalized_float32
+
+UPDATE_FILE = "update.cl"
+BACKENDS = ("opencl", "numpy")
+
+
+@dataclass
+class Result:
+    """What prcl.optimize returns."""
+    S: np.ndarray               # float32 M x N, the optimised similarities
+    iterations: int             # total iterations run, over all attempts
+    converged: bool
+    w_seq: float                # final sequence weight after backoffs (0.0 with seq off)
+    backoffs: int               # number of divergence backoffs
+    delta: float = math.nan     # max |S - P| of the last iteration
+    backend: str = ""
+    device: str = ""
+    seconds: float = 0.0
+    params: dict = field(default_factory=dict)
+
+    def __repr__(self):
+        return (f"Result(S={self.S.shape[0]}x{self.S.shape[1]}, iterations={self.iterations}, "
+                f"converged={self.converged}, w_seq={self.w_seq}, backoffs={self.backoffs}, "
+                f"delta={self.delta:.3g}, device={self.device!r})")
+
+
+def run_icm(stepper, params: Params, progress=None):
+    """SPEC 4, literally. Returns (iterations, converged, w, backoffs, delta)."""
+    w = params.w_seq if params.seq else 0.0
+    iterations = backoffs = budget = 0
+    converged = False
+    delta = math.nan
+    stepper.reset()
+    while budget < params.max_iter:
+        delta = stepper.step(w)
+        iterations += 1
+        budget += 1
+        if progress is not None:
+            progress(iterations, delta, w)
+        # NaN / inf count as divergence (the kernels turn a non-finite node into delta = inf).
+        diverged = not (delta <= DIVERGENCE_THRESHOLD)
+        if diverged and w > 0:
+            w = backoff(w)
+            backoffs += 1
+            stepper.reset()
+            budget = 0
+            continue
+        if not math.isfinite(delta):
+            raise DivergenceError(f"the iterate became non-finite at iteration {iterations} with "
+                                  f"w_seq = {w} and nothing left to back off; check the inputs "
+                                  "(normalize=False needs S_db, S_q in [0, 1])")
+        stepper.commit()
+        if delta < params.tol:
+            converged = True
+            break
+    return iterations, converged, w, backoffs, delta
+
+
+class OpenCLStepper:
+    """Device state of one run: S_hat, P, S (ping-pong), num, den and the reducer."""
+
+    def __init__(self, handle, S_hat32, reducer, params: Params):
+        cl = handle.cl
+        self.h, self.params, self.reducer = handle, params, reducer
+        self.M, self.N = M, N = S_hat32.shape
+        self.shat = device_matrix(handle, S_hat32)
+        self.P = empty_matrix(handle, M, N)
+        self.S = empty_matrix(handle, M, N)
+        self.num = empty_matrix(handle, M, N) if reducer.has_sums else None
+        self.den = empty_matrix(handle, M, N) if reducer.has_sums else None
+        self.delta_bits = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4)
+        self.drow, self.dcol = geometry_buffers(handle, params.L, params.causal)
+        defines = {"PRCL_HAS_SUMS": int(reducer.has_sums)}
+        defines.update(seq_defines(params.L, params.seq_target == "mean"))
+        self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update", defines)
+        self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256)
+        self._host_bits = np.zeros(1, dtype=np.int32)
+
+    @staticmethod
+    def nbytes(M, N, has_sums) -> int:
+        return 4 * (M * N + SLACK_FLOATS) * (3 + 2 * bool(has_sums))
+
+    def reset(self):
+        nbytes = 4 * (self.M * self.N + SLACK_FLOATS)
+        self.h.cl.enqueue_copy(self.h.queue, self.P, self.shat, byte_count=nbytes)
+
+    def step(self, w_seq: float) -> float:
+        cl, q = self.h.cl, self.h.queue
+        if self.reducer.has_sums:
+            self.reducer(self.P, self.shat, self.num, self.den)
+        cl.enqueue_fill_buffer(q, self.delta_bits, np.int32(0), 0, 4)
+        dummy = self.shat
+        self.update(q, (-(-self.N // self.l0) * self.l0, self.M), (self.l0, 1),
+                    np.int32(self.M), np.int32(self.N), self.P, self.shat,
+                    self.num or dummy, self.den or dummy, np.float32(w_seq),
+                    self.drow, self.dcol, self.S, self.delta_bits,
+                    cl.LocalMemory(4 * self.l0))
+        cl.enqueue_copy(q, self._host_bits, self.delta_bits)      # blocking: one scalar
+        return float(self._host_bits.view(np.float32)[0])
+
+    def commit(self):
+        self.P, self.S = self.S, self.P
+
+    def result(self) -> np.ndarray:
+        out = np.empty((self.M, self.N), dtype=np.float32)
+        self.h.cl.enqueue_copy(self.h.queue, out, self.P)
+        return out
+
+    def close(self):
+        for name in ("shat", "P", "S", "num", "den", "delta_bits", "drow", "dcol"):
+            buf = getattr(self, name, None)
+            if buf is not None:
+                buf.release()
+                setattr(self, name, None)
+        self.reducer.release()
+
+
+def check_memory(handle, M, N, has_db, has_q):
+    """Fail up front, naming the bytes, when a run cannot fit the device."""
+    dev = handle.device
+    total = OpenCLStepper.nbytes(M, N, has_db or has_q) + DenseReducer.nbytes(M, N, has_db, has_q)
+    biggest = 4 * (max(M * N, M * M if has_db else 0, N * N if has_q else 0) + SLACK_FLOATS)
+    gib = 2.0 ** 30
+    if biggest > dev.max_mem_alloc_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
+            f"allows at most {dev.max_mem_alloc_size / gib:.2f} GiB per buffer")
+    if total > dev.global_mem_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs {total / gib:.2f} GiB of device memory but {dev.name} has "
+            f"{dev.global_mem_size / gib:.2f} GiB")
+    return total
+
+
+def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
+             w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
+             normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
+             device=None, progress=None) -> Result:
+    """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
+
+    S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
+    See SPEC.md for every rule; returns a :class:`Result`.
+    """
+    params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
+                         w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
+                         max_iter=max_iter, tol=tol, normalize=normalize,
+                         seq_target=seq_target, causal=causal, L=L)
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if progress is not None and not callable(progress):
+        raise InputError("progress must be a callable (iteration, delta, w_seq) or None")
+    S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
+    t0 = time.perf_counter()
+    if backend == "numpy":
+        stepper, device_name = _numpy_stepper(S, S_db, S_q, params), "numpy"
+    else:
+        from .device import get_handle
+        handle = get_handle(device)
+        check_memory(handle, M, N, S_db is not None, S_q is not None)
+        S_hat32 = normalized_float32(S, "S", params.normalize)
+        reducer = DenseReducer(handle, M, N, S_db, S_q, params)
+        try:
+            stepper = OpenCLStepper(handle, S_hat32, reducer, params)
+        except BaseException:
+            reducer.release()
+            raise
+        del S_hat32
+        device_name = handle.description
+    try:
+        iterations, converged, w, backoffs, delta = run_icm(stepper, params, progress)
+        out = stepper.result()
+    finally:
+        stepper.close()
+    return Result(S=out, iterations=iterations, converged=converged, w_seq=w, backoffs=backoffs,
+                  delta=delta, backend=backend, device=device_name,
+                  seconds=time.perf_counter() - t0, params=params.as_dict())
+
+
+def _numpy_stepper(S, S_db, S_q, params):
+    from . import reference
+    from .validate import min_max_finite
+
+    def prep(A, name):
+        if A is None:
+            return None
+        min_max_finite(A, name)
+        return reference.normalize(A, name) if params.normalize else np.asarray(A, dtype=np.float64)
+
+    return reference.ReferenceStepper(prep(S, "S"), prep(S_db, "S_db"), prep(S_q, "S_q"), params)

@@ -1,0 +1,113 @@
+"""Input checks at the API boundary: every problem becomes an InputError naming the argument."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from .errors import InputError
+
+#: Rows per block when a large matrix is scanned or converted, to bound temporary memory.
+BLOCK_ROWS = 512
+
+
+class AsymmetryWarning(UserWarning):
+    """S_db or S_q is not symmetric; its rows are used as given (Q_jl with j the row)."""
+
+
+def as_matrix(X, name: str) -> np.ndarray:
+    """Return X as a 2-D real array without copying where possible (memmaps stay memmaps)."""
+    if isinstance(X, np.ndarray):
+        A = X
+    else:
+        try:
+            A = np.asarray(X)
+        except Exception as e:
+            raise InputError(f"{name} cannot be read as an array: {e}") from None
+    if A.dtype.kind not in "fiu":
+        what = {"c": "complex", "b": "boolean", "O": "object", "U": "string", "S": "bytes"}.get(
+            A.dtype.kind, str(A.dtype))
+        raise InputError(f"{name} must hold real numbers, got a {what} array (dtype {A.dtype})")
+    if A.ndim != 2:
+        raise InputError(f"{name} must be a 2-D matrix, got {A.ndim}-D with shape {A.shape}")
+    if A.shape[0] == 0 or A.shape[1] == 0:
+        raise InputError(f"{name} is empty (shape {A.shape})")
+    return A
+
+
+def min_max_finite(A: np.ndarray, name: str):
+    """One blocked pass: (min, max) of A, or InputError with the count and first non-finite index."""
+    lo, hi = np.inf, -np.inf
+    bad, first = 0, None
+    for r0 in range(0, A.shape[0], BLOCK_ROWS):
+        blk = np.asarray(A[r0:r0 + BLOCK_ROWS])
+        if A.dtype.kind == "f":
+            fin = np.isfinite(blk)
+            if not fin.all():
+                nb = int(blk.size - np.count_nonzero(fin))
+                if first is None:
+                    i, j = np.argwhere(~fin)[0]
+                    first = (int(i) + r0, int(j), blk[i, j])
+                bad += nb
+                continue
+        lo = min(lo, float(blk.min()))
+        hi = max(hi, float(blk.max()))
+    if bad:
+        i, j, v = first
+        raise InputError(f"{name} has {bad} non-finite value{'s' if bad > 1 else ''} "
+                         f"(NaN/inf); the first is {v} at [{i}, {j}]")
+    return lo, hi
+
+
+def normalized_float32(A: np.ndarray, name: str, normalize: bool) -> np.ndarray:
+    """SPEC 1 in float32, converted block by block (one float32 copy, no float64 temporary)."""
+    lo, hi = min_max_finite(A, name)
+    out = np.empty(A.shape, dtype=np.float32)
+    if normalize:
+        if hi == lo:
+            raise InputError(f"{name} is constant (every value is {lo:g}): it cannot be "
+                             "min-max normalised")
+        scale = 1.0 / (hi - lo)
+    for r0 in range(0, A.shape[0], BLOCK_ROWS):
+        blk = np.asarray(A[r0:r0 + BLOCK_ROWS], dtype=np.float64)
+        out[r0:r0 + BLOCK_ROWS] = (blk - lo) * scale if normalize else blk
+    return out
+
+
+def check_inputs(S, S_db, S_q):
+    """Shapes and dtypes of the three inputs; returns the arrays (unconverted) and M, N."""
+    S = as_matrix(S, "S")
+    M, N = S.shape
+    if S_db is not None:
+        S_db = as_matrix(S_db, "S_db")
+        if S_db.shape != (M, M):
+            raise InputError(f"S_db must be M x M = {M} x {M} (S is {M} x {N}), got "
+                             f"{S_db.shape[0]} x {S_db.shape[1]}")
+        if M < 2:
+            raise InputError("S_db needs M >= 2 database images (its factors divide by M - 1); "
+                             f"S has M = {M}: pass S_db=None")
+    if S_q is not None:
+        S_q = as_matrix(S_q, "S_q")
+        if S_q.shape != (N, N):
+            raise InputError(f"S_q must be N x N = {N} x {N} (S is {M} x {N}), got "
+                             f"{S_q.shape[0]} x {S_q.shape[1]}")
+        if N < 2:
+            raise InputError("S_q needs N >= 2 query images (its factors divide by N - 1); "
+                             f"S has N = {N}: pass S_q=None")
+    return S, S_db, S_q, M, N
+
+
+def warn_if_asymmetric(A: np.ndarray, name: str) -> bool:
+    """Warn (AsymmetryWarning) when A differs from its transpose beyond float32 rounding."""
+    worst = 0.0
+    n = A.shape[0]
+    for r0 in range(0, n, BLOCK_ROWS):
+        blk = np.asarray(A[r0:r0 + BLOCK_ROWS], dtype=np.float64)
+        worst = max(worst, float(np.max(np.abs(blk - np.asarray(A[:, r0:r0 + BLOCK_ROWS]).T))))
+    scale = max(float(np.max(np.abs(A))), 1e-30)
+    if worst > 1e-5 * scale:
+        warnings.warn(f"{name} is not symmetric (max |{name} - {name}^T| = {worst:.3g}); "
+                      f"row j of {name} is used as the similarities of image j",
+                      AsymmetryWarning, stacklevel=4)
+        return True
+    return False
