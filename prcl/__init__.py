@@ -7,10 +7,11 @@ from .errors import (BuildError, DeviceError, DeviceMemoryError, DivergenceError
                      PrclError)
 from .device import devices
 from .optimize import Result, optimize
+from .descriptors import optimize_descriptors
 from .seqconv import seqconv
 from . import metrics
 
 __version__ = "0.1.0"
 
-__all__ = ["optimize", "seqconv", "devices", "metrics", "Result", "PrclError", "InputError",
+__all__ = ["optimize", "optimize_descriptors", "seqconv", "devices", "metrics", "Result", "PrclError", "InputError",
            "DeviceError", "BuildError", "DeviceMemoryError", "DivergenceError", "__version__"]

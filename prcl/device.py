@@ -176,7 +176,9 @@ class Handle:
 
     @property
     def description(self) -> str:
-        return f"{self.device.name} [{self.device.platform.name} {self.device.platform.version}]"
+        plat = self.device.platform
+        version = (plat.version or "").split("  ")[0]
+        return f"{self.device.name} [{plat.name}, {version}]"
 
     def program(self, files, defines: dict):
         """Build (once per context and options) the concatenation of the given kernel files."""

@@ -162,27 +162,39 @@ def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_lo
                          w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
                          max_iter=max_iter, tol=tol, normalize=normalize,
                          seq_target=seq_target, causal=causal, L=L)
+    check_backend(backend, progress)
+    S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
+    t0 = time.perf_counter()
+    if backend == "numpy":
+        stepper = _numpy_stepper(S, S_db, S_q, params)
+        return run_stepper(stepper, params, progress, backend, "numpy", t0)
+    from .device import get_handle
+    handle = get_handle(device)
+    check_memory(handle, M, N, S_db is not None, S_q is not None)
+    S_hat32 = normalized_float32(S, "S", params.normalize)
+    return run_opencl(handle, S_hat32,
+                      lambda: DenseReducer(handle, M, N, S_db, S_q, params), params, progress, t0)
+
+
+def check_backend(backend, progress):
     if backend not in BACKENDS:
         raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if progress is not None and not callable(progress):
         raise InputError("progress must be a callable (iteration, delta, w_seq) or None")
-    S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
-    t0 = time.perf_counter()
-    if backend == "numpy":
-        stepper, device_name = _numpy_stepper(S, S_db, S_q, params), "numpy"
-    else:
-        from .device import get_handle
-        handle = get_handle(device)
-        check_memory(handle, M, N, S_db is not None, S_q is not None)
-        S_hat32 = normalized_float32(S, "S", params.normalize)
-        reducer = DenseReducer(handle, M, N, S_db, S_q, params)
-        try:
-            stepper = OpenCLStepper(handle, S_hat32, reducer, params)
-        except BaseException:
-            reducer.release()
-            raise
-        del S_hat32
-        device_name = handle.description
+
+
+def run_opencl(handle, S_hat32, make_reducer, params, progress, t0) -> Result:
+    """Run SPEC 4 on the device with the reducer that make_reducer() builds (dense or other)."""
+    reducer = make_reducer()
+    try:
+        stepper = OpenCLStepper(handle, S_hat32, reducer, params)
+    except BaseException:
+        reducer.release()
+        raise
+    return run_stepper(stepper, params, progress, "opencl", handle.description, t0)
+
+
+def run_stepper(stepper, params, progress, backend, device_name, t0) -> Result:
     try:
         iterations, converged, w, backoffs, delta = run_icm(stepper, params, progress)
         out = stepper.result()
