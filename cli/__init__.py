@@ -1,0 +1,1 @@
+"""prcl command line."""
