@@ -118,10 +118,19 @@ class OpenCLStepper:
     def commit(self):
         self.P, self.S = self.S, self.P
 
-    def result(self) -> np.ndarray:
+    def load(self, P):
+        """Set the iterate to a given M x N matrix (tests; warm starts)."""
+        P = np.ascontiguousarray(P, dtype=np.float32)
+        self.h.cl.enqueue_copy(self.h.queue, self.P, P)
+
+    def read(self, which: str = "P") -> np.ndarray:
+        """Copy the iterate P or the last, uncommitted update S back to the host."""
         out = np.empty((self.M, self.N), dtype=np.float32)
-        self.h.cl.enqueue_copy(self.h.queue, out, self.P)
+        self.h.cl.enqueue_copy(self.h.queue, out, getattr(self, which))
         return out
+
+    def result(self) -> np.ndarray:
+        return self.read("P")
 
     def close(self):
         for name in ("shat", "P", "S", "num", "den", "delta_bits", "drow", "dcol"):
@@ -168,12 +177,18 @@ def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_lo
     if backend == "numpy":
         stepper = _numpy_stepper(S, S_db, S_q, params)
         return run_stepper(stepper, params, progress, backend, "numpy", t0)
+    stepper = opencl_stepper(S, S_db, S_q, params, device)
+    return run_stepper(stepper, params, progress, backend, stepper.h.description, t0)
+
+
+def opencl_stepper(S, S_db, S_q, params: Params, device=None) -> "OpenCLStepper":
+    """The device state of a dense run on checked inputs (see check_inputs), iterate = S_hat."""
     from .device import get_handle
     handle = get_handle(device)
+    M, N = S.shape
     check_memory(handle, M, N, S_db is not None, S_q is not None)
     S_hat32 = normalized_float32(S, "S", params.normalize)
-    return run_opencl(handle, S_hat32,
-                      lambda: DenseReducer(handle, M, N, S_db, S_q, params), params, progress, t0)
+    return make_stepper(handle, S_hat32, lambda: DenseReducer(handle, M, N, S_db, S_q, params), params)
 
 
 def check_backend(backend, progress):
@@ -183,14 +198,18 @@ def check_backend(backend, progress):
         raise InputError("progress must be a callable (iteration, delta, w_seq) or None")
 
 
-def run_opencl(handle, S_hat32, make_reducer, params, progress, t0) -> Result:
-    """Run SPEC 4 on the device with the reducer that make_reducer() builds (dense or other)."""
+def make_stepper(handle, S_hat32, make_reducer, params) -> "OpenCLStepper":
     reducer = make_reducer()
     try:
-        stepper = OpenCLStepper(handle, S_hat32, reducer, params)
+        return OpenCLStepper(handle, S_hat32, reducer, params)
     except BaseException:
         reducer.release()
         raise
+
+
+def run_opencl(handle, S_hat32, make_reducer, params, progress, t0) -> Result:
+    """Run SPEC 4 on the device with the reducer that make_reducer() builds (dense or other)."""
+    stepper = make_stepper(handle, S_hat32, make_reducer, params)
     return run_stepper(stepper, params, progress, "opencl", handle.description, t0)
 
 

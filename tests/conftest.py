@@ -1,0 +1,54 @@
+"""Shared fixtures: the OpenCL device (PoCL on CI), random inputs, the packaged real data."""
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import prcl
+from prcl.device import get_handle
+from prcl.errors import DeviceError
+from prcl.validate import AsymmetryWarning
+
+DATA = Path(prcl.__file__).resolve().parent / "data"
+
+
+@pytest.fixture(scope="session")
+def cl_handle():
+    """The default OpenCL device. On CI (CI=true) a missing device is a failure, not a skip."""
+    try:
+        return get_handle(None)
+    except DeviceError as e:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"CI=true but no OpenCL device is usable: {e}")
+        pytest.skip(f"no OpenCL device: {e}")
+
+
+@pytest.fixture(autouse=True)
+def _no_asymmetry_noise():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AsymmetryWarning)
+        yield
+
+
+def sym(A):
+    return (A + A.T) / 2.0
+
+
+def random_problem(M, N, seed=0, db=True, q=True):
+    """Random S (M x N) and symmetric S_db / S_q with a few structure-like entries."""
+    rng = np.random.default_rng(seed)
+    S = rng.random((M, N))
+    S_db = sym(rng.random((M, M))) if db else None
+    S_q = sym(rng.random((N, N))) if q else None
+    if S_db is not None:
+        np.fill_diagonal(S_db, 1.0)
+    if S_q is not None:
+        np.fill_diagonal(S_q, 1.0)
+    return S, S_db, S_q
+
+
+def load_dataset(name="gardenspoint_day_right__night_right"):
+    z = np.load(DATA / f"{name}.npz")
+    return {k: z[k] for k in z.files}
