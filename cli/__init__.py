@@ -1,1 +1,1 @@
-"""prcl command line."""
+"""prcl command line (click): ``prcl optimize | seqconv | eval | demo | devices``."""

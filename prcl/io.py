@@ -1,0 +1,361 @@
+"""Reading matrices from files and writing results atomically.
+
+Readers return the stored array without converting it: a ``.npy`` file comes back as a
+read-only memory map (``np.load(mmap_mode='r')``), so a large input is never loaded twice;
+the one float32 conversion happens inside :func:`prcl.optimize` (block by block).
+Every problem becomes an :class:`prcl.InputError` whose message starts with the file name.
+
+Supported inputs: ``.npy``, ``.npz`` (named arrays), ``.mat`` (needs scipy, extra ``mat``),
+``.csv`` / ``.txt`` (numbers separated by commas, semicolons, tabs or spaces).
+Supported outputs: ``.npy`` (the matrix) and ``.npz`` (the matrix ``S`` plus named facts).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+READ_EXTENSIONS = (".npy", ".npz", ".mat", ".csv", ".txt")
+WRITE_EXTENSIONS = (".npy", ".npz")
+#: Keys scipy.io.loadmat adds that are not the user's arrays.
+_MAT_META = ("__header__", "__version__", "__globals__")
+
+
+def _ext(path) -> str:
+    return Path(path).suffix.lower()
+
+
+def label(path, key=None) -> str:
+    """How a file (and the array inside it) is named in messages: ``data.npz[S_db]``."""
+    return f"{path}[{key}]" if key is not None else str(path)
+
+
+def check_readable(path) -> str:
+    """The lower-case extension of path, or InputError if prcl cannot read that kind of file."""
+    ext = _ext(path)
+    if ext not in READ_EXTENSIONS:
+        raise InputError(f"{path}: unsupported file type {ext or '(no extension)'!r}; "
+                         f"use one of {', '.join(READ_EXTENSIONS)}")
+    if not Path(path).is_file():
+        raise InputError(f"{path}: no such file" if not Path(path).exists() else f"{path}: not a file")
+    return ext
+
+
+def _keys_text(keys) -> str:
+    keys = sorted(keys)
+    return ", ".join(keys) if keys else "none"
+
+
+def _pick(path, arrays: dict, key, default_keys, option_hint):
+    """Choose one array of a multi-array file.
+
+    An explicit key must exist. Without one, the first of default_keys present is taken,
+    else the only array of the file; anything else lists the keys present.
+    """
+    if key is not None:
+        if key not in arrays:
+            raise InputError(f"{path}: no array named {key!r} (keys present: {_keys_text(arrays)})")
+        return key
+    for k in default_keys:
+        if k in arrays:
+            return k
+    if len(arrays) == 1:
+        return next(iter(arrays))
+    want = " or ".join(repr(k) for k in default_keys)
+    hint = f"; choose one with {option_hint}" if option_hint else ""
+    raise InputError(f"{path}: no array named {want} (keys present: {_keys_text(arrays)}){hint}")
+
+
+class NpzArrays:
+    """Lazy access to the arrays of an .npz file (each is read once, on first access)."""
+
+    def __init__(self, path):
+        self.path = path
+        try:
+            self._z = np.load(path, allow_pickle=False)
+        except Exception as e:
+            raise InputError(f"{path}: not a readable .npz file ({_reason(e)})") from None
+        if not isinstance(self._z, np.lib.npyio.NpzFile):
+            raise InputError(f"{path}: not an .npz archive (it holds a single array; rename it to .npy)")
+        self._cache = {}
+
+    def keys(self):
+        return list(self._z.files)
+
+    def __contains__(self, key):
+        return key in self._z.files
+
+    def __iter__(self):
+        return iter(self._z.files)
+
+    def __len__(self):
+        return len(self._z.files)
+
+    def __getitem__(self, key):
+        if key not in self._cache:
+            try:
+                self._cache[key] = self._z[key]
+            except ValueError as e:
+                if "allow_pickle" in str(e):
+                    raise InputError(f"{label(self.path, key)}: holds Python objects, not numbers "
+                                     "(pickled arrays are not loaded)") from None
+                raise InputError(f"{label(self.path, key)}: cannot be read ({_reason(e)})") from None
+            except Exception as e:
+                raise InputError(f"{label(self.path, key)}: cannot be read ({_reason(e)})") from None
+        return self._cache[key]
+
+    def close(self):
+        self._z.close()
+
+
+def _reason(e: BaseException) -> str:
+    text = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _load_npy(path):
+    try:
+        A = np.load(path, mmap_mode="r", allow_pickle=False)
+    except ValueError as e:
+        if "allow_pickle" in str(e):
+            raise InputError(f"{path}: holds Python objects, not numbers (pickled arrays are "
+                             "not loaded)") from None
+        raise InputError(f"{path}: not a readable .npy file ({_reason(e)})") from None
+    except Exception as e:
+        raise InputError(f"{path}: not a readable .npy file ({_reason(e)})") from None
+    return A
+
+
+def _load_mat(path) -> dict:
+    try:
+        import scipy.io
+    except ImportError:
+        raise InputError(f"{path}: reading .mat files needs scipy: pip install 'prcl[mat]'") from None
+    try:
+        d = scipy.io.loadmat(path)
+    except NotImplementedError:
+        raise InputError(f"{path}: MATLAB v7.3 (HDF5) files are not supported; save with "
+                         "-v7 in MATLAB or convert to .npy") from None
+    except Exception as e:
+        raise InputError(f"{path}: not a readable .mat file ({_reason(e)})") from None
+    return {k: v for k, v in d.items() if k not in _MAT_META}
+
+
+def _load_text(path) -> np.ndarray:
+    try:
+        with open(path, "r", encoding="utf-8-sig") as f:
+            first = ""
+            for line in f:
+                if line.strip() and not line.lstrip().startswith("#"):
+                    first = line
+                    break
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot be read as text ({_reason(e)})") from None
+    if not first:
+        raise InputError(f"{path}: is empty (no numbers)")
+    delimiter = next((d for d in (",", ";", "\t") if d in first), None)
+    try:
+        A = np.loadtxt(path, delimiter=delimiter, dtype=np.float64, ndmin=2, encoding="utf-8-sig")
+    except ValueError as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        if "convert" in msg:
+            raise InputError(f"{path}: non-numeric value ({msg})") from None
+        raise InputError(f"{path}: not a numeric table ({msg or type(e).__name__})") from None
+    except Exception as e:
+        raise InputError(f"{path}: cannot be read ({_reason(e)})") from None
+    return A
+
+
+def load_array(path, key=None, default_keys=("S",), option_hint="--key"):
+    """Read one array from path; returns (array, label) where label names file and key.
+
+    ``.npy`` gives a read-only memmap; ``.npz`` / ``.mat`` choose the array by key (see
+    :func:`_pick`); text files give float64. The array is returned as stored: dtype and
+    dimensionality are checked by the caller (prcl's own checks name the problem).
+    """
+    ext = check_readable(path)
+    if ext == ".npy":
+        return _load_npy(path), str(path)
+    if ext in (".npz", ".mat"):
+        return pick_array(open_bundle(path), path, key, default_keys, option_hint)
+    if key is not None:
+        raise InputError(f"{path}: a {ext} file holds one matrix; {option_hint} applies to .npz and .mat")
+    return _load_text(path), str(path)
+
+
+def pick_array(bundle, path, key=None, default_keys=("S",), option_hint="--key"):
+    """(array, label) of one array of an opened .npz/.mat bundle (see :func:`open_bundle`)."""
+    k = _pick(path, {n: None for n in bundle}, key, default_keys, option_hint)
+    return bundle[k], label(path, k)
+
+
+def open_bundle(path):
+    """The named arrays of an .npz or .mat file as a mapping (lazy for .npz), else None."""
+    ext = check_readable(path)
+    if ext == ".npz":
+        return NpzArrays(path)
+    if ext == ".mat":
+        return _load_mat(path)
+    return None
+
+
+def load_ground_truth(path, hard_key="GThard", soft_key="GTsoft"):
+    """(GThard, GTsoft or None) from an .npz/.mat with GThard (and optional GTsoft), or from
+    a single-matrix file (.npy, .csv, .txt) holding GThard. Values must be boolean or 0/1."""
+    ext = check_readable(path)
+    soft = None
+    if ext in (".npz", ".mat"):
+        arrays = open_bundle(path)
+        k = _pick(path, {n: None for n in arrays}, None, (hard_key, "GT"), "")
+        hard = arrays[k]
+        if soft_key in arrays:
+            soft = _as_bool(arrays[soft_key], label(path, soft_key))
+        hard = _as_bool(hard, label(path, k))
+    else:
+        A, lab = load_array(path)
+        hard = _as_bool(A, lab)
+    if soft is not None and soft.shape != hard.shape:
+        raise InputError(f"{path}: GTsoft is {soft.shape[0]} x {soft.shape[1]} but GThard is "
+                         f"{hard.shape[0]} x {hard.shape[1]}")
+    return hard, soft
+
+
+def _as_bool(A, lab) -> np.ndarray:
+    A = np.asarray(A)
+    if A.ndim != 2:
+        raise InputError(f"{lab}: ground truth must be a 2-D matrix, got {A.ndim}-D with shape {A.shape}")
+    if A.dtype == bool:
+        return A
+    if A.dtype.kind not in "iuf":
+        raise InputError(f"{lab}: ground truth must be boolean or 0/1, got dtype {A.dtype}")
+    ok = np.isin(A, (0, 1))
+    if not ok.all():
+        i, j = np.argwhere(~ok)[0]
+        raise InputError(f"{lab}: ground truth must be boolean or 0/1, found {A[i, j]!r} at [{i}, {j}]")
+    return A.astype(bool)
+
+
+# ----------------------------------------------------------------------------------------
+# Output
+
+
+def check_output(path, extensions=WRITE_EXTENSIONS) -> Path:
+    """Fail before any work if path cannot be written: unsupported extension, missing or
+    unwritable folder, or a folder in the way. Returns the path."""
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in extensions:
+        raise InputError(f"{path}: unsupported output type {ext or '(no extension)'!r}; "
+                         f"use {' or '.join(extensions)}")
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.exists():
+        raise InputError(f"{path}: the output folder {str(folder)!r} does not exist")
+    if not folder.is_dir():
+        raise InputError(f"{path}: {str(folder)!r} is not a folder")
+    if p.is_dir():
+        raise InputError(f"{path}: is a folder, not a file name")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: the output folder {str(folder)!r} is not writable")
+    return p
+
+
+def write_atomic(path, write) -> Path:
+    """Call write(fileobj) on a temporary file in path's folder, then os.replace it onto path.
+
+    A failed or interrupted write (any exception, KeyboardInterrupt included) removes the
+    temporary file and leaves an existing file at path untouched.
+    """
+    p = Path(path)
+    folder = p.parent if str(p.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)            # mkstemp makes 0600; give the usual mode
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return p
+
+
+def _fact_array(value):
+    if isinstance(value, (bool, np.bool_)):
+        return np.array(bool(value))
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return np.array(value)
+    if value is None:
+        return np.array("None")
+    return np.array(str(value))
+
+
+def save_matrix(path, S, facts: dict | None = None) -> Path:
+    """Write S (float32) to path atomically: ``.npy`` holds S alone; ``.npz`` holds ``S``,
+    each fact as its own 0-d array, and ``facts_json`` with all facts as one JSON string."""
+    check_output(path)
+    S = np.ascontiguousarray(S, dtype=np.float32)
+    ext = Path(path).suffix.lower()
+    if ext == ".npy":
+        return write_atomic(path, lambda f: np.save(f, S, allow_pickle=False))
+    facts = dict(facts or {})
+    arrays = {"S": S}
+    for k, v in facts.items():
+        if k in ("S", "facts_json"):
+            raise InputError(f"fact name {k!r} is reserved")
+        arrays[k] = _fact_array(v)
+    arrays["facts_json"] = np.array(json.dumps(facts, sort_keys=True, default=str))
+    return write_atomic(path, lambda f: np.savez(f, **arrays))
+
+
+def read_facts(path) -> dict:
+    """The facts of an .npz written by :func:`save_matrix` (from its ``facts_json``)."""
+    z = NpzArrays(path)
+    try:
+        if "facts_json" not in z:
+            return {}
+        return json.loads(str(z["facts_json"]))
+    finally:
+        z.close()
+
+
+def packaged_data_dir() -> Path:
+    """The folder of the packaged real data (prcl/data inside the installed package)."""
+    try:
+        from importlib.resources import files
+        p = Path(str(files("prcl.data")))
+        if p.is_dir():
+            return p
+    except Exception:  # pragma: no cover - fall back to the module path
+        pass
+    return Path(__file__).resolve().parent / "data"
+
+
+def packaged_datasets() -> list:
+    """Names (file stems) of the packaged similarity-matrix pairs, sorted."""
+    return sorted(p.stem for p in packaged_data_dir().glob("*.npz"))
+
+
+def packaged_path(name: str) -> Path:
+    """The .npz of a packaged dataset by name (stem, with or without .npz)."""
+    stem = name[:-4] if name.endswith(".npz") else name
+    p = packaged_data_dir() / f"{stem}.npz"
+    if not p.is_file():
+        raise InputError(f"no packaged dataset {name!r}; available: {', '.join(packaged_datasets())}")
+    return p
+
+
+__all__ = ["READ_EXTENSIONS", "WRITE_EXTENSIONS", "load_array", "open_bundle", "load_ground_truth",
+           "check_readable", "check_output", "pick_array", "write_atomic", "save_matrix", "read_facts",
+           "packaged_data_dir", "packaged_datasets", "packaged_path", "label", "NpzArrays"]
