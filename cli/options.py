@@ -60,8 +60,22 @@ def attribute(message: str, files: dict) -> str:
     return f"{', '.join(labels)}: {message}" if labels else message
 
 
+#: Library wording -> command-line wording.
+_CLI_WORDS = (
+    ("pass S_db=None", "leave out S_db (no --db, or --no-db)"),
+    ("pass S_q=None", "leave out S_q (no --q, or --no-q)"),
+    ("normalize=False", "--no-normalize"),
+)
+
+
+def cli_words(message: str) -> str:
+    for lib, cli in _CLI_WORDS:
+        message = message.replace(lib, cli)
+    return message
+
+
 def data_error(err: BaseException, files: dict | None = None) -> click.ClickException:
-    return click.ClickException(attribute(str(err), files or {}))
+    return click.ClickException(cli_words(attribute(str(err), files or {})))
 
 
 def handle_errors(func):
@@ -77,7 +91,7 @@ def handle_errors(func):
         except click.ClickException:
             raise
         except PrclError as e:
-            raise click.ClickException(str(e)) from None
+            raise click.ClickException(cli_words(str(e))) from None
         except MemoryError as e:
             raise click.ClickException(f"out of memory{': ' + str(e) if str(e) else ''}") from None
     return wrapper

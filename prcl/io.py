@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,15 @@ class NpzArrays:
 
     def __init__(self, path):
         self.path = path
+        with open(path, "rb") as f:
+            head = f.read(4)
+        if head == b"\x93NUM":
+            raise InputError(f"{path}: not an .npz archive (it holds a single array; rename it to .npy)")
+        if head[:2] != b"PK":
+            raise InputError(f"{path}: not an .npz file (no zip header"
+                             + ("; the file is empty)" if not head else ")"))
+        if not zipfile.is_zipfile(path):
+            raise InputError(f"{path}: not a readable .npz file (corrupt or truncated zip archive)")
         try:
             self._z = np.load(path, allow_pickle=False)
         except Exception as e:
@@ -118,14 +128,40 @@ def _reason(e: BaseException) -> str:
     return f"{type(e).__name__}: {text}" if text else type(e).__name__
 
 
+def _npy_header(path):
+    """(shape, dtype) from the .npy header, or InputError saying what is wrong with the file."""
+    fmt = np.lib.format
+    try:
+        with open(path, "rb") as f:
+            head = f.read(6)
+            if head != b"\x93NUMPY":
+                raise InputError(f"{path}: not a .npy file (no NumPy header"
+                                 + ("; the file is empty)" if not head else ")"))
+            f.seek(0)
+            version = fmt.read_magic(f)
+            if version == (1, 0):
+                shape, fortran, dtype = fmt.read_array_header_1_0(f)
+            else:
+                shape, fortran, dtype = fmt.read_array_header_2_0(f)
+            offset = f.tell()
+    except InputError:
+        raise
+    except Exception as e:
+        raise InputError(f"{path}: not a readable .npy file (corrupt header: {_reason(e)})") from None
+    if dtype.hasobject:
+        raise InputError(f"{path}: holds Python objects, not numbers (dtype {dtype}); pickled "
+                         "arrays are not loaded")
+    need = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    size = os.path.getsize(path)
+    if size < need:
+        raise InputError(f"{path}: truncated .npy file ({size} bytes, the header promises {need})")
+    return shape, dtype
+
+
 def _load_npy(path):
+    _npy_header(path)
     try:
         A = np.load(path, mmap_mode="r", allow_pickle=False)
-    except ValueError as e:
-        if "allow_pickle" in str(e):
-            raise InputError(f"{path}: holds Python objects, not numbers (pickled arrays are "
-                             "not loaded)") from None
-        raise InputError(f"{path}: not a readable .npy file ({_reason(e)})") from None
     except Exception as e:
         raise InputError(f"{path}: not a readable .npy file ({_reason(e)})") from None
     return A
@@ -179,12 +215,12 @@ def load_array(path, key=None, default_keys=("S",), option_hint="--key"):
     dimensionality are checked by the caller (prcl's own checks name the problem).
     """
     ext = check_readable(path)
-    if ext == ".npy":
-        return _load_npy(path), str(path)
     if ext in (".npz", ".mat"):
         return pick_array(open_bundle(path), path, key, default_keys, option_hint)
     if key is not None:
         raise InputError(f"{path}: a {ext} file holds one matrix; {option_hint} applies to .npz and .mat")
+    if ext == ".npy":
+        return _load_npy(path), str(path)
     return _load_text(path), str(path)
 
 
@@ -236,7 +272,7 @@ def _as_bool(A, lab) -> np.ndarray:
     ok = np.isin(A, (0, 1))
     if not ok.all():
         i, j = np.argwhere(~ok)[0]
-        raise InputError(f"{lab}: ground truth must be boolean or 0/1, found {A[i, j]!r} at [{i}, {j}]")
+        raise InputError(f"{lab}: ground truth must be boolean or 0/1, found {A[i, j].item()!r} at [{i}, {j}]")
     return A.astype(bool)
 
 
