@@ -1,14 +1,46 @@
-"""Descriptor-space entry point: ICM from database / query descriptors.
+"""Descriptor-space mode: exact ICM from database / query descriptors in O(M N d) per iteration.
 
 Rows are L2-normalised; S = X_db X_q^T, S_db = X_db X_db^T, S_q = X_q X_q^T; then exactly
-SPEC.md, i.e. the result equals prcl.optimize(S, S_db, S_q, ...) within float32 tolerance.
+SPEC.md, i.e. the result equals ``prcl.optimize(S, S_db, S_q, ...)`` within float32 tolerance,
+but no M x M or N x N matrix is ever formed (memory grows with M N and (M + N) d only).
+
+The algebra, for one side with descriptors X (n x d), G = X X^T, lo = min G, hi = max G (global,
+diagonal included: one blocked pass, never stored), s = hi - lo (lo = 0, s = 1 with
+``normalize=False``), g_i = (x_i . x_i - lo) / s, D0 = (G - lo) / s with zero diagonal:
+
+- D0 Y = (X (X^T Y) - lo 1 (1^T Y)) / s - g o Y     (two skinny GEMMs; Y = 1 gives the row sums)
+- loop sum = D0 P
+- `mul` exclusion: sum_{k!=i} (1 - D_ik) p_kj^2 = (colsum(P^2)_j - p_ij^2) - (D0 P^2)_ij
+- `min` exclusion: sum_{k: p_kj > p_ij} (1 - D_ik) = c_ij (1 + lo/s) - (x_i . C_j(c_ij)) / s with
+  c_ij = #{k: p_kj > p_ij} and C_j(c) the sum of the descriptors of the c largest entries of
+  column j (kernels/lowrank.cl: sort each column, scan it from the top keeping the running sum).
+The query side is the same along the rows of P with X_q.
+
+Every rank-one term (the lo corrections, colsum(P^2), 1 + a_db_i + a_q_j) is folded into the
+GEMM factors, so each iteration is: 2 (mul: 4) "compress" products X^T P_b, P_b X_q per row
+block, then one (mul: two) "expand" GEMM per block straight into the mapped num / den device
+buffers, plus one elementwise pass. Flops per iteration: 16 M N d (mul), 8 M N d + the `min`
+scans (2 M N d) and sorts (M N log M + M N log N) for `min`.
 """
 from __future__ import annotations
 
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, DeviceMemoryError
 from .validate import as_matrix, min_max_finite
+
+KERNEL_FILE = "lowrank.cl"
+MODES = ("lowrank", "dense")
+#: Rows of P per block of the host GEMM passes (bounded to ~32 MB per temporary).
+BLOCK_FLOATS = 1 << 23
+#: Sort-key chunk of the `min` pass: at most this many 64-bit keys at once (256 MB).
+KEY_CHUNK = 1 << 25
+#: Rows per block of the lo/hi pass over the Gram matrix.
+GRAM_BLOCK = 1024
 
 
 def l2_normalize_rows(X, name: str) -> np.ndarray:
@@ -23,18 +55,398 @@ def l2_normalize_rows(X, name: str) -> np.ndarray:
     return (X / norms[:, None]).astype(np.float32)
 
 
-def similarities(X_db, X_q):
-    """(S, S_db, S_q) of L2-normalised descriptors, float32 (dense, O(M N d + M^2 d + N^2 d))."""
+def _normalized_pair(X_db, X_q):
     A = l2_normalize_rows(X_db, "X_db")
     B = l2_normalize_rows(X_q, "X_q")
     if A.shape[1] != B.shape[1]:
         raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
                          f"and {B.shape[1]}")
+    return A, B
+
+
+def similarities(X_db, X_q):
+    """(S, S_db, S_q) of L2-normalised descriptors, float32 (dense, O(M N d + M^2 d + N^2 d))."""
+    A, B = _normalized_pair(X_db, X_q)
     return A @ B.T, A @ A.T, B @ B.T
 
 
-def optimize_descriptors(X_db, X_q, **kwargs):
-    """prcl.optimize on the similarities of the descriptors X_db (M x d) and X_q (N x d)."""
-    from .optimize import optimize
-    S, S_db, S_q = similarities(X_db, X_q)
-    return optimize(S, S_db, S_q, **kwargs)
+def gram_range(X: np.ndarray, block: int = GRAM_BLOCK):
+    """(min, max) of X X^T over all pairs, diagonal included, in one blocked pass (float32
+    products, like the dense S_db = X X^T); only the upper block triangle is computed."""
+    lo, hi = math.inf, -math.inf
+    n = X.shape[0]
+    for r0 in range(0, n, block):
+        G = X[r0:r0 + block] @ X[r0:].T
+        lo = min(lo, float(G.min()))
+        hi = max(hi, float(G.max()))
+    return lo, hi
+
+
+def similarity_matrix(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarray:
+    """S_hat = norm(A B^T) as one float32 M x N array, normalised in place block by block."""
+    S = A @ B.T
+    lo, hi = float(S.min()), float(S.max())
+    if normalize:
+        if hi == lo:
+            raise InputError(f"S = X_db X_q^T is constant (every value is {lo:g}): it cannot be "
+                             "min-max normalised")
+        scale = 1.0 / (hi - lo)
+        rows = max(1, BLOCK_FLOATS // S.shape[1])
+        for r0 in range(0, S.shape[0], rows):
+            blk = S[r0:r0 + rows]
+            blk[...] = (blk.astype(np.float64) - lo) * scale
+    return S
+
+
+class Side:
+    """One intra-set side (database or query) in descriptor form.
+
+    With D = (X X^T - lo) / s, g = diag(D), D0 = D - diag(g):
+      loop  = D0 Y  = Lb (Xa^T Y) - g o Y          (Xa = [X, 1],  Lb = [X / s, -lo / s])
+      mul   = colsum(Y^2) - Y^2 - D0 Y^2 = -(Le (Xa^T Y^2)) - (1 - g) o Y^2   (Le = [X / s, -lo / s - 1])
+    """
+
+    def __init__(self, X: np.ndarray, name: str, w_loop: float, w_excl: float, normalize: bool):
+        n, d = X.shape
+        if n < 2:
+            raise InputError(f"{name} needs at least 2 descriptors (its factors divide by n - 1), got {n}")
+        self.name, self.n, self.d = name, n, d
+        self.X = X
+        if normalize:
+            lo, hi = gram_range(X)
+            if hi == lo:
+                raise InputError(f"{name} {name}^T is constant (every value is {lo:g}): it cannot "
+                                 "be min-max normalised (are all descriptors identical?)")
+            s = hi - lo
+        else:
+            lo, s = 0.0, 1.0
+        self.lo, self.s = lo, s
+        X64 = X.astype(np.float64)
+        diag = np.einsum("ij,ij->i", X64, X64)
+        self.g = (diag - lo) / s                                  # normalised diagonal, float64
+        self.rowsum = (X64 @ X64.sum(axis=0) - lo * n) / s - self.g   # sum_{k != i} D_ik
+        self.c_loop = w_loop / (n - 1)
+        self.c_excl = w_excl / (n - 1)
+        self.a = self.c_loop * self.rowsum                        # a_loop per image, float64
+        ones = np.ones((n, 1), dtype=np.float32)
+        self.Xa = np.ascontiguousarray(np.hstack([X, ones]))      # n x (d + 1)
+        self.Lb = np.hstack([X / s, np.full((n, 1), -lo / s)])    # float64, scaled below
+        self.Le = np.hstack([X / s, np.full((n, 1), -lo / s - 1.0)])
+
+    def nbytes(self) -> int:
+        return 4 * self.n * (self.d + 1) * 4
+
+
+def _check_pair(A, B):
+    M, N = A.shape[0], B.shape[0]
+    if M < 2:
+        raise InputError(f"X_db needs M >= 2 descriptors (the database factors divide by M - 1), got {M}")
+    if N < 2:
+        raise InputError(f"X_q needs N >= 2 descriptors (the query factors divide by N - 1), got {N}")
+    return M, N
+
+
+def _map(handle, buf, flags, M, N):
+    arr, _ev = handle.cl.enqueue_map_buffer(handle.queue, buf, flags, 0, (M, N), np.float32,
+                                            is_blocking=True)
+    return arr
+
+
+def _unmap(handle, arr):
+    arr.base.release(handle.queue)
+
+
+class LowRankReducer:
+    """Exact loop / exclusion sums from the descriptors (the reducer interface of prcl.reduce).
+
+    The GEMMs run on the host (numpy BLAS) over mapped device buffers: zero-copy on CPU
+    devices (PoCL). The `min` exclusion packs and scans on the device (kernels/lowrank.cl);
+    the per-segment sort runs on the host.
+    """
+
+    has_sums = True
+
+    def __init__(self, handle, db: Side, q: Side, params, block_floats: int = BLOCK_FLOATS,
+                 key_chunk: int = KEY_CHUNK, threads: int = 2):
+        self.h, self.db, self.q, self.params = handle, db, q, params
+        self.M, self.N = M, N = db.n, q.n
+        self.method = params.method
+        self.rows = max(1, min(M, block_floats // N))
+        self.key_chunk = key_chunk
+        self.pool = ThreadPoolExecutor(max(1, threads)) if threads > 1 else None
+        self.timings = {}
+        f32 = np.float32
+        K = db.d + 1
+        # num = shat + [c_ldb Lb_db | Y] @ [Z ; c_lq Lb_q^T] - P o (c_ldb g_db_i + c_lq g_q_j)
+        self.Lnum = np.empty((M, 2 * K), dtype=f32)
+        self.Lnum[:, :K] = db.c_loop * db.Lb
+        self.Rnum = np.empty((2 * K, N), dtype=f32)
+        self.Rnum[K:] = (q.c_loop * q.Lb).T
+        self.alpha = (db.c_loop * db.g).astype(f32)
+        self.beta = (q.c_loop * q.g).astype(f32)
+        if self.method == "mul":
+            # den = [-c_edb Le_db | -Y2 | 1 + a_db | 1] @ [Z2 ; c_eq Le_q^T ; 1 ; a_q]
+            #       - P^2 o (c_edb (1 - g_db_i) + c_eq (1 - g_q_j))
+            self.Lden = np.empty((M, 2 * K + 2), dtype=f32)
+            self.Lden[:, :K] = -db.c_excl * db.Le
+            self.Lden[:, 2 * K] = 1.0 + db.a
+            self.Lden[:, 2 * K + 1] = 1.0
+            self.Rden = np.empty((2 * K + 2, N), dtype=f32)
+            self.Rden[K:2 * K] = (q.c_excl * q.Le).T
+            self.Rden[2 * K] = 1.0
+            self.Rden[2 * K + 1] = q.a
+            self.alpha2 = (db.c_excl * (1.0 - db.g)).astype(f32)
+            self.beta2 = (q.c_excl * (1.0 - q.g)).astype(f32)
+        else:
+            self._setup_min()
+        R = self.rows
+        self.t1 = np.empty((R, N), dtype=f32)
+        self.t2 = np.empty((R, N), dtype=f32)
+        self.zt = np.empty((K, N), dtype=f32)
+
+    # -- min: device buffers and kernels ---------------------------------------------------
+    def _setup_min(self):
+        h, cl = self.h, self.h.cl
+        db, q = self.db, self.q
+        dv = -(-db.d // 8)
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+
+        def padded(X):
+            out = np.zeros((X.shape[0], 8 * dv), dtype=np.float32)
+            out[:, :X.shape[1]] = X
+            return cl.Buffer(h.context, ro, hostbuf=out)
+
+        def vec(v):
+            return cl.Buffer(h.context, ro, hostbuf=np.ascontiguousarray(v, dtype=np.float32))
+
+        self.xdb, self.xq = padded(db.X), padded(q.X)
+        self.adb, self.aq = vec(db.a), vec(q.a)
+        M, N = self.M, self.N
+        self.seg_db = max(1, min(N, self.key_chunk // M))        # columns per chunk
+        self.seg_q = max(1, min(M, self.key_chunk // N))         # rows per chunk
+        nkeys = max(self.seg_db * M, self.seg_q * N)
+        self.keys = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 8 * nkeys)
+        self.k_pack_cols = h.kernel([KERNEL_FILE], "prcl_pack_cols", {"PRCL_DV": dv, "PRCL_FIRST": 1})
+        self.k_pack_rows = h.kernel([KERNEL_FILE], "prcl_pack_rows", {"PRCL_DV": dv, "PRCL_FIRST": 1})
+        self.k_scan_db = h.kernel([KERNEL_FILE], "prcl_min_scan", {"PRCL_DV": dv, "PRCL_FIRST": 1})
+        self.k_scan_q = h.kernel([KERNEL_FILE], "prcl_min_scan", {"PRCL_DV": dv, "PRCL_FIRST": 0})
+        self.l_scan = h.local_size(self.k_scan_db, 1 if h.is_cpu else 64)
+
+    def _sort_keys(self, nseg, n):
+        """Sort each of the nseg segments (rows of n keys) of the key buffer, on the host."""
+        h = self.h
+        arr, _ = h.cl.enqueue_map_buffer(h.queue, self.keys,
+                                         h.cl.map_flags.READ | h.cl.map_flags.WRITE, 0,
+                                         (nseg, n), np.uint64, is_blocking=True)
+        try:
+            if self.pool is not None and nseg > 1:
+                half = -(-nseg // 2)
+                list(self.pool.map(lambda part: part.sort(axis=1), (arr[:half], arr[half:])))
+            else:
+                arr.sort(axis=1)
+        finally:
+            arr.base.release(h.queue)
+
+    def _min_side(self, P, den, side, first):
+        h = self.h
+        M, N = self.M, self.N
+        i32 = np.int32
+        if side == "db":
+            n, total, chunk = M, N, self.seg_db
+            X, a_elem, a_seg, kern = self.xdb, self.adb, self.aq, self.k_scan_db
+            seg_stride, elem_stride = 1, N
+            s = self.db
+        else:
+            n, total, chunk = N, M, self.seg_q
+            X, a_elem, a_seg, kern = self.xq, self.aq, self.adb, self.k_scan_q
+            seg_stride, elem_stride = N, 1
+            s = self.q
+        c_cnt = np.float32(s.c_excl * (1.0 + s.lo / s.s))
+        c_dot = np.float32(s.c_excl / s.s)
+        lp = h.local_size(self.k_pack_cols, 64)
+        for g0 in range(0, total, chunk):
+            ns = min(chunk, total - g0)
+            t = time.perf_counter()
+            if side == "db":
+                self.k_pack_cols(h.queue, (-(-ns // lp) * lp, M), (lp, 1), i32(M), i32(N), i32(g0),
+                                 i32(ns), P, self.keys)
+            else:
+                self.k_pack_rows(h.queue, (-(-N // lp) * lp, ns), (lp, 1), i32(M), i32(N), i32(g0),
+                                 i32(ns), P, self.keys)
+            h.queue.finish()
+            self._tick("pack", t)
+            t = time.perf_counter()
+            self._sort_keys(ns, n)
+            self._tick("sort", t)
+            t = time.perf_counter()
+            ls = self.l_scan
+            kern(h.queue, (-(-ns // ls) * ls,), (ls,), i32(n), i32(ns), i32(g0), self.keys, X,
+                 a_elem, a_seg, c_cnt, c_dot, np.int64(seg_stride), np.int64(elem_stride), den)
+            h.queue.finish()
+            self._tick("scan", t)
+
+    def _tick(self, key, t0):
+        self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
+
+    # -- the reducer interface -------------------------------------------------------------
+    @staticmethod
+    def nbytes(M, N, d, method="mul", block_floats=BLOCK_FLOATS, key_chunk=KEY_CHUNK) -> dict:
+        """Bytes this reducer holds beyond the stepper's M x N buffers: {'host': , 'device': }."""
+        K = d + 1
+        rows = max(1, min(M, block_floats // N))
+        host = 4 * (2 * rows * N + K * N)                        # two block temporaries, one Z temp
+        host += 4 * (M * 2 * K + 2 * K * N) + 4 * (M + N) * 3 * K   # num factors, Xa / Lb / Le
+        host += 4 * (2 * K * N + 2 * M * K)                      # Z, Z2, Y, Y2
+        device = 0
+        if method == "mul":
+            host += 4 * (M * (2 * K + 2) + (2 * K + 2) * N)
+        else:
+            dpad = 8 * -(-d // 8)
+            nkeys = max(max(1, min(N, key_chunk // M)) * M, max(1, min(M, key_chunk // N)) * N)
+            device = 4 * (M + N) * (dpad + 1) + 8 * nkeys
+        return {"host": host, "device": device}
+
+    def __call__(self, P, shat, num, den):
+        h, cl = self.h, self.h.cl
+        M, N, R = self.M, self.N, self.rows
+        db, q = self.db, self.q
+        K = db.d + 1
+        mul = self.method == "mul"
+        t = time.perf_counter()
+        Pm = _map(h, P, cl.map_flags.READ, M, N)
+        Sm = _map(h, shat, cl.map_flags.READ, M, N)
+        Nm = _map(h, num, cl.map_flags.WRITE_INVALIDATE_REGION, M, N)
+        Dm = _map(h, den, cl.map_flags.WRITE_INVALIDATE_REGION, M, N) if mul else None
+        try:
+            # compress: Z = Xa_db^T P, Y = P Xa_q (and of P^2 for mul), by row blocks
+            Z = self.Rnum[:K]
+            Z[...] = 0.0
+            Y = self.Lnum[:, K:]
+            if mul:
+                Z2 = self.Rden[:K]
+                Z2[...] = 0.0
+                Y2 = self.Lden[:, K:2 * K]
+            for r0 in range(0, M, R):
+                r1 = min(M, r0 + R)
+                Pb = Pm[r0:r1]
+                np.matmul(db.Xa[r0:r1].T, Pb, out=self.zt)
+                Z += self.zt
+                Y[r0:r1] = Pb @ q.Xa
+                if mul:
+                    P2 = np.multiply(Pb, Pb, out=self.t1[:r1 - r0])
+                    np.matmul(db.Xa[r0:r1].T, P2, out=self.zt)
+                    Z2 += self.zt
+                    Y2[r0:r1] = P2 @ q.Xa
+            if mul:
+                Y2 *= -1.0
+            self._tick("compress", t)
+            t = time.perf_counter()
+            # expand: straight into the mapped num / den blocks
+            for r0 in range(0, M, R):
+                r1 = min(M, r0 + R)
+                rb = r1 - r0
+                Pb = Pm[r0:r1]
+                nb = Nm[r0:r1]
+                np.matmul(self.Lnum[r0:r1], self.Rnum, out=nb)
+                nb += Sm[r0:r1]
+                T = np.add(self.alpha[r0:r1, None], self.beta[None, :], out=self.t2[:rb])
+                T *= Pb
+                nb -= T
+                if mul:
+                    db_ = Dm[r0:r1]
+                    np.matmul(self.Lden[r0:r1], self.Rden, out=db_)
+                    P2 = np.multiply(Pb, Pb, out=self.t1[:rb])
+                    T = np.add(self.alpha2[r0:r1, None], self.beta2[None, :], out=self.t2[:rb])
+                    T *= P2
+                    db_ -= T
+            self._tick("expand", t)
+        finally:
+            for arr in (Pm, Sm, Nm, Dm):
+                if arr is not None:
+                    _unmap(h, arr)
+        if not mul:
+            self._min_side(P, den, "db", first=True)
+            self._min_side(P, den, "q", first=False)
+
+    def release(self):
+        if self.pool is not None:
+            self.pool.shutdown()
+            self.pool = None
+        for name in ("xdb", "xq", "adb", "aq", "keys"):
+            buf = getattr(self, name, None)
+            if buf is not None:
+                buf.release()
+                setattr(self, name, None)
+
+
+def estimate_bytes(M, N, d, method="mul") -> dict:
+    """Memory of one descriptor-mode run: device (the stepper's five M x N float32 buffers +
+    the `min` key chunk and descriptors) and host (factors and block temporaries), in bytes."""
+    from .optimize import OpenCLStepper
+    red = LowRankReducer.nbytes(M, N, d, method)
+    return {"device": OpenCLStepper.nbytes(M, N, True) + red["device"],
+            "host": red["host"] + 4 * (M + N) * d,
+            "flops_per_iteration": (16 if method == "mul" else 10) * M * N * d}
+
+
+def _check_memory(handle, M, N, d, method):
+    from .reduce import SLACK_FLOATS
+    dev = handle.device
+    est = estimate_bytes(M, N, d, method)
+    gib = 2.0 ** 30
+    biggest = 4 * (M * N + SLACK_FLOATS)
+    if biggest > dev.max_mem_alloc_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
+            f"allows at most {dev.max_mem_alloc_size / gib:.2f} GiB per buffer")
+    if est["device"] > dev.global_mem_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} descriptor-mode run needs {est['device'] / gib:.2f} GiB of device memory "
+            f"but {dev.name} has {dev.global_mem_size / gib:.2f} GiB")
+    return est
+
+
+def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
+                         w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
+                         normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
+                         device=None, progress=None, mode="lowrank"):
+    """ICM on the descriptors X_db (M x d, database) and X_q (N x d, queries).
+
+    Rows are L2-normalised; the result equals ``prcl.optimize(S, S_db, S_q)`` on their cosine
+    similarities (SPEC.md) within float32 tolerance. ``mode="lowrank"`` (default) never forms
+    S_db or S_q: O(M N d) work and O(M N + (M + N) d) memory per iteration. ``mode="dense"``
+    builds the three similarity matrices and calls prcl.optimize (also what backend="numpy"
+    does: the float64 reference).
+    """
+    from .optimize import OpenCLStepper, check_backend, optimize, run_stepper
+    from .params import make_params
+
+    params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
+                         w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
+                         max_iter=max_iter, tol=tol, normalize=normalize,
+                         seq_target=seq_target, causal=causal, L=L)
+    check_backend(backend, progress)
+    if mode not in MODES:
+        raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    A, B = _normalized_pair(X_db, X_q)
+    M, N = _check_pair(A, B)
+    kwargs = params.as_dict()
+    if mode == "dense" or backend == "numpy":
+        S, S_db, S_q = A @ B.T, A @ A.T, B @ B.T
+        del A, B
+        return optimize(S, S_db, S_q, backend=backend, device=device, progress=progress, **kwargs)
+    t0 = time.perf_counter()
+    from .device import get_handle
+    handle = get_handle(device)
+    _check_memory(handle, M, N, A.shape[1], params.method)
+    db = Side(A, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+    q = Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
+    S_hat = [similarity_matrix(A, B, params.normalize)]
+    reducer = LowRankReducer(handle, db, q, params)
+    try:
+        stepper = OpenCLStepper(handle, S_hat.pop(), reducer, params)
+    except BaseException:
+        reducer.release()
+        raise
+    # The host copy of S_hat is gone now (only the device holds it): same loop as run_opencl.
+    return run_stepper(stepper, params, progress, "opencl", handle.description, t0)
