@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,7 +16,7 @@ from .errors import DivergenceError, InputError, DeviceMemoryError
 from .params import DIVERGENCE_THRESHOLD, Params, backoff, make_params
 from .reduce import DenseReducer, SLACK_FLOATS, device_matrix, empty_matrix
 from .seqconv import KERNEL_FILE as SEQ_FILE, geometry_buffers, seq_defines
-from .validate import check_inputs, normalized_float32
+from .validate import AsymmetryWarning, check_inputs, normalized_float32, warn_if_asymmetric
 
 UPDATE_FILE = "update.cl"
 BACKENDS = ("opencl", "numpy")
@@ -141,12 +142,25 @@ class OpenCLStepper:
         self.reducer.release()
 
 
-def check_memory(handle, M, N, has_db, has_q):
-    """Fail up front, naming the bytes, when a run cannot fit the device."""
+def available_host_memory():
+    """Bytes of host memory available now (MemAvailable), or None where it cannot be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(handle, M, N, reducer_bytes, largest_side=0, host_available=None):
+    """Fail up front, naming the bytes, when a run cannot fit the device (or, for CPU devices,
+    whose buffers live in host memory, the host). Returns the device bytes needed."""
     dev = handle.device
-    total = OpenCLStepper.nbytes(M, N, has_db or has_q) + DenseReducer.nbytes(M, N, has_db, has_q)
-    biggest = 4 * (max(M * N, M * M if has_db else 0, N * N if has_q else 0) + SLACK_FLOATS)
     gib = 2.0 ** 30
+    total = OpenCLStepper.nbytes(M, N, reducer_bytes > 0) + reducer_bytes
+    biggest = 4 * (max(M * N, largest_side) + SLACK_FLOATS)
     if biggest > dev.max_mem_alloc_size:
         raise DeviceMemoryError(
             f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
@@ -155,6 +169,14 @@ def check_memory(handle, M, N, has_db, has_q):
         raise DeviceMemoryError(
             f"a {M} x {N} run needs {total / gib:.2f} GiB of device memory but {dev.name} has "
             f"{dev.global_mem_size / gib:.2f} GiB")
+    # host side: the float32 conversions made while uploading (+ the buffers on a CPU device)
+    host = 4 * M * N + biggest + (total if handle.is_cpu else 0)
+    avail = available_host_memory() if host_available is None else host_available
+    if avail is not None and host > avail:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs {host / gib:.2f} GiB of host memory "
+            f"({'device buffers in host memory on ' + dev.name + ' plus ' if handle.is_cpu else ''}"
+            f"upload conversions) but only {avail / gib:.2f} GiB is available")
     return total
 
 
@@ -174,6 +196,9 @@ def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_lo
     check_backend(backend, progress)
     S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
     t0 = time.perf_counter()
+    for A, name in ((S_db, "S_db"), (S_q, "S_q")):
+        if A is not None:
+            warn_if_asymmetric(A, name, stacklevel=3)
     if backend == "numpy":
         stepper = _numpy_stepper(S, S_db, S_q, params)
         return run_stepper(stepper, params, progress, backend, "numpy", t0)
@@ -186,9 +211,13 @@ def opencl_stepper(S, S_db, S_q, params: Params, device=None) -> "OpenCLStepper"
     from .device import get_handle
     handle = get_handle(device)
     M, N = S.shape
-    check_memory(handle, M, N, S_db is not None, S_q is not None)
+    check_memory(handle, M, N, DenseReducer.nbytes(M, N, S_db is not None, S_q is not None),
+                 largest_side=max(M * M if S_db is not None else 0, N * N if S_q is not None else 0))
     S_hat32 = normalized_float32(S, "S", params.normalize)
-    return make_stepper(handle, S_hat32, lambda: DenseReducer(handle, M, N, S_db, S_q, params), params)
+    with warnings.catch_warnings():        # optimize() has reported asymmetry once already
+        warnings.simplefilter("ignore", AsymmetryWarning)
+        return make_stepper(handle, S_hat32, lambda: DenseReducer(handle, M, N, S_db, S_q, params),
+                            params)
 
 
 def check_backend(backend, progress):

@@ -97,7 +97,7 @@ def check_inputs(S, S_db, S_q):
     return S, S_db, S_q, M, N
 
 
-def warn_if_asymmetric(A: np.ndarray, name: str) -> bool:
+def warn_if_asymmetric(A: np.ndarray, name: str, stacklevel: int = 4) -> bool:
     """Warn (AsymmetryWarning) when A differs from its transpose beyond float32 rounding."""
     worst = 0.0
     n = A.shape[0]
@@ -108,6 +108,6 @@ def warn_if_asymmetric(A: np.ndarray, name: str) -> bool:
     if worst > 1e-5 * scale:
         warnings.warn(f"{name} is not symmetric (max |{name} - {name}^T| = {worst:.3g}); "
                       f"row j of {name} is used as the similarities of image j",
-                      AsymmetryWarning, stacklevel=4)
+                      AsymmetryWarning, stacklevel=stacklevel)
         return True
     return False
