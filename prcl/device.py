@@ -206,11 +206,15 @@ class Handle:
         # A fresh Kernel object per call site keeps argument state private to its user.
         return self.cl.Kernel(self.program(files, defines), name)
 
-    def local_size(self, kernel, want: int) -> int:
-        """The largest power of two <= want that the device and the built kernel allow."""
+    def local_size(self, kernel, want: int, local_bytes_per_item: int = 0) -> int:
+        """The largest power of two <= want that the device and the built kernel allow,
+        including the __local memory the kernel needs per work-item."""
         cl = self.cl
         limit = min(int(self.device.max_work_group_size),
                     int(kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, self.device)))
+        if local_bytes_per_item:
+            used = int(kernel.get_work_group_info(cl.kernel_work_group_info.LOCAL_MEM_SIZE, self.device))
+            limit = min(limit, max(1, (int(self.device.local_mem_size) - used) // local_bytes_per_item))
         size = 1
         while size * 2 <= min(want, limit):
             size *= 2

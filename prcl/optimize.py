@@ -91,7 +91,7 @@ class OpenCLStepper:
         defines = {"PRCL_HAS_SUMS": int(reducer.has_sums)}
         defines.update(seq_defines(params.L, params.seq_target == "mean"))
         self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update", defines)
-        self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256)
+        self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256, local_bytes_per_item=4)
         self._host_bits = np.zeros(1, dtype=np.int32)
 
     @staticmethod
