@@ -10,6 +10,8 @@
  *   PRCL_ROWS   rows per work-item
  *   PRCL_MIN    0: `mul` exclusion, 1: `min` exclusion
  *   PRCL_FIRST  1: this side writes num/den, 0: it adds to what the other side wrote
+ *   PRCL_LOOP   1 (default): loop sums into num as well; 0: exclusion sums into den only
+ *               (the host-BLAS path of prcl/reduce.py wrote num)
  *
  * Grid guards: the last column block may load up to PRCL_VEC-1 floats past a row end
  * (every matrix buffer carries that much zeroed slack); those lanes are never stored.
@@ -20,6 +22,10 @@
  *   den_ij = 1 + a_loop + c_excl * excl_ij                (a without the seq term)
  * and with PRCL_FIRST == 0 these are added to num/den (without the prior terms).
  */
+
+#ifndef PRCL_LOOP
+#define PRCL_LOOP 1
+#endif
 
 #define PRCL_CAT_(a, b) a##b
 #define PRCL_CAT(a, b) PRCL_CAT_(a, b)
@@ -37,10 +43,14 @@ inline void prcl_store_block(__global float *num, __global float *den,
     PRCL_STOREV(d, dv);
     for (int t = 0; t < lanes; ++t) {
 #if PRCL_FIRST
+#if PRCL_LOOP
         num[off + t] = shat[off + t] + nv[t];
+#endif
         den[off + t] = 1.0f + dv[t];
 #else
+#if PRCL_LOOP
         num[off + t] += nv[t];
+#endif
         den[off + t] += dv[t];
 #endif
     }
@@ -84,7 +94,9 @@ __kernel void prcl_reduce_db(const int M, const int N,
 #endif
         for (int r = 0; r < PRCL_ROWS; ++r) {
             const float d = drow[r][k];
+#if PRCL_LOOP
             acc_loop[r] = fma((PRCL_FLOATV)(d), pk, acc_loop[r]);
+#endif
 #if PRCL_MIN
             acc_excl[r] += select((PRCL_FLOATV)(0.0f), (PRCL_FLOATV)(1.0f - d), isless(self[r], pk));
 #else
@@ -147,7 +159,9 @@ __kernel void prcl_reduce_q(const int M, const int N,
 #endif
         for (int r = 0; r < PRCL_ROWS; ++r) {
             const float p = prow[r][l];
+#if PRCL_LOOP
             acc_loop[r] = fma((PRCL_FLOATV)(p), q, acc_loop[r]);
+#endif
 #if PRCL_MIN
             acc_excl[r] += select((PRCL_FLOATV)(0.0f), one_minus_q, isless(self[r], (PRCL_FLOATV)(p)));
 #else

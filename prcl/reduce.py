@@ -3,95 +3,263 @@
 A *reducer* owns the intra-set data of a run and, given the current iterate P on the device,
 writes num = -b/2 and den = a of the prior and intra-set factors for every node (SPEC 2).
 :class:`DenseReducer` holds normalised S_db / S_q; a descriptor-space (low-rank) reducer can
-stand in for it by offering the same ``nbytes`` / ``__call__`` / ``release``.
+stand in for it by offering the same ``has_sums`` / ``nbytes`` / ``__call__`` / ``release``.
+
+Two paths compute the same numbers (tests/test_reduce.py holds both to the float64 reference):
+
+- ``"opencl"``: everything in the register-blocked kernels of kernels/reduce.cl (any device);
+- ``"blas"``: the GEMM-shaped sums in the host BLAS (numpy / scipy) on the mapped device
+  buffers (prcl/blas.py), the `min` comparison sums in OpenCL. Zero-copy only on CPU devices,
+  where it is the default because it measured faster (benchmarks/README.md).
+
+The path is chosen by the ``path`` argument, else the environment variable ``PRCL_REDUCE_PATH``
+(``opencl`` / ``blas``), else :func:`default_path`.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from .validate import normalized_float32, warn_if_asymmetric
+from .errors import InputError
+from .validate import BLOCK_ROWS, min_max_finite, warn_if_asymmetric
 
 KERNEL_FILE = "reduce.cl"
 #: Every matrix buffer gets this many zeroed floats past its end: the last column block of
 #: a kernel may load a full vector across a row end (never storing those lanes).
 SLACK_FLOATS = 16
+PATHS = ("opencl", "blas")
+PATH_ENV = "PRCL_REDUCE_PATH"
 
 
 @dataclass(frozen=True)
 class Plan:
-    """Register blocking of the reduce kernels: a per-device choice."""
-    vec: int = 8          # columns per work-item (float vector width)
-    rows: int = 8         # rows per work-item
-    local0: int = 8       # work-items per group along the columns
+    """Register blocking of the reduce kernels: a per-device choice.
+
+    vec: columns per work-item (float vector width); rows: rows per work-item; local0:
+    work-items per group along the columns. for_device's CPU choice is the winner of
+    benchmarks/tune_plan.py on PoCL (see benchmarks/README.md for the table).
+    """
+    vec: int = 8
+    rows: int = 4
+    local0: int = 8
 
     @staticmethod
-    def for_device(handle) -> "Plan":
+    def for_device(handle, method: str = "mul") -> "Plan":
         if handle.is_cpu:
-            return Plan(vec=8, rows=8, local0=8)
+            return Plan(vec=8, rows=4, local0=8)
         # GPUs: narrow vectors so neighbouring work-items read neighbouring memory (coalesced),
         # many work-items per group; the D / Q scalar of a row is a broadcast.
         return Plan(vec=4, rows=4, local0=64)
 
+    def check(self):
+        if self.vec not in (2, 4, 8, 16):
+            raise InputError(f"Plan.vec must be 2, 4, 8 or 16, got {self.vec}")
+        if not 1 <= self.rows <= 16:
+            raise InputError(f"Plan.rows must be in 1..16, got {self.rows}")
+        if self.local0 < 1:
+            raise InputError(f"Plan.local0 must be >= 1, got {self.local0}")
+        if self.vec > SLACK_FLOATS:
+            raise InputError(f"Plan.vec {self.vec} exceeds the buffer slack {SLACK_FLOATS}")
+        return self
 
-def device_matrix(handle, A: np.ndarray):
-    """Upload a float32 matrix with SLACK_FLOATS zeroed floats after it."""
+
+def default_path(handle) -> str:
+    """``blas`` on CPU devices (zero-copy maps, tuned host GEMM), ``opencl`` elsewhere."""
+    env = os.environ.get(PATH_ENV, "").strip().lower()
+    if env:
+        if env not in PATHS:
+            raise InputError(f"{PATH_ENV} must be one of {', '.join(PATHS)}, got {env!r}")
+        return env
+    return "blas" if handle.is_cpu else "opencl"
+
+
+def _alloc(handle, nfloats, read_only=False):
     cl = handle.cl
-    flat = np.zeros(A.size + SLACK_FLOATS, dtype=np.float32)
-    flat[:A.size] = A.reshape(-1)
-    return cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=flat)
+    flags = cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE
+    if handle.is_cpu:
+        flags |= cl.mem_flags.ALLOC_HOST_PTR        # host memory: maps are zero-copy
+    return cl.Buffer(handle.context, flags, 4 * nfloats)
+
+
+def map_matrix(handle, buf, M, N, write=True, read=True):
+    """Map the M x N head of a matrix buffer (blocking); release with ``arr.base.release()``."""
+    cl = handle.cl
+    flags = 0
+    if read:
+        flags |= cl.map_flags.READ
+    if write:
+        flags |= cl.map_flags.WRITE if read else cl.map_flags.WRITE_INVALIDATE_REGION
+    arr, _ = cl.enqueue_map_buffer(handle.queue, buf, flags, 0, (M, N), np.float32)
+    return arr
+
+
+def _unmap(handle, arr):
+    arr.base.release(handle.queue)
+
+
+def _fill_blocks(dst, A, lo=0.0, scale=None, transpose=False):
+    """dst[...] = (A - lo) * scale (or A), in row blocks, without a full-size temporary."""
+    rows = dst.shape[0]
+    for r0 in range(0, rows, BLOCK_ROWS):
+        r1 = min(rows, r0 + BLOCK_ROWS)
+        src = A[:, r0:r1].T if transpose else A[r0:r1]
+        if scale is None:
+            dst[r0:r1] = src
+        else:
+            dst[r0:r1] = (np.asarray(src, dtype=np.float64) - lo) * scale
+
+
+def device_matrix(handle, A: np.ndarray, read_only=True):
+    """Upload a matrix as float32 with SLACK_FLOATS zeroed floats after it (no host temporary
+    on CPU devices: the buffer is mapped and filled in row blocks)."""
+    cl = handle.cl
+    A = np.asarray(A)
+    if A.ndim == 1:
+        A = A[None, :]
+    M, N = A.shape
+    if handle.is_cpu:
+        buf = _alloc(handle, M * N + SLACK_FLOATS, read_only=False)
+        flat, _ = cl.enqueue_map_buffer(handle.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION,
+                                        0, (M * N + SLACK_FLOATS,), np.float32)
+        _fill_blocks(flat[:M * N].reshape(M, N), A)
+        flat[M * N:] = 0.0
+        flat.base.release(handle.queue)
+        return buf
+    A32 = np.ascontiguousarray(A, dtype=np.float32)
+    buf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE,
+                    4 * (M * N + SLACK_FLOATS))
+    cl.enqueue_copy(handle.queue, buf, A32)
+    cl.enqueue_fill_buffer(handle.queue, buf, np.float32(0), 4 * M * N, 4 * SLACK_FLOATS)
+    return buf
 
 
 def empty_matrix(handle, M: int, N: int):
-    """A zero-filled M x N float32 device matrix with slack."""
+    """A zero-filled M x N float32 device matrix with slack (host memory on CPU devices)."""
     cl = handle.cl
     nbytes = 4 * (M * N + SLACK_FLOATS)
-    buf = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, nbytes)
+    buf = _alloc(handle, M * N + SLACK_FLOATS)
     cl.enqueue_fill_buffer(handle.queue, buf, np.float32(0), 0, nbytes)
     return buf
 
 
-def _side_matrix(A, name, normalize, transpose):
-    """Normalised float32 intra-set matrix with zero diagonal, and its row sums (float64)."""
-    X = normalized_float32(A, name, normalize)
-    np.fill_diagonal(X, 0.0)
-    rowsum = X.sum(axis=1, dtype=np.float64)
-    if warn_if_asymmetric(A, name) and transpose:
-        X = np.ascontiguousarray(X.T)
-    return X, rowsum
+class _Side:
+    """One intra-set matrix: device buffer (+ a host view when the BLAS path needs it)."""
+
+    def __init__(self, handle, A, name, normalize, transpose_if_asym, want_host):
+        cl = handle.cl
+        n = A.shape[0]
+        lo, hi = min_max_finite(A, name)
+        if normalize:
+            if hi == lo:
+                raise InputError(f"{name} is constant (every value is {lo:g}): it cannot be "
+                                 "min-max normalised")
+            scale = 1.0 / (hi - lo)
+        else:
+            lo, scale = 0.0, 1.0
+        transpose = bool(warn_if_asymmetric(A, name) and transpose_if_asym)
+        self.buf = _alloc(handle, n * n + SLACK_FLOATS, read_only=False)
+        self.host = None
+        self._hostcopy = None
+        if handle.is_cpu:
+            flat, _ = cl.enqueue_map_buffer(handle.queue, self.buf,
+                                            cl.map_flags.READ | cl.map_flags.WRITE,
+                                            0, (n * n + SLACK_FLOATS,), np.float32)
+            X = flat[:n * n].reshape(n, n)
+        else:
+            flat = np.empty(n * n + SLACK_FLOATS, dtype=np.float32)
+            X = flat[:n * n].reshape(n, n)
+        _fill_blocks(X, A, lo, scale, transpose)
+        flat[n * n:] = 0.0
+        np.fill_diagonal(X, 0.0)
+        # row sums of the original orientation: rowsum(D0) for S_db, rowsum(Q0)_j = column sums
+        # of the stored QT when transposed, else its row sums (symmetric)
+        self.rowsum = (X.sum(axis=0, dtype=np.float64) if transpose
+                       else X.sum(axis=1, dtype=np.float64))
+        if handle.is_cpu:
+            if want_host:
+                self.host = X                 # stays mapped (kernels only read the buffer)
+                self._map = flat
+            else:
+                flat.base.release(handle.queue)
+        else:
+            cl.enqueue_copy(handle.queue, self.buf, flat)
+            if want_host:
+                self.host = X
+                self._hostcopy = flat
+            handle.queue.finish()
+
+    def release(self, handle):
+        if self.host is not None and self._hostcopy is None:
+            self._map.base.release(handle.queue)
+            self._map = None
+        self.host = self._hostcopy = None
+        self.buf.release()
 
 
 class DenseReducer:
-    """Dense S_db / S_q on the device: O(M N (M + N)) work per iteration, M^2 + N^2 floats."""
+    """Dense S_db / S_q: O(M N (M + N)) work per iteration, M^2 + N^2 floats."""
 
-    def __init__(self, handle, M, N, S_db, S_q, params, plan: Plan | None = None):
+    def __init__(self, handle, M, N, S_db, S_q, params, plan: Plan | None = None,
+                 path: str | None = None, use_scipy: bool | None = None):
         self.handle, self.M, self.N, self.params = handle, M, N, params
-        self.plan = plan or Plan.for_device(handle)
-        self.sides = []          # (kernel name, matrix buffer, a-vector buffer, c_loop, c_excl)
+        self.path = default_path(handle) if path is None else path
+        if self.path not in PATHS:
+            raise InputError(f"path must be one of {', '.join(PATHS)}, got {self.path!r}")
+        self.plan = (plan or Plan.for_device(handle, params.method)).check()
+        is_min = params.method == "min"
+        blas = self.path == "blas"
+        self.sides = []   # (kernel name, _Side, a-vector buffer, c_loop, c_excl, a-vector host)
         cl = handle.cl
-        for name, A, kname, w_loop, w_excl, n in (
-                ("S_db", S_db, "prcl_reduce_db", params.w_loop_db, params.w_excl_db, M),
-                ("S_q", S_q, "prcl_reduce_q", params.w_loop_q, params.w_excl_q, N)):
-            if A is None:
-                continue
-            X, rowsum = _side_matrix(A, name, params.normalize, transpose=(name == "S_q"))
-            c_loop = w_loop / (n - 1)
-            a_vec = (c_loop * rowsum).astype(np.float32)
-            mbuf = device_matrix(handle, X)
-            abuf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                             hostbuf=a_vec)
-            del X
-            self.sides.append((kname, mbuf, abuf, np.float32(c_loop), np.float32(w_excl / (n - 1))))
+        try:
+            for name, A, kname, w_loop, w_excl, n in (
+                    ("S_db", S_db, "prcl_reduce_db", params.w_loop_db, params.w_excl_db, M),
+                    ("S_q", S_q, "prcl_reduce_q", params.w_loop_q, params.w_excl_q, N)):
+                if A is None:
+                    continue
+                side = _Side(handle, A, name, params.normalize, name == "S_q", want_host=blas)
+                c_loop = w_loop / (n - 1)
+                a_vec = (c_loop * side.rowsum).astype(np.float32)
+                abuf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                 hostbuf=a_vec)
+                self.sides.append((kname, side, abuf, np.float32(c_loop),
+                                   np.float32(w_excl / (n - 1)), a_vec))
+        except BaseException:
+            self.release()
+            raise
+        self._host = None
+        if blas and self.sides:
+            from .blas import HostSums
+            db = next((s for s in self.sides if s[0] == "prcl_reduce_db"), None)
+            q = next((s for s in self.sides if s[0] == "prcl_reduce_q"), None)
+            self._host = HostSums(
+                M, N,
+                None if db is None else db[1].host, None if db is None else db[5],
+                0.0 if db is None else db[3], 0.0 if db is None else db[4],
+                None if q is None else q[1].host, None if q is None else q[5],
+                0.0 if q is None else q[3], 0.0 if q is None else q[4],
+                excl=not is_min, use_scipy=use_scipy)
+        # kernels: every side on the opencl path; only the comparison sums on the blas path
         self._kernels = []
-        for idx, (kname, *_rest) in enumerate(self.sides):
-            defines = {"PRCL_VEC": self.plan.vec, "PRCL_ROWS": self.plan.rows,
-                       "PRCL_MIN": int(params.method == "min"), "PRCL_FIRST": int(idx == 0)}
-            self._kernels.append(handle.kernel([KERNEL_FILE], kname, defines))
+        if not blas or is_min:
+            for idx, (kname, *_rest) in enumerate(self.sides):
+                defines = {"PRCL_VEC": self.plan.vec, "PRCL_ROWS": self.plan.rows,
+                           "PRCL_MIN": int(is_min), "PRCL_FIRST": int(idx == 0),
+                           "PRCL_LOOP": int(not blas)}
+                self._kernels.append(handle.kernel([KERNEL_FILE], kname, defines))
 
     @property
     def has_sums(self) -> bool:
         return bool(self.sides)
+
+    @property
+    def description(self) -> str:
+        if self.path == "blas" and self._host is not None:
+            extra = " + OpenCL comparison sums" if self._kernels else ""
+            return f"blas ({self._host.backend}{extra})"
+        p = self.plan
+        return f"opencl (vec={p.vec}, rows={p.rows}, local0={p.local0})"
 
     @staticmethod
     def nbytes(M, N, has_db, has_q) -> int:
@@ -100,17 +268,32 @@ class DenseReducer:
 
     def __call__(self, P, shat, num, den):
         """Enqueue the side reductions of iterate P into num / den (in-order queue)."""
+        if self._host is not None:
+            h, M, N = self.handle, self.M, self.N
+            excl = self._host.excl
+            views = [map_matrix(h, P, M, N, write=False), map_matrix(h, shat, M, N, write=False),
+                     map_matrix(h, num, M, N, read=False)]
+            views.append(map_matrix(h, den, M, N, read=False) if excl else None)
+            try:
+                self._host(*views)
+            finally:
+                for v in views:
+                    if v is not None:
+                        _unmap(h, v)
         pl = self.plan
         g0 = -(-self.N // pl.vec)
         g1 = -(-self.M // pl.rows)
-        for kern, (kname, mbuf, abuf, c_loop, c_excl) in zip(self._kernels, self.sides):
+        for kern, (kname, side, abuf, c_loop, c_excl, _a) in zip(self._kernels, self.sides):
             l0 = self.handle.local_size(kern, pl.local0)
             gsize = (-(-g0 // l0) * l0, g1)
             kern(self.handle.queue, gsize, (l0, 1), np.int32(self.M), np.int32(self.N),
-                 mbuf, P, shat, abuf, c_loop, c_excl, num, den)
+                 side.buf, P, shat, abuf, c_loop, c_excl, num, den)
 
     def release(self):
-        for _, mbuf, abuf, _, _ in self.sides:
-            mbuf.release()
+        if getattr(self, "_host", None) is not None:
+            self._host.release()
+            self._host = None
+        for _, side, abuf, *_rest in self.sides:
+            side.release(self.handle)
             abuf.release()
         self.sides = []

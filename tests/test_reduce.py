@@ -1,0 +1,184 @@
+"""Kernel-level tests of the dense reducer: every Plan and every path against prcl.reference.
+
+One reducer call on a float32 iterate P gives num / den of the prior and intra-set factors;
+s = num / den must equal reference.icm_step(P, ...) without the seq term. The reference decides
+the `min` comparisons on the same float32 iterate (converted exactly to float64), so every
+node must agree; iterates with many exact ties check that the comparison is strict.
+"""
+import itertools
+
+import numpy as np
+import pytest
+
+import prcl
+from prcl import reference
+from prcl.errors import InputError
+from prcl.optimize import run_opencl
+from prcl.params import make_params
+from prcl.reduce import DenseReducer, Plan, device_matrix, empty_matrix, map_matrix, SLACK_FLOATS
+from prcl.validate import normalized_float32
+
+from conftest import random_problem
+
+TOL_STEP = 2e-5        # one reducer call, float32 vs float64
+TOL = 2e-4             # three iterations (the project-wide tolerance)
+
+try:
+    import scipy.linalg.blas  # noqa: F401
+    HAVE_SCIPY = True
+except Exception:
+    HAVE_SCIPY = False
+
+# (path, use_scipy, plan); plan None = Plan.for_device
+PATHS = [("opencl", None, None),
+         ("opencl", None, Plan(vec=4, rows=4, local0=64)),       # the GPU plan, run on PoCL
+         ("opencl", None, Plan(vec=16, rows=2, local0=4)),
+         ("opencl", None, Plan(vec=2, rows=3, local0=1)),
+         ("blas", False, None)]
+if HAVE_SCIPY:
+    PATHS.append(("blas", True, None))
+PATH_IDS = [f"{p}-{'scipy' if s else 'numpy' if s is False else 'cl'}-"
+            f"{'default' if pl is None else f'v{pl.vec}r{pl.rows}l{pl.local0}'}"
+            for p, s, pl in PATHS]
+
+# primes, 1 off the block multiples, M or N < PRCL_VEC, tiny
+SIZES = [(37, 53), (31, 33), (65, 63), (17, 129), (7, 5), (3, 40), (40, 3), (2, 2)]
+SIDES = {"both": (True, True), "db": (True, False), "q": (False, True)}
+
+
+def _one_call(handle, S, S_db, S_q, P, params, path, use_scipy, plan):
+    """num / den of one reducer call on iterate P (float32), read back to the host."""
+    M, N = S.shape
+    shat32 = normalized_float32(S, "S", params.normalize)
+    red = DenseReducer(handle, M, N, S_db, S_q, params, plan=plan, path=path, use_scipy=use_scipy)
+    bufs = [device_matrix(handle, P.astype(np.float32)), device_matrix(handle, shat32),
+            empty_matrix(handle, M, N), empty_matrix(handle, M, N)]
+    try:
+        red(*bufs)
+        out = []
+        for b in bufs[2:]:
+            a = np.empty((M, N), dtype=np.float32)
+            handle.cl.enqueue_copy(handle.queue, a, b)
+            out.append(a)
+        return out
+    finally:
+        red.release()
+        for b in bufs:
+            b.release()
+
+
+def _reference(S, S_db, S_q, P, method):
+    D = None if S_db is None else reference.normalize(S_db)
+    Q = None if S_q is None else reference.normalize(S_q)
+    return reference.icm_step(P.astype(np.float64), reference.normalize(S), D, Q,
+                              method=method, seq=False)
+
+
+def _cases():
+    for (M, N), side, method, (k, pth) in itertools.product(SIZES, SIDES, ("mul", "min"),
+                                                           enumerate(PATHS)):
+        yield pytest.param(M, N, side, method, *pth, id=f"{M}x{N}-{side}-{method}-{PATH_IDS[k]}")
+
+
+@pytest.mark.parametrize("M,N,side,method,path,use_scipy,plan", list(_cases()))
+def test_one_call_matches_reference(cl_handle, M, N, side, method, path, use_scipy, plan):
+    db, q = SIDES[side]
+    S, S_db, S_q = random_problem(M, N, seed=M * 7919 + N, db=db, q=q)
+    rng = np.random.default_rng(M + N)
+    P = rng.random((M, N)).astype(np.float32)
+    params = make_params(method=method)
+    num, den = _one_call(cl_handle, S, S_db, S_q, P, params, path, use_scipy, plan)
+    want = _reference(S, S_db, S_q, P, method)
+    got = num.astype(np.float64) / den
+    err = np.abs(got - want).max()
+    assert err < TOL_STEP, f"max abs error {err:.3g}"
+
+
+@pytest.mark.parametrize("path,use_scipy,plan", PATHS, ids=PATH_IDS)
+@pytest.mark.parametrize("M,N", [(29, 41), (8, 9)])
+def test_min_ties_are_strict(cl_handle, M, N, path, use_scipy, plan):
+    """An iterate of multiples of 1/8 has many exact ties: ties must add nothing."""
+    S, S_db, S_q = random_problem(M, N, seed=5)
+    rng = np.random.default_rng(9)
+    P = (np.round(rng.random((M, N)) * 8) / 8).astype(np.float32)
+    params = make_params(method="min")
+    num, den = _one_call(cl_handle, S, S_db, S_q, P, params, path, use_scipy, plan)
+    want = _reference(S, S_db, S_q, P, "min")
+    err = np.abs(num.astype(np.float64) / den - want).max()
+    assert err < TOL_STEP, f"max abs error {err:.3g}"
+    # and the ties matter: breaking them (half the entries a hair lower) changes the answer
+    P64 = P.astype(np.float64)
+    half = np.random.default_rng(3).random(P.shape) < 0.5
+    nudged = _reference(S, S_db, S_q, np.where(half, np.nextafter(P64, -1.0), P64), "min")
+    assert np.abs(nudged - want).max() > 10 * TOL_STEP
+
+
+@pytest.mark.parametrize("path,use_scipy,plan", PATHS, ids=PATH_IDS)
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_three_iterations_each_path(cl_handle, method, path, use_scipy, plan):
+    """The whole host loop with each path against the numpy backend (asymmetric S_q too)."""
+    M, N = 43, 61
+    S, S_db, S_q = random_problem(M, N, seed=21)
+    S_q = S_q + 0.3 * np.random.default_rng(2).random((N, N))     # asymmetric: rows are used
+    params = make_params(method=method, max_iter=3, tol=0.0)
+    shat32 = normalized_float32(S, "S", True)
+    res = run_opencl(cl_handle, shat32,
+                     lambda: DenseReducer(cl_handle, M, N, S_db, S_q, params, plan=plan,
+                                          path=path, use_scipy=use_scipy),
+                     params, None, 0.0)
+    ref = prcl.optimize(S, S_db, S_q, method=method, max_iter=3, tol=0.0, backend="numpy")
+    assert (res.iterations, res.backoffs) == (ref.iterations, ref.backoffs)
+    err = np.abs(res.S.astype(np.float64) - ref.S)
+    if method == "mul":
+        assert err.max() < TOL, f"max abs error {err.max():.3g}"
+    else:   # float32 vs float64 iterates may decide a near-tie differently after step 1
+        assert np.mean(err > TOL) <= 2e-3, f"{np.mean(err > TOL):.4f} of nodes differ"
+
+
+def test_path_env_and_errors(cl_handle, monkeypatch):
+    S, S_db, S_q = random_problem(9, 11, seed=1)
+    params = make_params()
+    monkeypatch.setenv("PRCL_REDUCE_PATH", "opencl")
+    red = DenseReducer(cl_handle, 9, 11, S_db, S_q, params)
+    assert red.path == "opencl"
+    red.release()
+    monkeypatch.setenv("PRCL_REDUCE_PATH", "blas")
+    red = DenseReducer(cl_handle, 9, 11, S_db, S_q, params)
+    assert red.path == "blas"
+    red.release()
+    monkeypatch.setenv("PRCL_REDUCE_PATH", "cuda")
+    with pytest.raises(InputError, match="PRCL_REDUCE_PATH"):
+        DenseReducer(cl_handle, 9, 11, S_db, S_q, params)
+    monkeypatch.delenv("PRCL_REDUCE_PATH")
+    with pytest.raises(InputError, match="path must be one of"):
+        DenseReducer(cl_handle, 9, 11, S_db, S_q, params, path="gpu")
+    with pytest.raises(InputError, match="Plan.vec"):
+        DenseReducer(cl_handle, 9, 11, S_db, S_q, params, plan=Plan(vec=3))
+    with pytest.raises(InputError, match="constant"):
+        DenseReducer(cl_handle, 9, 11, np.ones((9, 9)), S_q, params)
+
+
+def test_default_path_on_cpu_is_blas(cl_handle):
+    from prcl.reduce import default_path
+    assert default_path(cl_handle) == ("blas" if cl_handle.is_cpu else "opencl")
+
+
+def test_device_matrix_slack_is_zero(cl_handle):
+    A = np.arange(35, dtype=np.float64).reshape(5, 7) - 3.5
+    buf = device_matrix(cl_handle, A)
+    flat = np.empty(35 + SLACK_FLOATS, dtype=np.float32)
+    cl_handle.cl.enqueue_copy(cl_handle.queue, flat, buf)
+    buf.release()
+    assert np.array_equal(flat[:35], A.reshape(-1).astype(np.float32))
+    assert not flat[35:].any()
+
+
+def test_map_matrix_is_the_buffer(cl_handle):
+    buf = empty_matrix(cl_handle, 4, 6)
+    v = map_matrix(cl_handle, buf, 4, 6, read=False)
+    v[...] = np.arange(24, dtype=np.float32).reshape(4, 6)
+    v.base.release(cl_handle.queue)
+    out = np.empty((4, 6), dtype=np.float32)
+    cl_handle.cl.enqueue_copy(cl_handle.queue, out, buf)
+    buf.release()
+    assert np.array_equal(out, np.arange(24, dtype=np.float32).reshape(4, 6))
