@@ -42,7 +42,7 @@ def check_shapes(S, lab, GThard, gt_label):
 @click.option("--gt", "gt", required=True, metavar="FILE", type=click.Path(exists=True, dir_okay=False),
               help="Ground truth: .npz/.mat with GThard (and optional GTsoft), or a .npy / .csv "
                    "holding GThard (boolean or 0/1, M x N like the matrices).")
-@options.key_opt
+@options.key_option("SIMS file")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
 @click.option("--plot", "plot", metavar="PNG", default=None, callback=options.check_output_callback((".png",)),
               help="Draw the precision-recall curves to this PNG (needs matplotlib).")

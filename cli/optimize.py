@@ -36,9 +36,9 @@ from . import options
 @options.nonneg("--w-excl-db", "Database exclusion weight.", 20.0)
 @options.nonneg("--w-loop-q", "Query loop-closure weight.", 1.0)
 @options.nonneg("--w-excl-q", "Query exclusion weight.", 20.0)
-@click.option("--max-iter", type=click.IntRange(min=1), default=200, show_default=True,
+@click.option("--max-iter", type=click.IntRange(min=1), default=200, show_default=True, metavar="N",
               help="Iteration budget (restarts after a divergence backoff).")
-@click.option("--tol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
+@click.option("--tol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True, metavar="X",
               help="Stop when max |S - P| < tol.")
 @options.causal_opt
 @options.L_opt

@@ -169,17 +169,22 @@ device_opt = click.option(
     help="OpenCL device: an id from `prcl devices` (e.g. 0:0) or a name part ('nvidia', "
          "'portable:cpu'). Default: $PRCL_DEVICE, $PYOPENCL_CTX, else the best device.")
 
-key_opt = click.option("--key", metavar="NAME", default=None,
-                       help="Array to read from an .npz/.mat INPUT (default: S).")
+def key_option(what="INPUT"):
+    return click.option("--key", metavar="NAME", default=None,
+                        help=f"Array to read from an .npz/.mat {what} (default: S).")
+
+
+key_opt = key_option()
 
 L_opt = click.option("--L", "-L", "L", type=click.IntRange(min=1), default=11, show_default=True,
+                     metavar="N",
                      help="Sequence length (odd).")
 causal_opt = click.option("--causal", is_flag=True,
                           help="Causal sequence window (past queries only, for online use).")
 
 
 def nonneg(name, help_text, default=None):
-    return click.option(name, type=click.FloatRange(min=0.0), default=default,
+    return click.option(name, type=click.FloatRange(min=0.0), default=default, metavar="X",
                          show_default=default is not None, help=help_text)
 
 
