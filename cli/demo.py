@@ -33,11 +33,18 @@ def credit(name: str) -> str:
     return "see prcl/data/README.md"
 
 
+PLACES = {"gardenspoint": "Gardens Point Walking", "nordland357": "Nordland (every 100th frame)"}
+
+
 def describe(name: str) -> str:
-    """'gardenspoint_day_right__night_right' -> 'gardenspoint: day_right (database) vs night_right (queries)'."""
+    """'gardenspoint_day_right__night_right' -> 'Gardens Point Walking, day right (database)
+    vs. night right (queries)'."""
     place, _, pair = name.partition("_")
     db, _, q = pair.partition("__")
-    return f"{place}: {db} (database) vs. {q} (queries)" if q else name
+    if not q:
+        return name
+    return (f"{PLACES.get(place, place)}, {db.replace('_', ' ')} (database) vs. "
+            f"{q.replace('_', ' ')} (queries)")
 
 
 def _list_datasets(ctx, param, value):
@@ -73,9 +80,9 @@ def demo(dataset, plot_dir, as_json, device):
         require_matplotlib()
         p = Path(plot_dir)
         if not p.exists():
-            if not p.parent.exists() if str(p.parent) else False:
-                raise click.BadParameter(f"{plot_dir}: its parent folder does not exist",
-                                         param_hint="'--plot'")
+            if not p.parent.is_dir():
+                raise click.BadParameter(f"{plot_dir}: its parent folder {str(p.parent)!r} does "
+                                         "not exist", param_hint="'--plot'")
             p.mkdir()
     handle = options.resolve_device(device)
     path = io.packaged_path(dataset)
@@ -84,7 +91,7 @@ def demo(dataset, plot_dir, as_json, device):
         GTsoft = z["GTsoft"] if "GTsoft" in z.files else None
     M, N = S.shape
     if not as_json:
-        click.echo(f"dataset: {dataset} ({describe(dataset)}), {M} x {N}")
+        click.echo(f"dataset: {dataset}: {describe(dataset)}, {M} x {N}")
         click.echo(f"credit:  {credit(dataset)}")
         click.echo(f"device:  {handle.description}")
         click.echo("")

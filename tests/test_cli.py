@@ -90,6 +90,8 @@ def test_devices_lists_ids_and_marks_default():
     default = [d for d in devs if d.default]
     assert len(default) == 1
     assert re.search(rf"^ \* {re.escape(default[0].id)} ", r.stdout, re.M)
+    r = run("-v", "devices")
+    assert re.search(r"compute units, [\d.]+ GiB, max buffer", r.stdout)
     listed = json.loads(run("devices", "--json").stdout)
     assert [d["id"] for d in listed] == [d.id for d in devs]
     assert sum(d["default"] for d in listed) == 1
@@ -484,7 +486,7 @@ def test_demo_prints_credit_and_table(demo_run):
     r, _ = demo_run
     out = r.stdout
     assert "Gardens Point Walking" in out and "A. Glover" in out and "10.5281/zenodo.4590133" in out
-    assert "200 x 200" in out
+    assert "Gardens Point Walking, day right (database) vs. night right (queries), 200 x 200" in out
     rows = {l.split()[0]: l.split() for l in out.splitlines() if l.split() and l.split()[0] in
             ("raw", "SeqConv", "ICM_mul+seq", "ICM_min+seq")}
     assert list(rows) == ["raw", "SeqConv", "ICM_mul+seq", "ICM_min+seq"]
@@ -525,6 +527,11 @@ def test_demo_json_other_dataset():
     assert ap["raw"] == pytest.approx(0.26, abs=0.01)
     assert ap["ICM_min+seq"] > ap["raw"] + 0.3
     assert res["results"][3]["iterations"] >= 1 and "Glover" in res["credit"]
+
+
+def test_demo_plot_folder_parent_missing(tmp_path):
+    fails(2, r"Invalid value for '--plot': .*a/b: its parent folder '.*a' does not exist",
+          "demo", "--plot", tmp_path / "a" / "b")
 
 
 def test_demo_plot_needs_matplotlib(monkeypatch, tmp_path):
