@@ -15,8 +15,11 @@
  *
  * Compile-time constants (-D):
  *   PRCL_DV     descriptor length in float8 vectors (X rows are padded with zeros to 8 PRCL_DV)
- *   PRCL_FIRST  1: den = 1 + a_elem[e] + a_seg[g] + c_cnt * cnt - c_dot * v  (overwrite)
- *               0: den += c_cnt * cnt - c_dot * v
+ *   PRCL_FIRST  1: the scan writes 1 + a_elem[e] + a_seg[g] + c_cnt * cnt - c_dot * v
+ *               0: it adds c_cnt * cnt - c_dot * v
+ *   PRCL_OUT_T  1: into a segment-major scratch (database side, moved into den by
+ *                  prcl_store_transposed), 0: straight into den (query side: rows of den)
+ *   PRCL_TILE   side of the square local-memory tiles of the two transposing kernels
  */
 
 /* float -> uint with the same order (-0.0 and +0.0 both map to the key of +0.0). */
@@ -27,16 +30,26 @@ inline uint prcl_order_bits(float p)
 }
 
 /* Database side: the segments are the columns j0 .. j0 + ncols - 1 of the M x N matrix P.
- * keys[(j - j0) * M + i] = order(P[i, j]) << 32 | i. Global size (>= ncols, >= M). */
+ * keys[(j - j0) * M + i] = order(P[i, j]) << 32 | i. A transpose: square tiles of PRCL_TILE
+ * through local memory keep reads and writes contiguous. Global size
+ * (ceil(ncols/TILE)*TILE, ceil(M/TILE)*TILE), local size (PRCL_TILE, PRCL_TILE). */
 __kernel void prcl_pack_cols(const int M, const int N, const int j0, const int ncols,
-                             __global const float *restrict P, __global ulong *restrict keys)
+                             __global const float *restrict P, __global ulong *restrict keys,
+                             __local float *tile)
 {
-    const int c = (int)get_global_id(0);
-    const int i = (int)get_global_id(1);
-    if (c >= ncols || i >= M)
-        return;
-    const float p = P[(size_t)i * N + (j0 + c)];
-    keys[(size_t)c * M + i] = ((ulong)prcl_order_bits(p) << 32) | (ulong)(uint)i;
+    const int lx = (int)get_local_id(0), ly = (int)get_local_id(1);
+    const int bx = (int)get_group_id(0) * PRCL_TILE, by = (int)get_group_id(1) * PRCL_TILE;
+    {
+        const int i = by + ly, c = bx + lx;          /* read row i of P, contiguous along c */
+        tile[ly * (PRCL_TILE + 1) + lx] = (c < ncols && i < M) ? P[(size_t)i * N + (j0 + c)] : 0.0f;
+    }
+    barrier(CLK_LOCAL_MEM_FENCE);
+    {
+        const int c = bx + ly, i = by + lx;          /* write segment c, contiguous along i */
+        if (c < ncols && i < M)
+            keys[(size_t)c * M + i] = ((ulong)prcl_order_bits(tile[lx * (PRCL_TILE + 1) + ly]) << 32)
+                                      | (ulong)(uint)i;
+    }
 }
 
 /* Query side: the segments are the rows i0 .. i0 + nrows - 1 of P.
@@ -52,12 +65,15 @@ __kernel void prcl_pack_rows(const int M, const int N, const int i0, const int n
     keys[(size_t)r * N + l] = ((ulong)prcl_order_bits(p) << 32) | (ulong)(uint)l;
 }
 
-/* One work-item per sorted segment g (seg0 + gid) of length n. For each element e of the
+/* One work-item per sorted segment g (seg0 + gl) of length n. For each element e of the
  * segment, in descending order of p, with cnt = number of strictly greater elements and
- * v = x_e . (sum of x over those elements):
- *     den[g * seg_stride + e * elem_stride]  (=|+=)  c_cnt * cnt - c_dot * v  (+ base)
+ * v = x_e . (sum of x over those elements), the value  c_cnt * cnt - c_dot * v  is
+ *   PRCL_OUT_T 1: written to out[gl * n + e] (+ 1 + a_elem[e] + a_seg[g] with PRCL_FIRST)
+ *                 (segment-major scratch; prcl_add_transposed moves it into den)
+ *   PRCL_OUT_T 0: added to / written to den[g * seg_stride + e * elem_stride]
  * X is n x (8 PRCL_DV) floats (zero-padded descriptors of the segment's side).
- * A group of equal keys is first scored against C, then added to C (ties add nothing). */
+ * An element without ties is scored and added to C in one pass over its descriptor; a group
+ * of equal keys is first scored against C, then added to C (ties add nothing). */
 __kernel void prcl_min_scan(const int n, const int nseg, const int seg0,
                             __global const ulong *restrict keys,
                             __global const float *restrict X,
@@ -65,25 +81,51 @@ __kernel void prcl_min_scan(const int n, const int nseg, const int seg0,
                             __global const float *restrict a_seg,
                             const float c_cnt, const float c_dot,
                             const long seg_stride, const long elem_stride,
-                            __global float *restrict den)
+                            __global float *restrict out)
 {
     const int gl = (int)get_global_id(0);
     if (gl >= nseg)
         return;
     const int g = seg0 + gl;
     __global const ulong *k = keys + (size_t)gl * n;
-    __global float *out = den + (size_t)g * (size_t)seg_stride;
+#if PRCL_OUT_T
+    __global float *o_seg = out + (size_t)gl * n;
+    const size_t e_stride = 1;
+#else
+    __global float *o_seg = out + (size_t)g * (size_t)seg_stride;
+    const size_t e_stride = (size_t)elem_stride;
+#endif
 #if PRCL_FIRST
     const float base_seg = 1.0f + a_seg[g];
+#define PRCL_EMIT(e, val) o_seg[(size_t)(e) * e_stride] = (base_seg + a_elem[e]) + (val)
+#else
+#define PRCL_EMIT(e, val) o_seg[(size_t)(e) * e_stride] += (val)
 #endif
     float8 C[PRCL_DV];
     for (int t = 0; t < PRCL_DV; ++t)
         C[t] = (float8)(0.0f);
-    int cnt = 0;
     int r = n - 1;
+    uint key = (uint)(k[r] >> 32);
     while (r >= 0) {
-        const uint key = (uint)(k[r] >> 32);
-        int r1 = r;
+        const int cnt = n - 1 - r;
+        const uint key_next = r > 0 ? (uint)(k[r - 1] >> 32) : ~key;
+        if (key_next != key) {                     /* no tie: score and add in one pass */
+            const uint e = (uint)k[r];
+            __global const float *x = X + (size_t)e * (8 * PRCL_DV);
+            float8 acc = (float8)(0.0f);
+            for (int t = 0; t < PRCL_DV; ++t) {
+                const float8 xv = vload8(t, x);
+                acc = fma(xv, C[t], acc);
+                C[t] += xv;
+            }
+            const float4 hh = acc.lo + acc.hi;
+            const float v = (hh.x + hh.y) + (hh.z + hh.w);
+            PRCL_EMIT(e, c_cnt * (float)cnt - c_dot * v);
+            --r;
+            key = key_next;
+            continue;
+        }
+        int r1 = r - 1;                            /* the tie group is r1 .. r */
         while (r1 > 0 && (uint)(k[r1 - 1] >> 32) == key)
             --r1;
         const float excl_cnt = c_cnt * (float)cnt;
@@ -93,22 +135,42 @@ __kernel void prcl_min_scan(const int n, const int nseg, const int seg0,
             float8 acc = (float8)(0.0f);
             for (int t = 0; t < PRCL_DV; ++t)
                 acc = fma(vload8(t, x), C[t], acc);
-            const float4 h = acc.lo + acc.hi;
-            const float v = (h.x + h.y) + (h.z + h.w);
-            const float val = excl_cnt - c_dot * v;
-            const size_t o = (size_t)e * (size_t)elem_stride;
-#if PRCL_FIRST
-            out[o] = (base_seg + a_elem[e]) + val;
-#else
-            out[o] += val;
-#endif
+            const float4 hh = acc.lo + acc.hi;
+            const float v = (hh.x + hh.y) + (hh.z + hh.w);
+            PRCL_EMIT(e, excl_cnt - c_dot * v);
         }
         for (int q = r; q >= r1; --q) {
             __global const float *x = X + (size_t)(uint)k[q] * (8 * PRCL_DV);
             for (int t = 0; t < PRCL_DV; ++t)
                 C[t] += vload8(t, x);
         }
-        cnt += r - r1 + 1;
         r = r1 - 1;
+        if (r >= 0)
+            key = (uint)(k[r] >> 32);
+    }
+#undef PRCL_EMIT
+}
+
+/* den[i, j0 + c] = T[c * M + i] for the ncols columns of a chunk (T: ncols x M, segment-major
+ * scratch of the database side). Square tiles of PRCL_TILE through local memory so that both
+ * the reads and the writes are contiguous. Global size (ceil(ncols/TILE)*TILE, ceil(M/TILE)*TILE),
+ * local size (PRCL_TILE, PRCL_TILE). */
+__kernel void prcl_store_transposed(const int M, const int N, const int j0, const int ncols,
+                                    __global const float *restrict T, __global float *restrict den,
+                                    __local float *tile)
+{
+    const int lx = (int)get_local_id(0), ly = (int)get_local_id(1);
+    const int bx = (int)get_group_id(0) * PRCL_TILE, by = (int)get_group_id(1) * PRCL_TILE;
+    /* read: rows c = bx + ly of T, elements i = by + lx (contiguous along lx) */
+    {
+        const int c = bx + ly, i = by + lx;
+        tile[ly * (PRCL_TILE + 1) + lx] = (c < ncols && i < M) ? T[(size_t)c * M + i] : 0.0f;
+    }
+    barrier(CLK_LOCAL_MEM_FENCE);
+    /* write: rows i = by + ly of den, columns j0 + bx + lx (contiguous along lx) */
+    {
+        const int i = by + ly, c = bx + lx;
+        if (c < ncols && i < M)
+            den[(size_t)i * N + (j0 + c)] = tile[lx * (PRCL_TILE + 1) + ly];
     }
 }

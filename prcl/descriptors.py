@@ -98,6 +98,15 @@ def similarity_matrix(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarr
     return S
 
 
+def reduce_rank(X: np.ndarray) -> np.ndarray:
+    """An n x n factor R^T with R^T R = X X^T exactly (X^T = Q R, reduced QR in float64).
+
+    Only the Gram matrix of a side enters the per-iteration sums, so a side with more
+    dimensions than images (d > n) can run on n dimensions: every product costs n / d less."""
+    _, R = np.linalg.qr(X.astype(np.float64).T, mode="reduced")
+    return np.ascontiguousarray(R.T, dtype=np.float32)
+
+
 class Side:
     """One intra-set side (database or query) in descriptor form.
 
@@ -110,6 +119,9 @@ class Side:
         n, d = X.shape
         if n < 2:
             raise InputError(f"{name} needs at least 2 descriptors (its factors divide by n - 1), got {n}")
+        if d > n:
+            X = reduce_rank(X)
+            d = n
         self.name, self.n, self.d = name, n, d
         self.X = X
         if normalize:
@@ -132,9 +144,6 @@ class Side:
         self.Xa = np.ascontiguousarray(np.hstack([X, ones]))      # n x (d + 1)
         self.Lb = np.hstack([X / s, np.full((n, 1), -lo / s)])    # float64, scaled below
         self.Le = np.hstack([X / s, np.full((n, 1), -lo / s - 1.0)])
-
-    def nbytes(self) -> int:
-        return 4 * self.n * (self.d + 1) * 4
 
 
 def _check_pair(A, B):
@@ -176,25 +185,26 @@ class LowRankReducer:
         self.pool = ThreadPoolExecutor(max(1, threads)) if threads > 1 else None
         self.timings = {}
         f32 = np.float32
-        K = db.d + 1
+        K, Kq = db.d + 1, q.d + 1        # the sides may differ in rank (reduce_rank)
+        KK = K + Kq
         # num = shat + [c_ldb Lb_db | Y] @ [Z ; c_lq Lb_q^T] - P o (c_ldb g_db_i + c_lq g_q_j)
-        self.Lnum = np.empty((M, 2 * K), dtype=f32)
+        self.Lnum = np.empty((M, KK), dtype=f32)
         self.Lnum[:, :K] = db.c_loop * db.Lb
-        self.Rnum = np.empty((2 * K, N), dtype=f32)
+        self.Rnum = np.empty((KK, N), dtype=f32)
         self.Rnum[K:] = (q.c_loop * q.Lb).T
         self.alpha = (db.c_loop * db.g).astype(f32)
         self.beta = (q.c_loop * q.g).astype(f32)
         if self.method == "mul":
             # den = [-c_edb Le_db | -Y2 | 1 + a_db | 1] @ [Z2 ; c_eq Le_q^T ; 1 ; a_q]
             #       - P^2 o (c_edb (1 - g_db_i) + c_eq (1 - g_q_j))
-            self.Lden = np.empty((M, 2 * K + 2), dtype=f32)
+            self.Lden = np.empty((M, KK + 2), dtype=f32)
             self.Lden[:, :K] = -db.c_excl * db.Le
-            self.Lden[:, 2 * K] = 1.0 + db.a
-            self.Lden[:, 2 * K + 1] = 1.0
-            self.Rden = np.empty((2 * K + 2, N), dtype=f32)
-            self.Rden[K:2 * K] = (q.c_excl * q.Le).T
-            self.Rden[2 * K] = 1.0
-            self.Rden[2 * K + 1] = q.a
+            self.Lden[:, KK] = 1.0 + db.a
+            self.Lden[:, KK + 1] = 1.0
+            self.Rden = np.empty((KK + 2, N), dtype=f32)
+            self.Rden[K:KK] = (q.c_excl * q.Le).T
+            self.Rden[KK] = 1.0
+            self.Rden[KK + 1] = q.a
             self.alpha2 = (db.c_excl * (1.0 - db.g)).astype(f32)
             self.beta2 = (q.c_excl * (1.0 - q.g)).astype(f32)
         else:
@@ -208,10 +218,10 @@ class LowRankReducer:
     def _setup_min(self):
         h, cl = self.h, self.h.cl
         db, q = self.db, self.q
-        dv = -(-db.d // 8)
+        dv_db, dv_q = -(-db.d // 8), -(-q.d // 8)
         ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
 
-        def padded(X):
+        def padded(X, dv):
             out = np.zeros((X.shape[0], 8 * dv), dtype=np.float32)
             out[:, :X.shape[1]] = X
             return cl.Buffer(h.context, ro, hostbuf=out)
@@ -219,17 +229,26 @@ class LowRankReducer:
         def vec(v):
             return cl.Buffer(h.context, ro, hostbuf=np.ascontiguousarray(v, dtype=np.float32))
 
-        self.xdb, self.xq = padded(db.X), padded(q.X)
+        self.xdb, self.xq = padded(db.X, dv_db), padded(q.X, dv_q)
         self.adb, self.aq = vec(db.a), vec(q.a)
         M, N = self.M, self.N
         self.seg_db = max(1, min(N, self.key_chunk // M))        # columns per chunk
         self.seg_q = max(1, min(M, self.key_chunk // N))         # rows per chunk
         nkeys = max(self.seg_db * M, self.seg_q * N)
         self.keys = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 8 * nkeys)
-        self.k_pack_cols = h.kernel([KERNEL_FILE], "prcl_pack_cols", {"PRCL_DV": dv, "PRCL_FIRST": 1})
-        self.k_pack_rows = h.kernel([KERNEL_FILE], "prcl_pack_rows", {"PRCL_DV": dv, "PRCL_FIRST": 1})
-        self.k_scan_db = h.kernel([KERNEL_FILE], "prcl_min_scan", {"PRCL_DV": dv, "PRCL_FIRST": 1})
-        self.k_scan_q = h.kernel([KERNEL_FILE], "prcl_min_scan", {"PRCL_DV": dv, "PRCL_FIRST": 0})
+        self.scratch = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.seg_db * M)
+        tile = 16
+        base = {"PRCL_DV": 1, "PRCL_TILE": tile, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
+        self.k_pack_cols = h.kernel([KERNEL_FILE], "prcl_pack_cols", base)
+        self.k_pack_rows = h.kernel([KERNEL_FILE], "prcl_pack_rows", base)
+        self.k_store_t = h.kernel([KERNEL_FILE], "prcl_store_transposed", base)
+        self.k_scan_db = h.kernel([KERNEL_FILE], "prcl_min_scan", {**base, "PRCL_DV": dv_db})
+        self.k_scan_q = h.kernel([KERNEL_FILE], "prcl_min_scan",
+                                 {**base, "PRCL_DV": dv_q, "PRCL_FIRST": 0, "PRCL_OUT_T": 0})
+        self.tile = tile
+        for kern in (self.k_pack_cols, self.k_store_t):
+            if h.local_size(kern, tile * tile) < tile * tile:
+                raise DeviceMemoryError(f"{h.device.name} cannot run {tile} x {tile} work-groups")
         self.l_scan = h.local_size(self.k_scan_db, 1 if h.is_cpu else 64)
 
     def _sort_keys(self, nseg, n):
@@ -247,29 +266,29 @@ class LowRankReducer:
         finally:
             arr.base.release(h.queue)
 
-    def _min_side(self, P, den, side, first):
-        h = self.h
-        M, N = self.M, self.N
+    def _min_side(self, P, den, side):
+        h, cl = self.h, self.h.cl
+        M, N, T = self.M, self.N, self.tile
         i32 = np.int32
         if side == "db":
             n, total, chunk = M, N, self.seg_db
             X, a_elem, a_seg, kern = self.xdb, self.adb, self.aq, self.k_scan_db
-            seg_stride, elem_stride = 1, N
-            s = self.db
+            s, out = self.db, self.scratch
         else:
             n, total, chunk = N, M, self.seg_q
             X, a_elem, a_seg, kern = self.xq, self.aq, self.adb, self.k_scan_q
-            seg_stride, elem_stride = N, 1
-            s = self.q
+            s, out = self.q, den
         c_cnt = np.float32(s.c_excl * (1.0 + s.lo / s.s))
         c_dot = np.float32(s.c_excl / s.s)
-        lp = h.local_size(self.k_pack_cols, 64)
+        up = lambda a: -(-a // T) * T
+        lp = h.local_size(self.k_pack_rows, 64)
+        tile_mem = cl.LocalMemory(4 * T * (T + 1))
         for g0 in range(0, total, chunk):
             ns = min(chunk, total - g0)
             t = time.perf_counter()
             if side == "db":
-                self.k_pack_cols(h.queue, (-(-ns // lp) * lp, M), (lp, 1), i32(M), i32(N), i32(g0),
-                                 i32(ns), P, self.keys)
+                self.k_pack_cols(h.queue, (up(ns), up(M)), (T, T), i32(M), i32(N), i32(g0),
+                                 i32(ns), P, self.keys, tile_mem)
             else:
                 self.k_pack_rows(h.queue, (-(-N // lp) * lp, ns), (lp, 1), i32(M), i32(N), i32(g0),
                                  i32(ns), P, self.keys)
@@ -281,7 +300,10 @@ class LowRankReducer:
             t = time.perf_counter()
             ls = self.l_scan
             kern(h.queue, (-(-ns // ls) * ls,), (ls,), i32(n), i32(ns), i32(g0), self.keys, X,
-                 a_elem, a_seg, c_cnt, c_dot, np.int64(seg_stride), np.int64(elem_stride), den)
+                 a_elem, a_seg, c_cnt, c_dot, np.int64(N), np.int64(1), out)
+            if side == "db":
+                self.k_store_t(h.queue, (up(ns), up(M)), (T, T), i32(M), i32(N), i32(g0), i32(ns),
+                               self.scratch, den, tile_mem)
             h.queue.finish()
             self._tick("scan", t)
 
@@ -303,14 +325,14 @@ class LowRankReducer:
         else:
             dpad = 8 * -(-d // 8)
             nkeys = max(max(1, min(N, key_chunk // M)) * M, max(1, min(M, key_chunk // N)) * N)
-            device = 4 * (M + N) * (dpad + 1) + 8 * nkeys
+            device = 4 * (M + N) * (dpad + 1) + 8 * nkeys + 4 * max(1, min(N, key_chunk // M)) * M
         return {"host": host, "device": device}
 
     def __call__(self, P, shat, num, den):
         h, cl = self.h, self.h.cl
         M, N, R = self.M, self.N, self.rows
         db, q = self.db, self.q
-        K = db.d + 1
+        K, KK = db.d + 1, db.d + q.d + 2
         mul = self.method == "mul"
         t = time.perf_counter()
         Pm = _map(h, P, cl.map_flags.READ, M, N)
@@ -325,7 +347,7 @@ class LowRankReducer:
             if mul:
                 Z2 = self.Rden[:K]
                 Z2[...] = 0.0
-                Y2 = self.Lden[:, K:2 * K]
+                Y2 = self.Lden[:, K:KK]
             for r0 in range(0, M, R):
                 r1 = min(M, r0 + R)
                 Pb = Pm[r0:r1]
@@ -365,14 +387,14 @@ class LowRankReducer:
                 if arr is not None:
                     _unmap(h, arr)
         if not mul:
-            self._min_side(P, den, "db", first=True)
-            self._min_side(P, den, "q", first=False)
+            self._min_side(P, den, "db")
+            self._min_side(P, den, "q")
 
     def release(self):
         if self.pool is not None:
             self.pool.shutdown()
             self.pool = None
-        for name in ("xdb", "xq", "adb", "aq", "keys"):
+        for name in ("xdb", "xq", "adb", "aq", "keys", "scratch"):
             buf = getattr(self, name, None)
             if buf is not None:
                 buf.release()
