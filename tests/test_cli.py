@@ -97,9 +97,22 @@ def test_devices_lists_ids_and_marks_default():
     assert sum(d["default"] for d in listed) == 1
 
 
+def test_no_opencl_driver_is_one_line(monkeypatch):
+    from prcl.errors import DeviceError
+
+    def none():
+        raise DeviceError("no OpenCL platform found; install an OpenCL driver: `pip install 'pyopencl[pocl]'`")
+
+    monkeypatch.setattr(prcl, "devices", none)
+    fails(1, r"^Error: no OpenCL platform found; install an OpenCL driver", "devices")
+
+
 def test_unknown_device_is_a_data_error(files, tmp_path):
     fails(1, r"Error: unknown OpenCL device id '99:0'; available: .*prcl devices",
           "optimize", files["S"], "--device", "99:0", "-o", tmp_path / "o.npy")
+    fails(1, r"Error: no OpenCL device matches 'nosuchvendor'", "demo", "--device", "nosuchvendor")
+    fails(1, r"Error: unknown OpenCL device id '99:0'", "seqconv", files["S"], "--device", "99:0",
+          "-o", tmp_path / "o.npy")
 
 
 # ------------------------------------------------------------------ optimize
