@@ -189,3 +189,146 @@ __kernel void prcl_reduce_q(const int M, const int N,
                          acol + c_excl * excl);
     }
 }
+
+/* ---------------------------------------------------------------------------------------
+ * Panel kernels (the CPU plan of the pure-OpenCL path): the vector operand is read from a
+ * packed panel layout, so every work-item streams contiguous memory instead of one cache
+ * line (and one page) per k of a row-major matrix.
+ *
+ * Panel layout of a K x C row-major matrix X: panel jb holds columns jb*VEC .. jb*VEC+VEC-1
+ * for every k, contiguously:  Xp[(jb * K + k) * VEC + t] = X[k, jb*VEC + t]  (0 past C).
+ *
+ * prcl_reduce_panel computes, for output rows i (M of them) and column block jb,
+ *   loop_ij = sum_k A[i, k] B[k, j]        (A: M x K row-major, B: K x N as panels)
+ *   DB side (PRCL_SIDE_Q 0): A = D0, B = P,   K = M
+ *     mul: excl = colsum(P^2)_j - p_ij^2 - sum_k A_ik B_kj^2
+ *     min: excl = sum_k [p_ij < B_kj] (1 - A_ik)
+ *   Q side (PRCL_SIDE_Q 1):  A = P,  B = QT,  K = N
+ *     mul: excl = rowsum(P^2)_i - p_ij^2 - sum_l A_il^2 B_lj
+ *     min: excl = sum_l [p_ij < A_il] (1 - B_lj)
+ * Global size (ceil(M / PRCL_ROWS), ceil(N / PRCL_VEC)): dimension 0 runs over row blocks so
+ * that consecutive work-groups reuse the same panels from cache.
+ * --------------------------------------------------------------------------------------- */
+#ifndef PRCL_SIDE_Q
+#define PRCL_SIDE_Q 0
+#endif
+
+/* Xp = panels of the R x C row-major X. Global size (ceil(C / PRCL_VEC), R). */
+__kernel void prcl_pack_panels(const int R, const int C, __global const float *restrict X,
+                               __global float *restrict Xp)
+{
+    const int jb = (int)get_global_id(0);
+    const int k = (int)get_global_id(1);
+    if (k >= R || jb * PRCL_VEC >= C)
+        return;
+    const int j0 = jb * PRCL_VEC;
+    PRCL_FLOATV v = PRCL_LOADV(X + (size_t)k * C + j0);      /* slack covers the overrun */
+    if (j0 + PRCL_VEC > C) {
+        float lanes[PRCL_VEC];
+        PRCL_STOREV(v, lanes);
+        for (int t = C - j0; t < PRCL_VEC; ++t)
+            lanes[t] = 0.0f;
+        v = PRCL_LOADV(lanes);
+    }
+    PRCL_STOREV(v, Xp + ((size_t)jb * R + k) * PRCL_VEC);
+}
+
+__kernel void prcl_reduce_panel(const int M, const int N, const int K,
+                                __global const float *restrict A,
+                                __global const float *restrict Bp,
+                                __global const float *restrict P,
+                                __global const float *restrict shat,
+                                __global const float *restrict a_vec,
+                                const float c_loop, const float c_excl,
+                                __global float *restrict num, __global float *restrict den)
+{
+    const int i0 = (int)get_global_id(0) * PRCL_ROWS;
+    const int jb = (int)get_global_id(1);
+    const int j0 = jb * PRCL_VEC;
+    if (j0 >= N || i0 >= M)
+        return;
+    __global const float *bp = Bp + (size_t)jb * K * PRCL_VEC;
+    __global const float *arow[PRCL_ROWS];
+    PRCL_FLOATV acc_loop[PRCL_ROWS], acc_excl[PRCL_ROWS];
+#if PRCL_MIN
+    PRCL_FLOATV self[PRCL_ROWS];
+#endif
+#if !PRCL_MIN && PRCL_SIDE_Q
+    float acc_sq[PRCL_ROWS];
+#endif
+    for (int r = 0; r < PRCL_ROWS; ++r) {
+        const int i = min(i0 + r, M - 1);
+        arow[r] = A + (size_t)i * K;
+        acc_loop[r] = (PRCL_FLOATV)(0.0f);
+        acc_excl[r] = (PRCL_FLOATV)(0.0f);
+#if PRCL_MIN
+        self[r] = PRCL_LOADV(P + (size_t)i * N + j0);
+#endif
+#if !PRCL_MIN && PRCL_SIDE_Q
+        acc_sq[r] = 0.0f;
+#endif
+    }
+#if !PRCL_MIN && !PRCL_SIDE_Q
+    PRCL_FLOATV acc_sq = (PRCL_FLOATV)(0.0f);
+#endif
+#ifndef PRCL_UNROLL
+#define PRCL_UNROLL 1
+#endif
+#pragma unroll PRCL_UNROLL
+    for (int k = 0; k < K; ++k) {
+        const PRCL_FLOATV b = PRCL_LOADV(bp + (size_t)k * PRCL_VEC);
+#if !PRCL_MIN && !PRCL_SIDE_Q
+        const PRCL_FLOATV b2 = b * b;
+        acc_sq += b2;
+#endif
+#if PRCL_MIN && PRCL_SIDE_Q
+        const PRCL_FLOATV omb = 1.0f - b;
+#endif
+        for (int r = 0; r < PRCL_ROWS; ++r) {
+            const float a = arow[r][k];
+#if PRCL_LOOP
+            acc_loop[r] = fma((PRCL_FLOATV)(a), b, acc_loop[r]);
+#endif
+#if PRCL_MIN && !PRCL_SIDE_Q
+            acc_excl[r] += select((PRCL_FLOATV)(0.0f), (PRCL_FLOATV)(1.0f - a), isless(self[r], b));
+#elif PRCL_MIN
+            acc_excl[r] += select((PRCL_FLOATV)(0.0f), omb, isless(self[r], (PRCL_FLOATV)(a)));
+#elif !PRCL_SIDE_Q
+            acc_excl[r] = fma((PRCL_FLOATV)(a), b2, acc_excl[r]);
+#else
+            const float a2 = a * a;
+            acc_sq[r] += a2;
+            acc_excl[r] = fma((PRCL_FLOATV)(a2), b, acc_excl[r]);
+#endif
+        }
+    }
+    const int lanes = min(PRCL_VEC, N - j0);
+#if PRCL_SIDE_Q
+    float acol_lanes[PRCL_VEC];
+    for (int t = 0; t < PRCL_VEC; ++t)
+        acol_lanes[t] = a_vec[min(j0 + t, N - 1)];
+    const PRCL_FLOATV acol = PRCL_LOADV(acol_lanes);
+#endif
+    for (int r = 0; r < PRCL_ROWS; ++r) {
+        const int i = i0 + r;
+        if (i >= M)
+            break;
+#if PRCL_MIN
+        const PRCL_FLOATV excl = acc_excl[r];
+#else
+        const PRCL_FLOATV pij = PRCL_LOADV(P + (size_t)i * N + j0);
+#if PRCL_SIDE_Q
+        const PRCL_FLOATV excl = (PRCL_FLOATV)(acc_sq[r]) - pij * pij - acc_excl[r];
+#else
+        const PRCL_FLOATV excl = acc_sq - pij * pij - acc_excl[r];
+#endif
+#endif
+#if PRCL_SIDE_Q
+        const PRCL_FLOATV abase = acol;
+#else
+        const PRCL_FLOATV abase = (PRCL_FLOATV)(a_vec[i]);
+#endif
+        prcl_store_block(num, den, shat, (size_t)i * N + j0, lanes, c_loop * acc_loop[r],
+                         abase + c_excl * excl);
+    }
+}

@@ -38,20 +38,23 @@ class Plan:
     """Register blocking of the reduce kernels: a per-device choice.
 
     vec: columns per work-item (float vector width); rows: rows per work-item; local0:
-    work-items per group along the columns. for_device's CPU choice is the winner of
+    work-items per group along the columns; panel: read the vector operand (P for the
+    database side, Q0^T for the query side) from a packed panel layout (kernels/reduce.cl,
+    prcl_reduce_panel) instead of row-major. for_device's CPU choice is the winner of
     benchmarks/tune_plan.py on PoCL (see benchmarks/README.md for the table).
     """
-    vec: int = 8
-    rows: int = 4
-    local0: int = 8
+    vec: int = 16
+    rows: int = 3
+    local0: int = 4
+    panel: bool = True
 
     @staticmethod
     def for_device(handle, method: str = "mul") -> "Plan":
         if handle.is_cpu:
-            return Plan(vec=8, rows=4, local0=8)
+            return Plan(vec=16, rows=3, local0=4, panel=True)
         # GPUs: narrow vectors so neighbouring work-items read neighbouring memory (coalesced),
         # many work-items per group; the D / Q scalar of a row is a broadcast.
-        return Plan(vec=4, rows=4, local0=64)
+        return Plan(vec=4, rows=4, local0=64, panel=False)
 
     def check(self):
         if self.vec not in (2, 4, 8, 16):
@@ -65,14 +68,15 @@ class Plan:
         return self
 
 
-def default_path(handle) -> str:
-    """``blas`` on CPU devices (zero-copy maps, tuned host GEMM), ``opencl`` elsewhere."""
+def default_path(handle, method: str = "mul") -> str:
+    """``blas`` for `mul` on CPU devices (zero-copy maps, tuned host GEMM), else ``opencl``
+    (for `min` the fused OpenCL kernel measured faster than BLAS loop sums + comparison kernel)."""
     env = os.environ.get(PATH_ENV, "").strip().lower()
     if env:
         if env not in PATHS:
             raise InputError(f"{PATH_ENV} must be one of {', '.join(PATHS)}, got {env!r}")
         return env
-    return "blas" if handle.is_cpu else "opencl"
+    return "blas" if handle.is_cpu and method == "mul" else "opencl"
 
 
 def _alloc(handle, nfloats, read_only=False):
@@ -190,6 +194,15 @@ class _Side:
                 self._hostcopy = flat
             handle.queue.finish()
 
+    def replace_buffer(self, handle, buf):
+        """Swap in another device layout of the same matrix (the host view is dropped)."""
+        if self.host is not None and self._hostcopy is None:
+            self._map.base.release(handle.queue)
+            self._map = None
+        self.host = self._hostcopy = None
+        self.buf.release()
+        self.buf = buf
+
     def release(self, handle):
         if self.host is not None and self._hostcopy is None:
             self._map.base.release(handle.queue)
@@ -204,7 +217,7 @@ class DenseReducer:
     def __init__(self, handle, M, N, S_db, S_q, params, plan: Plan | None = None,
                  path: str | None = None, use_scipy: bool | None = None):
         self.handle, self.M, self.N, self.params = handle, M, N, params
-        self.path = default_path(handle) if path is None else path
+        self.path = default_path(handle, params.method) if path is None else path
         if self.path not in PATHS:
             raise InputError(f"path must be one of {', '.join(PATHS)}, got {self.path!r}")
         self.plan = (plan or Plan.for_device(handle, params.method)).check()
@@ -242,12 +255,41 @@ class DenseReducer:
                 excl=not is_min, use_scipy=use_scipy)
         # kernels: every side on the opencl path; only the comparison sums on the blas path
         self._kernels = []
+        self._pack = None
+        self._panels = None         # packed P (database side of the panel plan)
+        if blas and is_min:
+            self.plan = Plan(vec=8, rows=8, local0=8, panel=False) if handle.is_cpu else self.plan
+        self.panel = self.plan.panel and not blas
         if not blas or is_min:
             for idx, (kname, *_rest) in enumerate(self.sides):
                 defines = {"PRCL_VEC": self.plan.vec, "PRCL_ROWS": self.plan.rows,
                            "PRCL_MIN": int(is_min), "PRCL_FIRST": int(idx == 0),
                            "PRCL_LOOP": int(not blas)}
+                if self.panel:
+                    defines["PRCL_SIDE_Q"] = int(kname == "prcl_reduce_q")
+                    kname = "prcl_reduce_panel"
                 self._kernels.append(handle.kernel([KERNEL_FILE], kname, defines))
+                self._defines = defines
+        if self.panel and self.sides:
+            try:
+                self._setup_panels()
+            except BaseException:
+                self.release()
+                raise
+
+    def _setup_panels(self):
+        h, pl = self.handle, self.plan
+        self._pack = h.kernel([KERNEL_FILE], "prcl_pack_panels", self._defines)   # same program
+        nb = -(-self.N // pl.vec)
+        for kname, side, *_rest in self.sides:
+            if kname == "prcl_reduce_db":
+                self._panels = _alloc(h, nb * pl.vec * self.M + SLACK_FLOATS)
+            else:   # Q0^T is constant: pack it once, keep only the panels
+                qp = _alloc(h, nb * pl.vec * self.N + SLACK_FLOATS, read_only=False)
+                self._pack(h.queue, (nb, self.N), None, np.int32(self.N), np.int32(self.N),
+                           side.buf, qp)
+                h.queue.finish()
+                side.replace_buffer(h, qp)
 
     @property
     def has_sums(self) -> bool:
@@ -259,12 +301,16 @@ class DenseReducer:
             extra = " + OpenCL comparison sums" if self._kernels else ""
             return f"blas ({self._host.backend}{extra})"
         p = self.plan
-        return f"opencl (vec={p.vec}, rows={p.rows}, local0={p.local0})"
+        return f"opencl (vec={p.vec}, rows={p.rows}, local0={p.local0}{', panels' if self.panel else ''})"
 
     @staticmethod
     def nbytes(M, N, has_db, has_q) -> int:
-        """Device bytes this reducer holds (the matrices and their row-sum vectors)."""
-        return 4 * ((M * M + M + SLACK_FLOATS) * bool(has_db) + (N * N + N + SLACK_FLOATS) * bool(has_q))
+        """Device bytes this reducer holds at most (the matrices, their row-sum vectors, and
+        the packed iterate of the panel plan or the P^2 buffer of the BLAS path)."""
+        pad = -(-N // SLACK_FLOATS) * SLACK_FLOATS
+        return 4 * ((M * M + M + SLACK_FLOATS) * bool(has_db)
+                    + (N * pad + N + SLACK_FLOATS) * bool(has_q)
+                    + (M * pad + SLACK_FLOATS) * bool(has_db or has_q))
 
     def __call__(self, P, shat, num, den):
         """Enqueue the side reductions of iterate P into num / den (in-order queue)."""
@@ -280,14 +326,23 @@ class DenseReducer:
                 for v in views:
                     if v is not None:
                         _unmap(h, v)
-        pl = self.plan
+        pl, h = self.plan, self.handle
+        M, N = np.int32(self.M), np.int32(self.N)
         g0 = -(-self.N // pl.vec)
         g1 = -(-self.M // pl.rows)
         for kern, (kname, side, abuf, c_loop, c_excl, _a) in zip(self._kernels, self.sides):
-            l0 = self.handle.local_size(kern, pl.local0)
-            gsize = (-(-g0 // l0) * l0, g1)
-            kern(self.handle.queue, gsize, (l0, 1), np.int32(self.M), np.int32(self.N),
-                 side.buf, P, shat, abuf, c_loop, c_excl, num, den)
+            l0 = h.local_size(kern, pl.local0)
+            if self.panel:
+                if kname == "prcl_reduce_db":
+                    self._pack(h.queue, (g0, self.M), None, M, N, P, self._panels)
+                    A, Bp, K = side.buf, self._panels, M
+                else:
+                    A, Bp, K = P, side.buf, N
+                kern(h.queue, (g1, -(-g0 // l0) * l0), (1, l0), M, N, K, A, Bp, P, shat, abuf,
+                     c_loop, c_excl, num, den)
+            else:
+                kern(h.queue, (-(-g0 // l0) * l0, g1), (l0, 1), M, N,
+                     side.buf, P, shat, abuf, c_loop, c_excl, num, den)
 
     def release(self):
         if getattr(self, "_host", None) is not None:
@@ -297,3 +352,6 @@ class DenseReducer:
             side.release(self.handle)
             abuf.release()
         self.sides = []
+        if getattr(self, "_panels", None) is not None:
+            self._panels.release()
+            self._panels = None

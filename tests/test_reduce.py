@@ -31,14 +31,15 @@ except Exception:
 
 # (path, use_scipy, plan); plan None = Plan.for_device
 PATHS = [("opencl", None, None),
-         ("opencl", None, Plan(vec=4, rows=4, local0=64)),       # the GPU plan, run on PoCL
-         ("opencl", None, Plan(vec=16, rows=2, local0=4)),
-         ("opencl", None, Plan(vec=2, rows=3, local0=1)),
+         ("opencl", None, Plan(vec=4, rows=4, local0=64, panel=False)),   # the GPU plan, on PoCL
+         ("opencl", None, Plan(vec=8, rows=8, local0=8, panel=False)),
+         ("opencl", None, Plan(vec=8, rows=5, local0=2, panel=True)),
+         ("opencl", None, Plan(vec=2, rows=3, local0=1, panel=True)),
          ("blas", False, None)]
 if HAVE_SCIPY:
     PATHS.append(("blas", True, None))
 PATH_IDS = [f"{p}-{'scipy' if s else 'numpy' if s is False else 'cl'}-"
-            f"{'default' if pl is None else f'v{pl.vec}r{pl.rows}l{pl.local0}'}"
+            f"{'default' if pl is None else f'v{pl.vec}r{pl.rows}l{pl.local0}' + 'p' * pl.panel}"
             for p, s, pl in PATHS]
 
 # primes, 1 off the block multiples, M or N < PRCL_VEC, tiny
