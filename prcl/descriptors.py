@@ -34,6 +34,9 @@ from .errors import InputError, DeviceMemoryError
 from .validate import as_matrix, min_max_finite
 
 KERNEL_FILE = "lowrank.cl"
+#: Seconds per phase of the last LowRankReducer run (compress, expand, pack, sort, scan) and
+#: its number of calls: set when the reducer is released (for benchmarks/bench_descriptors.py).
+last_timings: dict = {}
 MODES = ("lowrank", "dense")
 #: Rows of P per block of the host GEMM passes (bounded to ~32 MB per temporary).
 BLOCK_FLOATS = 1 << 23
@@ -184,6 +187,7 @@ class LowRankReducer:
         self.key_chunk = key_chunk
         self.pool = ThreadPoolExecutor(max(1, threads)) if threads > 1 else None
         self.timings = {}
+        self.calls = 0
         f32 = np.float32
         K, Kq = db.d + 1, q.d + 1        # the sides may differ in rank (reduce_rank)
         KK = K + Kq
@@ -334,6 +338,7 @@ class LowRankReducer:
         db, q = self.db, self.q
         K, KK = db.d + 1, db.d + q.d + 2
         mul = self.method == "mul"
+        self.calls += 1
         t = time.perf_counter()
         Pm = _map(h, P, cl.map_flags.READ, M, N)
         Sm = _map(h, shat, cl.map_flags.READ, M, N)
@@ -391,6 +396,8 @@ class LowRankReducer:
             self._min_side(P, den, "q")
 
     def release(self):
+        global last_timings
+        last_timings = dict(self.timings, calls=self.calls)
         if self.pool is not None:
             self.pool.shutdown()
             self.pool = None
