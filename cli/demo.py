@@ -130,8 +130,8 @@ def demo(dataset, plot_dir, as_json, device):
         click.echo(table(rows, name_header="method", extra=("time", "iterations")))
         click.echo("")
         click.echo("AP: average precision (multi-match, the authors' createPR); R@100P: recall at "
-                   "100 % precision;\nR@1: single-best-match recall. Times include the one-off "
-                   "OpenCL kernel builds.")
+                   "100 % precision;\nR@1: single-best-match recall. Time: wall clock, including "
+                   "the OpenCL program builds (cached on disk by PoCL).")
     if plot_dir is not None:
         from prcl import metrics
         from prcl.plots import plot_matrices, plot_pr_curves
