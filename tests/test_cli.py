@@ -19,7 +19,21 @@ from prcl import io, metrics
 from prcl.cli.main import cli
 from prcl.cli.options import Context, Progress, attribute
 
-from test_io import need_matplotlib, png_size
+
+def png_size(path):
+    """(width, height) of a PNG, after checking its signature and IHDR chunk."""
+    data = Path(path).read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    assert data[12:16] == b"IHDR"
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def need_matplotlib():
+    if os.environ.get("CI", "").lower() == "true":
+        import matplotlib  # noqa: F401  (the test extra installs it: a failure on CI)
+        return
+    pytest.importorskip("matplotlib")
+
 
 DATA = io.packaged_data_dir()
 GP = DATA / "gardenspoint_day_right__night_right.npz"
