@@ -71,6 +71,10 @@ def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_d
             raise click.UsageError("give either INPUT (with --db/--q) or --db-desc/--q-desc, not both")
     elif input is None:
         raise click.UsageError("missing INPUT (or --db-desc and --q-desc)")
+    if no_db and db is not None:
+        raise click.UsageError("--db and --no-db contradict each other")
+    if no_q and q is not None:
+        raise click.UsageError("--q and --no-q contradict each other")
     if L % 2 == 0:
         raise click.BadParameter(f"{L} is even; the sequence length must be odd", param_hint="'--L'")
 

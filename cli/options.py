@@ -55,7 +55,7 @@ def attribute(message: str, files: dict) -> str:
     m = _LEAD.match(message)
     if not m:
         return message
-    labels = [files[n] for n in m.groups() if n and n in files]
+    labels = [files[n] for n in m.groups() if n and files.get(n)]
     labels = list(dict.fromkeys(labels))
     return f"{', '.join(labels)}: {message}" if labels else message
 

@@ -231,6 +231,13 @@ def test_descriptor_errors(tmp_path):
     fails(2, r"missing INPUT", "optimize", "-o", out)
 
 
+def test_contradicting_flags(files, tmp_path):
+    fails(2, r"--db and --no-db contradict each other", "optimize", files["S"], "--db", files["db"],
+          "--no-db", "-o", tmp_path / "o.npy")
+    fails(2, r"--q and --no-q contradict each other", "optimize", files["S"], "--q", files["q"],
+          "--no-q", "-o", tmp_path / "o.npy")
+
+
 def test_asymmetric_intra_set_is_a_warning_naming_the_file(files, tmp_path):
     D = np.random.default_rng(0).random((M, M))
     np.save(tmp_path / "asym.npy", D)
@@ -616,3 +623,4 @@ def test_attribute_names_the_file():
     assert attribute("X_db and X_q must have", files) == "x.npy, y.npy: X_db and X_q must have"
     assert attribute("Something else", files) == "Something else"
     assert attribute("S_q is constant", files) == "S_q is constant"          # no file for S_q
+    assert attribute("S_q is constant", {"S_q": None}) == "S_q is constant"
