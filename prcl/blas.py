@@ -9,8 +9,8 @@ This is the default on CPU devices because it measured faster than every OpenCL 
 stay in OpenCL (kernels/reduce.cl with PRCL_LOOP=0).
 
 With scipy installed its ``sgemm`` accumulates into num / den in place (C = alpha A B + beta C),
-so the path needs a single extra M x N buffer (P^2); without scipy numpy.matmul is used with
-row-block temporaries.
+so the path needs no M x N buffer of its own (num holds P^2 until it gets its value); without
+scipy numpy.matmul is used with row-block temporaries.
 """
 from __future__ import annotations
 
@@ -50,7 +50,6 @@ class HostSums:
         if use_scipy and sgemm is None:
             raise ImportError("scipy.linalg.blas is not available")
         self._sgemm = sgemm
-        self.T = np.empty((M, N), dtype=np.float32) if excl else None
         self._tmp = None
 
     @property
@@ -59,8 +58,7 @@ class HostSums:
 
     @property
     def nbytes(self) -> int:
-        n = 0 if self.T is None else self.T.nbytes
-        return n + (0 if self._tmp is None else sum(t.nbytes for t in self._tmp))
+        return 0 if self._tmp is None else sum(t.nbytes for t in self._tmp)
 
     # -- the GEMMs: C += alpha * A @ B on C-ordered arrays ---------------------------------
     def _gemm_acc(self, alpha, A, B, C):
@@ -84,11 +82,14 @@ class HostSums:
             C[r0:r1] += t
 
     def __call__(self, P, shat, num, den):
-        """Write num (and den with excl) for iterate P; all arguments are M x N float32 views."""
+        """Write num (and den with excl) for iterate P; all arguments are M x N float32 views.
+
+        num doubles as the P^2 scratch of the exclusion sums before it receives its own
+        value, so the path needs no M x N buffer of its own.
+        """
         f32 = np.float32
-        np.copyto(num, shat)
         if self.excl:
-            T = self.T
+            T = num
             np.multiply(P, P, out=T)
             e_db = self.c_excl_db if self.D0 is not None else 0.0
             e_q = self.c_excl_q if self.QT is not None else 0.0
@@ -107,16 +108,16 @@ class HostSums:
             if self.QT is not None:
                 row += f32(e_q) * T.sum(axis=1, dtype=f32)
             den += row[:, None]
+            if self.D0 is not None:
+                self._gemm_acc(-self.c_excl_db, self.D0, T, den)
+            if self.QT is not None:
+                self._gemm_acc(-self.c_excl_q, T, self.QT, den)
+        np.copyto(num, shat)
         if self.D0 is not None:
             self._gemm_acc(self.c_loop_db, self.D0, P, num)
-            if self.excl:
-                self._gemm_acc(-self.c_excl_db, self.D0, self.T, den)
         if self.QT is not None:
             self._gemm_acc(self.c_loop_q, P, self.QT, num)
-            if self.excl:
-                self._gemm_acc(-self.c_excl_q, self.T, self.QT, den)
 
     def release(self):
-        self.T = None
         self._tmp = None
         self.D0 = self.QT = None
