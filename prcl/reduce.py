@@ -51,6 +51,12 @@ class Plan:
     @staticmethod
     def for_device(handle, method: str = "mul") -> "Plan":
         if handle.is_cpu:
+            # measured (benchmarks/README.md): float16 x 3 rows wins on PoCL >= 3.1 (LLVM 15);
+            # the PyPI wheel's PoCL 3.0-rc2 (LLVM 14) runs float16 2.4x slower than float8 x 4
+            import re
+            m = re.search(r"PoCL (\d+)\.(\d+)", str(getattr(handle.device.platform, "version", "")))
+            if m and (int(m.group(1)), int(m.group(2))) < (3, 1):
+                return Plan(vec=8, rows=4, local0=8, panel=True)
             return Plan(vec=16, rows=3, local0=4, panel=True)
         # GPUs: narrow vectors so neighbouring work-items read neighbouring memory (coalesced),
         # many work-items per group; the D / Q scalar of a row is a broadcast.
