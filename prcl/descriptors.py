@@ -25,6 +25,7 @@ scans (2 M N d) and sorts (M N log M + M N log N) for `min`.
 from __future__ import annotations
 
 import math
+import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -179,13 +180,14 @@ class LowRankReducer:
     has_sums = True
 
     def __init__(self, handle, db: Side, q: Side, params, block_floats: int = BLOCK_FLOATS,
-                 key_chunk: int = KEY_CHUNK, threads: int = 2):
+                 key_chunk: int = KEY_CHUNK, threads: int | None = None):
         self.h, self.db, self.q, self.params = handle, db, q, params
         self.M, self.N = M, N = db.n, q.n
         self.method = params.method
         self.rows = max(1, min(M, block_floats // N))
         self.key_chunk = key_chunk
-        self.pool = ThreadPoolExecutor(max(1, threads)) if threads > 1 else None
+        self.threads = threads = max(1, threads or min(8, os.cpu_count() or 1))
+        self.pool = (ThreadPoolExecutor(threads) if threads > 1 and self.method == "min" else None)
         self.timings = {}
         self.calls = 0
         f32 = np.float32
@@ -241,18 +243,22 @@ class LowRankReducer:
         nkeys = max(self.seg_db * M, self.seg_q * N)
         self.keys = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 8 * nkeys)
         self.scratch = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.seg_db * M)
+        # Square tiles for the two transposing kernels: the largest side <= 16 that the device
+        # and the built kernels allow (PoCL CPU: 16; a small-work-group device gets less).
         tile = 16
-        base = {"PRCL_DV": 1, "PRCL_TILE": tile, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
-        self.k_pack_cols = h.kernel([KERNEL_FILE], "prcl_pack_cols", base)
+        while True:
+            base = {"PRCL_DV": 1, "PRCL_TILE": tile, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
+            self.k_pack_cols = h.kernel([KERNEL_FILE], "prcl_pack_cols", base)
+            self.k_store_t = h.kernel([KERNEL_FILE], "prcl_store_transposed", base)
+            if tile == 1 or all(h.local_size(k, tile * tile) >= tile * tile
+                                for k in (self.k_pack_cols, self.k_store_t)):
+                break
+            tile //= 2
+        self.tile = tile
         self.k_pack_rows = h.kernel([KERNEL_FILE], "prcl_pack_rows", base)
-        self.k_store_t = h.kernel([KERNEL_FILE], "prcl_store_transposed", base)
         self.k_scan_db = h.kernel([KERNEL_FILE], "prcl_min_scan", {**base, "PRCL_DV": dv_db})
         self.k_scan_q = h.kernel([KERNEL_FILE], "prcl_min_scan",
                                  {**base, "PRCL_DV": dv_q, "PRCL_FIRST": 0, "PRCL_OUT_T": 0})
-        self.tile = tile
-        for kern in (self.k_pack_cols, self.k_store_t):
-            if h.local_size(kern, tile * tile) < tile * tile:
-                raise DeviceMemoryError(f"{h.device.name} cannot run {tile} x {tile} work-groups")
         self.l_scan = h.local_size(self.k_scan_db, 1 if h.is_cpu else 64)
 
     def _sort_keys(self, nseg, n):
@@ -263,8 +269,9 @@ class LowRankReducer:
                                          (nseg, n), np.uint64, is_blocking=True)
         try:
             if self.pool is not None and nseg > 1:
-                half = -(-nseg // 2)
-                list(self.pool.map(lambda part: part.sort(axis=1), (arr[:half], arr[half:])))
+                cuts = np.linspace(0, nseg, min(nseg, self.threads) + 1).astype(int)
+                parts = [arr[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
+                list(self.pool.map(lambda part: part.sort(axis=1), parts))   # numpy drops the GIL
             else:
                 arr.sort(axis=1)
         finally:
