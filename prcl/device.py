@@ -182,7 +182,8 @@ class Handle:
 
     def program(self, files, defines: dict):
         """Build (once per context and options) the concatenation of the given kernel files."""
-        opts = tuple(f"-D{k}={v}" for k, v in sorted(defines.items())) + ("-cl-std=CL1.2",)
+        # -w: PoCL prints "N warnings generated." on stderr for the (harmless) float16 ABI notes
+        opts = tuple(f"-D{k}={v}" for k, v in sorted(defines.items())) + ("-cl-std=CL1.2", "-w")
         key = (tuple(files), opts)
         with _lock:
             prg = self._programs.get(key)

@@ -15,10 +15,12 @@ import numpy as np
 from .errors import DivergenceError, InputError, DeviceMemoryError
 from .params import DIVERGENCE_THRESHOLD, Params, backoff, make_params
 from .reduce import DenseReducer, SLACK_FLOATS, device_matrix, empty_matrix
-from .seqconv import KERNEL_FILE as SEQ_FILE, geometry_buffers, seq_defines
+from .seqconv import KERNEL_FILE as SEQ_FILE, seq_defines
 from .validate import AsymmetryWarning, check_inputs, normalized_float32, warn_if_asymmetric
 
 UPDATE_FILE = "update.cl"
+#: Consecutive nodes per work-item of the update kernel on CPU devices (one float vector).
+UPDATE_VEC = 8
 BACKENDS = ("opencl", "numpy")
 
 
@@ -75,7 +77,11 @@ def run_icm(stepper, params: Params, progress=None):
 
 
 class OpenCLStepper:
-    """Device state of one run: S_hat, P, S (ping-pong), num, den and the reducer."""
+    """Device state of one run: S_hat, the iterate P, S and den (and the reducer).
+
+    With intra-set factors the reducer writes num into S's buffer and the update overwrites
+    it with s in place; P and S swap on commit. Four M x N buffers (three without sums).
+    """
 
     def __init__(self, handle, S_hat32, reducer, params: Params):
         cl = handle.cl
@@ -83,20 +89,21 @@ class OpenCLStepper:
         self.M, self.N = M, N = S_hat32.shape
         self.shat = device_matrix(handle, S_hat32)
         self.P = empty_matrix(handle, M, N)
-        self.S = empty_matrix(handle, M, N)
-        self.num = empty_matrix(handle, M, N) if reducer.has_sums else None
+        self.S = empty_matrix(handle, M, N)            # num, then s
         self.den = empty_matrix(handle, M, N) if reducer.has_sums else None
         self.delta_bits = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4)
-        self.drow, self.dcol = geometry_buffers(handle, params.L, params.causal)
-        defines = {"PRCL_HAS_SUMS": int(reducer.has_sums)}
-        defines.update(seq_defines(params.L, params.seq_target == "mean"))
+        self.cols = UPDATE_VEC if handle.is_cpu else 1
+        defines = {"PRCL_HAS_SUMS": int(reducer.has_sums), "PRCL_UPDATE_VEC": self.cols}
+        if self.cols > 1:
+            defines["PRCL_SEQ_VEC"] = self.cols
+        defines.update(seq_defines(params.L, params.seq_target == "mean", params.causal))
         self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update", defines)
         self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256, local_bytes_per_item=4)
         self._host_bits = np.zeros(1, dtype=np.int32)
 
     @staticmethod
     def nbytes(M, N, has_sums) -> int:
-        return 4 * (M * N + SLACK_FLOATS) * (3 + 2 * bool(has_sums))
+        return 4 * (M * N + SLACK_FLOATS) * (3 + bool(has_sums))
 
     def reset(self):
         nbytes = 4 * (self.M * self.N + SLACK_FLOATS)
@@ -104,15 +111,15 @@ class OpenCLStepper:
 
     def step(self, w_seq: float) -> float:
         cl, q = self.h.cl, self.h.queue
-        if self.reducer.has_sums:
-            self.reducer(self.P, self.shat, self.num, self.den)
+        sums = self.reducer.has_sums
+        if sums:
+            self.reducer(self.P, self.shat, self.S, self.den)
         cl.enqueue_fill_buffer(q, self.delta_bits, np.int32(0), 0, 4)
-        dummy = self.shat
-        self.update(q, (-(-self.N // self.l0) * self.l0, self.M), (self.l0, 1),
+        width = -(-self.N // self.cols)
+        self.update(q, (-(-width // self.l0) * self.l0, self.M), (self.l0, 1),
                     np.int32(self.M), np.int32(self.N), self.P, self.shat,
-                    self.num or dummy, self.den or dummy, np.float32(w_seq),
-                    self.drow, self.dcol, self.S, self.delta_bits,
-                    cl.LocalMemory(4 * self.l0))
+                    self.S if sums else self.shat, self.den if sums else self.shat,
+                    np.float32(w_seq), self.S, self.delta_bits, cl.LocalMemory(4 * self.l0))
         cl.enqueue_copy(q, self._host_bits, self.delta_bits)      # blocking: one scalar
         return float(self._host_bits.view(np.float32)[0])
 
@@ -134,7 +141,7 @@ class OpenCLStepper:
         return self.read("P")
 
     def close(self):
-        for name in ("shat", "P", "S", "num", "den", "delta_bits", "drow", "dcol"):
+        for name in ("shat", "P", "S", "den", "delta_bits"):
             buf = getattr(self, name, None)
             if buf is not None:
                 buf.release()

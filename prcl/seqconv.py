@@ -1,5 +1,5 @@
 """SeqConv on the device (kernels/seqconv.cl): the standalone sequence method and the line
-geometry buffers the ICM update shares with it."""
+geometry constants the ICM update shares with it."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,17 +10,14 @@ from .seqlines import line_offsets
 KERNEL_FILE = "seqconv.cl"
 
 
-def seq_defines(L: int, mean: bool) -> dict:
-    return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(SLOPES_TENTHS), "PRCL_SEQ_MEAN": int(mean)}
-
-
-def geometry_buffers(handle, L: int, causal: bool):
-    """(drow, dcol) int32 device buffers from the exact host table (prcl.seqlines)."""
-    cl = handle.cl
+def seq_defines(L: int, mean: bool, causal: bool) -> dict:
+    """-D constants of kernels/seqconv.cl: the exact offset table of prcl.seqlines, baked in."""
     dcol, drow = line_offsets(L, causal)
-    flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-    return (cl.Buffer(handle.context, flags, hostbuf=np.ascontiguousarray(drow.reshape(-1))),
-            cl.Buffer(handle.context, flags, hostbuf=np.ascontiguousarray(dcol)))
+    table = lambda a: "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"
+    return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(SLOPES_TENTHS), "PRCL_SEQ_MEAN": int(mean),
+            "PRCL_SEQ_DROW": table(drow), "PRCL_SEQ_DCOL": table(dcol),
+            "PRCL_SEQ_RMIN": int(drow.min()), "PRCL_SEQ_RMAX": int(drow.max()),
+            "PRCL_SEQ_CMIN": int(dcol.min()), "PRCL_SEQ_CMAX": int(dcol.max())}
 
 
 def seqconv(S, L: int = 11, causal: bool = False, backend: str = "opencl", device=None,
@@ -53,14 +50,13 @@ def seqconv(S, L: int = 11, causal: bool = False, backend: str = "opencl", devic
     M, N = S.shape
     P = device_matrix(h, np.asarray(S, dtype=np.float32))
     out = empty_matrix(h, M, N)
-    drow, dcol = geometry_buffers(h, L, causal)
     try:
-        kern = h.kernel([KERNEL_FILE], "prcl_seqconv", seq_defines(L, target == "mean"))
+        kern = h.kernel([KERNEL_FILE], "prcl_seqconv", seq_defines(L, target == "mean", causal))
         l0 = h.local_size(kern, 64)
-        kern(h.queue, (-(-N // l0) * l0, M), (l0, 1), np.int32(M), np.int32(N), P, drow, dcol, out)
+        kern(h.queue, (-(-N // l0) * l0, M), (l0, 1), np.int32(M), np.int32(N), P, out)
         res = np.empty(M * N, dtype=np.float32)
         cl.enqueue_copy(h.queue, res, out)
         return res.reshape(M, N)
     finally:
-        for b in (P, out, drow, dcol):
+        for b in (P, out):
             b.release()

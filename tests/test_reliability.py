@@ -65,7 +65,8 @@ def test_build_failure_reports_log_options_and_source(cl_handle):
 
 
 def test_programs_are_built_once_per_context(cl_handle):
-    defines = {"PRCL_SEQ_LEN": 11, "PRCL_SEQ_SLOPES": 5, "PRCL_SEQ_MEAN": 1}
+    from prcl.seqconv import seq_defines
+    defines = seq_defines(11, mean=True, causal=False)
     assert cl_handle.program(["seqconv.cl"], defines) is cl_handle.program(["seqconv.cl"], dict(defines))
 
 
