@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import DivergenceError, InputError, DeviceMemoryError
 from .params import DIVERGENCE_THRESHOLD, Params, backoff, make_params
-from .reduce import DenseReducer, SLACK_FLOATS, device_matrix, empty_matrix
+from .reduce import PATHS, DenseReducer, SLACK_FLOATS, device_matrix, empty_matrix
 from .seqconv import KERNEL_FILE as SEQ_FILE, seq_defines
 from .validate import AsymmetryWarning, check_inputs, normalized_float32, warn_if_asymmetric
 
@@ -105,6 +105,12 @@ class OpenCLStepper:
     def nbytes(M, N, has_sums) -> int:
         return 4 * (M * N + SLACK_FLOATS) * (3 + bool(has_sums))
 
+    @property
+    def reducer_description(self) -> str:
+        if not self.reducer.has_sums:
+            return "no intra-set factors"
+        return getattr(self.reducer, "description", type(self.reducer).__name__)
+
     def reset(self):
         nbytes = 4 * (self.M * self.N + SLACK_FLOATS)
         self.h.cl.enqueue_copy(self.h.queue, self.P, self.shat, byte_count=nbytes)
@@ -190,17 +196,20 @@ def check_memory(handle, M, N, reducer_bytes, largest_side=0, host_available=Non
 def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
              w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
              normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
-             device=None, progress=None) -> Result:
+             device=None, progress=None, path=None) -> Result:
     """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
 
     S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
-    See SPEC.md for every rule; returns a :class:`Result`.
+    See SPEC.md for every rule; returns a :class:`Result`. ``path`` picks how the OpenCL
+    backend computes the intra-set sums: ``"opencl"`` (kernels only), ``"blas"`` (host BLAS on
+    mapped buffers for the GEMM-shaped sums; CPU devices) or None (``PRCL_REDUCE_PATH``, else
+    blas for `mul` on CPU devices, opencl otherwise: what measured faster).
     """
     params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
                          w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
                          max_iter=max_iter, tol=tol, normalize=normalize,
                          seq_target=seq_target, causal=causal, L=L)
-    check_backend(backend, progress)
+    check_backend(backend, progress, path)
     S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
     t0 = time.perf_counter()
     for A, name in ((S_db, "S_db"), (S_q, "S_q")):
@@ -209,11 +218,12 @@ def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_lo
     if backend == "numpy":
         stepper = _numpy_stepper(S, S_db, S_q, params)
         return run_stepper(stepper, params, progress, backend, "numpy", t0)
-    stepper = opencl_stepper(S, S_db, S_q, params, device)
-    return run_stepper(stepper, params, progress, backend, stepper.h.description, t0)
+    stepper = opencl_stepper(S, S_db, S_q, params, device, path=path)
+    return run_stepper(stepper, params, progress, backend,
+                       f"{stepper.h.description}; {stepper.reducer_description}", t0)
 
 
-def opencl_stepper(S, S_db, S_q, params: Params, device=None) -> "OpenCLStepper":
+def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "OpenCLStepper":
     """The device state of a dense run on checked inputs (see check_inputs), iterate = S_hat."""
     from .device import get_handle
     handle = get_handle(device)
@@ -223,13 +233,15 @@ def opencl_stepper(S, S_db, S_q, params: Params, device=None) -> "OpenCLStepper"
     S_hat32 = normalized_float32(S, "S", params.normalize)
     with warnings.catch_warnings():        # optimize() has reported asymmetry once already
         warnings.simplefilter("ignore", AsymmetryWarning)
-        return make_stepper(handle, S_hat32, lambda: DenseReducer(handle, M, N, S_db, S_q, params),
-                            params)
+        return make_stepper(handle, S_hat32,
+                            lambda: DenseReducer(handle, M, N, S_db, S_q, params, path=path), params)
 
 
-def check_backend(backend, progress):
+def check_backend(backend, progress, path=None):
     if backend not in BACKENDS:
         raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if path is not None and path not in PATHS:
+        raise InputError(f"path must be one of {', '.join(PATHS)} or None, got {path!r}")
     if progress is not None and not callable(progress):
         raise InputError("progress must be a callable (iteration, delta, w_seq) or None")
 

@@ -108,3 +108,29 @@ def test_stepper_delta_is_max_abs_change(cl_handle):
         assert delta == pytest.approx(float(np.abs(S1 - P).max()), rel=0, abs=0)
     finally:
         st.close()
+
+
+@pytest.mark.parametrize("path", ["opencl", "blas"])
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("M,N", [(37, 53), (129, 130), (17, 2)])
+def test_every_reduce_path_matches_reference(cl_handle, path, method, M, N):
+    S, S_db, S_q = random_problem(M, N, seed=21)
+    kw = dict(method=method, max_iter=3, tol=0)
+    dev = prcl.optimize(S, S_db, S_q, path=path, **kw)
+    ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw)
+    assert path in dev.device
+    _compare(dev.S, ref.S, method)
+
+
+@pytest.mark.parametrize("vec", [1, 4, 16])
+@pytest.mark.parametrize("causal", [False, True])
+def test_update_kernel_widths_match_reference(cl_handle, monkeypatch, vec, causal):
+    """The update's node-per-work-item form (GPUs) and other vector widths, tested on PoCL."""
+    import importlib
+    monkeypatch.setattr(importlib.import_module("prcl.optimize"), "UPDATE_VEC", vec)
+    for M, N in ((64, 65), (23, 40), (5, 3)):
+        S, S_db, S_q = random_problem(M, N, seed=M + N)
+        kw = dict(method="mul", max_iter=3, tol=0, causal=causal)
+        dev = prcl.optimize(S, S_db, S_q, **kw)
+        ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw)
+        _compare(dev.S, ref.S, "mul")

@@ -78,6 +78,7 @@ def test_single_row_or_column_with_its_intra_set(backend):
     (dict(max_iter=0), r"max_iter must be >= 1"),
     (dict(tol=-1e-3), r"tol must be >= 0.0"),
     (dict(progress=3), r"progress must be a callable"),
+    (dict(path="gpu"), r"path must be one of opencl, blas or None, got 'gpu'"),
 ])
 def test_bad_parameters(kw, match):
     kw.setdefault("backend", "numpy")
