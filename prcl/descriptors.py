@@ -43,8 +43,9 @@ MODES = ("lowrank", "dense")
 BLOCK_FLOATS = 1 << 23
 #: Sort-key chunk of the `min` pass: at most this many 64-bit keys at once (256 MB).
 KEY_CHUNK = 1 << 25
-#: Rows per block of the lo/hi pass over the Gram matrix.
+#: Rows per block of the lo/hi pass over the Gram matrix (at most, and at most 16 MB a block).
 GRAM_BLOCK = 1024
+GRAM_FLOATS = 1 << 22
 
 
 def l2_normalize_rows(X, name: str) -> np.ndarray:
@@ -74,11 +75,13 @@ def similarities(X_db, X_q):
     return A @ B.T, A @ A.T, B @ B.T
 
 
-def gram_range(X: np.ndarray, block: int = GRAM_BLOCK):
+def gram_range(X: np.ndarray, block: int | None = None):
     """(min, max) of X X^T over all pairs, diagonal included, in one blocked pass (float32
     products, like the dense S_db = X X^T); only the upper block triangle is computed."""
     lo, hi = math.inf, -math.inf
     n = X.shape[0]
+    if block is None:
+        block = max(1, min(GRAM_BLOCK, GRAM_FLOATS // n))
     for r0 in range(0, n, block):
         G = X[r0:r0 + block] @ X[r0:].T
         lo = min(lo, float(G.min()))

@@ -288,6 +288,26 @@ def test_memory_estimate_never_quadratic():
         assert est["device"] + est["host"] < 4 * M * M / 1000
 
 
+def test_no_quadratic_host_allocation():
+    """A 6000 x 16 run: M^2 floats would be 144 MB; the run's host peak stays far below."""
+    import tracemalloc
+    Xd, Xq = descriptors(6000, 16, 8, seed=17)
+    tracemalloc.start()
+    try:
+        prcl.optimize_descriptors(Xd, Xq, max_iter=2, tol=0.0)
+        prcl.optimize_descriptors(Xd, Xq, method="min", max_iter=2, tol=0.0)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 40e6, peak
+
+
+def test_too_big_for_the_device_is_a_clear_error(cl_handle):
+    from prcl.errors import DeviceMemoryError
+    with pytest.raises(DeviceMemoryError, match="GiB"):
+        desc._check_memory(cl_handle, 10 ** 6, 10 ** 5, 128, "mul")
+
+
 # ----------------------------------------------------------------------------------------------
 # real data
 
