@@ -86,6 +86,7 @@ def gram_range(X: np.ndarray, block: int | None = None):
         G = X[r0:r0 + block] @ X[r0:].T
         lo = min(lo, float(G.min()))
         hi = max(hi, float(G.max()))
+        del G                                   # one block alive at a time
     return lo, hi
 
 
