@@ -420,7 +420,7 @@ class LowRankReducer:
 
 
 def estimate_bytes(M, N, d, method="mul") -> dict:
-    """Memory of one descriptor-mode run: device (the stepper's five M x N float32 buffers +
+    """Memory of one descriptor-mode run: device (the stepper's M x N float32 buffers (OpenCLStepper.nbytes) +
     the `min` key chunk and descriptors) and host (factors and block temporaries), in bytes."""
     from .optimize import OpenCLStepper
     red = LowRankReducer.nbytes(M, N, d, method)
