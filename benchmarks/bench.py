@@ -109,7 +109,7 @@ def child(cfg):
             t = _time_steps(lambda: st.step(params.w_seq), cfg["iters"])
 
             def reduce_only():
-                red(st.P, st.shat, st.num, st.den)
+                red(st.P, st.shat, st.S, st.den)   # the stepper passes S as num
                 h.queue.finish()
             tr = _time_steps(reduce_only, 1)
         finally:

@@ -9,8 +9,9 @@ Two paths compute the same numbers (tests/test_reduce.py holds both to the float
 
 - ``"opencl"``: everything in the register-blocked kernels of kernels/reduce.cl (any device);
 - ``"blas"``: the GEMM-shaped sums in the host BLAS (numpy / scipy) on the mapped device
-  buffers (prcl/blas.py), the `min` comparison sums in OpenCL. Zero-copy only on CPU devices,
-  where it is the default because it measured faster (benchmarks/README.md).
+  buffers (prcl/blas.py), the `min` comparison sums in OpenCL (panel kernel). Zero-copy only
+  on CPU devices, where it is the default for both methods because it measured faster
+  (benchmarks/README.md).
 
 The path is chosen by the ``path`` argument, else the environment variable ``PRCL_REDUCE_PATH``
 (``opencl`` / ``blas``), else :func:`default_path`.
@@ -75,14 +76,15 @@ class Plan:
 
 
 def default_path(handle, method: str = "mul") -> str:
-    """``blas`` for `mul` on CPU devices (zero-copy maps, tuned host GEMM), else ``opencl``
-    (for `min` the fused OpenCL kernel measured faster than BLAS loop sums + comparison kernel)."""
+    """``blas`` on CPU devices (zero-copy maps, tuned host GEMM; for `min` the loop sums in BLAS
+    and the comparison sums in the panel kernel: 1.83x vs 2.13x the numpy `mul` iteration for
+    the fused OpenCL kernel at 2133 x 2253, benchmarks/README.md), else ``opencl``."""
     env = os.environ.get(PATH_ENV, "").strip().lower()
     if env:
         if env not in PATHS:
             raise InputError(f"{PATH_ENV} must be one of {', '.join(PATHS)}, got {env!r}")
         return env
-    return "blas" if handle.is_cpu and method == "mul" else "opencl"
+    return "blas" if handle.is_cpu else "opencl"
 
 
 def _alloc(handle, nfloats, read_only=False):
@@ -172,6 +174,7 @@ class _Side:
         self.buf = _alloc(handle, n * n + SLACK_FLOATS, read_only=False)
         self.host = None
         self._hostcopy = None
+        self.panels = None          # packed copy of the matrix, where a second layout is needed
         if handle.is_cpu:
             flat, _ = cl.enqueue_map_buffer(handle.queue, self.buf,
                                             cl.map_flags.READ | cl.map_flags.WRITE,
@@ -210,6 +213,9 @@ class _Side:
         self.buf = buf
 
     def release(self, handle):
+        if self.panels is not None:
+            self.panels.release()
+            self.panels = None
         if self.host is not None and self._hostcopy is None:
             self._map.base.release(handle.queue)
             self._map = None
@@ -263,9 +269,7 @@ class DenseReducer:
         self._kernels = []
         self._pack = None
         self._panels = None         # packed P (database side of the panel plan)
-        if blas and is_min:
-            self.plan = Plan(vec=8, rows=8, local0=8, panel=False) if handle.is_cpu else self.plan
-        self.panel = self.plan.panel and not blas
+        self.panel = self.plan.panel and (not blas or is_min)
         if not blas or is_min:
             for idx, (kname, *_rest) in enumerate(self.sides):
                 defines = {"PRCL_VEC": self.plan.vec, "PRCL_ROWS": self.plan.rows,
@@ -295,7 +299,10 @@ class DenseReducer:
                 self._pack(h.queue, (nb, self.N), None, np.int32(self.N), np.int32(self.N),
                            side.buf, qp)
                 h.queue.finish()
-                side.replace_buffer(h, qp)
+                if side.host is None:
+                    side.replace_buffer(h, qp)
+                else:       # the host BLAS reads the row-major Q0^T: keep both layouts
+                    side.panels = qp
 
     @property
     def has_sums(self) -> bool:
@@ -312,10 +319,11 @@ class DenseReducer:
     @staticmethod
     def nbytes(M, N, has_db, has_q) -> int:
         """Device bytes this reducer holds at most (the matrices, their row-sum vectors, and
-        the packed iterate of the panel plan or the P^2 buffer of the BLAS path)."""
+        the packed iterate of the panel plan or the P^2 buffer of the BLAS path; for `min` on
+        the BLAS path S_q is held twice, row-major for the BLAS and packed for the kernel)."""
         pad = -(-N // SLACK_FLOATS) * SLACK_FLOATS
         return 4 * ((M * M + M + SLACK_FLOATS) * bool(has_db)
-                    + (N * pad + N + SLACK_FLOATS) * bool(has_q)
+                    + (2 * N * pad + N + SLACK_FLOATS) * bool(has_q)
                     + (M * pad + SLACK_FLOATS) * bool(has_db or has_q))
 
     def __call__(self, P, shat, num, den):
@@ -343,7 +351,7 @@ class DenseReducer:
                     self._pack(h.queue, (g0, self.M), None, M, N, P, self._panels)
                     A, Bp, K = side.buf, self._panels, M
                 else:
-                    A, Bp, K = P, side.buf, N
+                    A, Bp, K = P, side.buf if side.panels is None else side.panels, N
                 kern(h.queue, (g1, -(-g0 // l0) * l0), (1, l0), M, N, K, A, Bp, P, shat, abuf,
                      c_loop, c_excl, num, den)
             else:

@@ -161,7 +161,8 @@ def test_path_env_and_errors(cl_handle, monkeypatch):
 
 def test_default_path_on_cpu_is_blas(cl_handle):
     from prcl.reduce import default_path
-    assert default_path(cl_handle) == ("blas" if cl_handle.is_cpu else "opencl")
+    for method in ("mul", "min"):
+        assert default_path(cl_handle, method) == ("blas" if cl_handle.is_cpu else "opencl")
 
 
 def test_device_matrix_slack_is_zero(cl_handle):
