@@ -14,24 +14,23 @@ from .validate import as_matrix, min_max_finite
 N_THRESHOLDS = 100
 
 
+def _mask(G, name, shape):
+    """A ground-truth matrix as a boolean array of S's shape (booleans or 0/1 numbers)."""
+    G = np.asarray(G)
+    if G.shape != shape:
+        raise InputError(f"{name} must have the shape of S {shape}, got {G.shape}")
+    if G.dtype != bool:
+        if G.dtype.kind not in "iuf" or not np.isin(G, (0, 1)).all():
+            raise InputError(f"{name} must be boolean (or 0/1)")
+        G = G.astype(bool)
+    return G
+
+
 def _check(S, GThard, GTsoft):
     S = as_matrix(S, "S")
     min_max_finite(S, "S")
-    GThard = np.asarray(GThard)
-    if GThard.shape != S.shape:
-        raise InputError(f"GThard must have the shape of S {S.shape}, got {GThard.shape}")
-    if GThard.dtype != bool:
-        if GThard.dtype.kind not in "iuf" or not np.isin(GThard, (0, 1)).all():
-            raise InputError("GThard must be boolean (or 0/1)")
-        GThard = GThard.astype(bool)
-    if GTsoft is not None:
-        GTsoft = np.asarray(GTsoft)
-        if GTsoft.shape != S.shape:
-            raise InputError(f"GTsoft must have the shape of S {S.shape}, got {GTsoft.shape}")
-        if GTsoft.dtype != bool:
-            if GTsoft.dtype.kind not in "iuf" or not np.isin(GTsoft, (0, 1)).all():
-                raise InputError("GTsoft must be boolean (or 0/1)")
-            GTsoft = GTsoft.astype(bool)
+    GThard = _mask(GThard, "GThard", S.shape)
+    GTsoft = None if GTsoft is None else _mask(GTsoft, "GTsoft", S.shape)
     if not GThard.any():
         raise InputError("GThard has no true match: precision and recall are undefined")
     return np.asarray(S, dtype=np.float64), GThard, GTsoft

@@ -78,22 +78,19 @@ def check_inputs(S, S_db, S_q):
     """Shapes and dtypes of the three inputs; returns the arrays (unconverted) and M, N."""
     S = as_matrix(S, "S")
     M, N = S.shape
-    if S_db is not None:
-        S_db = as_matrix(S_db, "S_db")
-        if S_db.shape != (M, M):
-            raise InputError(f"S_db must be M x M = {M} x {M} (S is {M} x {N}), got "
-                             f"{S_db.shape[0]} x {S_db.shape[1]}")
-        if M < 2:
-            raise InputError("S_db needs M >= 2 database images (its factors divide by M - 1); "
-                             f"S has M = {M}: pass S_db=None")
-    if S_q is not None:
-        S_q = as_matrix(S_q, "S_q")
-        if S_q.shape != (N, N):
-            raise InputError(f"S_q must be N x N = {N} x {N} (S is {M} x {N}), got "
-                             f"{S_q.shape[0]} x {S_q.shape[1]}")
-        if N < 2:
-            raise InputError("S_q needs N >= 2 query images (its factors divide by N - 1); "
-                             f"S has N = {N}: pass S_q=None")
+    checked = []
+    for A, name, n, side, images, letter in ((S_db, "S_db", M, "M x M", "database", "M"),
+                                              (S_q, "S_q", N, "N x N", "query", "N")):
+        if A is not None:
+            A = as_matrix(A, name)
+            if A.shape != (n, n):
+                raise InputError(f"{name} must be {side} = {n} x {n} (S is {M} x {N}), got "
+                                 f"{A.shape[0]} x {A.shape[1]}")
+            if n < 2:
+                raise InputError(f"{name} needs {letter} >= 2 {images} images (its factors divide by "
+                                 f"{letter} - 1); S has {letter} = {n}: pass {name}=None")
+        checked.append(A)
+    S_db, S_q = checked
     return S, S_db, S_q, M, N
 
 

@@ -25,6 +25,35 @@ def cl_handle():
         pytest.skip(f"no OpenCL device: {e}")
 
 
+@pytest.fixture(params=["opencl", "numpy"])
+def backend(request):
+    """Both backends; the OpenCL one needs (and on CI requires) a device."""
+    if request.param == "opencl":
+        request.getfixturevalue("cl_handle")
+    return request.param
+
+
+def call_reducer(handle, reducer, P, S_hat):
+    """num / den of one reducer call on iterate P (float32), read back to the host."""
+    from prcl.reduce import device_matrix, empty_matrix
+    M, N = P.shape
+    bufs = [device_matrix(handle, np.asarray(P, dtype=np.float32)),
+            device_matrix(handle, np.asarray(S_hat, dtype=np.float32)),
+            empty_matrix(handle, M, N), empty_matrix(handle, M, N)]
+    try:
+        reducer(*bufs)
+        out = []
+        for buf in bufs[2:]:
+            host = np.empty((M, N), dtype=np.float32)
+            handle.cl.enqueue_copy(handle.queue, host, buf)
+            out.append(host)
+        return out
+    finally:
+        reducer.release()
+        for buf in bufs:
+            buf.release()
+
+
 @pytest.fixture(autouse=True)
 def _no_asymmetry_noise():
     with warnings.catch_warnings():

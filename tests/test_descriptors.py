@@ -14,9 +14,8 @@ import prcl
 from prcl import descriptors as desc
 from prcl.errors import InputError
 from prcl.params import make_params
-from prcl.reduce import device_matrix, empty_matrix
 
-from conftest import load_dataset
+from conftest import call_reducer, load_dataset
 
 
 def unit(X):
@@ -71,20 +70,7 @@ def reducer_sums(handle, P, S_hat, A, B, params, **kw):
     db = desc.Side(A, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
     q = desc.Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
     red = desc.LowRankReducer(handle, db, q, params, **kw)
-    bufs = [device_matrix(handle, P.astype(np.float32)), device_matrix(handle, S_hat.astype(np.float32)),
-            empty_matrix(handle, M, N), empty_matrix(handle, M, N)]
-    try:
-        red(*bufs)
-        out = []
-        for buf in bufs[2:]:
-            host = np.empty((M, N), dtype=np.float32)
-            handle.cl.enqueue_copy(handle.queue, host, buf)
-            out.append(host.astype(np.float64))
-        return out
-    finally:
-        red.release()
-        for b in bufs:
-            b.release()
+    return [x.astype(np.float64) for x in call_reducer(handle, red, P, S_hat)]
 
 
 def check_step(handle, P, A, B, params, rtol=2e-5, **kw):

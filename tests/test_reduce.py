@@ -18,7 +18,7 @@ from prcl.params import make_params
 from prcl.reduce import DenseReducer, Plan, device_matrix, empty_matrix, map_matrix, SLACK_FLOATS
 from prcl.validate import normalized_float32
 
-from conftest import random_problem
+from conftest import call_reducer, random_problem
 
 TOL_STEP = 2e-5        # one reducer call, float32 vs float64
 TOL = 2e-4             # three iterations (the project-wide tolerance)
@@ -52,20 +52,7 @@ def _one_call(handle, S, S_db, S_q, P, params, path, use_scipy, plan):
     M, N = S.shape
     shat32 = normalized_float32(S, "S", params.normalize)
     red = DenseReducer(handle, M, N, S_db, S_q, params, plan=plan, path=path, use_scipy=use_scipy)
-    bufs = [device_matrix(handle, P.astype(np.float32)), device_matrix(handle, shat32),
-            empty_matrix(handle, M, N), empty_matrix(handle, M, N)]
-    try:
-        red(*bufs)
-        out = []
-        for b in bufs[2:]:
-            a = np.empty((M, N), dtype=np.float32)
-            handle.cl.enqueue_copy(handle.queue, a, b)
-            out.append(a)
-        return out
-    finally:
-        red.release()
-        for b in bufs:
-            b.release()
+    return call_reducer(handle, red, P, shat32)
 
 
 def _reference(S, S_db, S_q, P, method):

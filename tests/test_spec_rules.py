@@ -13,16 +13,6 @@ from prcl.seqlines import line_offsets, round_half_away
 
 from conftest import random_problem, sym
 
-BACKENDS = ["opencl", "numpy"]
-
-
-@pytest.fixture(params=BACKENDS)
-def backend(request):
-    if request.param == "opencl":
-        request.getfixturevalue("cl_handle")
-    return request.param
-
-
 def one_step(S, S_db=None, S_q=None, backend="numpy", **kw):
     kw.setdefault("seq", False)
     return prcl.optimize(S, S_db, S_q, max_iter=1, tol=0, backend=backend, **kw).S.astype(np.float64)

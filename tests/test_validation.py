@@ -10,16 +10,6 @@ from prcl.validate import AsymmetryWarning
 
 from conftest import random_problem
 
-BACKENDS = ["opencl", "numpy"]
-
-
-@pytest.fixture(params=BACKENDS)
-def backend(request):
-    if request.param == "opencl":
-        request.getfixturevalue("cl_handle")
-    return request.param
-
-
 def ok():
     return random_problem(6, 7, seed=0)
 
