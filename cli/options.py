@@ -5,6 +5,7 @@ import contextlib
 import functools
 import math
 import re
+import sys
 import time
 import warnings
 
@@ -212,7 +213,7 @@ class Progress:
 
     def __init__(self, max_iter: int, tol: float, stream=None, enabled=None, delay=1.0,
                  rate=10.0, clock=time.monotonic, width=24):
-        self.stream = stream if stream is not None else click.get_text_stream("stderr")
+        self.stream = stream if stream is not None else sys.stderr
         if enabled is None:
             enabled = bool(getattr(self.stream, "isatty", lambda: False)()) and not get_ctx().quiet
         self.enabled = enabled
