@@ -16,7 +16,7 @@ from .errors import DivergenceError, InputError, DeviceMemoryError
 from .params import DIVERGENCE_THRESHOLD, Params, backoff, make_params
 from .reduce import PATHS, DenseReducer, SLACK_FLOATS, device_matrix, empty_matrix
 from .seqconv import KERNEL_FILE as SEQ_FILE, seq_defines
-from .validate import AsymmetryWarning, check_inputs, normalized_float32, warn_if_asymmetric
+from .validate import AsymmetryWarning, check_inputs, normalization, warn_if_asymmetric
 
 UPDATE_FILE = "update.cl"
 #: Consecutive nodes per work-item of the update kernel on CPU devices (one float vector).
@@ -83,22 +83,33 @@ class OpenCLStepper:
     it with s in place; P and S swap on commit. Four M x N buffers (three without sums).
     """
 
-    def __init__(self, handle, S_hat32, reducer, params: Params):
+    def __init__(self, handle, S_hat, reducer, params: Params, shape=None):
+        """S_hat: the normalised M x N matrix (uploaded here), or a device buffer of it made
+        by prcl.reduce.device_matrix (then ``shape`` is required; the stepper takes it over)."""
         cl = handle.cl
         self.h, self.params, self.reducer = handle, params, reducer
-        self.M, self.N = M, N = S_hat32.shape
-        self.shat = device_matrix(handle, S_hat32)
-        self.P = empty_matrix(handle, M, N)
-        self.S = empty_matrix(handle, M, N)            # num, then s
-        self.den = empty_matrix(handle, M, N) if reducer.has_sums else None
-        self.delta_bits = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4)
-        self.cols = UPDATE_VEC if handle.is_cpu else 1
-        defines = {"PRCL_HAS_SUMS": int(reducer.has_sums), "PRCL_UPDATE_VEC": self.cols}
-        if self.cols > 1:
-            defines["PRCL_SEQ_VEC"] = self.cols
-        defines.update(seq_defines(params.L, params.seq_target == "mean", params.causal))
-        self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update", defines)
-        self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256, local_bytes_per_item=4)
+        self.P = self.S = self.den = self.delta_bits = self.shat = None
+        own = isinstance(S_hat, np.ndarray)
+        self.M, self.N = M, N = S_hat.shape if own else shape
+        try:
+            self.shat = device_matrix(handle, S_hat) if own else None
+            self.P = empty_matrix(handle, M, N)
+            self.S = empty_matrix(handle, M, N)            # num, then s
+            self.den = empty_matrix(handle, M, N) if reducer.has_sums else None
+            self.delta_bits = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4)
+            self.cols = UPDATE_VEC if handle.is_cpu else 1
+            defines = {"PRCL_HAS_SUMS": int(reducer.has_sums), "PRCL_UPDATE_VEC": self.cols}
+            if self.cols > 1:
+                defines["PRCL_SEQ_VEC"] = self.cols
+            defines.update(seq_defines(params.L, params.seq_target == "mean", params.causal))
+            self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update", defines)
+            self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256,
+                                        local_bytes_per_item=4)
+        except BaseException:
+            self._release_buffers()
+            raise
+        if not own:
+            self.shat = S_hat
         self._host_bits = np.zeros(1, dtype=np.int32)
 
     @staticmethod
@@ -146,12 +157,15 @@ class OpenCLStepper:
     def result(self) -> np.ndarray:
         return self.read("P")
 
-    def close(self):
+    def _release_buffers(self):
         for name in ("shat", "P", "S", "den", "delta_bits"):
             buf = getattr(self, name, None)
             if buf is not None:
                 buf.release()
                 setattr(self, name, None)
+
+    def close(self):
+        self._release_buffers()
         self.reducer.release()
 
 
@@ -230,11 +244,17 @@ def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "Ope
     M, N = S.shape
     check_memory(handle, M, N, DenseReducer.nbytes(M, N, S_db is not None, S_q is not None),
                  largest_side=max(M * M if S_db is not None else 0, N * N if S_q is not None else 0))
-    S_hat32 = normalized_float32(S, "S", params.normalize)
-    with warnings.catch_warnings():        # optimize() has reported asymmetry once already
-        warnings.simplefilter("ignore", AsymmetryWarning)
-        return make_stepper(handle, S_hat32,
-                            lambda: DenseReducer(handle, M, N, S_db, S_q, params, path=path), params)
+    lo, scale = normalization(S, "S", params.normalize)
+    shat = device_matrix(handle, S, lo=lo, scale=scale)    # the only float32 copy of S_hat
+    try:
+        with warnings.catch_warnings():        # optimize() has reported asymmetry once already
+            warnings.simplefilter("ignore", AsymmetryWarning)
+            return make_stepper(handle, shat,
+                                lambda: DenseReducer(handle, M, N, S_db, S_q, params, path=path),
+                                params, shape=(M, N))
+    except BaseException:
+        shat.release()
+        raise
 
 
 def check_backend(backend, progress, path=None):
@@ -246,10 +266,10 @@ def check_backend(backend, progress, path=None):
         raise InputError("progress must be a callable (iteration, delta, w_seq) or None")
 
 
-def make_stepper(handle, S_hat32, make_reducer, params) -> "OpenCLStepper":
+def make_stepper(handle, S_hat, make_reducer, params, shape=None) -> "OpenCLStepper":
     reducer = make_reducer()
     try:
-        return OpenCLStepper(handle, S_hat32, reducer, params)
+        return OpenCLStepper(handle, S_hat, reducer, params, shape=shape)
     except BaseException:
         reducer.release()
         raise

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
-from .validate import BLOCK_ROWS, min_max_finite, warn_if_asymmetric
+from .validate import fill_normalized, normalization, warn_if_asymmetric
 
 KERNEL_FILE = "reduce.cl"
 #: Every matrix buffer gets this many zeroed floats past its end: the last column block of
@@ -111,23 +111,12 @@ def _unmap(handle, arr):
     arr.base.release(handle.queue)
 
 
-def _fill_blocks(dst, A, lo=0.0, scale=None, transpose=False):
-    """dst[...] = (A - lo) * scale (or A), in row blocks, without a full-size temporary."""
-    rows = dst.shape[0]
-    for r0 in range(0, rows, BLOCK_ROWS):
-        r1 = min(rows, r0 + BLOCK_ROWS)
-        src = A[:, r0:r1].T if transpose else A[r0:r1]
-        if scale is None:
-            dst[r0:r1] = src
-        else:
-            dst[r0:r1] = (np.asarray(src, dtype=np.float64) - lo) * scale
-
-
-def device_matrix(handle, A: np.ndarray, read_only=True):
-    """Upload a matrix as float32 with SLACK_FLOATS zeroed floats after it (no host temporary
-    on CPU devices: the buffer is mapped and filled in row blocks)."""
+def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
+    """Upload a matrix as float32, (A - lo) * scale if scale is given, with SLACK_FLOATS zeroed
+    floats after it. On CPU devices the buffer is mapped and filled in row blocks: the device
+    buffer is the only float32 copy (a memory-mapped input is read block by block)."""
     cl = handle.cl
-    A = np.asarray(A)
+    A = np.asarray(A) if not isinstance(A, np.ndarray) else A
     if A.ndim == 1:
         A = A[None, :]
     M, N = A.shape
@@ -135,11 +124,12 @@ def device_matrix(handle, A: np.ndarray, read_only=True):
         buf = _alloc(handle, M * N + SLACK_FLOATS, read_only=False)
         flat, _ = cl.enqueue_map_buffer(handle.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION,
                                         0, (M * N + SLACK_FLOATS,), np.float32)
-        _fill_blocks(flat[:M * N].reshape(M, N), A)
+        fill_normalized(flat[:M * N].reshape(M, N), A, lo, scale)
         flat[M * N:] = 0.0
         flat.base.release(handle.queue)
         return buf
-    A32 = np.ascontiguousarray(A, dtype=np.float32)
+    A32 = np.empty((M, N), dtype=np.float32)
+    fill_normalized(A32, A, lo, scale)
     buf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE,
                     4 * (M * N + SLACK_FLOATS))
     cl.enqueue_copy(handle.queue, buf, A32)
@@ -162,14 +152,7 @@ class _Side:
     def __init__(self, handle, A, name, normalize, transpose_if_asym, want_host):
         cl = handle.cl
         n = A.shape[0]
-        lo, hi = min_max_finite(A, name)
-        if normalize:
-            if hi == lo:
-                raise InputError(f"{name} is constant (every value is {lo:g}): it cannot be "
-                                 "min-max normalised")
-            scale = 1.0 / (hi - lo)
-        else:
-            lo, scale = 0.0, 1.0
+        lo, scale = normalization(A, name, normalize)
         transpose = bool(warn_if_asymmetric(A, name) and transpose_if_asym)
         self.buf = _alloc(handle, n * n + SLACK_FLOATS, read_only=False)
         self.host = None
@@ -183,7 +166,7 @@ class _Side:
         else:
             flat = np.empty(n * n + SLACK_FLOATS, dtype=np.float32)
             X = flat[:n * n].reshape(n, n)
-        _fill_blocks(X, A, lo, scale, transpose)
+        fill_normalized(X, A, lo, scale, transpose)
         flat[n * n:] = 0.0
         np.fill_diagonal(X, 0.0)
         # row sums of the original orientation: rowsum(D0) for S_db, rowsum(Q0)_j = column sums

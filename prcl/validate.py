@@ -59,18 +59,36 @@ def min_max_finite(A: np.ndarray, name: str):
     return lo, hi
 
 
-def normalized_float32(A: np.ndarray, name: str, normalize: bool) -> np.ndarray:
-    """SPEC 1 in float32, converted block by block (one float32 copy, no float64 temporary)."""
+def normalization(A: np.ndarray, name: str, normalize: bool):
+    """SPEC 1: (lo, scale) with norm(A) = (A - lo) * scale, or (0, None) without normalisation;
+    checks the values on the way (non-finite, constant)."""
     lo, hi = min_max_finite(A, name)
+    if not normalize:
+        return 0.0, None
+    if hi == lo:
+        raise InputError(f"{name} is constant (every value is {lo:g}): it cannot be "
+                         "min-max normalised")
+    return lo, 1.0 / (hi - lo)
+
+
+def fill_normalized(dst: np.ndarray, A: np.ndarray, lo=0.0, scale=None, transpose=False):
+    """dst[...] = (A - lo) * scale (or A; A^T with transpose) in row blocks, computed in
+    float64 and stored in dst's dtype: no full-size temporary, memmaps read block by block."""
+    rows = dst.shape[0]
+    for r0 in range(0, rows, BLOCK_ROWS):
+        r1 = min(rows, r0 + BLOCK_ROWS)
+        src = A[:, r0:r1].T if transpose else A[r0:r1]
+        if scale is None:
+            dst[r0:r1] = src
+        else:
+            dst[r0:r1] = (np.asarray(src, dtype=np.float64) - lo) * scale
+
+
+def normalized_float32(A: np.ndarray, name: str, normalize: bool) -> np.ndarray:
+    """SPEC 1 in float32 on the host (one float32 copy, no float64 temporary)."""
+    lo, scale = normalization(A, name, normalize)
     out = np.empty(A.shape, dtype=np.float32)
-    if normalize:
-        if hi == lo:
-            raise InputError(f"{name} is constant (every value is {lo:g}): it cannot be "
-                             "min-max normalised")
-        scale = 1.0 / (hi - lo)
-    for r0 in range(0, A.shape[0], BLOCK_ROWS):
-        blk = np.asarray(A[r0:r0 + BLOCK_ROWS], dtype=np.float64)
-        out[r0:r0 + BLOCK_ROWS] = (blk - lo) * scale if normalize else blk
+    fill_normalized(out, A, lo, scale)
     return out
 
 

@@ -137,3 +137,32 @@ def test_results_stay_finite_on_extreme_but_valid_input(cl_handle):
     D = np.maximum(D, D.T)
     r = prcl.optimize(S, D, None, method="min")
     assert np.all(np.isfinite(r.S))
+
+
+def test_memory_mapped_input_is_converted_once_into_the_device_buffer(cl_handle, tmp_path):
+    """The upload normalises a memmap block by block straight into the device buffer: no
+    M x N float32 (or float64) host copy is ever made (numpy allocations, via tracemalloc)."""
+    import tracemalloc
+    from prcl.optimize import opencl_stepper
+    from prcl.params import make_params
+    from prcl.validate import check_inputs
+    if not cl_handle.is_cpu:
+        pytest.skip("zero-copy upload is a CPU-device property")
+    M, N = 4096, 256
+    path = tmp_path / "S.npy"
+    np.save(path, np.random.default_rng(0).random((M, N)))          # float64 on disk
+    S = np.load(path, mmap_mode="r")
+    args = check_inputs(S, None, None)[:3]
+    tracemalloc.start()
+    try:
+        st = opencl_stepper(*args, make_params(method="mul"))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    try:
+        got = st.read("shat")
+    finally:
+        st.close()
+    assert peak < 4 * M * N / 2, f"peak host allocation {peak} bytes"
+    want = (np.asarray(S) - S.min()) / (S.max() - S.min())
+    np.testing.assert_allclose(got, want, atol=1e-7)
