@@ -12,6 +12,9 @@
  *   PRCL_FIRST  1: this side writes num/den, 0: it adds to what the other side wrote
  *   PRCL_LOOP   1 (default): loop sums into num as well; 0: exclusion sums into den only
  *               (the host-BLAS path of prcl/reduce.py wrote num)
+ *   PRCL_SIDE_Q 0: database side, 1: query side (see prcl_reduce below)
+ *   PRCL_PANEL  1: the vector operand is read from packed panels (CPUs), 0: row-major (GPUs:
+ *               neighbouring work-items read neighbouring memory)
  *
  * Grid guards: the last column block may load up to PRCL_VEC-1 floats past a row end
  * (every matrix buffer carries that much zeroed slack); those lanes are never stored.
@@ -56,161 +59,34 @@ inline void prcl_store_block(__global float *num, __global float *den,
     }
 }
 
-/* Database side: loop_ij = sum_k D0_ik p_kj,
- *   mul: excl_ij = sum_{k!=i} (1 - D_ik) p_kj^2 = colsum(P^2)_j - p_ij^2 - sum_k D0_ik p_kj^2
- *   min: excl_ij = sum_{k: p_ij < p_kj} (1 - D_ik)
- * D0 is the normalised S_db with zero diagonal; a_row[i] = c_loop * rowsum(D0)_i.
- * Global size: (ceil(N / PRCL_VEC), ceil(M / PRCL_ROWS)). */
-__kernel void prcl_reduce_db(const int M, const int N,
-                             __global const float *restrict D0,
-                             __global const float *restrict P,
-                             __global const float *restrict shat,
-                             __global const float *restrict a_row,
-                             const float c_loop, const float c_excl,
-                             __global float *restrict num, __global float *restrict den)
-{
-    const int j0 = (int)get_global_id(0) * PRCL_VEC;
-    const int i0 = (int)get_global_id(1) * PRCL_ROWS;
-    if (j0 >= N || i0 >= M)
-        return;
-
-    __global const float *drow[PRCL_ROWS];
-    PRCL_FLOATV self[PRCL_ROWS], acc_loop[PRCL_ROWS], acc_excl[PRCL_ROWS];
-    for (int r = 0; r < PRCL_ROWS; ++r) {
-        const int i = min(i0 + r, M - 1);
-        drow[r] = D0 + (size_t)i * M;
-        self[r] = PRCL_LOADV(P + (size_t)i * N + j0);
-        acc_loop[r] = (PRCL_FLOATV)(0.0f);
-        acc_excl[r] = (PRCL_FLOATV)(0.0f);
-    }
-#if !PRCL_MIN
-    PRCL_FLOATV acc_sq = (PRCL_FLOATV)(0.0f);
-#endif
-    for (int k = 0; k < M; ++k) {
-        const PRCL_FLOATV pk = PRCL_LOADV(P + (size_t)k * N + j0);
-#if !PRCL_MIN
-        const PRCL_FLOATV p2 = pk * pk;
-        acc_sq += p2;
-#endif
-        for (int r = 0; r < PRCL_ROWS; ++r) {
-            const float d = drow[r][k];
-#if PRCL_LOOP
-            acc_loop[r] = fma((PRCL_FLOATV)(d), pk, acc_loop[r]);
-#endif
-#if PRCL_MIN
-            acc_excl[r] += select((PRCL_FLOATV)(0.0f), (PRCL_FLOATV)(1.0f - d), isless(self[r], pk));
-#else
-            acc_excl[r] = fma((PRCL_FLOATV)(d), p2, acc_excl[r]);
-#endif
-        }
-    }
-    const int lanes = min(PRCL_VEC, N - j0);
-    for (int r = 0; r < PRCL_ROWS; ++r) {
-        const int i = i0 + r;
-        if (i >= M)
-            break;
-#if PRCL_MIN
-        const PRCL_FLOATV excl = acc_excl[r];
-#else
-        const PRCL_FLOATV excl = acc_sq - self[r] * self[r] - acc_excl[r];
-#endif
-        prcl_store_block(num, den, shat, (size_t)i * N + j0, lanes, c_loop * acc_loop[r],
-                         (PRCL_FLOATV)(a_row[i]) + c_excl * excl);
-    }
-}
-
-/* Query side: loop_ij = sum_l Q0_jl p_il,
- *   mul: excl_ij = sum_{l!=j} (1 - Q_jl) p_il^2 = rowsum(P^2)_i - p_ij^2 - sum_l Q0_jl p_il^2
- *   min: excl_ij = sum_{l: p_ij < p_il} (1 - Q_jl)
- * QT is the transpose of the normalised S_q with zero diagonal (QT[l, j] = Q0[j, l]);
- * a_col[j] = c_loop * rowsum(Q0)_j. Global size as for prcl_reduce_db. */
-__kernel void prcl_reduce_q(const int M, const int N,
-                            __global const float *restrict QT,
-                            __global const float *restrict P,
-                            __global const float *restrict shat,
-                            __global const float *restrict a_col,
-                            const float c_loop, const float c_excl,
-                            __global float *restrict num, __global float *restrict den)
-{
-    const int j0 = (int)get_global_id(0) * PRCL_VEC;
-    const int i0 = (int)get_global_id(1) * PRCL_ROWS;
-    if (j0 >= N || i0 >= M)
-        return;
-
-    __global const float *prow[PRCL_ROWS];
-    PRCL_FLOATV self[PRCL_ROWS], acc_loop[PRCL_ROWS], acc_excl[PRCL_ROWS];
-#if !PRCL_MIN
-    float acc_sq[PRCL_ROWS];
-#endif
-    for (int r = 0; r < PRCL_ROWS; ++r) {
-        const int i = min(i0 + r, M - 1);
-        prow[r] = P + (size_t)i * N;
-        self[r] = PRCL_LOADV(prow[r] + j0);
-        acc_loop[r] = (PRCL_FLOATV)(0.0f);
-        acc_excl[r] = (PRCL_FLOATV)(0.0f);
-#if !PRCL_MIN
-        acc_sq[r] = 0.0f;
-#endif
-    }
-    for (int l = 0; l < N; ++l) {
-        const PRCL_FLOATV q = PRCL_LOADV(QT + (size_t)l * N + j0);
-#if PRCL_MIN
-        const PRCL_FLOATV one_minus_q = 1.0f - q;
-#endif
-        for (int r = 0; r < PRCL_ROWS; ++r) {
-            const float p = prow[r][l];
-#if PRCL_LOOP
-            acc_loop[r] = fma((PRCL_FLOATV)(p), q, acc_loop[r]);
-#endif
-#if PRCL_MIN
-            acc_excl[r] += select((PRCL_FLOATV)(0.0f), one_minus_q, isless(self[r], (PRCL_FLOATV)(p)));
-#else
-            const float p2 = p * p;
-            acc_sq[r] += p2;
-            acc_excl[r] = fma((PRCL_FLOATV)(p2), q, acc_excl[r]);
-#endif
-        }
-    }
-    const int lanes = min(PRCL_VEC, N - j0);
-    float acol_lanes[PRCL_VEC];
-    for (int t = 0; t < PRCL_VEC; ++t)
-        acol_lanes[t] = a_col[min(j0 + t, N - 1)];
-    const PRCL_FLOATV acol = PRCL_LOADV(acol_lanes);
-    for (int r = 0; r < PRCL_ROWS; ++r) {
-        const int i = i0 + r;
-        if (i >= M)
-            break;
-#if PRCL_MIN
-        const PRCL_FLOATV excl = acc_excl[r];
-#else
-        const PRCL_FLOATV excl = (PRCL_FLOATV)(acc_sq[r]) - self[r] * self[r] - acc_excl[r];
-#endif
-        prcl_store_block(num, den, shat, (size_t)i * N + j0, lanes, c_loop * acc_loop[r],
-                         acol + c_excl * excl);
-    }
-}
-
 /* ---------------------------------------------------------------------------------------
- * Panel kernels (the CPU plan of the pure-OpenCL path): the vector operand is read from a
- * packed panel layout, so every work-item streams contiguous memory instead of one cache
+ * The reduction kernel, both sides, both layouts. With PRCL_PANEL (the CPU plan of the
+ * pure-OpenCL path) the vector operand is read from a packed panel layout, so every
+ * work-item streams contiguous memory instead of one cache
  * line (and one page) per k of a row-major matrix.
  *
  * Panel layout of a K x C row-major matrix X: panel jb holds columns jb*VEC .. jb*VEC+VEC-1
  * for every k, contiguously:  Xp[(jb * K + k) * VEC + t] = X[k, jb*VEC + t]  (0 past C).
  *
- * prcl_reduce_panel computes, for output rows i (M of them) and column block jb,
- *   loop_ij = sum_k A[i, k] B[k, j]        (A: M x K row-major, B: K x N as panels)
+ * prcl_reduce computes, for output rows i (M of them) and column block jb,
+ *   loop_ij = sum_k A[i, k] B[k, j]        (A: M x K row-major, B: K x N as panels or row-major)
  *   DB side (PRCL_SIDE_Q 0): A = D0, B = P,   K = M
  *     mul: excl = colsum(P^2)_j - p_ij^2 - sum_k A_ik B_kj^2
  *     min: excl = sum_k [p_ij < B_kj] (1 - A_ik)
  *   Q side (PRCL_SIDE_Q 1):  A = P,  B = QT,  K = N
  *     mul: excl = rowsum(P^2)_i - p_ij^2 - sum_l A_il^2 B_lj
  *     min: excl = sum_l [p_ij < A_il] (1 - B_lj)
- * Global size (ceil(M / PRCL_ROWS), ceil(N / PRCL_VEC)): dimension 0 runs over row blocks so
- * that consecutive work-groups reuse the same panels from cache.
+ * D0 is the normalised S_db with zero diagonal, QT the transpose of the normalised S_q with
+ * zero diagonal (QT[l, j] = Q0[j, l]); a_vec = c_loop * rowsum(D0) (DB) or c_loop * rowsum(Q0) (Q).
+ * Global size with PRCL_PANEL (ceil(M / PRCL_ROWS), ceil(N / PRCL_VEC)): dimension 0 runs over
+ * row blocks so that consecutive work-groups reuse the same panels from cache; row-major
+ * (ceil(N / PRCL_VEC), ceil(M / PRCL_ROWS)): neighbouring work-items, neighbouring columns.
  * --------------------------------------------------------------------------------------- */
 #ifndef PRCL_SIDE_Q
 #define PRCL_SIDE_Q 0
+#endif
+#ifndef PRCL_PANEL
+#define PRCL_PANEL 1
 #endif
 
 /* Xp = panels of the R x C row-major X. Global size (ceil(C / PRCL_VEC), R). */
@@ -233,21 +109,31 @@ __kernel void prcl_pack_panels(const int R, const int C, __global const float *r
     PRCL_STOREV(v, Xp + ((size_t)jb * R + k) * PRCL_VEC);
 }
 
-__kernel void prcl_reduce_panel(const int M, const int N, const int K,
-                                __global const float *restrict A,
-                                __global const float *restrict Bp,
-                                __global const float *restrict P,
-                                __global const float *restrict shat,
-                                __global const float *restrict a_vec,
-                                const float c_loop, const float c_excl,
-                                __global float *restrict num, __global float *restrict den)
+__kernel void prcl_reduce(const int M, const int N, const int K,
+                          __global const float *restrict A,
+                          __global const float *restrict B,
+                          __global const float *restrict P,
+                          __global const float *restrict shat,
+                          __global const float *restrict a_vec,
+                          const float c_loop, const float c_excl,
+                          __global float *restrict num, __global float *restrict den)
 {
+#if PRCL_PANEL
     const int i0 = (int)get_global_id(0) * PRCL_ROWS;
     const int jb = (int)get_global_id(1);
+    /* panel jb: element (k, t) at bp[k * PRCL_VEC + t] */
+    __global const float *bp = B + (size_t)jb * K * PRCL_VEC;
+#define PRCL_B_STRIDE PRCL_VEC
+#else
+    const int jb = (int)get_global_id(0);
+    const int i0 = (int)get_global_id(1) * PRCL_ROWS;
+    /* row-major K x N: element (k, t) at bp[k * N + t] */
+    __global const float *bp = B + (size_t)jb * PRCL_VEC;
+#define PRCL_B_STRIDE N
+#endif
     const int j0 = jb * PRCL_VEC;
     if (j0 >= N || i0 >= M)
         return;
-    __global const float *bp = Bp + (size_t)jb * K * PRCL_VEC;
     __global const float *arow[PRCL_ROWS];
     PRCL_FLOATV acc_loop[PRCL_ROWS], acc_excl[PRCL_ROWS];
 #if PRCL_MIN
@@ -276,7 +162,7 @@ __kernel void prcl_reduce_panel(const int M, const int N, const int K,
 #endif
 #pragma unroll PRCL_UNROLL
     for (int k = 0; k < K; ++k) {
-        const PRCL_FLOATV b = PRCL_LOADV(bp + (size_t)k * PRCL_VEC);
+        const PRCL_FLOATV b = PRCL_LOADV(bp + (size_t)k * PRCL_B_STRIDE);
 #if !PRCL_MIN && !PRCL_SIDE_Q
         const PRCL_FLOATV b2 = b * b;
         acc_sq += b2;

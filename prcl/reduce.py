@@ -41,7 +41,7 @@ class Plan:
     vec: columns per work-item (float vector width); rows: rows per work-item; local0:
     work-items per group along the columns; panel: read the vector operand (P for the
     database side, Q0^T for the query side) from a packed panel layout (kernels/reduce.cl,
-    prcl_reduce_panel) instead of row-major. for_device's CPU choice is the winner of
+    prcl_reduce with PRCL_PANEL) instead of row-major. for_device's CPU choice is the winner of
     benchmarks/tune_plan.py on PoCL (see benchmarks/README.md for the table).
     """
     vec: int = 16
@@ -218,12 +218,12 @@ class DenseReducer:
         self.plan = (plan or Plan.for_device(handle, params.method)).check()
         is_min = params.method == "min"
         blas = self.path == "blas"
-        self.sides = []   # (kernel name, _Side, a-vector buffer, c_loop, c_excl, a-vector host)
+        self.sides = []   # (side tag 'db' / 'q', _Side, a-vector buffer, c_loop, c_excl, a-vector host)
         cl = handle.cl
         try:
             for name, A, kname, w_loop, w_excl, n in (
-                    ("S_db", S_db, "prcl_reduce_db", params.w_loop_db, params.w_excl_db, M),
-                    ("S_q", S_q, "prcl_reduce_q", params.w_loop_q, params.w_excl_q, N)):
+                    ("S_db", S_db, "db", params.w_loop_db, params.w_excl_db, M),
+                    ("S_q", S_q, "q", params.w_loop_q, params.w_excl_q, N)):
                 if A is None:
                     continue
                 side = _Side(handle, A, name, params.normalize, name == "S_q", want_host=blas)
@@ -239,8 +239,8 @@ class DenseReducer:
         self._host = None
         if blas and self.sides:
             from .blas import HostSums
-            db = next((s for s in self.sides if s[0] == "prcl_reduce_db"), None)
-            q = next((s for s in self.sides if s[0] == "prcl_reduce_q"), None)
+            db = next((s for s in self.sides if s[0] == "db"), None)
+            q = next((s for s in self.sides if s[0] == "q"), None)
             self._host = HostSums(
                 M, N,
                 None if db is None else db[1].host, None if db is None else db[5],
@@ -257,11 +257,9 @@ class DenseReducer:
             for idx, (kname, *_rest) in enumerate(self.sides):
                 defines = {"PRCL_VEC": self.plan.vec, "PRCL_ROWS": self.plan.rows,
                            "PRCL_MIN": int(is_min), "PRCL_FIRST": int(idx == 0),
-                           "PRCL_LOOP": int(not blas)}
-                if self.panel:
-                    defines["PRCL_SIDE_Q"] = int(kname == "prcl_reduce_q")
-                    kname = "prcl_reduce_panel"
-                self._kernels.append(handle.kernel([KERNEL_FILE], kname, defines))
+                           "PRCL_LOOP": int(not blas), "PRCL_SIDE_Q": int(kname == "q"),
+                           "PRCL_PANEL": int(self.panel)}
+                self._kernels.append(handle.kernel([KERNEL_FILE], "prcl_reduce", defines))
                 self._defines = defines
         if self.panel and self.sides:
             try:
@@ -275,7 +273,7 @@ class DenseReducer:
         self._pack = h.kernel([KERNEL_FILE], "prcl_pack_panels", self._defines)   # same program
         nb = -(-self.N // pl.vec)
         for kname, side, *_rest in self.sides:
-            if kname == "prcl_reduce_db":
+            if kname == "db":
                 self._panels = _alloc(h, nb * pl.vec * self.M + SLACK_FLOATS)
             else:   # Q0^T is constant: pack it once, keep only the panels
                 qp = _alloc(h, nb * pl.vec * self.N + SLACK_FLOATS, read_only=False)
@@ -329,17 +327,19 @@ class DenseReducer:
         g1 = -(-self.M // pl.rows)
         for kern, (kname, side, abuf, c_loop, c_excl, _a) in zip(self._kernels, self.sides):
             l0 = h.local_size(kern, pl.local0)
-            if self.panel:
-                if kname == "prcl_reduce_db":
+            if kname == "db":              # A = D0 (M x M), B = P
+                A, K = side.buf, M
+                if self.panel:
                     self._pack(h.queue, (g0, self.M), None, M, N, P, self._panels)
-                    A, Bp, K = side.buf, self._panels, M
-                else:
-                    A, Bp, K = P, side.buf if side.panels is None else side.panels, N
-                kern(h.queue, (g1, -(-g0 // l0) * l0), (1, l0), M, N, K, A, Bp, P, shat, abuf,
-                     c_loop, c_excl, num, den)
+                B = self._panels if self.panel else P
+            else:                           # A = P, B = Q0^T (N x N)
+                A, K = P, N
+                B = side.buf if side.panels is None else side.panels
+            if self.panel:
+                grid, local = (g1, -(-g0 // l0) * l0), (1, l0)
             else:
-                kern(h.queue, (-(-g0 // l0) * l0, g1), (l0, 1), M, N,
-                     side.buf, P, shat, abuf, c_loop, c_excl, num, den)
+                grid, local = (-(-g0 // l0) * l0, g1), (l0, 1)
+            kern(h.queue, grid, local, M, N, K, A, B, P, shat, abuf, c_loop, c_excl, num, den)
 
     def release(self):
         if getattr(self, "_host", None) is not None:
