@@ -83,7 +83,15 @@ def demo(dataset, plot_dir, as_json, device):
             if not p.parent.is_dir():
                 raise click.BadParameter(f"{plot_dir}: its parent folder {str(p.parent)!r} does "
                                          "not exist", param_hint="'--plot'")
-            p.mkdir()
+            try:
+                p.mkdir()
+            except OSError as e:
+                raise click.BadParameter(f"{plot_dir}: cannot create the folder ({e.strerror})",
+                                         param_hint="'--plot'") from None
+        try:
+            io.check_output(p / "pr.png", (".png",))          # writable, before any work
+        except prcl.PrclError as e:
+            raise click.BadParameter(str(e), param_hint="'--plot'") from None
     handle = options.resolve_device(device)
     path = io.packaged_path(dataset)
     with np.load(path) as z:

@@ -129,6 +129,10 @@ def _side(path, key, name, hint, bundle, input_path, disabled):
     if path is not None:
         A, lab = io.load_array(path, key, (name,), hint)
         return A, lab
+    if key is not None:
+        if disabled or bundle is None:
+            raise click.UsageError(f"{hint} needs {hint[:-4]} FILE or an .npz/.mat INPUT that carries it")
+        return io.pick_array(bundle, input_path, key, (name,), hint)
     if disabled or bundle is None or name not in bundle:
         return None, None
     return bundle[name], io.label(input_path, name)

@@ -95,6 +95,9 @@ def handle_errors(func):
             raise click.ClickException(cli_words(str(e))) from None
         except MemoryError as e:
             raise click.ClickException(f"out of memory{': ' + str(e) if str(e) else ''}") from None
+        except OSError as e:          # disk full, I/O errors while writing the output
+            where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+            raise click.ClickException(f"{where}{e.strerror or e}") from None
     return wrapper
 
 

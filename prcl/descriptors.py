@@ -31,7 +31,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from .errors import InputError, DeviceMemoryError
+from .errors import InputError
+from .reduce import map_matrix, unmap_matrix
 from .validate import as_matrix, min_max_finite
 
 KERNEL_FILE = "lowrank.cl"
@@ -163,16 +164,6 @@ def _check_pair(A, B):
     return M, N
 
 
-def _map(handle, buf, flags, M, N):
-    arr, _ev = handle.cl.enqueue_map_buffer(handle.queue, buf, flags, 0, (M, N), np.float32,
-                                            is_blocking=True)
-    return arr
-
-
-def _unmap(handle, arr):
-    arr.base.release(handle.queue)
-
-
 class LowRankReducer:
     """Exact loop / exclusion sums from the descriptors (the reducer interface of prcl.reduce).
 
@@ -186,6 +177,15 @@ class LowRankReducer:
     def __init__(self, handle, db: Side, q: Side, params, block_floats: int = BLOCK_FLOATS,
                  key_chunk: int = KEY_CHUNK, threads: int | None = None):
         self.h, self.db, self.q, self.params = handle, db, q, params
+        self.pool = None
+        try:
+            self._build(block_floats, key_chunk, threads)
+        except BaseException:          # nothing half-built stays allocated
+            self.release()
+            raise
+
+    def _build(self, block_floats, key_chunk, threads):
+        db, q, params = self.db, self.q, self.params
         self.M, self.N = M, N = db.n, q.n
         self.method = params.method
         self.rows = max(1, min(M, block_floats // N))
@@ -264,6 +264,7 @@ class LowRankReducer:
         self.k_scan_q = h.kernel([KERNEL_FILE], "prcl_min_scan",
                                  {**base, "PRCL_DV": dv_q, "PRCL_FIRST": 0, "PRCL_OUT_T": 0})
         self.l_scan = h.local_size(self.k_scan_db, 1 if h.is_cpu else 64)
+        self.l_scan_q = h.local_size(self.k_scan_q, 1 if h.is_cpu else 64)
 
     def _sort_keys(self, nseg, n):
         """Sort each of the nseg segments (rows of n keys) of the key buffer, on the host."""
@@ -313,7 +314,7 @@ class LowRankReducer:
             self._sort_keys(ns, n)
             self._tick("sort", t)
             t = time.perf_counter()
-            ls = self.l_scan
+            ls = self.l_scan if side == "db" else self.l_scan_q
             kern(h.queue, (-(-ns // ls) * ls,), (ls,), i32(n), i32(ns), i32(g0), self.keys, X,
                  a_elem, a_seg, c_cnt, c_dot, np.int64(N), np.int64(1), out)
             if side == "db":
@@ -351,11 +352,12 @@ class LowRankReducer:
         mul = self.method == "mul"
         self.calls += 1
         t = time.perf_counter()
-        Pm = _map(h, P, cl.map_flags.READ, M, N)
-        Sm = _map(h, shat, cl.map_flags.READ, M, N)
-        Nm = _map(h, num, cl.map_flags.WRITE_INVALIDATE_REGION, M, N)
-        Dm = _map(h, den, cl.map_flags.WRITE_INVALIDATE_REGION, M, N) if mul else None
+        views = []
         try:
+            views += [map_matrix(h, P, M, N, write=False), map_matrix(h, shat, M, N, write=False),
+                      map_matrix(h, num, M, N, read=False)]
+            views.append(map_matrix(h, den, M, N, read=False) if mul else None)
+            Pm, Sm, Nm, Dm = views
             # compress: Z = Xa_db^T P, Y = P Xa_q (and of P^2 for mul), by row blocks
             Z = self.Rnum[:K]
             Z[...] = 0.0
@@ -399,9 +401,9 @@ class LowRankReducer:
                     db_ -= T
             self._tick("expand", t)
         finally:
-            for arr in (Pm, Sm, Nm, Dm):
+            for arr in views:
                 if arr is not None:
-                    _unmap(h, arr)
+                    unmap_matrix(h, arr)
         if not mul:
             self._min_side(P, den, "db")
             self._min_side(P, den, "q")
@@ -430,19 +432,11 @@ def estimate_bytes(M, N, d, method="mul") -> dict:
 
 
 def _check_memory(handle, M, N, d, method):
-    from .reduce import SLACK_FLOATS
-    dev = handle.device
+    """prcl.optimize.check_memory for a descriptor-mode run (its reducer never holds M^2 / N^2)."""
+    from .optimize import check_memory
     est = estimate_bytes(M, N, d, method)
-    gib = 2.0 ** 30
-    biggest = 4 * (M * N + SLACK_FLOATS)
-    if biggest > dev.max_mem_alloc_size:
-        raise DeviceMemoryError(
-            f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
-            f"allows at most {dev.max_mem_alloc_size / gib:.2f} GiB per buffer")
-    if est["device"] > dev.global_mem_size:
-        raise DeviceMemoryError(
-            f"a {M} x {N} descriptor-mode run needs {est['device'] / gib:.2f} GiB of device memory "
-            f"but {dev.name} has {dev.global_mem_size / gib:.2f} GiB")
+    red = LowRankReducer.nbytes(M, N, d, method)
+    check_memory(handle, M, N, red["device"], host_extra=est["host"])
     return est
 
 
@@ -458,7 +452,8 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
     builds the three similarity matrices and calls prcl.optimize (also what backend="numpy"
     does: the float64 reference).
     """
-    from .optimize import OpenCLStepper, check_backend, optimize, run_stepper
+    from .optimize import check_backend, make_stepper, optimize, run_stepper
+    from .reduce import device_matrix
     from .params import make_params
 
     params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
@@ -481,12 +476,12 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
     _check_memory(handle, M, N, A.shape[1], params.method)
     db = Side(A, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
     q = Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
-    S_hat = [similarity_matrix(A, B, params.normalize)]
-    reducer = LowRankReducer(handle, db, q, params)
+    # upload S_hat first: its host copy is gone before the reducer and the stepper allocate
+    shat = device_matrix(handle, similarity_matrix(A, B, params.normalize))
     try:
-        stepper = OpenCLStepper(handle, S_hat.pop(), reducer, params)
+        stepper = make_stepper(handle, shat, lambda: LowRankReducer(handle, db, q, params), params,
+                               shape=(M, N))
     except BaseException:
-        reducer.release()
+        shat.release()
         raise
-    # The host copy of S_hat is gone now (only the device holds it): same loop as run_opencl.
     return run_stepper(stepper, params, progress, "opencl", handle.description, t0)

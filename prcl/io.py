@@ -77,8 +77,11 @@ class NpzArrays:
 
     def __init__(self, path):
         self.path = path
-        with open(path, "rb") as f:
-            head = f.read(4)
+        try:
+            with open(path, "rb") as f:
+                head = f.read(4)
+        except OSError as e:
+            raise InputError(f"{path}: cannot be read ({_reason(e)})") from None
         if head == b"\x93NUM":
             raise InputError(f"{path}: not an .npz archive (it holds a single array; rename it to .npy)")
         if head[:2] != b"PK":
@@ -300,6 +303,18 @@ def check_output(path, extensions=WRITE_EXTENSIONS) -> Path:
     return p
 
 
+def _umask() -> int:
+    """The process umask, read without changing it (os.umask would, process-wide)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o022
+
+
 def write_atomic(path, write) -> Path:
     """Call write(fileobj) on a temporary file in path's folder, then os.replace it onto path.
 
@@ -314,9 +329,7 @@ def write_atomic(path, write) -> Path:
             write(f)
             f.flush()
             os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)            # mkstemp makes 0600; give the usual mode
+        os.chmod(tmp, 0o666 & ~_umask())          # mkstemp makes 0600; give the usual mode
         os.replace(tmp, p)
     except BaseException:
         try:

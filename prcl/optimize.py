@@ -181,7 +181,7 @@ def available_host_memory():
     return None
 
 
-def check_memory(handle, M, N, reducer_bytes, largest_side=0, host_available=None):
+def check_memory(handle, M, N, reducer_bytes, largest_side=0, host_available=None, host_extra=0):
     """Fail up front, naming the bytes, when a run cannot fit the device (or, for CPU devices,
     whose buffers live in host memory, the host). Returns the device bytes needed."""
     dev = handle.device
@@ -197,7 +197,7 @@ def check_memory(handle, M, N, reducer_bytes, largest_side=0, host_available=Non
             f"a {M} x {N} run needs {total / gib:.2f} GiB of device memory but {dev.name} has "
             f"{dev.global_mem_size / gib:.2f} GiB")
     # host side: the float32 conversions made while uploading (+ the buffers on a CPU device)
-    host = 4 * M * N + biggest + (total if handle.is_cpu else 0)
+    host = 4 * M * N + biggest + host_extra + (total if handle.is_cpu else 0)
     avail = available_host_memory() if host_available is None else host_available
     if avail is not None and host > avail:
         raise DeviceMemoryError(

@@ -107,7 +107,8 @@ def map_matrix(handle, buf, M, N, write=True, read=True):
     return arr
 
 
-def _unmap(handle, arr):
+def unmap_matrix(handle, arr):
+    """Release a map made by map_matrix."""
     arr.base.release(handle.queue)
 
 
@@ -153,7 +154,7 @@ class _Side:
         cl = handle.cl
         n = A.shape[0]
         lo, scale = normalization(A, name, normalize)
-        transpose = bool(warn_if_asymmetric(A, name) and transpose_if_asym)
+        transpose = bool(transpose_if_asym and warn_if_asymmetric(A, name))
         self.buf = _alloc(handle, n * n + SLACK_FLOATS, read_only=False)
         self.host = None
         self._hostcopy = None
@@ -216,27 +217,36 @@ class DenseReducer:
         if self.path not in PATHS:
             raise InputError(f"path must be one of {', '.join(PATHS)}, got {self.path!r}")
         self.plan = (plan or Plan.for_device(handle, params.method)).check()
-        is_min = params.method == "min"
-        blas = self.path == "blas"
         self.sides = []   # (side tag 'db' / 'q', _Side, a-vector buffer, c_loop, c_excl, a-vector host)
-        cl = handle.cl
+        self._host = self._panels = self._pack = None
+        self._kernels = []
         try:
-            for name, A, kname, w_loop, w_excl, n in (
-                    ("S_db", S_db, "db", params.w_loop_db, params.w_excl_db, M),
-                    ("S_q", S_q, "q", params.w_loop_q, params.w_excl_q, N)):
-                if A is None:
-                    continue
-                side = _Side(handle, A, name, params.normalize, name == "S_q", want_host=blas)
-                c_loop = w_loop / (n - 1)
-                a_vec = (c_loop * side.rowsum).astype(np.float32)
-                abuf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                                 hostbuf=a_vec)
-                self.sides.append((kname, side, abuf, np.float32(c_loop),
-                                   np.float32(w_excl / (n - 1)), a_vec))
-        except BaseException:
+            self._build(S_db, S_q, use_scipy)
+        except BaseException:          # nothing half-built stays allocated or mapped
             self.release()
             raise
-        self._host = None
+
+    def _build(self, S_db, S_q, use_scipy):
+        handle, M, N, params = self.handle, self.M, self.N, self.params
+        is_min = params.method == "min"
+        blas = self.path == "blas"
+        cl = handle.cl
+        for name, A, kname, w_loop, w_excl, n in (
+                ("S_db", S_db, "db", params.w_loop_db, params.w_excl_db, M),
+                ("S_q", S_q, "q", params.w_loop_q, params.w_excl_q, N)):
+            if A is None:
+                continue
+            side = _Side(handle, A, name, params.normalize, name == "S_q", want_host=blas)
+            c_loop = w_loop / (n - 1)
+            a_vec = (c_loop * side.rowsum).astype(np.float32)
+            try:
+                abuf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                 hostbuf=a_vec)
+            except BaseException:
+                side.release(handle)
+                raise
+            self.sides.append((kname, side, abuf, np.float32(c_loop),
+                               np.float32(w_excl / (n - 1)), a_vec))
         if blas and self.sides:
             from .blas import HostSums
             db = next((s for s in self.sides if s[0] == "db"), None)
@@ -249,9 +259,6 @@ class DenseReducer:
                 0.0 if q is None else q[3], 0.0 if q is None else q[4],
                 excl=not is_min, use_scipy=use_scipy)
         # kernels: every side on the opencl path; only the comparison sums on the blas path
-        self._kernels = []
-        self._pack = None
-        self._panels = None         # packed P (database side of the panel plan)
         self.panel = self.plan.panel and (not blas or is_min)
         if not blas or is_min:
             for idx, (kname, *_rest) in enumerate(self.sides):
@@ -262,11 +269,7 @@ class DenseReducer:
                 self._kernels.append(handle.kernel([KERNEL_FILE], "prcl_reduce", defines))
                 self._defines = defines
         if self.panel and self.sides:
-            try:
-                self._setup_panels()
-            except BaseException:
-                self.release()
-                raise
+            self._setup_panels()
 
     def _setup_panels(self):
         h, pl = self.handle, self.plan
@@ -312,15 +315,16 @@ class DenseReducer:
         if self._host is not None:
             h, M, N = self.handle, self.M, self.N
             excl = self._host.excl
-            views = [map_matrix(h, P, M, N, write=False), map_matrix(h, shat, M, N, write=False),
-                     map_matrix(h, num, M, N, read=False)]
-            views.append(map_matrix(h, den, M, N, read=False) if excl else None)
+            views = []
             try:
+                views += [map_matrix(h, P, M, N, write=False), map_matrix(h, shat, M, N, write=False),
+                          map_matrix(h, num, M, N, read=False)]
+                views.append(map_matrix(h, den, M, N, read=False) if excl else None)
                 self._host(*views)
             finally:
                 for v in views:
                     if v is not None:
-                        _unmap(h, v)
+                        unmap_matrix(h, v)
         pl, h = self.plan, self.handle
         M, N = np.int32(self.M), np.int32(self.N)
         g0 = -(-self.N // pl.vec)

@@ -624,3 +624,35 @@ def test_attribute_names_the_file():
     assert attribute("Something else", files) == "Something else"
     assert attribute("S_q is constant", files) == "S_q is constant"          # no file for S_q
     assert attribute("S_q is constant", {"S_q": None}) == "S_q is constant"
+
+
+def test_demo_plot_folder_that_cannot_be_created():
+    fails(2, r"Invalid value for '--plot': /proc/prcl-no-such-dir: cannot create the folder",
+          "demo", "--plot", "/proc/prcl-no-such-dir")
+
+
+def test_db_key_picks_another_array_of_the_input_bundle(files, tmp_path):
+    S, D, Q = files["arrays"]
+    bundle = tmp_path / "alt.npz"
+    D2 = np.eye(M) * 0.5 + 0.25
+    np.savez(bundle, S=S, S_db=D, other=D2)
+    out_a, out_b = tmp_path / "a.npy", tmp_path / "b.npy"
+    np.save(tmp_path / "d2.npy", D2)
+    run("optimize", bundle, "--db-key", "other", "--max-iter", "3", "-o", out_a)
+    run("optimize", files["S"], "--db", tmp_path / "d2.npy", "--max-iter", "3", "-o", out_b)
+    np.testing.assert_array_equal(np.load(out_a), np.load(out_b))      # the 'other' array was used
+    fails(1, r"alt\.npz: no array named 'nope'", "optimize", bundle, "--db-key", "nope", "-o", out_a)
+
+
+def test_db_key_without_a_bundle_is_a_usage_error(files, tmp_path):
+    fails(2, r"--db-key needs --db FILE or an \.npz/\.mat INPUT", "optimize", files["S"],
+          "--db-key", "S_db", "-o", tmp_path / "o.npy")
+
+
+def test_write_error_is_one_line(files, tmp_path, monkeypatch):
+    def disk_full(*a, **k):
+        raise OSError(28, "No space left on device", str(tmp_path / "o.npy"))
+    monkeypatch.setattr(io, "write_atomic", disk_full)
+    fails(1, r"Error: .*o\.npy: No space left on device", "optimize", files["S"], "--max-iter", "2",
+          "-o", tmp_path / "o.npy")
+    assert not (tmp_path / "o.npy").exists()
