@@ -75,8 +75,6 @@ def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_d
         raise click.UsageError("--db and --no-db contradict each other")
     if no_q and q is not None:
         raise click.UsageError("--q and --no-q contradict each other")
-    if L % 2 == 0:
-        raise click.BadParameter(f"{L} is even; the sequence length must be odd", param_hint="'--L'")
 
     handle = options.resolve_device(device)
     params = dict(method=method, seq=not no_seq, w_seq=w_seq, w_loop_db=w_loop_db,
@@ -115,7 +113,7 @@ def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_d
         progress.close()
 
     facts = result_facts(result, sources)
-    io.save_matrix(output, result.S, facts if output.lower().endswith(".npz") else None)
+    io.save_matrix(output, result.S, facts)       # .npy outputs carry S only
     M, N = result.S.shape
     state = (f"converged (delta {result.delta:.3g} < tol {tol:g})" if result.converged
              else f"NOT converged (delta {result.delta:.3g} >= tol {tol:g}; raise --max-iter)")

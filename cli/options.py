@@ -180,8 +180,16 @@ def key_option(what="INPUT"):
 
 key_opt = key_option()
 
+
+def _odd(ctx, param, value):
+    if value % 2 == 0:
+        raise click.BadParameter(f"{value} is even; the sequence length must be odd", ctx=ctx,
+                                 param_hint="'--L'")
+    return value
+
+
 L_opt = click.option("--L", "-L", "L", type=click.IntRange(min=1), default=11, show_default=True,
-                     metavar="N",
+                     metavar="N", callback=_odd,
                      help="Sequence length (odd).")
 causal_opt = click.option("--causal", is_flag=True,
                           help="Causal sequence window (past queries only, for online use).")
@@ -276,7 +284,3 @@ def format_table(header, rows, aligns=None) -> str:
     lines = [fmt(cells[0]), "  ".join("-" * w for w in widths)]
     lines += [fmt(r) for r in cells[1:]]
     return "\n".join(lines)
-
-
-def version_text() -> str:
-    return prcl.__version__

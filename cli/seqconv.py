@@ -30,8 +30,6 @@ def seqconv(input, output, key, L, causal, device):
     Example:
       prcl seqconv S.npy -o S_seq.npy
     """
-    if L % 2 == 0:
-        raise click.BadParameter(f"{L} is even; the sequence length must be odd", param_hint="'--L'")
     handle = options.resolve_device(device)
     S, lab = io.load_array(input, key, ("S",), "--key")
     t0 = time.perf_counter()
@@ -43,7 +41,7 @@ def seqconv(input, output, key, L, causal, device):
     seconds = time.perf_counter() - t0
     facts = {"method": "seqconv", "param_L": L, "param_causal": bool(causal), "seconds": seconds,
              "device": handle.description, "prcl_version": prcl.__version__, "source_input": lab}
-    io.save_matrix(output, out, facts if output.lower().endswith(".npz") else None)
+    io.save_matrix(output, out, facts)       # .npy outputs carry S only
     M, N = out.shape
     options.info(f"{output}: {M} x {N} SeqConv (L = {L}{', causal' if causal else ''}), "
                  f"{seconds:.2f} s on {handle.description}")

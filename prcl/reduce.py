@@ -117,9 +117,6 @@ def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
     floats after it. On CPU devices the buffer is mapped and filled in row blocks: the device
     buffer is the only float32 copy (a memory-mapped input is read block by block)."""
     cl = handle.cl
-    A = np.asarray(A) if not isinstance(A, np.ndarray) else A
-    if A.ndim == 1:
-        A = A[None, :]
     M, N = A.shape
     if handle.is_cpu:
         buf = _alloc(handle, M * N + SLACK_FLOATS, read_only=False)
@@ -188,11 +185,7 @@ class _Side:
             handle.queue.finish()
 
     def replace_buffer(self, handle, buf):
-        """Swap in another device layout of the same matrix (the host view is dropped)."""
-        if self.host is not None and self._hostcopy is None:
-            self._map.base.release(handle.queue)
-            self._map = None
-        self.host = self._hostcopy = None
+        """Swap in another device layout of the same matrix (only for sides without a host view)."""
         self.buf.release()
         self.buf = buf
 

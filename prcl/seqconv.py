@@ -48,7 +48,7 @@ def seqconv(S, L: int = 11, causal: bool = False, backend: str = "opencl", devic
     h = get_handle(device)
     cl = h.cl
     M, N = S.shape
-    P = device_matrix(h, np.asarray(S, dtype=np.float32))
+    P = device_matrix(h, S)          # converted block by block into the buffer
     out = empty_matrix(h, M, N)
     try:
         kern = h.kernel([KERNEL_FILE], "prcl_seqconv", seq_defines(L, target == "mean", causal))
