@@ -443,7 +443,8 @@ def _check_memory(handle, M, N, d, method):
 def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
                          w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
                          normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
-                         device=None, progress=None, mode="lowrank"):
+                         device=None, progress=None, mode="lowrank", enhance=None,
+                         on_stall="stop", storage="float"):
     """ICM on the descriptors X_db (M x d, database) and X_q (N x d, queries).
 
     Rows are L2-normalised; the result equals ``prcl.optimize(S, S_db, S_q)`` on their cosine
@@ -459,7 +460,8 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
     params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
                          w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
                          max_iter=max_iter, tol=tol, normalize=normalize,
-                         seq_target=seq_target, causal=causal, L=L)
+                         seq_target=seq_target, causal=causal, L=L, enhance=enhance,
+                         on_stall=on_stall, storage=storage)
     check_backend(backend, progress)
     if mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")

@@ -45,35 +45,46 @@ class Result:
 
 
 def run_icm(stepper, params: Params, progress=None):
-    """SPEC 4, literally. Returns (iterations, converged, w, backoffs, delta)."""
+    """SPEC 4, literally. Returns (iterations, converged, w, backoffs, delta).
+
+    With ``params.on_stall == "backoff"`` a budget that runs out unconverged is treated like
+    a divergence (w_seq backed off, the iterate reset to S_hat, the budget restarted), as long
+    as w_seq > 0; the default ``"stop"`` is SPEC 4.
+    """
     w = params.w_seq if params.seq else 0.0
     iterations = backoffs = budget = 0
     converged = False
     delta = math.nan
     stepper.reset()
-    while budget < params.max_iter:
-        delta = stepper.step(w)
-        iterations += 1
-        budget += 1
-        if progress is not None:
-            progress(iterations, delta, w)
-        # NaN / inf count as divergence (the kernels turn a non-finite node into delta = inf).
-        diverged = not (delta <= DIVERGENCE_THRESHOLD)
-        if diverged and w > 0:
-            w = backoff(w)
-            backoffs += 1
-            stepper.reset()
-            budget = 0
-            continue
-        if not math.isfinite(delta):
-            raise DivergenceError(f"the iterate became non-finite at iteration {iterations} with "
-                                  f"w_seq = {w} and nothing left to back off; check the inputs "
-                                  "(normalize=False needs S_db, S_q in [0, 1])")
-        stepper.commit()
-        if delta < params.tol:
-            converged = True
-            break
-    return iterations, converged, w, backoffs, delta
+    while True:
+        while budget < params.max_iter:
+            delta = stepper.step(w)
+            iterations += 1
+            budget += 1
+            if progress is not None:
+                progress(iterations, delta, w)
+            # NaN / inf count as divergence (the kernels turn a non-finite node into delta = inf).
+            diverged = not (delta <= DIVERGENCE_THRESHOLD)
+            if diverged and w > 0:
+                w = backoff(w)
+                backoffs += 1
+                stepper.reset()
+                budget = 0
+                continue
+            if not math.isfinite(delta):
+                raise DivergenceError(f"the iterate became non-finite at iteration {iterations} with "
+                                      f"w_seq = {w} and nothing left to back off; check the inputs "
+                                      "(normalize=False needs S_db, S_q in [0, 1])")
+            stepper.commit()
+            if delta < params.tol:
+                converged = True
+                break
+        if converged or params.on_stall != "backoff" or w <= 0:
+            return iterations, converged, w, backoffs, delta
+        w = backoff(w)                  # stalled: back off as for a divergence, restart
+        backoffs += 1
+        stepper.reset()
+        budget = 0
 
 
 class OpenCLStepper:
@@ -210,7 +221,8 @@ def check_memory(handle, M, N, reducer_bytes, largest_side=0, host_available=Non
 def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
              w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
              normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
-             device=None, progress=None, path=None) -> Result:
+             device=None, progress=None, path=None, enhance=None, on_stall="stop",
+             storage="float") -> Result:
     """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
 
     S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
@@ -222,7 +234,8 @@ def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_lo
     params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
                          w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
                          max_iter=max_iter, tol=tol, normalize=normalize,
-                         seq_target=seq_target, causal=causal, L=L)
+                         seq_target=seq_target, causal=causal, L=L, enhance=enhance,
+                         on_stall=on_stall, storage=storage)
     check_backend(backend, progress, path)
     S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
     t0 = time.perf_counter()

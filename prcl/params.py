@@ -8,6 +8,13 @@ from .errors import InputError
 
 METHODS = ("mul", "min")
 SEQ_TARGETS = ("sum", "mean")
+#: SPEC 7: S_hat from norm(S) (None), norm(-DD) of SeqSLAM's contrast enhancement, or norm(seqslam(S)).
+ENHANCES = (None, "contrast", "seqslam")
+#: What happens when the iteration budget runs out unconverged: stop there (SPEC 4), or back
+#: off w_seq as for a divergence and restart (as long as w_seq > 0).
+ON_STALL = ("stop", "backoff")
+#: Device storage of the normalised S_db / S_q: float32, or half precision (vload_half).
+STORAGES = ("float", "half")
 DEFAULT_W_SEQ = {"mul": 0.5, "min": 0.2}
 #: Slopes of SeqConv as integer tenths: v = p / 10 (exact, never a float on the device).
 SLOPES_TENTHS = (8, 9, 10, 11, 12)
@@ -30,6 +37,9 @@ class Params:
     seq_target: str = "sum"
     causal: bool = False
     L: int = 11
+    enhance: str | None = None
+    on_stall: str = "stop"
+    storage: str = "float"
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -56,12 +66,17 @@ def _number(name, value, *, integer=False, minimum=None, strict=False):
 
 def make_params(*, method="mul", seq=True, w_seq=None, w_loop_db=1.0, w_excl_db=20.0,
                 w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4, normalize=True,
-                seq_target="sum", causal=False, L=11) -> Params:
+                seq_target="sum", causal=False, L=11, enhance=None, on_stall="stop",
+                storage="float") -> Params:
     """Check every parameter and fill in the paper's defaults; raise InputError naming the bad one."""
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if seq_target not in SEQ_TARGETS:
         raise InputError(f"seq_target must be one of {', '.join(SEQ_TARGETS)}, got {seq_target!r}")
+    for name, value, allowed in (("enhance", enhance, ENHANCES), ("on_stall", on_stall, ON_STALL),
+                                 ("storage", storage, STORAGES)):
+        if value not in allowed:
+            raise InputError(f"{name} must be one of {', '.join(map(str, allowed))}, got {value!r}")
     if w_seq is None:
         w_seq = DEFAULT_W_SEQ[method]
     weights = {}
@@ -74,7 +89,8 @@ def make_params(*, method="mul", seq=True, w_seq=None, w_loop_db=1.0, w_excl_db=
     max_iter = _number("max_iter", max_iter, integer=True, minimum=1)
     tol = _number("tol", tol, minimum=0.0)
     return Params(method=method, seq=bool(seq), normalize=bool(normalize), seq_target=seq_target,
-                  causal=bool(causal), L=L, max_iter=max_iter, tol=tol, **weights)
+                  causal=bool(causal), L=L, max_iter=max_iter, tol=tol, enhance=enhance,
+                  on_stall=on_stall, storage=storage, **weights)
 
 
 def backoff(w: float) -> float:

@@ -283,3 +283,32 @@ def test_defaults_are_the_papers():
         p = make_params(method=method)
         assert (p.w_seq, p.w_loop_db, p.w_loop_q, p.w_excl_db, p.w_excl_q) == (w, 1, 1, 20, 20)
         assert (p.max_iter, p.tol, p.L) == (200, 1e-4, 11)
+
+
+# --- on_stall="backoff" (issue 12): a budget that runs out unconverged backs off like a divergence
+
+def test_on_stall_backoff_restarts_with_lower_weight(backend):
+    S, S_db, S_q = random_problem(20, 24, seed=6)
+    trace = []
+    # tol = 0 never converges: every budget stalls, w_seq 0.2 -> 0.1 -> 0.0, then it stops
+    r = prcl.optimize(S, S_db, S_q, method="min", max_iter=5, tol=0, on_stall="backoff",
+                      backend=backend, progress=lambda it, d, w: trace.append(w))
+    assert trace == [0.2] * 5 + [0.1] * 5 + [0.0] * 5
+    assert r.backoffs == 2 and r.w_seq == 0.0 and r.iterations == 15 and not r.converged
+    # the last attempt starts from S_hat: it equals a fresh run with the final weight
+    fresh = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.0, max_iter=5, tol=0, backend=backend)
+    np.testing.assert_array_equal(fresh.S, r.S)
+
+
+def test_on_stall_backoff_leaves_converged_runs_alone(backend):
+    S, S_db, S_q = random_problem(20, 24, seed=6)
+    a = prcl.optimize(S, S_db, S_q, tol=1e-3, backend=backend)
+    b = prcl.optimize(S, S_db, S_q, tol=1e-3, on_stall="backoff", backend=backend)
+    assert a.converged and b.converged and a.iterations == b.iterations and b.backoffs == a.backoffs
+    np.testing.assert_array_equal(a.S, b.S)
+
+
+def test_on_stall_default_is_spec(backend):
+    S, S_db, S_q = random_problem(20, 24, seed=6)
+    r = prcl.optimize(S, S_db, S_q, max_iter=4, tol=0, backend=backend)
+    assert r.iterations == 4 and r.backoffs == 0 and r.params["on_stall"] == "stop"
