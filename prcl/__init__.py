@@ -9,7 +9,7 @@ from .device import devices
 from .optimize import Result, optimize
 from .descriptors import optimize_descriptors
 from .seqconv import seqconv
-from . import metrics
+from . import baselines, metrics
 
 __version__ = "0.1.0"
 

@@ -84,9 +84,9 @@ def _square(A, name, n, side, shape):
     return A
 
 
-def band(A, L: int, name: str) -> np.ndarray:
+def band(A, L: int) -> np.ndarray:
     """The (2L - 1)-wide band of the n x n matrix A as float32: B[m, e] = A[m, m + e - (L - 1)]
-    (0 outside A); the only part of S_db / S_q that Delta's norms read. Checked for NaN/inf."""
+    (0 outside A); the only part of S_db / S_q that Delta's norms read."""
     n = A.shape[0]
     e = np.arange(2 * L - 1) - (L - 1)
     cols = np.arange(n)[:, None] + e[None, :]
@@ -94,12 +94,6 @@ def band(A, L: int, name: str) -> np.ndarray:
     rows = np.broadcast_to(np.arange(n)[:, None], cols.shape)
     B = np.zeros(cols.shape, dtype=np.float64)
     B[inside] = np.asarray(A[rows[inside], cols[inside]], dtype=np.float64)
-    bad = ~np.isfinite(B)
-    if bad.any():
-        m, k = np.argwhere(bad)[0]
-        raise InputError(f"{name} has {int(bad.sum())} non-finite value{'s' if bad.sum() > 1 else ''} "
-                         f"(NaN/inf) within {L - 1} of its diagonal; the first is {B[m, k]} at "
-                         f"[{m}, {m + k - (L - 1)}]")
     return B.astype(np.float32)
 
 
@@ -153,10 +147,10 @@ def minmax(h, X, n: int):
     MINMAX_ITEMS partial pairs, combined on the host)."""
     cl = h.cl
     kern = _kernel(h, "prcl_minmax")
-    if h.is_cpu:        # contiguous chunks, a few per compute unit
+    if _vec(h) > 1:     # CPUs: contiguous chunks, a few per compute unit
         l0 = 1
         G = min(8 * int(h.device.max_compute_units), max(1, n // 4096))
-    else:               # strided over many work-items
+    else:               # GPUs: strided over many work-items
         l0 = h.local_size(kern, 64)
         G = -(-MINMAX_ITEMS // l0) * l0
     chunk = -(-n // G)
@@ -199,8 +193,8 @@ def upload_normalized(h, S, lo: float, scale: float):
     otherwise lose what distinguishes nearby values far from 0)."""
     from .reduce import device_matrix
     if S.dtype != np.float32:
-        return device_matrix(h, S, lo=lo, scale=scale)
-    X = device_matrix(h, S)
+        return device_matrix(h, S, read_only=False, lo=lo, scale=scale)
+    X = device_matrix(h, S, read_only=False)
     try:
         affine(h, X, S.shape[0] * S.shape[1], lo, scale)
     except BaseException:
@@ -219,33 +213,34 @@ def enhance_buffer(h, X, M: int, N: int, enhance: str, L: int = 11, causal: bool
                    R: int = SEQSLAM_R):
     """ICM's S_hat with enhance= (SPEC 7), computed in device memory from the M x N device
     matrix X (norm(S), or S: both give the same result): "contrast" norm(-DD), "seqslam"
-    norm(seqslam(S)). Takes X over: returns the buffer holding S_hat (X or its replacement;
-    the other is released) and releases both on failure. InputError if the result is constant."""
-    n = M * N
-    Z = None
+    norm(seqslam(S)) (SeqConv's lines with the run's L and causal). Takes X over (it is only
+    read, then released, so it may be a read-only buffer) and returns a new buffer holding
+    S_hat; on failure everything is released. InputError if the result is constant."""
+    bufs = [X]
     try:
-        Z = zscore(h, X, M, N, R)
-        if enhance == "contrast":
-            X.release()
-            X, Z = Z, None                     # -DD = Z - max Z: norm(-DD) = norm(Z)
-            what = "S after contrast enhancement (-DD)"
-        elif enhance == "seqslam":
-            seq_affine(h, Z, X, M, N, L, causal)   # SeqConv(Z) = seqslam(S) + max Z
-            Z.release()
-            Z = None
-            what = "seqslam(S)"
-        else:
+        if enhance not in ("contrast", "seqslam"):
             raise InputError(f"enhance must be 'contrast' or 'seqslam', got {enhance!r}")
-        lo, hi = minmax(h, X, n)
+        Z = zscore(h, X, M, N, R)
+        bufs.append(Z)
+        bufs.remove(X)
+        X.release()
+        if enhance == "contrast":          # -DD = Z - max Z: norm(-DD) = norm(Z)
+            out, what = Z, "S after contrast enhancement (-DD)"
+        else:                              # SeqConv(Z) = seqslam(S) + max Z
+            out, what = new_matrix(h, M, N), "seqslam(S)"
+            bufs.append(out)
+            seq_affine(h, Z, out, M, N, L, causal)
+            bufs.remove(Z)
+            Z.release()
+        lo, hi = minmax(h, out, M * N)
         if not hi > lo:
             raise InputError(f"{what} is constant (every value is {lo:g}): it cannot be min-max "
                              "normalised (is S constant along the database axis?)")
-        affine(h, X, n, lo, 1.0 / (hi - lo))
-        return X
+        affine(h, out, M * N, lo, 1.0 / (hi - lo))
+        return out
     except BaseException:
-        for b in (X, Z):
-            if b is not None:
-                b.release()
+        for b in bufs:
+            b.release()
         raise
 
 
@@ -358,8 +353,8 @@ def delta(S, S_db, S_q, L: int = 16, device=None, backend: str = "opencl") -> np
     S_db = _square(S_db, "S_db", M, "M x M", S.shape)
     S_q = _square(S_q, "S_q", N, "N x N", S.shape)
     L = _integer("L", L)
-    min_max_finite(S, "S")
-    B_db, B_q = band(S_db, L, "S_db"), band(S_q, L, "S_q")
+    for A, name in ((S, "S"), (S_db, "S_db"), (S_q, "S_q")):
+        min_max_finite(A, name)     # all of it (one blocked read), though only a band is used
     if backend == "numpy":
         from . import reference
         return reference.delta(S, S_db, S_q, L).astype(np.float32)
@@ -369,9 +364,9 @@ def delta(S, S_db, S_q, L: int = 16, device=None, backend: str = "opencl") -> np
     w = np.float32(_delta_weight(L))
     bufs = []
     try:
-        bufs.append(_inverse_norms(h, B_db, L))
-        bufs.append(_inverse_norms(h, B_q, L))
-        X = device_matrix(h, S)
+        bufs.append(_inverse_norms(h, band(S_db, L), L))
+        bufs.append(_inverse_norms(h, band(S_q, L), L))
+        X = device_matrix(h, S, read_only=False)
         bufs.append(X)
         T = new_matrix(h, M, N)
         bufs.append(T)

@@ -480,6 +480,9 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
     q = Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
     # upload S_hat first: its host copy is gone before the reducer and the stepper allocate
     shat = device_matrix(handle, similarity_matrix(A, B, params.normalize))
+    if params.enhance is not None:     # SPEC 7: norm(-DD) / norm(seqslam(S)), in device memory
+        from .baselines import enhance_buffer
+        shat = enhance_buffer(handle, shat, M, N, params.enhance, params.L, params.causal)
     try:
         stepper = make_stepper(handle, shat, lambda: LowRankReducer(handle, db, q, params), params,
                                shape=(M, N))

@@ -259,6 +259,9 @@ def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "Ope
                  largest_side=max(M * M if S_db is not None else 0, N * N if S_q is not None else 0))
     lo, scale = normalization(S, "S", params.normalize)
     shat = device_matrix(handle, S, lo=lo, scale=scale)    # the only float32 copy of S_hat
+    if params.enhance is not None:     # SPEC 7: norm(-DD) / norm(seqslam(S)), in device memory
+        from .baselines import enhance_buffer
+        shat = enhance_buffer(handle, shat, M, N, params.enhance, params.L, params.causal)
     try:
         with warnings.catch_warnings():        # optimize() has reported asymmetry once already
             warnings.simplefilter("ignore", AsymmetryWarning)
@@ -315,4 +318,9 @@ def _numpy_stepper(S, S_db, S_q, params):
         min_max_finite(A, name)
         return reference.normalize(A, name) if params.normalize else np.asarray(A, dtype=np.float64)
 
-    return reference.ReferenceStepper(prep(S, "S"), prep(S_db, "S_db"), prep(S_q, "S_q"), params)
+    if params.enhance is not None:      # SPEC 7: the enhanced S_hat (normalised by definition)
+        min_max_finite(S, "S")
+        S_hat = reference.enhanced(S, params.enhance, params.L, params.causal)
+    else:
+        S_hat = prep(S, "S")
+    return reference.ReferenceStepper(S_hat, prep(S_db, "S_db"), prep(S_q, "S_q"), params)
