@@ -29,7 +29,8 @@ def _register():
     from .eval import eval_cmd
     from .demo import demo
     from .devices import devices
-    for cmd in (optimize, seqconv, eval_cmd, demo, devices):
+    from .compare import compare
+    for cmd in (optimize, seqconv, eval_cmd, demo, devices, compare):
         cli.add_command(cmd)
 
 

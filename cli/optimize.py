@@ -46,12 +46,15 @@ from . import options
               help="Sequence target of the seq factor: line sum (SPEC) or mean.")
 @click.option("--no-normalize", is_flag=True,
               help="Use the inputs as given (they must already be in [0, 1]).")
+@click.option("--enhance", type=click.Choice(["contrast", "seqslam"]), default=None,
+              help="ICM on an enhanced S (SPEC 7): SeqSLAM's local contrast enhancement "
+                   "norm(-DD), or SeqSLAM's output norm(seqslam(S)) (then consider --no-seq).")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
 def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc, method,
              no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q, w_excl_q, max_iter, tol, causal, L,
-             seq_target, no_normalize, device):
+             seq_target, no_normalize, enhance, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -79,7 +82,8 @@ def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_d
     handle = options.resolve_device(device)
     params = dict(method=method, seq=not no_seq, w_seq=w_seq, w_loop_db=w_loop_db,
                   w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q, max_iter=max_iter,
-                  tol=tol, normalize=not no_normalize, seq_target=seq_target, causal=causal, L=L)
+                  tol=tol, normalize=not no_normalize, seq_target=seq_target, causal=causal, L=L,
+                  enhance=enhance)
 
     if desc_mode:
         X_db, lab_db = io.load_array(db_desc, db_key, ("D_db", "X_db"), "--db-key")

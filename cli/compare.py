@@ -1,0 +1,415 @@
+"""prcl compare: ICM beside the sequence baselines (SPEC 7) on datasets, the paper's Table III.
+
+Rows are datasets, columns methods; one table of AP, then R@100P and R@1, the best of each
+row marked with '*', an average row. A method a dataset cannot feed (delta without S_db / S_q
+or descriptors) is skipped for it with a one-line note; a malformed file is a one-line error.
+"""
+from __future__ import annotations
+
+import csv
+import io as _io
+import json
+import math
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import click
+import numpy as np
+
+import prcl
+from prcl import baselines, io
+from prcl.errors import InputError
+from prcl.validate import as_matrix, min_max_finite
+
+from . import options
+from .eval import evaluate
+
+METRICS = ("AP", "R@100P", "R@1")
+METRIC_TITLES = {"AP": "average precision (multi-match, the authors' createPR)",
+                 "R@100P": "recall at 100 % precision", "R@1": "single-best-match recall@1"}
+DATASET_EXTENSIONS = (".npz", ".mat")
+
+
+# ------------------------------------------------------------------------------ methods
+
+@dataclass
+class Dataset:
+    name: str
+    path: str
+    S: np.ndarray
+    GThard: np.ndarray
+    GTsoft: np.ndarray | None = None
+    S_db: np.ndarray | None = None
+    S_q: np.ndarray | None = None
+    D_db: np.ndarray | None = None
+    D_q: np.ndarray | None = None
+    labels: dict = field(default_factory=dict)
+
+    @property
+    def shape(self):
+        return self.S.shape
+
+
+class Skip(Exception):
+    """This method cannot run on this dataset (the message says why)."""
+
+
+def _raw(d, dev, progress):
+    return d.S, {}
+
+
+def _seqconv(d, dev, progress):
+    return prcl.seqconv(d.S, device=dev), {}
+
+
+def _seqslam(d, dev, progress):
+    return baselines.seqslam(d.S, device=dev), {}
+
+
+def _delta(d, dev, progress):
+    if d.S_db is not None and d.S_q is not None:
+        return baselines.delta(d.S, d.S_db, d.S_q, device=dev), {"from": "S, S_db, S_q"}
+    if d.D_db is not None and d.D_q is not None:
+        return baselines.delta_descriptors(d.D_db, d.D_q, device=dev), {"from": "D_db, D_q"}
+    raise Skip("needs S_db and S_q (dot products), or descriptors D_db and D_q")
+
+
+def _diagonal(d, dev, progress):
+    return baselines.diagonal(d.S, device=dev), {}
+
+
+def _icm(method, enhance=None, seq=True):
+    def run(d, dev, progress):
+        r = prcl.optimize(d.S, d.S_db, d.S_q, method=method, enhance=enhance, seq=seq,
+                          device=dev, progress=progress)
+        return r.S, {"iterations": r.iterations, "converged": r.converged, "w_seq": r.w_seq,
+                     "backoffs": r.backoffs}
+    return run
+
+
+#: name -> (function(dataset, device, progress) -> (matrix, extra facts), one-line description)
+METHODS = {
+    "raw": (_raw, "the input S itself"),
+    "seqconv": (_seqconv, "SeqConv: max over slopes 0.8..1.2 of the mean of S along L = 11 lines (SPEC 3)"),
+    "seqslam": (_seqslam, "SeqSLAM: local contrast enhancement (R = 10) then SeqConv's line search on it"),
+    "delta": (_delta, "Delta descriptors (L = 16): cosine of the temporally differenced descriptors"),
+    "diagonal": (_diagonal, "mean of norm(S) along the slope-1 diagonal over the last 11 frames"),
+    "icm-mul": (_icm("mul"), "ICM, mul exclusion, seq on, the paper's defaults"),
+    "icm-min": (_icm("min"), "ICM, min exclusion, seq on, the paper's defaults"),
+    "icm-mul+contrast": (_icm("mul", "contrast"), "ICM mul+seq on SeqSLAM's contrast-enhanced S"),
+    "icm-min+contrast": (_icm("min", "contrast"), "ICM min+seq on SeqSLAM's contrast-enhanced S"),
+    "icm-min/seqslam": (_icm("min", "seqslam", seq=False), "ICM min, seq off, on SeqSLAM's output"),
+}
+
+
+def parse_methods(ctx, param, value):
+    """'raw,icm-min' (commas and/or spaces, case-insensitive; 'all') -> the method names."""
+    if value is None or value.strip().lower() == "all":
+        return list(METHODS)
+    names = [n.strip().lower() for n in value.replace(",", " ").split()]
+    if not names:
+        raise click.BadParameter("no method given; choose from " + ", ".join(METHODS), ctx=ctx,
+                                 param=param)
+    for n in names:
+        if n not in METHODS:
+            raise click.BadParameter(f"unknown method {n!r}; choose from {', '.join(METHODS)} "
+                                     "(or all)", ctx=ctx, param=param)
+    return list(dict.fromkeys(names))
+
+
+# ------------------------------------------------------------------------------ datasets
+
+def _check_matrix(A, lab):
+    A = as_matrix(A, lab)            # messages start with the file[array] label
+    min_max_finite(A, lab)
+    return A
+
+
+def load_dataset(path, name=None) -> Dataset:
+    """A dataset file (.npz / .mat): S and GThard (+ GTsoft, S_db, S_q, D_db, D_q), checked up
+    front (shapes, values); InputError naming the file otherwise."""
+    path = str(path)
+    ext = Path(path).suffix.lower()
+    if ext not in DATASET_EXTENSIONS:
+        raise InputError(f"{path}: a dataset is an .npz or .mat file holding S and GThard "
+                         f"(got {ext or 'no extension'})")
+    bundle = io.open_bundle(path)
+    keys = list(bundle)
+    for k in ("S", "GThard"):
+        if k not in bundle:
+            raise InputError(f"{path}: no array named {k!r} (keys present: "
+                             f"{', '.join(sorted(keys)) or 'none'}); a dataset needs S and GThard")
+    S = _check_matrix(bundle["S"], io.label(path, "S"))
+    GThard, GTsoft = io.load_ground_truth(path)
+    M, N = S.shape
+    if GThard.shape != (M, N):
+        raise InputError(f"{io.label(path, 'GThard')}: is {GThard.shape[0]} x {GThard.shape[1]} but "
+                         f"S is {M} x {N}")
+    if not GThard.any():
+        raise InputError(f"{io.label(path, 'GThard')}: has no true match (precision and recall "
+                         "are undefined)")
+    d = Dataset(name or Path(path).stem, path, S, GThard, GTsoft)
+    d.labels = {"S": io.label(path, "S")}
+    for k, want in (("S_db", (M, M)), ("S_q", (N, N))):
+        if k in bundle:
+            A = _check_matrix(bundle[k], io.label(path, k))
+            if A.shape != want:
+                raise InputError(f"{io.label(path, k)}: must be {want[0]} x {want[1]} (S is {M} x {N}), "
+                                 f"got {A.shape[0]} x {A.shape[1]}")
+            setattr(d, k, A)
+            d.labels[k] = io.label(path, k)
+    descs = {k: _check_matrix(bundle[k], io.label(path, k)) for k in ("D_db", "D_q") if k in bundle}
+    if len(descs) == 2:
+        D_db, D_q = descs["D_db"], descs["D_q"]
+        if D_db.shape[0] != M or D_q.shape[0] != N or D_db.shape[1] != D_q.shape[1]:
+            raise InputError(f"{path}: descriptors D_db {D_db.shape[0]} x {D_db.shape[1]} and D_q "
+                             f"{D_q.shape[0]} x {D_q.shape[1]} do not fit S ({M} x {N}: M x d and "
+                             "N x d)")
+        d.D_db, d.D_q = D_db, D_q
+    return d
+
+
+def unique_names(paths) -> list:
+    """Row labels: file stems, or the paths where two stems are equal."""
+    stems = [Path(p).stem for p in paths]
+    return [s if stems.count(s) == 1 else str(p) for s, p in zip(stems, paths)]
+
+
+# ------------------------------------------------------------------------------ progress
+
+class StatusLine:
+    """One line on stderr, rewritten in place: what runs now (terminal only, never with -q)."""
+
+    def __init__(self, stream=None, enabled=None, clock=time.monotonic, rate=10.0):
+        self.stream = stream if stream is not None else sys.stderr
+        if enabled is None:
+            enabled = bool(getattr(self.stream, "isatty", lambda: False)()) and not options.get_ctx().quiet
+        self.enabled = enabled
+        self.clock, self.min_gap = clock, 1.0 / rate
+        self.last = -math.inf
+        self.text = ""
+        self.shown = False
+
+    def show(self, text: str, force=True):
+        self.text = text
+        if not self.enabled:
+            return
+        now = self.clock()
+        if not force and now - self.last < self.min_gap:
+            return
+        self.last = now
+        self.stream.write("\r" + text + "\x1b[K")
+        self.stream.flush()
+        self.shown = True
+
+    def icm_progress(self, prefix):
+        """A progress= callback for prcl.optimize: the prefix plus iteration, delta, w_seq."""
+        def progress(iteration, delta, w_seq):
+            self.show(f"{prefix}  iter {iteration}  delta {delta:.3g}  w_seq {w_seq:g}", force=False)
+        return progress
+
+    def close(self):
+        if self.shown:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+            self.shown = False
+
+
+# ------------------------------------------------------------------------------ tables
+
+def _fmt(x) -> str:
+    return f"{x:.3f}"
+
+
+def metric_table(metric, datasets, methods, results) -> str:
+    """datasets x methods for one metric, best per row marked '*', an average row."""
+    header = [metric] + [m + " " for m in methods]      # over the numbers, not their marks
+    body = []
+    columns = {m: [] for m in methods}
+    for d in datasets:
+        row = results[d.name]
+        vals = {m: row[m][metric] for m in methods if m in row}
+        for m, v in vals.items():
+            columns[m].append(v)
+        body.append([d.name] + _cells(methods, vals))
+    if len(datasets) > 1:
+        avg = {m: float(np.mean(v)) for m, v in columns.items() if v}
+        body.append(["average"] + _cells(methods, avg))
+    return options.format_table(header, body)
+
+
+def _cells(methods, vals: dict) -> list:
+    """Formatted cells; the best of the row (as printed) gets '*', the others a space."""
+    best = max((_fmt(v) for v in vals.values()), key=float, default=None)
+    out = []
+    for m in methods:
+        if m not in vals:
+            out.append("- ")
+        else:
+            text = _fmt(vals[m])
+            out.append(text + ("*" if text == best else " "))
+    return out
+
+
+def averages(datasets, methods, results) -> dict:
+    out = {}
+    for m in methods:
+        rows = [results[d.name][m] for d in datasets if m in results[d.name]]
+        if rows:
+            out[m] = {k: float(np.mean([r[k] for r in rows])) for k in METRICS}
+            out[m]["datasets"] = len(rows)
+    return out
+
+
+def csv_text(datasets, methods, results) -> str:
+    buf = _io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["dataset", "method"] + list(METRICS) + ["seconds"])
+    for d in datasets:
+        for m in methods:
+            r = results[d.name].get(m)
+            if r is not None:
+                w.writerow([d.name, m] + [f"{r[k]:.6f}" for k in METRICS] + [f"{r['seconds']:.4f}"])
+    return buf.getvalue()
+
+
+def _plot_dir(plot_dir):
+    """Check (and create) --plot DIR before any work; usage errors name it."""
+    from prcl.plots import require_matplotlib
+    require_matplotlib()
+    p = Path(plot_dir)
+    if not p.exists():
+        if not p.parent.is_dir():
+            raise click.BadParameter(f"{plot_dir}: its parent folder {str(p.parent)!r} does not exist",
+                                     param_hint="'--plot'")
+        try:
+            p.mkdir()
+        except OSError as e:
+            raise click.BadParameter(f"{plot_dir}: cannot create the folder ({e.strerror})",
+                                     param_hint="'--plot'") from None
+    try:
+        io.check_output(p / "pr.png", (".png",))
+    except prcl.PrclError as e:
+        raise click.BadParameter(str(e), param_hint="'--plot'") from None
+    return p
+
+
+# ------------------------------------------------------------------------------ the command
+
+@click.command(short_help="ICM beside SeqSLAM, Delta, Diagonal, SeqConv: the paper's table.")
+@click.argument("data", nargs=-1, type=click.Path(exists=True, dir_okay=False))
+@click.option("--methods", "methods", default="all", show_default=True, metavar="LIST",
+              callback=parse_methods,
+              help="Comma-separated methods: " + ", ".join(METHODS) + ".")
+@click.option("--packaged", is_flag=True, help="Also run every packaged dataset (prcl demo --list).")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print the numbers (and seconds per method) as JSON on stdout instead of tables.")
+@click.option("--csv", "csv_path", metavar="FILE", default=None,
+              callback=options.check_output_callback((".csv",)),
+              help="Also write dataset,method,AP,R@100P,R@1,seconds to FILE (atomically).")
+@click.option("--plot", "plot_dir", metavar="DIR", default=None, type=click.Path(file_okay=False),
+              help="Write one precision-recall PNG per dataset into DIR (needs matplotlib).")
+@options.device_opt
+@options.verbosity_opts
+@options.handle_errors
+def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
+    """Run the methods on every dataset DATA (.npz / .mat with S, GThard, optional GTsoft,
+    S_db, S_q, descriptors D_db / D_q) and print AP, R@100P and R@1 tables: rows are
+    datasets, columns methods, '*' the best of a row, and the average over the datasets.
+
+    \b
+    Methods (ICM with the paper's defaults):
+      raw               S itself
+      seqconv           SeqConv, the mean along sequence lines (SPEC 3)
+      seqslam           SeqSLAM: local contrast enhancement, then the line search
+      delta             Delta descriptors (needs S_db, S_q or D_db, D_q)
+      diagonal          mean along the diagonal over the last 11 frames
+      icm-mul, icm-min  ICM with seq on
+      icm-*+contrast    ICM with seq on, on SeqSLAM's contrast-enhanced S
+      icm-min/seqslam   ICM min with seq off, on SeqSLAM's output
+
+    \b
+    Examples:
+      prcl compare --packaged
+      prcl compare data.npz --methods raw,seqslam,icm-min --csv table.csv
+    """
+    if not data and not packaged:
+        raise click.UsageError("give dataset files (DATA...) or --packaged")
+    plot_path = _plot_dir(plot_dir) if plot_dir is not None else None
+    handle = options.resolve_device(device)
+    paths = [str(p) for p in data]
+    names = unique_names(paths)
+    if packaged:
+        for n in io.packaged_datasets():
+            paths.append(str(io.packaged_path(n)))
+            names.append(n)
+    datasets = [load_dataset(p, n) for p, n in zip(paths, names)]     # every file checked first
+
+    results, notes, curves = {}, [], {}
+    status = StatusLine()
+    total = len(datasets) * len(methods)
+    k = 0
+    try:
+        for d in datasets:
+            results[d.name] = {}
+            curves[d.name] = {}
+            for m in methods:
+                k += 1
+                prefix = f"[{k}/{total}] {d.name} {d.shape[0]} x {d.shape[1]}: {m}"
+                status.show(prefix + " ...")
+                func = METHODS[m][0]
+                t0 = time.perf_counter()
+                try:
+                    with options.reported_warnings(d.labels):
+                        out, extra = func(d, handle.device, status.icm_progress(prefix))
+                except Skip as e:
+                    notes.append(f"{m} skipped on {d.name}: {e}")
+                    continue
+                except InputError as e:
+                    notes.append(f"{m} skipped on {d.name}: {options.cli_words(str(e))}")
+                    continue
+                seconds = time.perf_counter() - t0
+                row = evaluate(out, d.GThard, d.GTsoft, ks=(1,))
+                row.update(seconds=seconds, **extra)
+                results[d.name][m] = row
+                if plot_path is not None:
+                    from prcl import metrics
+                    curves[d.name][f"{m} (AP {row['AP']:.3f})"] = metrics.pr_curve(out, d.GThard, d.GTsoft)
+                options.info(f"{d.name}: {m}: AP {row['AP']:.3f} in {seconds:.2f} s", level=1)
+    finally:
+        status.close()
+
+    if as_json:
+        click.echo(json.dumps({
+            "device": handle.description, "methods": methods,
+            "datasets": [{"name": d.name, "path": d.path, "M": d.shape[0], "N": d.shape[1],
+                          "results": results[d.name]} for d in datasets],
+            "average": averages(datasets, methods, results), "notes": notes}, indent=2))
+    else:
+        for i, metric in enumerate(METRICS):
+            if i:
+                click.echo("")
+            click.echo(metric_table(metric, datasets, methods, results))
+        click.echo("")
+        for line in notes:
+            click.echo(f"note: {line}")
+        avg = averages(datasets, methods, results)
+        partial = [m for m, a in avg.items() if a["datasets"] < len(datasets)]
+        if partial and len(datasets) > 1:
+            click.echo(f"note: the average of {', '.join(partial)} is over the datasets it ran on")
+        click.echo("*: best of the row. " + "; ".join(f"{k}: {METRIC_TITLES[k]}" for k in METRICS[:2])
+                   + ";\n" + f"R@1: {METRIC_TITLES['R@1']}. Methods: prcl compare --help.")
+        click.echo(f"device: {handle.description}")
+    if csv_path is not None:
+        text = csv_text(datasets, methods, results)
+        io.write_atomic(csv_path, lambda f: f.write(text.encode()))
+        options.info(f"wrote {csv_path}")
+    if plot_path is not None:
+        from prcl.plots import plot_pr_curves
+        for d in datasets:
+            target = plot_path / (re.sub(r"[^\w.-]+", "_", d.name) + ".png")
+            plot_pr_curves(curves[d.name], target, title=d.name)
+            options.info(f"wrote {target}")
