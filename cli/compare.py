@@ -11,6 +11,7 @@ import io as _io
 import json
 import math
 import re
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -183,8 +184,10 @@ def unique_names(paths) -> list:
 class StatusLine:
     """One line on stderr, rewritten in place: what runs now (terminal only, never with -q)."""
 
-    def __init__(self, stream=None, enabled=None, clock=time.monotonic, rate=10.0):
+    def __init__(self, stream=None, enabled=None, clock=time.monotonic, rate=10.0, width=None):
         self.stream = stream if stream is not None else sys.stderr
+        # a line longer than the terminal would wrap, and "\r" would not return over it
+        self.width = width or shutil.get_terminal_size((100, 24)).columns
         if enabled is None:
             enabled = bool(getattr(self.stream, "isatty", lambda: False)()) and not options.get_ctx().quiet
         self.enabled = enabled
@@ -201,7 +204,7 @@ class StatusLine:
         if not force and now - self.last < self.min_gap:
             return
         self.last = now
-        self.stream.write("\r" + text + "\x1b[K")
+        self.stream.write("\r" + text[:max(self.width - 1, 10)] + "\x1b[K")
         self.stream.flush()
         self.shown = True
 

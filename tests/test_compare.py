@@ -296,7 +296,7 @@ def test_status_line_on_a_terminal_only():
     import click
     t = [0.0]
     stream = FakeTTY()
-    s = StatusLine(stream=stream, enabled=True, clock=lambda: t[0])
+    s = StatusLine(stream=stream, enabled=True, clock=lambda: t[0], width=200)
     s.show("[1/2] a 24 x 30: raw ...")
     assert stream.getvalue() == "\r[1/2] a 24 x 30: raw ...\x1b[K"
     p = s.icm_progress("[2/2] a 24 x 30: icm-mul")
@@ -309,6 +309,9 @@ def test_status_line_on_a_terminal_only():
     assert len(stream.getvalue()) == n
     s.close()
     assert stream.getvalue().endswith("\r\x1b[K")
+    narrow = FakeTTY()
+    StatusLine(stream=narrow, enabled=True, width=20).show("x" * 50)     # never wraps
+    assert narrow.getvalue() == "\r" + "x" * 19 + "\x1b[K"
     plain = _io.StringIO()
     s = StatusLine(stream=plain)            # not a terminal
     s.show("x")
