@@ -43,18 +43,18 @@ def _line_means(P, L, causal, slopes=(8, 9, 10, 11, 12)):
     hr, hc = int(np.abs(drow).max()), int(np.abs(dcol).max())
     pad = np.zeros((M + 2 * hr, N + 2 * hc), dtype=f32)
     pad[hr:hr + M, hc:hc + N] = P
-    one = np.zeros_like(pad)
-    one[hr:hr + M, hc:hc + N] = 1
     best = None
-    acc, cnt = np.empty_like(P), np.empty_like(P)
+    acc = np.empty_like(P)
+    rows, cols = np.arange(M)[:, None], np.arange(N)[None, :]
     for s in range(drow.shape[0]):
         acc[...] = 0
-        cnt[...] = 0
         for t, d in enumerate(dcol):
             o = drow[s, t]
             acc += pad[hr + o:hr + o + M, hc + d:hc + d + N]
-            cnt += one[hr + o:hr + o + M, hc + d:hc + d + N]
-        acc /= cnt
+        # in-range samples per node: sum_t [row inside] [column inside], a rank-L product
+        rin = ((rows + drow[s][None, :] >= 0) & (rows + drow[s][None, :] < M)).astype(f32)
+        cin = ((cols + dcol[:, None] >= 0) & (cols + dcol[:, None] < N)).astype(f32)
+        acc /= rin @ cin
         best = acc.copy() if best is None else np.maximum(best, acc, out=best)
     return best
 

@@ -321,7 +321,8 @@ def _plot_dir(plot_dir):
 def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
     """Run the methods on every dataset DATA (.npz / .mat with S, GThard, optional GTsoft,
     S_db, S_q, descriptors D_db / D_q) and print AP, R@100P and R@1 tables: rows are
-    datasets, columns methods, '*' the best of a row, and the average over the datasets.
+    datasets, columns methods, '*' the best of a row, and (with two or more datasets) the
+    average over the datasets.
 
     \b
     Methods (ICM with the paper's defaults):

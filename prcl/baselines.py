@@ -235,7 +235,8 @@ def enhance_buffer(h, X, M: int, N: int, enhance: str, L: int = 11, causal: bool
         lo, hi = minmax(h, out, M * N)
         if not hi > lo:
             raise InputError(f"{what} is constant (every value is {lo:g}): it cannot be min-max "
-                             "normalised (is S constant along the database axis?)")
+                             "normalised (every contrast window along the database axis is "
+                             f"constant{': S has one row' if M == 1 else ''})")
         affine(h, out, M * N, lo, 1.0 / (hi - lo))
         return out
     except BaseException:
