@@ -356,3 +356,9 @@ def test_optimize_enhance_bad_value(data, tmp_path):
     paths, _ = data
     fails(2, r"Invalid value for '--enhance': 'sharpen' is not one of 'contrast', 'seqslam'",
           "optimize", paths["a"], "--enhance", "sharpen", "-o", tmp_path / "o.npy")
+
+
+def test_unknown_device_is_one_line(data):
+    paths, _ = data
+    fails(1, r"^Error: unknown OpenCL device id '99:0'; available: ", "compare", paths["a"],
+          "--device", "99:0")
