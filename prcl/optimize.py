@@ -49,7 +49,9 @@ def run_icm(stepper, params: Params, progress=None):
 
     With ``params.on_stall == "backoff"`` a budget that runs out unconverged is treated like
     a divergence (w_seq backed off, the iterate reset to S_hat, the budget restarted), as long
-    as w_seq > 0; the default ``"stop"`` is SPEC 4.
+    as the backed-off w_seq stays > 0: a stall never removes the sequence factor (measured on
+    the packaged data, benchmarks/on_stall.py: `min` stalled at w_seq 0.1 with AP 0.984 and
+    0.998, and fell to AP 0.08 at w_seq 0). The default ``"stop"`` is SPEC 4.
     """
     w = params.w_seq if params.seq else 0.0
     iterations = backoffs = budget = 0
@@ -79,7 +81,7 @@ def run_icm(stepper, params: Params, progress=None):
             if delta < params.tol:
                 converged = True
                 break
-        if converged or params.on_stall != "backoff" or w <= 0:
+        if converged or params.on_stall != "backoff" or backoff(w) <= 0:
             return iterations, converged, w, backoffs, delta
         w = backoff(w)                  # stalled: back off as for a divergence, restart
         backoffs += 1

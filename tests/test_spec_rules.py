@@ -290,14 +290,22 @@ def test_defaults_are_the_papers():
 def test_on_stall_backoff_restarts_with_lower_weight(backend):
     S, S_db, S_q = random_problem(20, 24, seed=6)
     trace = []
-    # tol = 0 never converges: every budget stalls, w_seq 0.2 -> 0.1 -> 0.0, then it stops
-    r = prcl.optimize(S, S_db, S_q, method="min", max_iter=5, tol=0, on_stall="backoff",
+    # tol = 0 never converges: every budget stalls; w_seq 0.3 -> 0.2 -> 0.1, and there it stops
+    # (a stall never backs off to 0, which would drop the sequence factor)
+    r = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.3, max_iter=5, tol=0, on_stall="backoff",
                       backend=backend, progress=lambda it, d, w: trace.append(w))
-    assert trace == [0.2] * 5 + [0.1] * 5 + [0.0] * 5
-    assert r.backoffs == 2 and r.w_seq == 0.0 and r.iterations == 15 and not r.converged
+    assert trace == [0.3] * 5 + [0.2] * 5 + [0.1] * 5
+    assert r.backoffs == 2 and r.w_seq == 0.1 and r.iterations == 15 and not r.converged
     # the last attempt starts from S_hat: it equals a fresh run with the final weight
-    fresh = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.0, max_iter=5, tol=0, backend=backend)
+    fresh = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.1, max_iter=5, tol=0, backend=backend)
     np.testing.assert_array_equal(fresh.S, r.S)
+
+
+def test_on_stall_backoff_never_drops_the_sequence_factor(backend):
+    S, S_db, S_q = random_problem(20, 24, seed=6)
+    r = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.1, max_iter=4, tol=0, on_stall="backoff",
+                      backend=backend)
+    assert r.iterations == 4 and r.backoffs == 0 and r.w_seq == 0.1
 
 
 def test_on_stall_backoff_leaves_converged_runs_alone(backend):
