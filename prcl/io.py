@@ -174,7 +174,7 @@ def _load_mat(path) -> dict:
     try:
         import scipy.io
     except ImportError:
-        raise InputError(f"{path}: reading .mat files needs scipy: pip install 'prcl[mat]'") from None
+        raise InputError(f"{path}: reading .mat files needs scipy (a prcl dependency): pip install scipy") from None
     try:
         d = scipy.io.loadmat(path)
     except NotImplementedError:

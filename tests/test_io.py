@@ -93,7 +93,7 @@ def test_mat_without_scipy_says_how_to_install(tmp_path, monkeypatch, A):
     p = tmp_path / "d.mat"
     p.write_bytes(b"MATLAB 5.0")
     monkeypatch.setitem(sys.modules, "scipy.io", None)
-    with pytest.raises(InputError, match=r"d\.mat: reading \.mat files needs scipy: pip install 'prcl\[mat\]'"):
+    with pytest.raises(InputError, match=r"d\.mat: reading \.mat files needs scipy \(a prcl dependency\): pip install scipy"):
         io.load_array(p)
 
 
