@@ -49,12 +49,15 @@ from . import options
 @click.option("--enhance", type=click.Choice(["contrast", "seqslam"]), default=None,
               help="ICM on an enhanced S (SPEC 7): SeqSLAM's local contrast enhancement "
                    "norm(-DD), or SeqSLAM's output norm(seqslam(S)) (then consider --no-seq).")
+@click.option("--on-stall", type=click.Choice(["stop", "backoff"]), default="stop", show_default=True,
+              help="When the budget runs out unconverged: stop (SPEC 4), or back off w_seq as "
+                   "for a divergence and restart (never down to w_seq 0).")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
 def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc, method,
              no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q, w_excl_q, max_iter, tol, causal, L,
-             seq_target, no_normalize, enhance, device):
+             seq_target, no_normalize, enhance, on_stall, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -83,7 +86,7 @@ def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_d
     params = dict(method=method, seq=not no_seq, w_seq=w_seq, w_loop_db=w_loop_db,
                   w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q, max_iter=max_iter,
                   tol=tol, normalize=not no_normalize, seq_target=seq_target, causal=causal, L=L,
-                  enhance=enhance)
+                  enhance=enhance, on_stall=on_stall)
 
     if desc_mode:
         X_db, lab_db = io.load_array(db_desc, db_key, ("D_db", "X_db"), "--db-key")

@@ -163,6 +163,20 @@ def test_optimize_npz_carries_the_facts(files, tmp_path):
     assert facts["source_db"].endswith("all.npz[S_db]") and facts["source_q"].endswith("all.npz[S_q]")
 
 
+def test_optimize_on_stall_backoff(files, tmp_path):
+    out = tmp_path / "o.npz"
+    run("optimize", files["bundle"], "--method", "min", "--w-seq", "0.3", "--max-iter", "4",
+        "--tol", "0", "--on-stall", "backoff", "-o", out)
+    S, D, Q = files["arrays"]
+    want = prcl.optimize(S, D, Q, method="min", w_seq=0.3, max_iter=4, tol=0, on_stall="backoff")
+    z = np.load(out)
+    assert want.backoffs == 2 and int(z["backoffs"]) == 2 and float(z["w_seq"]) == 0.1
+    assert str(z["param_on_stall"]) == "backoff"
+    np.testing.assert_allclose(z["S"], want.S, atol=1e-6)
+    fails(2, r"Invalid value for '--on-stall'", "optimize", files["bundle"], "--on-stall", "retry",
+          "-o", tmp_path / "p.npy")
+
+
 def test_bundle_equals_separate_files_and_no_db_no_q(files, tmp_path):
     run("optimize", files["bundle"], "-o", tmp_path / "a.npy")
     run("optimize", files["S"], "--db", files["db"], "--q", files["q"], "-o", tmp_path / "b.npy")
