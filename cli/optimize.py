@@ -101,8 +101,12 @@ def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_d
             S, lab_s = io.pick_array(bundle, input, key, ("S",), "--key")
         else:
             S, lab_s = io.load_array(input, key, ("S",), "--key")
-        S_db, lab_db = _side(db, db_key, "S_db", "--db-key", bundle, input, no_db)
-        S_q, lab_q = _side(q, q_key, "S_q", "--q-key", bundle, input, no_q)
+        try:
+            S_db, lab_db = _side(db, db_key, "S_db", "--db-key", bundle, input, no_db)
+            S_q, lab_q = _side(q, q_key, "S_q", "--q-key", bundle, input, no_q)
+        finally:
+            if bundle is not None:
+                bundle.close()                  # every array it holds has been read
         files = {"S": lab_s, "S_db": lab_db, "S_q": lab_q}
         sources = {"input": lab_s, "db": lab_db or "", "q": lab_q or ""}
         run = lambda progress: prcl.optimize(S, S_db, S_q, device=handle.device,

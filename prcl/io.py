@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .validate import as_ground_truth
 
 READ_EXTENSIONS = (".npy", ".npz", ".mat", ".csv", ".txt")
 WRITE_EXTENSIONS = (".npy", ".npz")
@@ -125,6 +126,25 @@ class NpzArrays:
     def close(self):
         self._z.close()
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class MatArrays(dict):
+    """The arrays of a .mat file (scipy.io.loadmat reads them all at once); closes like NpzArrays."""
+
+    def close(self):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
 
 def _reason(e: BaseException) -> str:
     text = str(e).strip().splitlines()[0] if str(e).strip() else ""
@@ -182,7 +202,7 @@ def _load_mat(path) -> dict:
                          "-v7 in MATLAB or convert to .npy") from None
     except Exception as e:
         raise InputError(f"{path}: not a readable .mat file ({_reason(e)})") from None
-    return {k: v for k, v in d.items() if k not in _MAT_META}
+    return MatArrays((k, v) for k, v in d.items() if k not in _MAT_META)
 
 
 def _load_text(path) -> np.ndarray:
@@ -219,7 +239,8 @@ def load_array(path, key=None, default_keys=("S",), option_hint="--key"):
     """
     ext = check_readable(path)
     if ext in (".npz", ".mat"):
-        return pick_array(open_bundle(path), path, key, default_keys, option_hint)
+        with open_bundle(path) as bundle:            # the chosen array is read before closing
+            return pick_array(bundle, path, key, default_keys, option_hint)
     if key is not None:
         raise InputError(f"{path}: a {ext} file holds one matrix; {option_hint} applies to .npz and .mat")
     if ext == ".npy":
@@ -234,7 +255,8 @@ def pick_array(bundle, path, key=None, default_keys=("S",), option_hint="--key")
 
 
 def open_bundle(path):
-    """The named arrays of an .npz or .mat file as a mapping (lazy for .npz), else None."""
+    """The named arrays of an .npz or .mat file as a mapping (lazy for .npz), else None.
+    Close it (``with open_bundle(p) as b:`` or ``b.close()``) once the arrays are read."""
     ext = check_readable(path)
     if ext == ".npz":
         return NpzArrays(path)
@@ -249,34 +271,19 @@ def load_ground_truth(path, hard_key="GThard", soft_key="GTsoft"):
     ext = check_readable(path)
     soft = None
     if ext in (".npz", ".mat"):
-        arrays = open_bundle(path)
-        k = _pick(path, {n: None for n in arrays}, None, (hard_key, "GT"), "")
-        hard = arrays[k]
-        if soft_key in arrays:
-            soft = _as_bool(arrays[soft_key], label(path, soft_key))
-        hard = _as_bool(hard, label(path, k))
+        with open_bundle(path) as arrays:
+            k = _pick(path, {n: None for n in arrays}, None, (hard_key, "GT"), "")
+            hard = arrays[k]
+            if soft_key in arrays:
+                soft = as_ground_truth(arrays[soft_key], label(path, soft_key))
+        hard = as_ground_truth(hard, label(path, k))
     else:
         A, lab = load_array(path)
-        hard = _as_bool(A, lab)
+        hard = as_ground_truth(A, lab)
     if soft is not None and soft.shape != hard.shape:
         raise InputError(f"{path}: GTsoft is {soft.shape[0]} x {soft.shape[1]} but GThard is "
                          f"{hard.shape[0]} x {hard.shape[1]}")
     return hard, soft
-
-
-def _as_bool(A, lab) -> np.ndarray:
-    A = np.asarray(A)
-    if A.ndim != 2:
-        raise InputError(f"{lab}: ground truth must be a 2-D matrix, got {A.ndim}-D with shape {A.shape}")
-    if A.dtype == bool:
-        return A
-    if A.dtype.kind not in "iuf":
-        raise InputError(f"{lab}: ground truth must be boolean or 0/1, got dtype {A.dtype}")
-    ok = np.isin(A, (0, 1))
-    if not ok.all():
-        i, j = np.argwhere(~ok)[0]
-        raise InputError(f"{lab}: ground truth must be boolean or 0/1, found {A[i, j].item()!r} at [{i}, {j}]")
-    return A.astype(bool)
 
 
 # ----------------------------------------------------------------------------------------
@@ -407,4 +414,4 @@ def packaged_path(name: str) -> Path:
 
 __all__ = ["READ_EXTENSIONS", "WRITE_EXTENSIONS", "load_array", "open_bundle", "load_ground_truth",
            "check_readable", "check_output", "pick_array", "write_atomic", "save_matrix", "read_facts",
-           "packaged_data_dir", "packaged_datasets", "packaged_path", "label", "NpzArrays"]
+           "packaged_data_dir", "packaged_datasets", "packaged_path", "label", "NpzArrays", "MatArrays"]

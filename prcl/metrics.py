@@ -9,28 +9,16 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .validate import as_matrix, min_max_finite
+from .validate import as_ground_truth, as_matrix, min_max_finite
 
 N_THRESHOLDS = 100
-
-
-def _mask(G, name, shape):
-    """A ground-truth matrix as a boolean array of S's shape (booleans or 0/1 numbers)."""
-    G = np.asarray(G)
-    if G.shape != shape:
-        raise InputError(f"{name} must have the shape of S {shape}, got {G.shape}")
-    if G.dtype != bool:
-        if G.dtype.kind not in "iuf" or not np.isin(G, (0, 1)).all():
-            raise InputError(f"{name} must be boolean (or 0/1)")
-        G = G.astype(bool)
-    return G
 
 
 def _check(S, GThard, GTsoft):
     S = as_matrix(S, "S")
     min_max_finite(S, "S")
-    GThard = _mask(GThard, "GThard", S.shape)
-    GTsoft = None if GTsoft is None else _mask(GTsoft, "GTsoft", S.shape)
+    GThard = as_ground_truth(GThard, "GThard", S.shape)
+    GTsoft = None if GTsoft is None else as_ground_truth(GTsoft, "GTsoft", S.shape)
     if not GThard.any():
         raise InputError("GThard has no true match: precision and recall are undefined")
     return np.asarray(S, dtype=np.float64), GThard, GTsoft

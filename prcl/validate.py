@@ -35,6 +35,26 @@ def as_matrix(X, name: str) -> np.ndarray:
     return A
 
 
+def as_ground_truth(G, name: str, shape=None) -> np.ndarray:
+    """A ground-truth matrix (booleans, or numbers that are all 0 or 1) as a boolean array;
+    InputError naming ``name`` and the first offending value, or a shape other than ``shape``."""
+    G = np.asarray(G)
+    if G.ndim != 2:
+        raise InputError(f"{name}: ground truth must be a 2-D matrix, got {G.ndim}-D with shape {G.shape}")
+    if shape is not None and G.shape != tuple(shape):
+        raise InputError(f"{name} must have the shape of S {tuple(shape)}, got {G.shape}")
+    if G.dtype == bool:
+        return G
+    if G.dtype.kind not in "iuf":
+        raise InputError(f"{name}: ground truth must be boolean or 0/1, got dtype {G.dtype}")
+    ok = np.isin(G, (0, 1))
+    if not ok.all():
+        i, j = np.argwhere(~ok)[0]
+        raise InputError(f"{name}: ground truth must be boolean or 0/1, found {G[i, j].item()!r} "
+                         f"at [{i}, {j}]")
+    return G.astype(bool)
+
+
 def min_max_finite(A: np.ndarray, name: str):
     """One blocked pass: (min, max) of A, or InputError with the count and first non-finite index."""
     lo, hi = np.inf, -np.inf

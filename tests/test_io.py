@@ -316,3 +316,23 @@ def test_missing_matplotlib_message(monkeypatch, tmp_path):
         plots.plot_pr_curves({}, tmp_path / "x.png")
     assert isinstance(e.value, PrclError)
     assert not (tmp_path / "x.png").exists()
+
+
+def test_bundles_close_and_loaders_leave_no_npz_open(tmp_path, monkeypatch):
+    p = tmp_path / "b.npz"
+    np.savez(p, S=np.eye(3), GThard=np.eye(3, dtype=bool), GTsoft=np.eye(3, dtype=bool))
+    opened = []
+    real = io.NpzArrays.__init__
+
+    def tracking(self, path):
+        real(self, path)
+        opened.append(self)
+
+    monkeypatch.setattr(io.NpzArrays, "__init__", tracking)
+    A, _ = io.load_array(p)
+    hard, soft = io.load_ground_truth(p)
+    assert A.shape == (3, 3) and hard.dtype == bool and soft is not None
+    assert len(opened) == 2 and all(b._z.fid is None for b in opened)    # closed
+    with io.open_bundle(p) as b:
+        assert b["S"].shape == (3, 3)
+    assert b._z.fid is None
