@@ -137,13 +137,14 @@ def load_dataset(path, name=None) -> Dataset:
     if ext not in DATASET_EXTENSIONS:
         raise InputError(f"{path}: a dataset is an .npz or .mat file holding S and GThard "
                          f"(got {ext or 'no extension'})")
-    bundle = io.open_bundle(path)
-    keys = list(bundle)
-    for k in ("S", "GThard"):
-        if k not in bundle:
-            raise InputError(f"{path}: no array named {k!r} (keys present: "
-                             f"{', '.join(sorted(keys)) or 'none'}); a dataset needs S and GThard")
-    S = _check_matrix(bundle["S"], io.label(path, "S"))
+    with io.open_bundle(path) as bundle:          # every array is read before it closes
+        keys = list(bundle)
+        for k in ("S", "GThard"):
+            if k not in bundle:
+                raise InputError(f"{path}: no array named {k!r} (keys present: "
+                                 f"{', '.join(sorted(keys)) or 'none'}); a dataset needs S and GThard")
+        arrays = {k: bundle[k] for k in ("S", "S_db", "S_q", "D_db", "D_q") if k in bundle}
+    S = _check_matrix(arrays["S"], io.label(path, "S"))
     GThard, GTsoft = io.load_ground_truth(path)
     M, N = S.shape
     if GThard.shape != (M, N):
@@ -155,14 +156,14 @@ def load_dataset(path, name=None) -> Dataset:
     d = Dataset(name or Path(path).stem, path, S, GThard, GTsoft)
     d.labels = {"S": io.label(path, "S")}
     for k, want in (("S_db", (M, M)), ("S_q", (N, N))):
-        if k in bundle:
-            A = _check_matrix(bundle[k], io.label(path, k))
+        if k in arrays:
+            A = _check_matrix(arrays[k], io.label(path, k))
             if A.shape != want:
                 raise InputError(f"{io.label(path, k)}: must be {want[0]} x {want[1]} (S is {M} x {N}), "
                                  f"got {A.shape[0]} x {A.shape[1]}")
             setattr(d, k, A)
             d.labels[k] = io.label(path, k)
-    descs = {k: _check_matrix(bundle[k], io.label(path, k)) for k in ("D_db", "D_q") if k in bundle}
+    descs = {k: _check_matrix(arrays[k], io.label(path, k)) for k in ("D_db", "D_q") if k in arrays}
     if len(descs) == 2:
         D_db, D_q = descs["D_db"], descs["D_q"]
         if D_db.shape[0] != M or D_q.shape[0] != N or D_db.shape[1] != D_q.shape[1]:
