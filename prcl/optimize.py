@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import DivergenceError, InputError, DeviceMemoryError
+from .accelerate import Chebyshev
 from .params import DIVERGENCE_THRESHOLD, Params, backoff, make_params
 from .reduce import PATHS, DenseReducer, SLACK_FLOATS, device_matrix, empty_matrix
 from .seqconv import KERNEL_FILE as SEQ_FILE, seq_defines
@@ -52,11 +53,19 @@ def run_icm(stepper, params: Params, progress=None):
     as the backed-off w_seq stays > 0: a stall never removes the sequence factor (measured on
     the packaged data, benchmarks/on_stall.py: `min` stalled at w_seq 0.1 with AP 0.984 and
     0.998, and fell to AP 0.08 at w_seq 0). The default ``"stop"`` is SPEC 4.
+
+    With ``params.accelerate`` the next iterate is the Chebyshev combination of prcl/accelerate.py
+    (stepper.extrapolate) instead of S; delta is still that of the plain update S = F(P) and the
+    run stops on SPEC's rule with that S. A divergence while extrapolated iterates were used
+    restarts the same w_seq from S_hat with plain steps, so backoffs are decided by SPEC's own
+    iterates.
     """
     w = params.w_seq if params.seq else 0.0
     iterations = backoffs = budget = 0
     converged = False
     delta = math.nan
+    fresh = (lambda: Chebyshev()) if params.accelerate else (lambda: None)
+    acc = fresh()
     stepper.reset()
     while True:
         while budget < params.max_iter:
@@ -67,17 +76,29 @@ def run_icm(stepper, params: Params, progress=None):
                 progress(iterations, delta, w)
             # NaN / inf count as divergence (the kernels turn a non-finite node into delta = inf).
             diverged = not (delta <= DIVERGENCE_THRESHOLD)
+            if diverged and acc is not None and acc.extrapolated:
+                acc = None                      # accelerate: this w_seq again, plain, from S_hat
+                stepper.reset()
+                budget = 0
+                continue
             if diverged and w > 0:
                 w = backoff(w)
                 backoffs += 1
                 stepper.reset()
                 budget = 0
+                acc = fresh()
                 continue
             if not math.isfinite(delta):
                 raise DivergenceError(f"the iterate became non-finite at iteration {iterations} with "
                                       f"w_seq = {w} and nothing left to back off; check the inputs "
                                       "(normalize=False needs S_db, S_q in [0, 1])")
-            stepper.commit()
+            # the last update of a budget is kept as it is (the result is an update, as in SPEC)
+            last = delta < params.tol or budget >= params.max_iter
+            omega = 1.0 if acc is None or last else acc.next_omega(delta)
+            if omega == 1.0:
+                stepper.commit()
+            else:
+                stepper.extrapolate(omega)
             if delta < params.tol:
                 converged = True
                 break
@@ -87,6 +108,7 @@ def run_icm(stepper, params: Params, progress=None):
         backoffs += 1
         stepper.reset()
         budget = 0
+        acc = fresh()
 
 
 class OpenCLStepper:
@@ -101,7 +123,7 @@ class OpenCLStepper:
         by prcl.reduce.device_matrix (then ``shape`` is required; the stepper takes it over)."""
         cl = handle.cl
         self.h, self.params, self.reducer = handle, params, reducer
-        self.P = self.S = self.den = self.delta_bits = self.shat = None
+        self.P = self.S = self.den = self.delta_bits = self.shat = self.H = None
         own = isinstance(S_hat, np.ndarray)
         self.M, self.N = M, N = S_hat.shape if own else shape
         try:
@@ -109,6 +131,7 @@ class OpenCLStepper:
             self.P = empty_matrix(handle, M, N)
             self.S = empty_matrix(handle, M, N)            # num, then s
             self.den = empty_matrix(handle, M, N) if reducer.has_sums else None
+            self.H = empty_matrix(handle, M, N) if params.accelerate else None   # x_{t-1}
             self.delta_bits = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4)
             self.cols = UPDATE_VEC if handle.is_cpu else 1
             defines = {"PRCL_HAS_SUMS": int(reducer.has_sums), "PRCL_UPDATE_VEC": self.cols}
@@ -118,6 +141,7 @@ class OpenCLStepper:
             self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update", defines)
             self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256,
                                         local_bytes_per_item=4)
+            self._build_extrapolate(defines)
         except BaseException:
             self._release_buffers()
             raise
@@ -154,7 +178,24 @@ class OpenCLStepper:
         return float(self._host_bits.view(np.float32)[0])
 
     def commit(self):
-        self.P, self.S = self.S, self.P
+        if self.H is not None:          # accelerate: keep the iterate before P
+            self.H, self.P, self.S = self.P, self.S, self.H
+        else:
+            self.P, self.S = self.S, self.P
+
+    def _build_extrapolate(self, defines):
+        if self.params.accelerate:
+            self.extrap = self.h.kernel([SEQ_FILE, UPDATE_FILE], "prcl_extrapolate",
+                                        {**defines, "PRCL_ACCELERATE": 1})
+            self.l_extrap = self.h.local_size(self.extrap, 64 if self.h.is_cpu else 256)
+
+    def extrapolate(self, omega: float):
+        """accelerate: the next iterate is omega S + (1 - omega) H (H: the iterate before P),
+        computed in H's buffer; P becomes the iterate before it."""
+        n, ls = self.M * self.N, self.l_extrap
+        self.extrap(self.h.queue, (-(-n // ls) * ls,), (ls,), np.int64(n), np.float32(omega),
+                    self.S, self.H)
+        self.H, self.P = self.P, self.H
 
     def load(self, P):
         """Set the iterate to a given M x N matrix (tests; warm starts)."""
@@ -171,7 +212,7 @@ class OpenCLStepper:
         return self.read("P")
 
     def _release_buffers(self):
-        for name in ("shat", "P", "S", "den", "delta_bits"):
+        for name in ("shat", "P", "S", "den", "delta_bits", "H"):
             buf = getattr(self, name, None)
             if buf is not None:
                 buf.release()
@@ -224,7 +265,7 @@ def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_lo
              w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
              normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
              device=None, progress=None, path=None, enhance=None, on_stall="stop",
-             storage="float") -> Result:
+             storage="float", accelerate=False) -> Result:
     """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
 
     S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
@@ -232,12 +273,14 @@ def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_lo
     backend computes the intra-set sums: ``"opencl"`` (kernels only), ``"blas"`` (host BLAS on
     mapped buffers for the GEMM-shaped sums; CPU devices) or None (``PRCL_REDUCE_PATH``, else
     blas for `mul` on CPU devices, opencl otherwise: what measured faster).
+    ``accelerate=True``: Chebyshev-accelerated iterates (prcl/accelerate.py), SPEC 4's stopping
+    rule and fixed point, fewer iterations (one more M x N buffer on the device).
     """
     params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
                          w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
                          max_iter=max_iter, tol=tol, normalize=normalize,
                          seq_target=seq_target, causal=causal, L=L, enhance=enhance,
-                         on_stall=on_stall, storage=storage)
+                         on_stall=on_stall, storage=storage, accelerate=accelerate)
     check_backend(backend, progress, path)
     S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
     t0 = time.perf_counter()
@@ -257,7 +300,8 @@ def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "Ope
     from .device import get_handle
     handle = get_handle(device)
     M, N = S.shape
-    check_memory(handle, M, N, DenseReducer.nbytes(M, N, S_db is not None, S_q is not None),
+    history = 4 * (M * N + SLACK_FLOATS) if params.accelerate else 0     # accelerate's H buffer
+    check_memory(handle, M, N, DenseReducer.nbytes(M, N, S_db is not None, S_q is not None) + history,
                  largest_side=max(M * M if S_db is not None else 0, N * N if S_q is not None else 0))
     lo, scale = normalization(S, "S", params.normalize)
     shat = device_matrix(handle, S, lo=lo, scale=scale)    # the only float32 copy of S_hat

@@ -40,6 +40,9 @@ class Params:
     enhance: str | None = None
     on_stall: str = "stop"
     storage: str = "float"
+    #: Chebyshev acceleration of the synchronous update (prcl/accelerate.py): the same fixed
+    #: point and SPEC 4's stopping rule, fewer iterations; off by default.
+    accelerate: bool = False
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -67,7 +70,7 @@ def _number(name, value, *, integer=False, minimum=None, strict=False):
 def make_params(*, method="mul", seq=True, w_seq=None, w_loop_db=1.0, w_excl_db=20.0,
                 w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4, normalize=True,
                 seq_target="sum", causal=False, L=11, enhance=None, on_stall="stop",
-                storage="float") -> Params:
+                storage="float", accelerate=False) -> Params:
     """Check every parameter and fill in the paper's defaults; raise InputError naming the bad one."""
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -83,6 +86,8 @@ def make_params(*, method="mul", seq=True, w_seq=None, w_loop_db=1.0, w_excl_db=
     for name, value in (("w_seq", w_seq), ("w_loop_db", w_loop_db), ("w_excl_db", w_excl_db),
                         ("w_loop_q", w_loop_q), ("w_excl_q", w_excl_q)):
         weights[name] = _number(name, value, minimum=0.0)
+    if not isinstance(accelerate, bool) and type(accelerate).__name__ != "bool_":
+        raise InputError(f"accelerate must be True or False, got {accelerate!r}")
     L = _number("L", L, integer=True, minimum=1)
     if L % 2 == 0:
         raise InputError(f"L must be odd (a centred window has L // 2 samples each side), got {L}")
@@ -90,7 +95,7 @@ def make_params(*, method="mul", seq=True, w_seq=None, w_loop_db=1.0, w_excl_db=
     tol = _number("tol", tol, minimum=0.0)
     return Params(method=method, seq=bool(seq), normalize=bool(normalize), seq_target=seq_target,
                   causal=bool(causal), L=L, max_iter=max_iter, tol=tol, enhance=enhance,
-                  on_stall=on_stall, storage=storage, **weights)
+                  on_stall=on_stall, storage=storage, accelerate=bool(accelerate), **weights)
 
 
 def backoff(w: float) -> float:

@@ -115,10 +115,11 @@ class ReferenceStepper:
         self.S_hat = np.asarray(S_hat, dtype=np.float64)
         self.D, self.Q, self.params = D, Q, params
         self.P = self.S_hat
-        self.S = None
+        self.S = self.H = None
 
     def reset(self):
         self.P = self.S_hat
+        self.H = None
 
     def step(self, w_seq: float) -> float:
         p = self.params
@@ -130,7 +131,12 @@ class ReferenceStepper:
             return float(np.max(np.abs(self.S - self.P)))
 
     def commit(self):
-        self.P = self.S
+        self.H, self.P = self.P, self.S
+
+    def extrapolate(self, omega: float):
+        """accelerate=True (prcl/accelerate.py): next iterate omega S + (1 - omega) H, H the
+        iterate before P."""
+        self.H, self.P = self.P, omega * self.S + (1.0 - omega) * self.H
 
     def result(self) -> np.ndarray:
         return self.P.astype(np.float32)
