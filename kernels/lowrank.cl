@@ -174,3 +174,14 @@ __kernel void prcl_store_transposed(const int M, const int N, const int j0, cons
             den[(size_t)i * N + (j0 + c)] = tile[lx * (PRCL_TILE + 1) + ly];
     }
 }
+
+/* out[k] = p[k]^2 over n floats: the `mul` compress GEMMs' P^2, written into the num buffer,
+ * which is scratch until the num GEMM (prcl/descriptors.py, panel layout). */
+__kernel void prcl_square(const long n, __global const float *restrict P, __global float *restrict out)
+{
+    const size_t k = get_global_id(0);
+    if (k < (size_t)n) {
+        const float p = P[k];
+        out[k] = p * p;
+    }
+}

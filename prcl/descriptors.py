@@ -17,13 +17,19 @@ diagonal included: one blocked pass, never stored), s = hi - lo (lo = 0, s = 1 w
 The query side is the same along the rows of P with X_q.
 
 Every rank-one term (the lo corrections, colsum(P^2), 1 + a_db_i + a_q_j) is folded into the
-GEMM factors, so each iteration is: 2 (mul: 4) "compress" products X^T P_b, P_b X_q per row
-block, then one (mul: two) "expand" GEMM per block straight into the mapped num / den device
-buffers, plus one elementwise pass. Flops per iteration: 16 M N d (mul), 8 M N d + the `min`
-scans (2 M N d) and sorts (M N log M + M N log N) for `min`.
+GEMM factors, and so is S_hat itself (norm(X_db X_q^T) has rank d + 1: no S_hat buffer), so each
+iteration is (LowRankStepper, the default "panel" layout): two "compress" GEMMs on the whole
+mapped P, (X_db^T P, P X_q; `mul`: the same on P^2, written into the num buffer as scratch),
+one (mul: two) "expand" GEMM straight into the mapped num / den buffers, and the update kernel
+(kernels/update.cl, PRCL_LOWRANK), which adds the elementwise terms -P o (alpha_i + beta_j)
+(and -P^2 o (alpha2_i + beta2_j)) in the same pass as the update. Flops per iteration:
+16 M N d (mul), 8 M N d + the `min` scans (2 M N d) and sorts (M N log M + M N log N) for `min`.
+The earlier "blocks" layout (row blocks of <= 16 MB, elementwise terms in numpy, S_hat in a
+buffer, the dense path's update kernel) is kept for comparison (LAYOUT, benchmarks).
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -31,8 +37,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from .errors import InputError
-from .reduce import map_matrix, unmap_matrix
+from .errors import DeviceMemoryError, InputError
+from .reduce import SLACK_FLOATS, empty_matrix, map_matrix, unmap_matrix
 from .validate import as_matrix, min_max_finite
 
 KERNEL_FILE = "lowrank.cl"
@@ -47,6 +53,13 @@ KEY_CHUNK = 1 << 25
 #: Rows per block of the lo/hi pass over the Gram matrix (at most, and at most 16 MB a block).
 GRAM_BLOCK = 1024
 GRAM_FLOATS = 1 << 22
+#: "panel" (LowRankStepper: whole-matrix GEMMs, S_hat folded in, elementwise terms fused into
+#: the update kernel) or "blocks" (the earlier layout, kept for the benchmarks' comparison).
+LAYOUTS = ("panel", "blocks")
+LAYOUT = "panel"
+#: How the panel layout squares P (mul): "opencl" (a kernel, all device threads), "numpy" (one
+#: host thread) or "threads" (numpy on row halves in two host threads).
+SQUARE = "opencl"
 
 
 def l2_normalize_rows(X, name: str) -> np.ndarray:
@@ -91,6 +104,31 @@ def gram_range(X: np.ndarray, block: int | None = None):
     return lo, hi
 
 
+def similarity_range(A: np.ndarray, B: np.ndarray, block: int | None = None):
+    """(min, max) of A B^T in one blocked pass (float32 products, as similarity_matrix)."""
+    lo, hi = math.inf, -math.inf
+    if block is None:
+        block = max(1, min(GRAM_BLOCK, GRAM_FLOATS // B.shape[0]))
+    for r0 in range(0, A.shape[0], block):
+        S = A[r0:r0 + block] @ B.T
+        lo = min(lo, float(S.min()))
+        hi = max(hi, float(S.max()))
+        del S
+    return lo, hi
+
+
+def shat_scale(A: np.ndarray, B: np.ndarray, normalize: bool):
+    """(lo, 1 / (hi - lo)) of S = A B^T for SPEC 1 (0, 1 with normalize=False); a constant S
+    is an InputError."""
+    if not normalize:
+        return 0.0, 1.0
+    lo, hi = similarity_range(A, B)
+    if hi == lo:
+        raise InputError(f"S = X_db X_q^T is constant (every value is {lo:g}): it cannot be "
+                         "min-max normalised")
+    return lo, 1.0 / (hi - lo)
+
+
 def similarity_matrix(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarray:
     """S_hat = norm(A B^T) as one float32 M x N array, normalised in place block by block."""
     S = A @ B.T
@@ -128,7 +166,8 @@ class Side:
         n, d = X.shape
         if n < 2:
             raise InputError(f"{name} needs at least 2 descriptors (its factors divide by n - 1), got {n}")
-        if d > n:
+        self.reduced = d > n
+        if self.reduced:
             X = reduce_rank(X)
             d = n
         self.name, self.n, self.d = name, n, d
@@ -170,13 +209,23 @@ class LowRankReducer:
     The GEMMs run on the host (numpy BLAS) over mapped device buffers: zero-copy on CPU
     devices (PoCL). The `min` exclusion packs and scans on the device (kernels/lowrank.cl);
     the per-segment sort runs on the host.
+
+    ``fused=False`` (the "blocks" layout): num = -b/2 and den = a complete, in row blocks, for
+    the dense path's update kernel. ``fused=True`` (the "panel" layout, LowRankStepper): whole-
+    matrix GEMMs and only their low-rank parts in num / den; the update kernel adds
+    -P o (alpha_i + beta_j) to num and, for `mul`, -P^2 o (alpha2_i + beta2_j) to den. With
+    ``shat_factor`` (the (d + 1) x N right factor of S_hat on [X_db, 1]) S_hat is a term of the
+    num GEMM, else the kernel adds the S_hat buffer.
     """
 
     has_sums = True
 
     def __init__(self, handle, db: Side, q: Side, params, block_floats: int = BLOCK_FLOATS,
-                 key_chunk: int = KEY_CHUNK, threads: int | None = None):
+                 key_chunk: int = KEY_CHUNK, threads: int | None = None, fused: bool = False,
+                 shat_factor: np.ndarray | None = None, square: str | None = None):
         self.h, self.db, self.q, self.params = handle, db, q, params
+        self.fused, self.shat_factor = fused, shat_factor
+        self.square = square or SQUARE
         self.pool = None
         try:
             self._build(block_floats, key_chunk, threads)
@@ -191,9 +240,15 @@ class LowRankReducer:
         self.rows = max(1, min(M, block_floats // N))
         self.key_chunk = key_chunk
         self.threads = threads = max(1, threads or min(8, os.cpu_count() or 1))
-        self.pool = (ThreadPoolExecutor(threads) if threads > 1 and self.method == "min" else None)
+        pooled = self.method == "min" or (self.fused and self.square == "threads")
+        self.pool = ThreadPoolExecutor(threads) if threads > 1 and pooled else None
         self.timings = {}
         self.calls = 0
+        if self.method != "mul":
+            self._setup_min()
+        if self.fused:
+            self._build_panel()
+            return
         f32 = np.float32
         K, Kq = db.d + 1, q.d + 1        # the sides may differ in rank (reduce_rank)
         KK = K + Kq
@@ -217,12 +272,121 @@ class LowRankReducer:
             self.Rden[KK + 1] = q.a
             self.alpha2 = (db.c_excl * (1.0 - db.g)).astype(f32)
             self.beta2 = (q.c_excl * (1.0 - q.g)).astype(f32)
-        else:
-            self._setup_min()
         R = self.rows
         self.t1 = np.empty((R, N), dtype=f32)
         self.t2 = np.empty((R, N), dtype=f32)
         self.zt = np.empty((K, N), dtype=f32)
+
+    def _build_panel(self):
+        """Factors of the panel layout (whole-matrix GEMMs on the mapped buffers):
+            num_gemm = [Xa_db | Y] @ [Xs_db^T P (+ Rshat) ; c_lq Lb_q^T],  Y = P Xa_q
+            den_gemm = [-c_edb Le_db | -Y2 | 1 + a_db | 1] @ [Xa_db^T P^2 ; c_eq Le_q^T ; 1 ; a_q],
+                       Y2 = P^2 Xa_q  (mul)
+        with Xs_db = Xa_db scaled by column (c_ldb / s_db, last column -c_ldb lo_db / s_db), so
+        that Xa_db @ (Xs_db^T P) = c_ldb (G_db - lo_db) / s_db @ P."""
+        db, q = self.db, self.q
+        M, N = self.M, self.N
+        f32 = np.float32
+        K, Kq = db.d + 1, q.d + 1
+        KK = K + Kq
+        self.Lnum = np.empty((M, KK), dtype=f32)
+        self.Lnum[:, :K] = db.Xa
+        self.Rnum = np.empty((KK, N), dtype=f32)
+        self.Rnum[K:] = (q.c_loop * q.Lb).T
+        zs = np.full(K, db.c_loop / db.s)
+        zs[-1] = -db.c_loop * db.lo / db.s
+        self.Xs_db = np.ascontiguousarray(db.Xa * zs[None, :], dtype=f32)
+        self.alpha = (db.c_loop * db.g).astype(f32)
+        self.beta = (q.c_loop * q.g).astype(f32)
+        if self.shat_factor is not None:
+            assert self.shat_factor.shape == (K, N)
+        if self.method == "mul":
+            self.Lden = np.empty((M, KK + 2), dtype=f32)
+            self.Lden[:, :K] = -db.c_excl * db.Le
+            self.Lden[:, KK] = 1.0 + db.a
+            self.Lden[:, KK + 1] = 1.0
+            self.Rden = np.empty((KK + 2, N), dtype=f32)
+            self.Rden[K:KK] = (q.c_excl * q.Le).T
+            self.Rden[KK] = 1.0
+            self.Rden[KK + 1] = q.a
+            self.neg_Xa_q = np.ascontiguousarray(-q.Xa)
+            self.alpha2 = (db.c_excl * (1.0 - db.g)).astype(f32)
+            self.beta2 = (q.c_excl * (1.0 - q.g)).astype(f32)
+            if self.square == "opencl":
+                self.k_square = self.h.kernel([KERNEL_FILE], "prcl_square",
+                                              {"PRCL_DV": 1, "PRCL_TILE": 1, "PRCL_FIRST": 1,
+                                               "PRCL_OUT_T": 1})
+                self.l_square = self.h.local_size(self.k_square, 64 if self.h.is_cpu else 256)
+
+    def vectors(self):
+        """(alpha, beta, alpha2, beta2) of the update kernel (None for the unused `min` pair)."""
+        mul = self.method == "mul"
+        return (self.alpha, self.beta, self.alpha2 if mul else None, self.beta2 if mul else None)
+
+    def write_shat(self, P):
+        """P = S_hat = Xa_db @ shat_factor, straight into the mapped device buffer P."""
+        h = self.h
+        Pm = map_matrix(h, P, self.M, self.N, read=False)
+        try:
+            np.matmul(self.db.Xa, self.shat_factor, out=Pm)
+        finally:
+            unmap_matrix(h, Pm)
+
+    def _square(self, P, num, Pm=None, Nm=None):
+        """num = P o P (the num buffer is scratch until the num GEMM): the OpenCL kernel on the
+        unmapped buffers, or numpy on the maps Pm, Nm (one thread, or row blocks in the pool)."""
+        if self.square == "opencl":
+            n, ls = self.M * self.N, self.l_square
+            self.k_square(self.h.queue, (-(-n // ls) * ls,), (ls,), np.int64(n), P, num)
+            self.h.queue.finish()
+        elif self.square == "threads" and self.pool is not None:
+            cuts = np.linspace(0, self.M, self.threads + 1).astype(int)
+            list(self.pool.map(lambda ab: np.multiply(Pm[ab[0]:ab[1]], Pm[ab[0]:ab[1]],
+                                                      out=Nm[ab[0]:ab[1]]),
+                               zip(cuts[:-1], cuts[1:])))
+        else:
+            np.multiply(Pm, Pm, out=Nm)
+
+    def _call_panel(self, P, num, den):
+        h = self.h
+        M, N = self.M, self.N
+        db, q = self.db, self.q
+        K, KK = db.d + 1, db.d + q.d + 2
+        mul = self.method == "mul"
+        t = time.perf_counter()
+        on_device = mul and self.square == "opencl"
+        if on_device:                                  # P^2 into num, before anything is mapped
+            self._square(P, num)
+            t = self._tick("square", t)
+        views = []
+        try:
+            views += [map_matrix(h, P, M, N, write=False), map_matrix(h, num, M, N)]
+            views.append(map_matrix(h, den, M, N, read=False) if mul else None)
+            Pm, Nm, Dm = views
+            t = self._tick("map", t)
+            np.matmul(self.Xs_db.T, Pm, out=self.Rnum[:K])            # (K x M) (M x N)
+            if self.shat_factor is not None:
+                self.Rnum[:K] += self.shat_factor
+            t = self._tick("gemm_Z", t)
+            np.matmul(Pm, q.Xa, out=self.Lnum[:, K:])                 # (M x N) (N x Kq)
+            t = self._tick("gemm_Y", t)
+            if mul:
+                if not on_device:
+                    self._square(P, num, Pm, Nm)                      # P^2 in the num buffer
+                    t = self._tick("square", t)
+                np.matmul(db.Xa.T, Nm, out=self.Rden[:K])
+                t = self._tick("gemm_Z2", t)
+                np.matmul(Nm, self.neg_Xa_q, out=self.Lden[:, K:KK])
+                t = self._tick("gemm_Y2", t)
+                np.matmul(self.Lden, self.Rden, out=Dm)                # (M x 2K+2) (2K+2 x N)
+                t = self._tick("gemm_den", t)
+            np.matmul(self.Lnum, self.Rnum, out=Nm)                    # (M x 2K) (2K x N)
+            t = self._tick("gemm_num", t)
+        finally:
+            for arr in views:
+                if arr is not None:
+                    unmap_matrix(h, arr)
+        self._tick("map", t)
 
     # -- min: device buffers and kernels ---------------------------------------------------
     def _setup_min(self):
@@ -324,7 +488,9 @@ class LowRankReducer:
             self._tick("scan", t)
 
     def _tick(self, key, t0):
-        self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
+        t = time.perf_counter()
+        self.timings[key] = self.timings.get(key, 0.0) + t - t0
+        return t
 
     # -- the reducer interface -------------------------------------------------------------
     @staticmethod
@@ -345,6 +511,13 @@ class LowRankReducer:
         return {"host": host, "device": device}
 
     def __call__(self, P, shat, num, den):
+        if self.fused:
+            self.calls += 1
+            self._call_panel(P, num, den)
+            if self.method != "mul":
+                self._min_side(P, den, "db")
+                self._min_side(P, den, "q")
+            return
         h, cl = self.h, self.h.cl
         M, N, R = self.M, self.N, self.rows
         db, q = self.db, self.q
@@ -421,22 +594,157 @@ class LowRankReducer:
                 setattr(self, name, None)
 
 
-def estimate_bytes(M, N, d, method="mul") -> dict:
-    """Memory of one descriptor-mode run: device (the stepper's M x N float32 buffers (OpenCLStepper.nbytes) +
-    the `min` key chunk and descriptors) and host (factors and block temporaries), in bytes."""
+@functools.lru_cache(maxsize=None)
+def _stepper_class():
+    from .optimize import UPDATE_FILE, UPDATE_VEC, OpenCLStepper
+    from .seqconv import KERNEL_FILE as SEQ_FILE, seq_defines
+
+    class LowRankStepper(OpenCLStepper):
+        """The device state of a descriptor-mode run (panel layout): P, S (num's GEMM part, then
+        s in place), den, and with accelerate=True H (the iterate before P); S_hat is a term of
+        the num GEMM (reducer.shat_factor), or a buffer of its own where enhance= made it (or a
+        rank-reduced database side keeps it from being) low-rank. Three M x N buffers (four with
+        accelerate, +1 for a stored S_hat). The update kernel is kernels/update.cl's
+        prcl_update_lowrank (the elementwise terms of the algebra fused into the update)."""
+
+        def __init__(self, handle, reducer, params, shat=None):
+            cl = handle.cl
+            self.h, self.params, self.reducer = handle, params, reducer
+            self.P = self.S = self.den = self.delta_bits = self.shat = self.H = None
+            self.vecs = []
+            self.M, self.N = M, N = reducer.M, reducer.N
+            self.timings = reducer.timings
+            try:
+                self.P = empty_matrix(handle, M, N)
+                self.S = empty_matrix(handle, M, N)
+                self.den = empty_matrix(handle, M, N)
+                self.H = empty_matrix(handle, M, N) if params.accelerate else None
+                self.delta_bits = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4)
+                ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+                for v in reducer.vectors():
+                    if v is None:
+                        v = np.zeros(1, dtype=np.float32)
+                    padded = np.zeros(v.size + SLACK_FLOATS, dtype=np.float32)
+                    padded[:v.size] = v
+                    self.vecs.append(cl.Buffer(handle.context, ro, hostbuf=padded))
+                self.cols = UPDATE_VEC if handle.is_cpu else 1
+                defines = {"PRCL_HAS_SUMS": 1, "PRCL_UPDATE_VEC": self.cols,
+                           "PRCL_LOWRANK": 2 if params.method == "mul" else 1,
+                           "PRCL_LOWRANK_SHAT": int(shat is not None)}
+                if self.cols > 1:
+                    defines["PRCL_SEQ_VEC"] = self.cols
+                defines.update(seq_defines(params.L, params.seq_target == "mean", params.causal))
+                self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update_lowrank", defines)
+                self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256,
+                                            local_bytes_per_item=4)
+                self._build_extrapolate(defines)
+            except BaseException:
+                self._release_buffers()
+                raise
+            self.shat = shat
+            self._host_bits = np.zeros(1, dtype=np.int32)
+
+        @staticmethod
+        def nbytes(M, N, accelerate=False, stored_shat=False) -> int:
+            return 4 * (M * N + SLACK_FLOATS) * (3 + bool(accelerate) + bool(stored_shat))
+
+        def reset(self):
+            if self.shat is not None:
+                super().reset()
+            else:
+                self.reducer.write_shat(self.P)
+
+        def step(self, w_seq: float) -> float:
+            cl, q = self.h.cl, self.h.queue
+            self.reducer(self.P, self.shat, self.S, self.den)
+            t = time.perf_counter()
+            cl.enqueue_fill_buffer(q, self.delta_bits, np.int32(0), 0, 4)
+            width = -(-self.N // self.cols)
+            a, b, a2, b2 = self.vecs
+            self.update(q, (-(-width // self.l0) * self.l0, self.M), (self.l0, 1),
+                        np.int32(self.M), np.int32(self.N), self.P,
+                        self.shat if self.shat is not None else self.P, self.S, self.den,
+                        a, b, a2, b2, np.float32(w_seq), self.delta_bits,
+                        cl.LocalMemory(4 * self.l0))
+            cl.enqueue_copy(q, self._host_bits, self.delta_bits)      # blocking: one scalar
+            self.reducer._tick("update", t)
+            return float(self._host_bits.view(np.float32)[0])
+
+        def extrapolate(self, omega: float):
+            t = time.perf_counter()
+            super().extrapolate(omega)
+            self.h.queue.finish()
+            self.reducer._tick("extrapolate", t)
+
+        def _release_buffers(self):
+            super()._release_buffers()
+            for buf in self.vecs:
+                buf.release()
+            self.vecs = []
+
+    return LowRankStepper
+
+
+def __getattr__(name):          # LowRankStepper subclasses prcl.optimize's stepper (imported late)
+    if name == "LowRankStepper":
+        return _stepper_class()
+    raise AttributeError(name)
+
+
+def shat_factor(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarray:
+    """R (d + 1) x N with [A, 1] @ R = norm(A B^T) (SPEC 1; A B^T itself with normalize=False)."""
+    lo, scale = shat_scale(A, B, normalize)
+    R = np.empty((A.shape[1] + 1, B.shape[0]), dtype=np.float32)
+    R[:-1] = B.T * np.float32(scale)
+    R[-1] = -lo * scale
+    return R
+
+
+def estimate_bytes(M, N, d, method="mul", accelerate=False, stored_shat=False,
+                   layout=None) -> dict:
+    """Memory of one descriptor-mode run: device (the stepper's M x N float32 buffers + the
+    `min` key chunk and descriptors) and host (factors and block temporaries), in bytes.
+    Panel layout: 3 M x N buffers (+1 with accelerate, +1 for a stored S_hat); blocks: 4."""
     from .optimize import OpenCLStepper
     red = LowRankReducer.nbytes(M, N, d, method)
-    return {"device": OpenCLStepper.nbytes(M, N, True) + red["device"],
-            "host": red["host"] + 4 * (M + N) * d,
+    if (layout or LAYOUT) == "blocks":
+        stepper = OpenCLStepper.nbytes(M, N, True)
+    else:
+        stepper = 4 * (M * N + SLACK_FLOATS) * (3 + bool(accelerate) + bool(stored_shat))
+        stepper += 4 * 4 * (max(M, N) + SLACK_FLOATS)
+    return {"device": stepper + red["device"],
+            "host": red["host"] + 4 * (M + N) * d + 4 * (d + 1) * N,
             "flops_per_iteration": (16 if method == "mul" else 10) * M * N * d}
 
 
-def _check_memory(handle, M, N, d, method):
-    """prcl.optimize.check_memory for a descriptor-mode run (its reducer never holds M^2 / N^2)."""
-    from .optimize import check_memory
-    est = estimate_bytes(M, N, d, method)
-    red = LowRankReducer.nbytes(M, N, d, method)
-    check_memory(handle, M, N, red["device"], host_extra=est["host"])
+def _check_memory(handle, M, N, d, method, accelerate=False, stored_shat=False, layout=None):
+    """Fail up front, naming the bytes, when a descriptor-mode run cannot fit the device (or,
+    on CPU devices, whose buffers live in host memory, the host); never quadratic in M or N."""
+    from .optimize import available_host_memory, check_memory
+    est = estimate_bytes(M, N, d, method, accelerate, stored_shat, layout)
+    if (layout or LAYOUT) == "blocks":
+        check_memory(handle, M, N, LowRankReducer.nbytes(M, N, d, method)["device"],
+                     host_extra=est["host"])
+        return est
+    dev, gib = handle.device, 2.0 ** 30
+    biggest = 4 * (M * N + SLACK_FLOATS)
+    if biggest > dev.max_mem_alloc_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
+            f"allows at most {dev.max_mem_alloc_size / gib:.2f} GiB per buffer")
+    if est["device"] > dev.global_mem_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs {est['device'] / gib:.2f} GiB of device memory but {dev.name} "
+            f"has {dev.global_mem_size / gib:.2f} GiB")
+    # host: the factors (+ the device buffers on a CPU device; + the host S_hat while a stored
+    # one is uploaded)
+    host = est["host"] + (est["device"] if handle.is_cpu else 0) + (biggest if stored_shat else 0)
+    avail = available_host_memory()
+    if avail is not None and host > avail:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs {host / gib:.2f} GiB of host memory "
+            f"({'device buffers in host memory on ' + dev.name + ' plus ' if handle.is_cpu else ''}"
+            f"factors) but only {avail / gib:.2f} GiB is available")
     return est
 
 
@@ -444,14 +752,14 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
                          w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
                          normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
                          device=None, progress=None, mode="lowrank", enhance=None,
-                         on_stall="stop", storage="float"):
+                         on_stall="stop", storage="float", accelerate=False):
     """ICM on the descriptors X_db (M x d, database) and X_q (N x d, queries).
 
     Rows are L2-normalised; the result equals ``prcl.optimize(S, S_db, S_q)`` on their cosine
     similarities (SPEC.md) within float32 tolerance. ``mode="lowrank"`` (default) never forms
     S_db or S_q: O(M N d) work and O(M N + (M + N) d) memory per iteration. ``mode="dense"``
     builds the three similarity matrices and calls prcl.optimize (also what backend="numpy"
-    does: the float64 reference).
+    does: the float64 reference). ``accelerate=True``: as in prcl.optimize (prcl/accelerate.py).
     """
     from .optimize import check_backend, make_stepper, optimize, run_stepper
     from .reduce import device_matrix
@@ -461,7 +769,7 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
                          w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
                          max_iter=max_iter, tol=tol, normalize=normalize,
                          seq_target=seq_target, causal=causal, L=L, enhance=enhance,
-                         on_stall=on_stall, storage=storage)
+                         on_stall=on_stall, storage=storage, accelerate=accelerate)
     check_backend(backend, progress)
     if mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -475,18 +783,36 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
     t0 = time.perf_counter()
     from .device import get_handle
     handle = get_handle(device)
-    _check_memory(handle, M, N, A.shape[1], params.method)
+    if LAYOUT not in LAYOUTS:
+        raise InputError(f"prcl.descriptors.LAYOUT must be one of {', '.join(LAYOUTS)}, got {LAYOUT!r}")
+    # S_hat is a term of the num GEMM unless it is not low-rank on [X_db, 1]: enhanced, or
+    # the database side runs on its rank-reduced factor (d > M)
+    stored = LAYOUT == "blocks" or params.enhance is not None or A.shape[1] > M
+    _check_memory(handle, M, N, A.shape[1], params.method, params.accelerate, stored)
     db = Side(A, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
     q = Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
-    # upload S_hat first: its host copy is gone before the reducer and the stepper allocate
-    shat = device_matrix(handle, similarity_matrix(A, B, params.normalize))
-    if params.enhance is not None:     # SPEC 7: norm(-DD) / norm(seqslam(S)), in device memory
-        from .baselines import enhance_buffer
-        shat = enhance_buffer(handle, shat, M, N, params.enhance, params.L, params.causal)
+    shat = factor = None
+    if stored:     # upload S_hat first: its host copy is gone before the other buffers exist
+        shat = device_matrix(handle, similarity_matrix(A, B, params.normalize))
+        if params.enhance is not None:   # SPEC 7: norm(-DD) / norm(seqslam(S)), in device memory
+            from .baselines import enhance_buffer
+            shat = enhance_buffer(handle, shat, M, N, params.enhance, params.L, params.causal)
+    else:
+        factor = shat_factor(A, B, params.normalize)
+    del A, B
     try:
-        stepper = make_stepper(handle, shat, lambda: LowRankReducer(handle, db, q, params), params,
-                               shape=(M, N))
+        if LAYOUT == "blocks":
+            stepper = make_stepper(handle, shat, lambda: LowRankReducer(handle, db, q, params),
+                                   params, shape=(M, N))
+        else:
+            reducer = LowRankReducer(handle, db, q, params, fused=True, shat_factor=factor)
+            try:
+                stepper = _stepper_class()(handle, reducer, params, shat=shat)
+            except BaseException:
+                reducer.release()
+                raise
     except BaseException:
-        shat.release()
+        if shat is not None:
+            shat.release()
         raise
     return run_stepper(stepper, params, progress, "opencl", handle.description, t0)
