@@ -1,21 +1,30 @@
-"""Dense ICM iteration: prcl's paths against a plain float32 numpy/BLAS iteration, side by side.
+"""Dense ICM iteration: prcl's paths on every OpenCL device against a plain float32 numpy/BLAS
+iteration, side by side in one table per size.
 
-    python3 benchmarks/bench.py                      # sizes 500, 1000, 2133x2253, 4000
-    python3 benchmarks/bench.py --sizes 2133x2253    # the paper's largest (Oxford)
-    python3 benchmarks/bench.py --quick              # 300 and 500, 2 timed iterations
+    python3 benchmarks/bench.py --devices 0:0,1:0 --sizes 2133x2253    # both PoCL builds, Oxford
+    python3 benchmarks/bench.py --quick                                 # 300 and 500, default device
+    python3 benchmarks/bench.py --sizes 1000 --converge                 # + prcl.optimize to convergence
 
 Every configuration runs in a fresh subprocess, so its peak RSS (ru_maxrss of the child) is
 its own: the inputs (S, S_db, S_q as float32, generated in the child by benchmarks/gen.py),
-the OpenCL runtime and everything prcl allocates. Per size it prints one table:
+the OpenCL runtime and everything prcl allocates. The rounds are interleaved (each
+configuration once per round, --repeat rounds, the best round counts) so that load from other
+processes hits all of them alike. Columns:
 
-  config      what ran: numpy/BLAS (the baseline `mul` iteration, benchmarks/numpy_icm.py),
-              prcl <path> (one OpenCLStepper iteration with DenseReducer(path=...)),
-              prcl default (prcl.optimize to convergence with the default path)
-  s/iter      best per-iteration wall time of `--iters` iterations (after one warm-up)
-  vs numpy    s/iter divided by the numpy/BLAS `mul` iteration of the same run
+  device      the OpenCL device id (`prcl devices`); numpy runs on the host
+  config      numpy/BLAS (the baseline `mul` iteration, benchmarks/numpy_icm.py),
+              prcl <path> (OpenCLStepper steps with DenseReducer(path=...)),
+              prcl default (the stepper prcl.optimize builds: default path and storage),
+              prcl.optimize to convergence (--converge)
+  s/iter      best wall time of one iteration over --iters iterations (after one warm-up)
+  CPU s/iter  process CPU seconds (user + sys, all threads) per iteration, best iteration:
+              the machine is shared, so compare this too; on an idle 2-core machine
+              wall ~ CPU / 2 for work that keeps both cores busy
+  vs numpy    s/iter / the numpy/BLAS `mul` iteration's s/iter (also for `min`); (CPU) the same
+              ratio of CPU seconds
   GFLOP/s     4 M N (M + N) / (s/iter): the GEMM-equivalent work of a `mul` iteration
-  %GEMM       that rate against a float32 numpy GEMM (D0 @ P) timed in the same run
-  iters, s/query   to convergence (prcl.optimize defaults; s/query = wall seconds / N)
+  reduce s    the reducer call alone (wall); update s: the rest of the iteration (SeqSum, the
+              update, delta)
   RSS MB      peak resident set of that child process
 """
 from __future__ import annotations
@@ -23,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import resource
 import subprocess
 import sys
@@ -31,11 +41,27 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-DEFAULT_SIZES = "500,1000,2133x2253,4000"
+DEFAULT_SIZES = "500,1000,2133x2253"
 
 
 def _rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def cpu_model():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "?"
 
 
 def _inputs(M, N, seed):
@@ -46,13 +72,17 @@ def _inputs(M, N, seed):
 
 
 def _time_steps(step, iters):
+    """(best wall, CPU of the best-wall iteration, best CPU) over iters calls after a warm-up."""
     step()                                       # warm-up (and kernel builds)
-    best = float("inf")
+    best = (float("inf"), float("inf"))
+    best_cpu = float("inf")
     for _ in range(iters):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), _cpu()
         step()
-        best = min(best, time.perf_counter() - t)
-    return best
+        w, c = time.perf_counter() - t, _cpu() - c
+        best = min(best, (w, c))
+        best_cpu = min(best_cpu, c)
+    return best[0], best[1], best_cpu
 
 
 def child(cfg):
@@ -65,8 +95,8 @@ def child(cfg):
         A = rng.random((M, M), dtype=np.float32)
         B = rng.random((M, N), dtype=np.float32)
         C = np.empty((M, N), dtype=np.float32)
-        t = _time_steps(lambda: np.matmul(A, B, out=C), cfg["iters"])
-        out.update(seconds=t, gflops=2.0 * M * M * N / t / 1e9)
+        t, c, cbest = _time_steps(lambda: np.matmul(A, B, out=C), cfg["iters"])
+        out.update(seconds=t, cpu=cbest, gflops=2.0 * M * M * N / t / 1e9)
     elif kind == "numpy":
         sys.path.insert(0, str(HERE))
         from numpy_icm import NumpyMul
@@ -78,70 +108,51 @@ def child(cfg):
 
         def step():
             state["S"], _ = it.step(state["P"], 0.5)
-        t = _time_steps(step, cfg["iters"])
-        out.update(seconds=t)
+        t, c, cbest = _time_steps(step, cfg["iters"])
+        out.update(seconds=t, cpu=cbest)
         if M * N <= 600 * 600:      # the baseline computes the same numbers as the reference
             ref = reference.icm_step(it.shat.astype(np.float64), reference.normalize(S),
                                      reference.normalize(S_db), reference.normalize(S_q),
                                      method="mul", w_seq=0.5)
             out["max_err_vs_reference"] = float(np.abs(state["S"] - ref).max())
-    elif kind == "path":
-        from prcl.device import get_handle
-        from prcl.optimize import make_stepper
+    elif kind in ("path", "default"):
+        import warnings
+        from prcl.optimize import opencl_stepper
         from prcl.params import make_params
-        from prcl.reduce import DenseReducer
-        from prcl.validate import normalized_float32
+        from prcl.validate import check_inputs
         S, S_db, S_q = _inputs(M, N, cfg["seed"])
-        h = get_handle(cfg.get("device"))
-        params = make_params(method=cfg["method"])
-        shat = normalized_float32(S, "S", True)
-        holder = {}
-
-        def make():
-            holder["r"] = DenseReducer(h, M, N, S_db, S_q, params, path=cfg["path"])
-            return holder["r"]
-        st = make_stepper(h, shat, make, params)
-        del shat
-        red = holder["r"]
-        desc = red.description
+        params = make_params(method=cfg["method"], storage=cfg.get("storage", "float"))
+        S, S_db, S_q, _, _ = check_inputs(S, S_db, S_q)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            st = opencl_stepper(S, S_db, S_q, params, cfg.get("device"),
+                                path=cfg.get("path") if kind == "path" else None)
+        h, red = st.h, st.reducer
         try:
             st.reset()
-            t = _time_steps(lambda: st.step(params.w_seq), cfg["iters"])
+            t, c, cbest = _time_steps(lambda: st.step(params.w_seq), cfg["iters"])
 
             def reduce_only():
                 red(st.P, st.shat, st.S, st.den)   # the stepper passes S as num
                 h.queue.finish()
-            tr = _time_steps(reduce_only, 1)
+            tr, _, _ = _time_steps(reduce_only, 1)
         finally:
+            desc = st.reducer_description
             st.close()
-        out.update(seconds=t, reduce_seconds=tr, update_seconds=max(t - tr, 0.0),
+        out.update(seconds=t, cpu=cbest, reduce_seconds=tr, update_seconds=max(t - tr, 0.0),
                    reducer=desc, device=h.description)
     elif kind == "converge":
         import prcl
         S, S_db, S_q = _inputs(M, N, cfg["seed"])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu()
         r = prcl.optimize(S, S_db, S_q, method=cfg["method"], device=cfg.get("device"))
-        t = time.perf_counter() - t0
-        out.update(seconds=t, iterations=r.iterations, converged=r.converged,
+        t, c = time.perf_counter() - t0, _cpu() - c0
+        out.update(seconds=t, cpu=c, iterations=r.iterations, converged=r.converged,
                    backoffs=r.backoffs, per_query=t / N, device=r.device)
-    elif kind == "build":
+    elif kind == "info":
         from prcl.device import get_handle
-        from prcl.optimize import OpenCLStepper
-        from prcl.params import make_params
-        from prcl.reduce import DenseReducer
-        import warnings
         h = get_handle(cfg.get("device"))
-        params = make_params(method=cfg["method"])
-        S, S_db, S_q = (np.random.default_rng(1).random((n1, n2)) for n1, n2 in
-                        ((40, 50), (40, 40), (50, 50)))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            t0 = time.perf_counter()
-            red = DenseReducer(h, 40, 50, S_db, S_q, params, path=cfg["path"])
-            st = OpenCLStepper(h, S.astype(np.float32), red, params)
-            t = time.perf_counter() - t0
-        st.close()
-        out.update(seconds=t, programs=len(h._programs))
+        out.update(device=h.description)
     out["rss_mb"] = _rss_mb()
     return out
 
@@ -170,73 +181,86 @@ def fmt(x, spec):
     return "-" if x is None else format(x, spec)
 
 
-def bench_size(M, N, args):
-    base = {"M": M, "N": N, "seed": args.seed, "iters": args.iters, "device": args.device}
+def _ratio(a, b):
+    return None if a is None or not b else a / b
+
+
+def bench_size(M, N, args, devices):
+    base = {"M": M, "N": N, "seed": args.seed, "iters": args.iters}
     flops = 4.0 * M * N * (M + N)
-    res = {}
-    order = []
+    res, order = {}, []
     for rep in range(args.repeat):       # interleaved: each configuration once per round
         jobs = [("gemm", dict(base, kind="gemm")), ("numpy", dict(base, kind="numpy"))]
-        for method in args.methods:
-            for path in args.paths:
-                jobs.append((f"{method} {path}", dict(base, kind="path", method=method, path=path)))
+        for dev in devices:
+            for method in args.methods:
+                for path in args.paths:
+                    kind = "default" if path == "default" else "path"
+                    for storage in args.storages:
+                        jobs.append(((dev, method, path, storage),
+                                     dict(base, kind=kind, method=method, path=path,
+                                          device=dev, storage=storage)))
         for name, cfg in jobs:
             r = run_child(cfg, args.timeout)
-            if name not in res or ("seconds" in r and r["seconds"] < res[name].get("seconds", 1e99)):
-                res[name] = dict(r, rss_mb=max(r.get("rss_mb", 0), res.get(name, {}).get("rss_mb", 0)))
+            old = res.get(name)
+            if old is None or ("seconds" in r and r["seconds"] < old.get("seconds", 1e99)):
+                keep = dict(r)
+                if old is not None:
+                    keep["rss_mb"] = max(r.get("rss_mb", 0), old.get("rss_mb", 0))
+                    if "cpu" in old and "cpu" in r:
+                        keep["cpu"] = min(r["cpu"], old["cpu"])
+                res[name] = keep
+            elif "cpu" in r and "cpu" in old:
+                old["cpu"] = min(old["cpu"], r["cpu"])
             if name not in order:
                 order.append(name)
     if args.converge:
-        for method in args.methods:
-            name = f"{method} converge"
-            res[name] = run_child(dict(base, kind="converge", method=method), args.timeout)
-            order.append(name)
-    builds = {m: run_child(dict(base, kind="build", method=m, path="opencl"), args.timeout)
-              for m in args.methods}
+        for dev in devices:
+            for method in args.methods:
+                name = (dev, method, "converge", "float")
+                res[name] = run_child(dict(base, kind="converge", method=method, device=dev),
+                                      args.timeout)
+                order.append(name)
     gemm = res["gemm"].get("gflops")
-    t_np = res["numpy"].get("seconds")
-    dev = next((r.get("device") for r in res.values() if r.get("device")), "?")
-    print(f"\n### {M} x {N}  (S_db and S_q, seq on; {4 * M * N * (M + N) / 1e9:.1f} GFLOP per mul "
-          f"iteration; device {dev})")
-    print(f"float32 numpy GEMM (D0 @ P): {fmt(gemm, '.1f')} GFLOP/s; "
-          f"numpy/BLAS mul iteration: {fmt(t_np, '.3f')} s")
+    t_np, c_np = res["numpy"].get("seconds"), res["numpy"].get("cpu")
+    print(f"\n### {M} x {N}  (S_db and S_q, seq on; {flops / 1e9:.1f} GFLOP per mul iteration; "
+          f"load average after: {' '.join(f'{x:.1f}' for x in os.getloadavg())})")
+    print(f"float32 numpy GEMM (D0 @ P): {fmt(gemm, '.1f')} GFLOP/s; numpy/BLAS mul iteration: "
+          f"{fmt(t_np, '.3f')} s wall, {fmt(c_np, '.3f')} s CPU")
     if "max_err_vs_reference" in res["numpy"]:
         print(f"(numpy baseline vs the float64 reference: max abs error "
               f"{res['numpy']['max_err_vs_reference']:.1e})")
-    hdr = ("| method | config | s/iter | vs numpy | GFLOP/s | %GEMM | reduce s | update s "
-           "| iters | s/query | RSS MB |")
+    hdr = ("| device | method | config | s/iter | CPU s/iter | vs numpy | vs numpy (CPU) | GFLOP/s "
+           "| reduce s | update s | iters | s/query | RSS MB |")
     print(hdr)
     print("|" + "---|" * (hdr.count("|") - 1))
-    rows = [("mul", "numpy/BLAS", res["numpy"])]
-    for method in args.methods:
-        for path in args.paths:
-            rows.append((method, f"prcl {path}", res[f"{method} {path}"]))
-        if args.converge:
-            rows.append((method, "prcl default, to convergence", res[f"{method} converge"]))
-    for method, name, r in rows:
+    rows = [("host", "mul", "numpy/BLAS", res["numpy"])]
+    for name in order:
+        if isinstance(name, tuple):
+            dev, method, path, storage = name
+            label = ("prcl.optimize to convergence" if path == "converge"
+                     else f"prcl {path}" + (f", storage={storage}" if storage != "float" else ""))
+            rows.append((dev, method, label, res[name]))
+    for dev, method, label, r in rows:
         if "error" in r:
-            print(f"| {method} | {name} | error: {r['error'][:80]} |||||||||")
+            print(f"| {dev} | {method} | {label} | error: {r['error'][:100]} |||||||||||")
             continue
         if r["kind"] == "converge":
             it = r["iterations"]
             note = "" if r["converged"] else " (not converged)"
             if r["backoffs"]:
                 note += f", {r['backoffs']} backoff{'s' * (r['backoffs'] > 1)}"
-            per_it = r["seconds"] / it
-            print(f"| {method} | {name} | {per_it:.3f} | "
-                  f"{fmt(per_it / t_np if t_np else None, '.2f')}x | | | | "
-                  f"| {it}{note} | {r['per_query'] * 1e3:.1f} ms | {r['rss_mb']:.0f} |")
+            per_it, cpu_it = r["seconds"] / it, r["cpu"] / it
+            print(f"| {dev} | {method} | {label} | {per_it:.3f} | {cpu_it:.3f} "
+                  f"| {fmt(_ratio(per_it, t_np), '.2f')}x | {fmt(_ratio(cpu_it, c_np), '.2f')}x "
+                  f"| | | | {it}{note} | {r['per_query'] * 1e3:.1f} ms | {r['rss_mb']:.0f} |")
             continue
-        t = r["seconds"]
-        g = flops / t / 1e9
-        label = name if r["kind"] != "path" else f"{name}: {r['reducer']}"
-        print(f"| {method} | {label} | {t:.3f} | {fmt(t / t_np if t_np else None, '.2f')}x "
-              f"| {g:.1f} | {fmt(100 * g / gemm if gemm else None, '.0f')}% "
-              f"| {fmt(r.get('reduce_seconds'), '.3f')} | {fmt(r.get('update_seconds'), '.3f')} "
-              f"| | | {r['rss_mb']:.0f} |")
-    b = ", ".join(f"{m}: {fmt(builds[m].get('seconds'), '.3f')} s" for m in args.methods)
-    print(f"kernel builds (all programs of the opencl path) + reducer/stepper setup in a new "
-          f"process, warm cache: {b}")
+        t, c = r["seconds"], r.get("cpu")
+        if r["kind"] in ("path", "default"):
+            label = f"{label}: {r['reducer']}"
+        print(f"| {dev} | {method} | {label} | {t:.3f} | {fmt(c, '.3f')} "
+              f"| {fmt(_ratio(t, t_np), '.2f')}x | {fmt(_ratio(c, c_np), '.2f')}x "
+              f"| {flops / t / 1e9:.1f} | {fmt(r.get('reduce_seconds'), '.3f')} "
+              f"| {fmt(r.get('update_seconds'), '.3f')} | | | {r['rss_mb']:.0f} |")
     sys.stdout.flush()
     return res
 
@@ -245,13 +269,16 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default=None, help=f"comma list of N or MxN (default {DEFAULT_SIZES})")
     ap.add_argument("--methods", default="mul,min")
-    ap.add_argument("--paths", default="blas,opencl")
+    ap.add_argument("--paths", default="default",
+                    help="comma list of default, blas, opencl (default: default)")
+    ap.add_argument("--storages", default="float", help="comma list of float, half")
     ap.add_argument("--iters", type=int, default=3, help="timed iterations per configuration")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds over all configurations (interleaved; the best round counts)")
-    ap.add_argument("--no-converge", dest="converge", action="store_false",
-                    help="skip the runs to convergence")
-    ap.add_argument("--device", default=None, help="OpenCL device id (see `prcl devices`)")
+    ap.add_argument("--converge", action="store_true",
+                    help="also run prcl.optimize to convergence (defaults) per device and method")
+    ap.add_argument("--devices", "--device", dest="devices", default=None,
+                    help="comma list of OpenCL device ids (see `prcl devices`; default: the default)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=int, default=3600, help="seconds per child process")
     ap.add_argument("--quick", action="store_true", help="sizes 300,500 and 2 timed iterations")
@@ -265,11 +292,25 @@ def main(argv=None):
         args.iters = min(args.iters, 2)
     args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     args.paths = [p.strip() for p in args.paths.split(",") if p.strip()]
+    args.storages = [p.strip() for p in args.storages.split(",") if p.strip()]
+    devices = [d.strip() for d in args.devices.split(",")] if args.devices else [None]
     sizes = [parse_size(s) for s in (args.sizes or DEFAULT_SIZES).split(",")]
-    print(f"prcl dense ICM benchmark; {os.cpu_count()} CPUs; python {sys.version.split()[0]}; "
-          f"command: {' '.join([Path(sys.argv[0]).name] + sys.argv[1:])}")
+    import numpy as np
+    try:
+        from threadpoolctl import threadpool_info       # optional: which BLAS numpy uses
+        blas = ", ".join(f"{i.get('internal_api')} {i.get('version')}" for i in threadpool_info())
+    except Exception:
+        blas = "?"
+    print(f"prcl dense ICM benchmark; CPU: {cpu_model()}; {os.cpu_count()} CPUs; "
+          f"python {sys.version.split()[0]}; numpy {np.__version__} (BLAS: {blas}); "
+          f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    for dev in devices:
+        info = run_child({"M": 2, "N": 2, "kind": "info", "device": dev}, 300)
+        print(f"device {dev or '(default)'}: {info.get('device', info.get('error'))}; "
+              f"RSS after creating the context: {fmt(info.get('rss_mb'), '.0f')} MB")
+    print(f"command: {' '.join([Path(sys.argv[0]).name] + sys.argv[1:])}")
     for M, N in sizes:
-        bench_size(M, N, args)
+        bench_size(M, N, args, devices)
     return 0
 
 

@@ -5,16 +5,30 @@
  * so every D / Q value is read once per PRCL_VEC outputs and every P vector once per
  * PRCL_ROWS outputs. No __local memory; the tiling is a per-device choice (see prcl/reduce.py).
  *
+ * Written so that every PoCL build compiles the k loop to straight vector code:
+ *  - the rows are unrolled by the preprocessor (PRCL_FOR_ROWS), so the per-row sums are
+ *    registers, not a private array in memory (PoCL 3.1 kept such arrays on the stack);
+ *  - the k loop calls no built-in function (no vloadN / select / isless / fma): operators
+ *    only (`*` `+` contract to FMA, `<` gives an integer mask, `?:` on vectors is select), and
+ *    panels are read by an aligned vector dereference. The PyPI wheel's PoCL 3.0-rc2 (LLVM 14)
+ *    does not inline its built-in library on CPUs whose LLVM name differs from the library's
+ *    (e.g. "rocketlake" vs "skylake-avx512"): every built-in in the loop was a function call.
+ *
  * Compile-time constants (-D):
  *   PRCL_VEC    2, 4, 8 or 16: columns per work-item (vector width)
- *   PRCL_ROWS   rows per work-item
+ *   PRCL_ROWS   1..16: rows per work-item
  *   PRCL_MIN    0: `mul` exclusion, 1: `min` exclusion
  *   PRCL_FIRST  1: this side writes num/den, 0: it adds to what the other side wrote
  *   PRCL_LOOP   1 (default): loop sums into num as well; 0: exclusion sums into den only
- *               (the host-BLAS path of prcl/reduce.py wrote num)
+ *               (the host BLAS wrote num)
  *   PRCL_SIDE_Q 0: database side, 1: query side (see prcl_reduce below)
  *   PRCL_PANEL  1: the vector operand is read from packed panels (CPUs), 0: row-major (GPUs:
  *               neighbouring work-items read neighbouring memory)
+ *   PRCL_ALIGNED 1 (default): panel vectors are read as aligned PRCL_FLOATV (the buffers'
+ *               base alignment allows it); 0: vloadN
+ *   PRCL_DB_W   1: (database side of `min`) A holds W = 1 - D0 (diagonal 1) instead of D0:
+ *               the comparison sum adds W_ik directly and the loop sum is
+ *               colsum(P)_j - sum_k W_ik p_kj (three vector operations per k and row, not five)
  *
  * Grid guards: the last column block may load up to PRCL_VEC-1 floats past a row end
  * (every matrix buffer carries that much zeroed slack); those lanes are never stored.
@@ -29,12 +43,106 @@
 #ifndef PRCL_LOOP
 #define PRCL_LOOP 1
 #endif
+#ifndef PRCL_SIDE_Q
+#define PRCL_SIDE_Q 0
+#endif
+#ifndef PRCL_PANEL
+#define PRCL_PANEL 1
+#endif
+#ifndef PRCL_ALIGNED
+#define PRCL_ALIGNED 1
+#endif
+#ifndef PRCL_DB_W
+#define PRCL_DB_W 0
+#endif
+#if PRCL_DB_W && (!PRCL_MIN || PRCL_SIDE_Q)
+#error "PRCL_DB_W is for the database side of min"
+#endif
 
 #define PRCL_CAT_(a, b) a##b
 #define PRCL_CAT(a, b) PRCL_CAT_(a, b)
 #define PRCL_FLOATV PRCL_CAT(float, PRCL_VEC)
 #define PRCL_LOADV(p) PRCL_CAT(vload, PRCL_VEC)(0, (p))
 #define PRCL_STOREV(v, p) PRCL_CAT(vstore, PRCL_VEC)((v), 0, (p))
+
+/* PRCL_FOR_ROWS(X) expands to X(0) X(1) ... X(PRCL_ROWS - 1) */
+#define PRCL_R0(X) X(0)
+#if PRCL_ROWS > 1
+#define PRCL_R1(X) X(1)
+#else
+#define PRCL_R1(X)
+#endif
+#if PRCL_ROWS > 2
+#define PRCL_R2(X) X(2)
+#else
+#define PRCL_R2(X)
+#endif
+#if PRCL_ROWS > 3
+#define PRCL_R3(X) X(3)
+#else
+#define PRCL_R3(X)
+#endif
+#if PRCL_ROWS > 4
+#define PRCL_R4(X) X(4)
+#else
+#define PRCL_R4(X)
+#endif
+#if PRCL_ROWS > 5
+#define PRCL_R5(X) X(5)
+#else
+#define PRCL_R5(X)
+#endif
+#if PRCL_ROWS > 6
+#define PRCL_R6(X) X(6)
+#else
+#define PRCL_R6(X)
+#endif
+#if PRCL_ROWS > 7
+#define PRCL_R7(X) X(7)
+#else
+#define PRCL_R7(X)
+#endif
+#if PRCL_ROWS > 8
+#define PRCL_R8(X) X(8)
+#else
+#define PRCL_R8(X)
+#endif
+#if PRCL_ROWS > 9
+#define PRCL_R9(X) X(9)
+#else
+#define PRCL_R9(X)
+#endif
+#if PRCL_ROWS > 10
+#define PRCL_R10(X) X(10)
+#else
+#define PRCL_R10(X)
+#endif
+#if PRCL_ROWS > 11
+#define PRCL_R11(X) X(11)
+#else
+#define PRCL_R11(X)
+#endif
+#if PRCL_ROWS > 12
+#define PRCL_R12(X) X(12)
+#else
+#define PRCL_R12(X)
+#endif
+#if PRCL_ROWS > 13
+#define PRCL_R13(X) X(13)
+#else
+#define PRCL_R13(X)
+#endif
+#if PRCL_ROWS > 14
+#define PRCL_R14(X) X(14)
+#else
+#define PRCL_R14(X)
+#endif
+#if PRCL_ROWS > 15
+#define PRCL_R15(X) X(15)
+#else
+#define PRCL_R15(X)
+#endif
+#define PRCL_FOR_ROWS(X) PRCL_R0(X) PRCL_R1(X) PRCL_R2(X) PRCL_R3(X) PRCL_R4(X) PRCL_R5(X) PRCL_R6(X) PRCL_R7(X) PRCL_R8(X) PRCL_R9(X) PRCL_R10(X) PRCL_R11(X) PRCL_R12(X) PRCL_R13(X) PRCL_R14(X) PRCL_R15(X)
 
 /* Write one PRCL_VEC-wide block of num/den, guarded against the right border. */
 inline void prcl_store_block(__global float *num, __global float *den,
@@ -60,10 +168,9 @@ inline void prcl_store_block(__global float *num, __global float *den,
 }
 
 /* ---------------------------------------------------------------------------------------
- * The reduction kernel, both sides, both layouts. With PRCL_PANEL (the CPU plan of the
- * pure-OpenCL path) the vector operand is read from a packed panel layout, so every
- * work-item streams contiguous memory instead of one cache
- * line (and one page) per k of a row-major matrix.
+ * The reduction kernel, both sides, both layouts. With PRCL_PANEL (the CPU plan) the vector
+ * operand is read from a packed panel layout, so every work-item streams contiguous memory
+ * instead of one cache line (and one page) per k of a row-major matrix.
  *
  * Panel layout of a K x C row-major matrix X: panel jb holds columns jb*VEC .. jb*VEC+VEC-1
  * for every k, contiguously:  Xp[(jb * K + k) * VEC + t] = X[k, jb*VEC + t]  (0 past C).
@@ -73,21 +180,18 @@ inline void prcl_store_block(__global float *num, __global float *den,
  *   DB side (PRCL_SIDE_Q 0): A = D0, B = P,   K = M
  *     mul: excl = colsum(P^2)_j - p_ij^2 - sum_k A_ik B_kj^2
  *     min: excl = sum_k [p_ij < B_kj] (1 - A_ik)
+ *     min with PRCL_DB_W (A = W = 1 - D0): excl = sum_k [p_ij < B_kj] W_ik,
+ *                                          loop = colsum(P)_j - sum_k W_ik B_kj
  *   Q side (PRCL_SIDE_Q 1):  A = P,  B = QT,  K = N
  *     mul: excl = rowsum(P^2)_i - p_ij^2 - sum_l A_il^2 B_lj
  *     min: excl = sum_l [p_ij < A_il] (1 - B_lj)
  * D0 is the normalised S_db with zero diagonal, QT the transpose of the normalised S_q with
  * zero diagonal (QT[l, j] = Q0[j, l]); a_vec = c_loop * rowsum(D0) (DB) or c_loop * rowsum(Q0) (Q).
+ * The diagonal needs no test: its D0 / QT entry is 0, and for `min` p_ij < p_ij is false.
  * Global size with PRCL_PANEL (ceil(M / PRCL_ROWS), ceil(N / PRCL_VEC)): dimension 0 runs over
  * row blocks so that consecutive work-groups reuse the same panels from cache; row-major
  * (ceil(N / PRCL_VEC), ceil(M / PRCL_ROWS)): neighbouring work-items, neighbouring columns.
  * --------------------------------------------------------------------------------------- */
-#ifndef PRCL_SIDE_Q
-#define PRCL_SIDE_Q 0
-#endif
-#ifndef PRCL_PANEL
-#define PRCL_PANEL 1
-#endif
 
 /* Xp = panels of the R x C row-major X. Global size (ceil(C / PRCL_VEC), R). */
 __kernel void prcl_pack_panels(const int R, const int C, __global const float *restrict X,
@@ -98,16 +202,82 @@ __kernel void prcl_pack_panels(const int R, const int C, __global const float *r
     if (k >= R || jb * PRCL_VEC >= C)
         return;
     const int j0 = jb * PRCL_VEC;
-    PRCL_FLOATV v = PRCL_LOADV(X + (size_t)k * C + j0);      /* slack covers the overrun */
-    if (j0 + PRCL_VEC > C) {
-        float lanes[PRCL_VEC];
-        PRCL_STOREV(v, lanes);
-        for (int t = C - j0; t < PRCL_VEC; ++t)
-            lanes[t] = 0.0f;
-        v = PRCL_LOADV(lanes);
-    }
-    PRCL_STOREV(v, Xp + ((size_t)jb * R + k) * PRCL_VEC);
+    __global const float *src = X + (size_t)k * C + j0;
+    __global float *dst = Xp + ((size_t)jb * R + k) * PRCL_VEC;
+    const int lanes = min(PRCL_VEC, C - j0);
+    for (int t = 0; t < PRCL_VEC; ++t)
+        dst[t] = t < lanes ? src[t] : 0.0f;
 }
+
+#if PRCL_PANEL && PRCL_ALIGNED
+#define PRCL_LOAD_B(k) (bv[(k)])
+#else
+#define PRCL_LOAD_B(k) PRCL_LOADV(bp + (size_t)(k) * PRCL_B_STRIDE)
+#endif
+
+/* Per-row state: the row of A, the sums, and what the method needs. */
+#if PRCL_MIN
+#define PRCL_ROW_EXTRA(r) const PRCL_FLOATV self##r = PRCL_LOADV(P + (size_t)min(i0 + (r), M - 1) * N + j0);
+#elif PRCL_SIDE_Q
+#define PRCL_ROW_EXTRA(r) float sq##r = 0.0f;
+#else
+#define PRCL_ROW_EXTRA(r)
+#endif
+#define PRCL_DECL(r) \
+    __global const float *arow##r = A + (size_t)min(i0 + (r), M - 1) * K; \
+    PRCL_FLOATV loop##r = (PRCL_FLOATV)(0.0f), excl##r = (PRCL_FLOATV)(0.0f); \
+    PRCL_ROW_EXTRA(r)
+
+#if PRCL_LOOP
+#define PRCL_LOOP_ACC(r, a) loop##r = (a) * b + loop##r;
+#else
+#define PRCL_LOOP_ACC(r, a)
+#endif
+
+/* One k for row r (b: the vector operand at k). */
+#if PRCL_MIN && PRCL_SIDE_Q
+#define PRCL_STEP(r) { const PRCL_FLOATV a = (PRCL_FLOATV)(arow##r[k]); PRCL_LOOP_ACC(r, a) \
+    excl##r = (self##r < a) ? excl##r + omb : excl##r; }
+#elif PRCL_MIN && PRCL_DB_W
+#define PRCL_STEP(r) { const PRCL_FLOATV w = (PRCL_FLOATV)(arow##r[k]); PRCL_LOOP_ACC(r, w) \
+    excl##r = (self##r < b) ? excl##r + w : excl##r; }
+#elif PRCL_MIN
+#define PRCL_STEP(r) { const float a = arow##r[k]; PRCL_LOOP_ACC(r, (PRCL_FLOATV)(a)) \
+    excl##r = (self##r < b) ? excl##r + (PRCL_FLOATV)(1.0f - a) : excl##r; }
+#elif PRCL_SIDE_Q
+#define PRCL_STEP(r) { const float a = arow##r[k]; const float a2 = a * a; sq##r += a2; \
+    PRCL_LOOP_ACC(r, (PRCL_FLOATV)(a)) excl##r = (PRCL_FLOATV)(a2) * b + excl##r; }
+#else
+#define PRCL_STEP(r) { const PRCL_FLOATV a = (PRCL_FLOATV)(arow##r[k]); PRCL_LOOP_ACC(r, a) \
+    excl##r = a * b2 + excl##r; }
+#endif
+
+/* The exclusion sum of row r as the formula above wants it. */
+#if PRCL_MIN
+#define PRCL_EXCL(r) excl##r
+#elif PRCL_SIDE_Q
+#define PRCL_EXCL(r) ((PRCL_FLOATV)(sq##r) - pij * pij - excl##r)
+#else
+#define PRCL_EXCL(r) (acc_sq - pij * pij - excl##r)
+#endif
+#if PRCL_DB_W && PRCL_LOOP
+#define PRCL_LOOPSUM(r) (csum - loop##r)
+#else
+#define PRCL_LOOPSUM(r) loop##r
+#endif
+#if PRCL_SIDE_Q
+#define PRCL_ABASE(r) acol
+#else
+#define PRCL_ABASE(r) ((PRCL_FLOATV)(a_vec[i0 + (r)]))
+#endif
+#if PRCL_MIN
+#define PRCL_PIJ(r)
+#else
+#define PRCL_PIJ(r) const PRCL_FLOATV pij = PRCL_LOADV(P + (size_t)(i0 + (r)) * N + j0);
+#endif
+#define PRCL_OUT(r) if (i0 + (r) < M) { PRCL_PIJ(r) \
+    prcl_store_block(num, den, shat, (size_t)(i0 + (r)) * N + j0, lanes, \
+                     c_loop * PRCL_LOOPSUM(r), PRCL_ABASE(r) + c_excl * PRCL_EXCL(r)); }
 
 __kernel void prcl_reduce(const int M, const int N, const int K,
                           __global const float *restrict A,
@@ -131,38 +301,21 @@ __kernel void prcl_reduce(const int M, const int N, const int K,
     __global const float *bp = B + (size_t)jb * PRCL_VEC;
 #define PRCL_B_STRIDE N
 #endif
+#if PRCL_PANEL && PRCL_ALIGNED
+    __global const PRCL_FLOATV *bv = (__global const PRCL_FLOATV *)bp;
+#endif
     const int j0 = jb * PRCL_VEC;
     if (j0 >= N || i0 >= M)
         return;
-    __global const float *arow[PRCL_ROWS];
-    PRCL_FLOATV acc_loop[PRCL_ROWS], acc_excl[PRCL_ROWS];
-#if PRCL_MIN
-    PRCL_FLOATV self[PRCL_ROWS];
-#endif
-#if !PRCL_MIN && PRCL_SIDE_Q
-    float acc_sq[PRCL_ROWS];
-#endif
-    for (int r = 0; r < PRCL_ROWS; ++r) {
-        const int i = min(i0 + r, M - 1);
-        arow[r] = A + (size_t)i * K;
-        acc_loop[r] = (PRCL_FLOATV)(0.0f);
-        acc_excl[r] = (PRCL_FLOATV)(0.0f);
-#if PRCL_MIN
-        self[r] = PRCL_LOADV(P + (size_t)i * N + j0);
-#endif
-#if !PRCL_MIN && PRCL_SIDE_Q
-        acc_sq[r] = 0.0f;
-#endif
-    }
+    PRCL_FOR_ROWS(PRCL_DECL)
 #if !PRCL_MIN && !PRCL_SIDE_Q
     PRCL_FLOATV acc_sq = (PRCL_FLOATV)(0.0f);
 #endif
-#ifndef PRCL_UNROLL
-#define PRCL_UNROLL 1
+#if PRCL_DB_W && PRCL_LOOP
+    PRCL_FLOATV csum = (PRCL_FLOATV)(0.0f);
 #endif
-#pragma unroll PRCL_UNROLL
     for (int k = 0; k < K; ++k) {
-        const PRCL_FLOATV b = PRCL_LOADV(bp + (size_t)k * PRCL_B_STRIDE);
+        const PRCL_FLOATV b = PRCL_LOAD_B(k);
 #if !PRCL_MIN && !PRCL_SIDE_Q
         const PRCL_FLOATV b2 = b * b;
         acc_sq += b2;
@@ -170,23 +323,10 @@ __kernel void prcl_reduce(const int M, const int N, const int K,
 #if PRCL_MIN && PRCL_SIDE_Q
         const PRCL_FLOATV omb = 1.0f - b;
 #endif
-        for (int r = 0; r < PRCL_ROWS; ++r) {
-            const float a = arow[r][k];
-#if PRCL_LOOP
-            acc_loop[r] = fma((PRCL_FLOATV)(a), b, acc_loop[r]);
+#if PRCL_DB_W && PRCL_LOOP
+        csum += b;
 #endif
-#if PRCL_MIN && !PRCL_SIDE_Q
-            acc_excl[r] += select((PRCL_FLOATV)(0.0f), (PRCL_FLOATV)(1.0f - a), isless(self[r], b));
-#elif PRCL_MIN
-            acc_excl[r] += select((PRCL_FLOATV)(0.0f), omb, isless(self[r], (PRCL_FLOATV)(a)));
-#elif !PRCL_SIDE_Q
-            acc_excl[r] = fma((PRCL_FLOATV)(a), b2, acc_excl[r]);
-#else
-            const float a2 = a * a;
-            acc_sq[r] += a2;
-            acc_excl[r] = fma((PRCL_FLOATV)(a2), b, acc_excl[r]);
-#endif
-        }
+        PRCL_FOR_ROWS(PRCL_STEP)
     }
     const int lanes = min(PRCL_VEC, N - j0);
 #if PRCL_SIDE_Q
@@ -195,26 +335,5 @@ __kernel void prcl_reduce(const int M, const int N, const int K,
         acol_lanes[t] = a_vec[min(j0 + t, N - 1)];
     const PRCL_FLOATV acol = PRCL_LOADV(acol_lanes);
 #endif
-    for (int r = 0; r < PRCL_ROWS; ++r) {
-        const int i = i0 + r;
-        if (i >= M)
-            break;
-#if PRCL_MIN
-        const PRCL_FLOATV excl = acc_excl[r];
-#else
-        const PRCL_FLOATV pij = PRCL_LOADV(P + (size_t)i * N + j0);
-#if PRCL_SIDE_Q
-        const PRCL_FLOATV excl = (PRCL_FLOATV)(acc_sq[r]) - pij * pij - acc_excl[r];
-#else
-        const PRCL_FLOATV excl = acc_sq - pij * pij - acc_excl[r];
-#endif
-#endif
-#if PRCL_SIDE_Q
-        const PRCL_FLOATV abase = acol;
-#else
-        const PRCL_FLOATV abase = (PRCL_FLOATV)(a_vec[i]);
-#endif
-        prcl_store_block(num, den, shat, (size_t)i * N + j0, lanes, c_loop * acc_loop[r],
-                         abase + c_excl * excl);
-    }
+    PRCL_FOR_ROWS(PRCL_OUT)
 }

@@ -14,8 +14,14 @@ scipy numpy.matmul is used with row-block temporaries.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
+from .errors import InputError
+
+#: ``scipy`` / ``numpy``: which host GEMM the blas path uses (default: scipy where installed).
+HOST_BLAS_ENV = "PRCL_HOST_BLAS"
 #: Rows per block of the numpy.matmul fallback (large: every call packs the whole right operand).
 FALLBACK_BLOCK_ROWS = 1024
 
@@ -46,6 +52,11 @@ class HostSums:
         self.c_loop_db, self.c_excl_db = float(c_loop_db), float(c_excl_db)
         self.c_loop_q, self.c_excl_q = float(c_loop_q), float(c_excl_q)
         self.excl = excl
+        if use_scipy is None:
+            env = os.environ.get(HOST_BLAS_ENV, "").strip().lower()
+            if env not in ("", "scipy", "numpy"):
+                raise InputError(f"{HOST_BLAS_ENV} must be scipy or numpy, got {env!r}")
+            use_scipy = None if env == "" else env == "scipy"
         sgemm = _scipy_sgemm() if use_scipy in (None, True) else None
         if use_scipy and sgemm is None:
             raise ImportError("scipy.linalg.blas is not available")

@@ -209,6 +209,15 @@ class OpenCLStepper:
         return out
 
     def result(self) -> np.ndarray:
+        """The final iterate P, copied out at the end of a run: everything else is released
+        first, so that the copy does not add to the peak memory (on CPU devices every buffer
+        is host memory). The stepper cannot step after this; close() releases P."""
+        self.reducer.release()
+        for name in ("shat", "S", "den"):
+            buf = getattr(self, name, None)
+            if buf is not None:
+                buf.release()
+                setattr(self, name, None)
         return self.read("P")
 
     def _release_buffers(self):

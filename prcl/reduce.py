@@ -9,9 +9,9 @@ Two paths compute the same numbers (tests/test_reduce.py holds both to the float
 
 - ``"opencl"``: everything in the register-blocked kernels of kernels/reduce.cl (any device);
 - ``"blas"``: the GEMM-shaped sums in the host BLAS (numpy / scipy) on the mapped device
-  buffers (prcl/blas.py), the `min` comparison sums in OpenCL (panel kernel). Zero-copy only
-  on CPU devices, where it is the default for both methods because it measured faster
-  (benchmarks/README.md).
+  buffers (prcl/blas.py); for `min` only D0 @ P, the comparison sums and the query side's
+  loop sum in OpenCL (panel kernels). Zero-copy only on CPU devices, where it is the default
+  for `mul` because it measured faster (benchmarks/README.md); `min` defaults to ``opencl``.
 
 The path is chosen by the ``path`` argument, else the environment variable ``PRCL_REDUCE_PATH``
 (``opencl`` / ``blas``), else :func:`default_path`.
@@ -41,27 +41,18 @@ class Plan:
     vec: columns per work-item (float vector width); rows: rows per work-item; local0:
     work-items per group along the columns; panel: read the vector operand (P for the
     database side, Q0^T for the query side) from a packed panel layout (kernels/reduce.cl,
-    prcl_reduce with PRCL_PANEL) instead of row-major. for_device's CPU choice is the winner of
-    benchmarks/tune_plan.py on PoCL (see benchmarks/README.md for the table).
+    prcl_reduce with PRCL_PANEL) instead of row-major. :meth:`for_device` looks the device up
+    in :data:`PLAN_TABLE` (measured with benchmarks/tune_plan.py, see benchmarks/README.md).
     """
     vec: int = 16
-    rows: int = 3
+    rows: int = 8
     local0: int = 4
     panel: bool = True
 
     @staticmethod
     def for_device(handle, method: str = "mul") -> "Plan":
-        if handle.is_cpu:
-            # measured (benchmarks/README.md): float16 x 3 rows wins on PoCL >= 3.1 (LLVM 15);
-            # the PyPI wheel's PoCL 3.0-rc2 (LLVM 14) runs float16 2.4x slower than float8 x 4
-            import re
-            m = re.search(r"PoCL (\d+)\.(\d+)", str(getattr(handle.device.platform, "version", "")))
-            if m and (int(m.group(1)), int(m.group(2))) < (3, 1):
-                return Plan(vec=8, rows=4, local0=8, panel=True)
-            return Plan(vec=16, rows=3, local0=4, panel=True)
-        # GPUs: narrow vectors so neighbouring work-items read neighbouring memory (coalesced),
-        # many work-items per group; the D / Q scalar of a row is a broadcast.
-        return Plan(vec=4, rows=4, local0=64, panel=False)
+        return lookup_plan(device_kind(handle), _platform_version(handle),
+                           _native_float_width(handle), method)
 
     def check(self):
         if self.vec not in (2, 4, 8, 16):
@@ -75,16 +66,70 @@ class Plan:
         return self
 
 
+#: The per-device plan table: the first row whose device kind, platform-version substring,
+#: minimum native float vector width and method ("*" = any) match gives the Plan.
+#: Measured with benchmarks/tune_plan.py --size 2133x2253 --devices 0:0,1:0 (GFLOP per CPU-second
+#: of the pure-OpenCL reducer, 2-core AVX-512 Xeon, benchmarks/README.md): with the kernels of
+#: kernels/reduce.cl (unrolled rows, no built-in calls in the k loop) both PoCL builds peak at
+#: float16 x 8-10 rows, panels, for both methods (PoCL 3.1: mul 67-72, min 78-80; the wheel's
+#: 3.0-rc2: mul 76-79, min 84-85; float8 rows lose 15-30 %, row-major 85-97 %).
+#: CPUs with narrower native vectors (AVX2: 16 256-bit registers) keep the float16 x 3 plan
+#: measured on a Zen 1 with the previous kernels (not re-measured). GPUs: narrow vectors so
+#: neighbouring work-items read neighbouring memory (coalesced), many work-items per group.
+PLAN_TABLE = (
+    # (kind, platform version contains, min native float width, method, plan)
+    ("CPU", "PoCL 3.1", 16, "*", Plan(vec=16, rows=8, local0=4, panel=True)),
+    ("CPU", "PoCL 3.0", 16, "*", Plan(vec=16, rows=8, local0=4, panel=True)),
+    ("CPU", "*", 16, "*", Plan(vec=16, rows=8, local0=4, panel=True)),
+    ("CPU", "*", 0, "*", Plan(vec=16, rows=3, local0=4, panel=True)),
+    ("*", "*", 0, "*", Plan(vec=4, rows=4, local0=64, panel=False)),
+)
+
+
+def device_kind(handle) -> str:
+    """'CPU', 'GPU' or 'ACC' (accelerators and anything else are planned like GPUs)."""
+    if handle.is_cpu:
+        return "CPU"
+    cl = handle.cl
+    return "GPU" if handle.device.type & cl.device_type.GPU else "ACC"
+
+
+def _platform_version(handle) -> str:
+    return str(getattr(handle.device.platform, "version", "") or "")
+
+
+def _native_float_width(handle) -> int:
+    try:
+        return int(handle.device.native_vector_width_float)
+    except Exception:          # noqa: BLE001 - a driver without the query
+        return 0
+
+
+def lookup_plan(kind: str, version: str, native_width: int, method: str) -> Plan:
+    """The first PLAN_TABLE row that matches (there is always one: the last row matches all)."""
+    for k, v, width, m, plan in PLAN_TABLE:
+        if (k in ("*", kind) and (v == "*" or v in version) and native_width >= width
+                and m in ("*", method)):
+            return plan
+    raise AssertionError("PLAN_TABLE has no catch-all row")    # pragma: no cover
+
+
 def default_path(handle, method: str = "mul") -> str:
-    """``blas`` on CPU devices (zero-copy maps, tuned host GEMM; for `min` the loop sums in BLAS
-    and the comparison sums in the panel kernel: 1.83x vs 2.13x the numpy `mul` iteration for
-    the fused OpenCL kernel at 2133 x 2253, benchmarks/README.md), else ``opencl``."""
+    """``blas`` for `mul` on CPU devices (zero-copy maps, tuned host GEMM), else ``opencl``:
+    for `min` the fused kernels (loop and comparison sums of a side in one pass) beat the
+    BLAS loop sums + comparison kernels on both PoCL builds (benchmarks/README.md)."""
     env = os.environ.get(PATH_ENV, "").strip().lower()
     if env:
         if env not in PATHS:
             raise InputError(f"{PATH_ENV} must be one of {', '.join(PATHS)}, got {env!r}")
         return env
-    return "blas" if handle.is_cpu else "opencl"
+    return "blas" if handle.is_cpu and method == "mul" else "opencl"
+
+
+def panels_aligned(handle, vec: int) -> bool:
+    """Whether every buffer starts aligned for float``vec`` (the kernels then read panels by an
+    aligned vector dereference instead of the vloadN built-in)."""
+    return int(handle.device.mem_base_addr_align) >= 32 * vec
 
 
 def _alloc(handle, nfloats, read_only=False):
@@ -147,7 +192,9 @@ def empty_matrix(handle, M: int, N: int):
 class _Side:
     """One intra-set matrix: device buffer (+ a host view when the BLAS path needs it)."""
 
-    def __init__(self, handle, A, name, normalize, transpose_if_asym, want_host):
+    def __init__(self, handle, A, name, normalize, transpose_if_asym, want_host, complement=False):
+        """complement: hold W = 1 - X (diagonal 1) instead of X, for the database side of `min`
+        on the opencl path (kernels/reduce.cl, PRCL_DB_W); rowsum is still that of X."""
         cl = handle.cl
         n = A.shape[0]
         lo, scale = normalization(A, name, normalize)
@@ -155,7 +202,6 @@ class _Side:
         self.buf = _alloc(handle, n * n + SLACK_FLOATS, read_only=False)
         self.host = None
         self._hostcopy = None
-        self.panels = None          # packed copy of the matrix, where a second layout is needed
         if handle.is_cpu:
             flat, _ = cl.enqueue_map_buffer(handle.queue, self.buf,
                                             cl.map_flags.READ | cl.map_flags.WRITE,
@@ -171,6 +217,9 @@ class _Side:
         # of the stored QT when transposed, else its row sums (symmetric)
         self.rowsum = (X.sum(axis=0, dtype=np.float64) if transpose
                        else X.sum(axis=1, dtype=np.float64))
+        if complement:
+            for r0 in range(0, n, 1024):           # in place, row blocks: no temporary
+                np.subtract(np.float32(1.0), X[r0:r0 + 1024], out=X[r0:r0 + 1024])
         if handle.is_cpu:
             if want_host:
                 self.host = X                 # stays mapped (kernels only read the buffer)
@@ -190,9 +239,6 @@ class _Side:
         self.buf = buf
 
     def release(self, handle):
-        if self.panels is not None:
-            self.panels.release()
-            self.panels = None
         if self.host is not None and self._hostcopy is None:
             self._map.base.release(handle.queue)
             self._map = None
@@ -229,7 +275,10 @@ class DenseReducer:
                 ("S_q", S_q, "q", params.w_loop_q, params.w_excl_q, N)):
             if A is None:
                 continue
-            side = _Side(handle, A, name, params.normalize, name == "S_q", want_host=blas)
+            # the host BLAS reads D0 (and for `mul` Q0^T); `min` sums S_q's loop in the kernel
+            host = blas and (kname == "db" or not is_min)
+            side = _Side(handle, A, name, params.normalize, name == "S_q", want_host=host,
+                         complement=is_min and not blas and kname == "db")
             c_loop = w_loop / (n - 1)
             a_vec = (c_loop * side.rowsum).astype(np.float32)
             try:
@@ -240,10 +289,10 @@ class DenseReducer:
                 raise
             self.sides.append((kname, side, abuf, np.float32(c_loop),
                                np.float32(w_excl / (n - 1)), a_vec))
-        if blas and self.sides:
+        db = next((s for s in self.sides if s[0] == "db"), None)
+        q = None if is_min else next((s for s in self.sides if s[0] == "q"), None)
+        if blas and (db is not None or q is not None):
             from .blas import HostSums
-            db = next((s for s in self.sides if s[0] == "db"), None)
-            q = next((s for s in self.sides if s[0] == "q"), None)
             self._host = HostSums(
                 M, N,
                 None if db is None else db[1].host, None if db is None else db[5],
@@ -251,14 +300,19 @@ class DenseReducer:
                 None if q is None else q[1].host, None if q is None else q[5],
                 0.0 if q is None else q[3], 0.0 if q is None else q[4],
                 excl=not is_min, use_scipy=use_scipy)
-        # kernels: every side on the opencl path; only the comparison sums on the blas path
+        # kernels: every side on the opencl path; on the blas path for `min` the comparison
+        # sums, and the query side's loop sum too (fused: cheaper than its GEMM, and S_q is
+        # then held once, as panels)
         self.panel = self.plan.panel and (not blas or is_min)
+        aligned = int(panels_aligned(handle, self.plan.vec))
         if not blas or is_min:
             for idx, (kname, *_rest) in enumerate(self.sides):
                 defines = {"PRCL_VEC": self.plan.vec, "PRCL_ROWS": self.plan.rows,
                            "PRCL_MIN": int(is_min), "PRCL_FIRST": int(idx == 0),
-                           "PRCL_LOOP": int(not blas), "PRCL_SIDE_Q": int(kname == "q"),
-                           "PRCL_PANEL": int(self.panel)}
+                           "PRCL_LOOP": int(not blas or kname == "q"),
+                           "PRCL_SIDE_Q": int(kname == "q"), "PRCL_PANEL": int(self.panel),
+                           "PRCL_ALIGNED": aligned,
+                           "PRCL_DB_W": int(is_min and not blas and kname == "db")}
                 self._kernels.append(handle.kernel([KERNEL_FILE], "prcl_reduce", defines))
                 self._defines = defines
         if self.panel and self.sides:
@@ -276,10 +330,7 @@ class DenseReducer:
                 self._pack(h.queue, (nb, self.N), None, np.int32(self.N), np.int32(self.N),
                            side.buf, qp)
                 h.queue.finish()
-                if side.host is None:
-                    side.replace_buffer(h, qp)
-                else:       # the host BLAS reads the row-major Q0^T: keep both layouts
-                    side.panels = qp
+                side.replace_buffer(h, qp)       # (the host BLAS never reads Q0^T here)
 
     @property
     def has_sums(self) -> bool:
@@ -288,7 +339,7 @@ class DenseReducer:
     @property
     def description(self) -> str:
         if self.path == "blas" and self._host is not None:
-            extra = " + OpenCL comparison sums" if self._kernels else ""
+            extra = " + OpenCL comparison sums and S_q loop sums" if self._kernels else ""
             return f"blas ({self._host.backend}{extra})"
         p = self.plan
         return f"opencl (vec={p.vec}, rows={p.rows}, local0={p.local0}{', panels' if self.panel else ''})"
@@ -296,8 +347,8 @@ class DenseReducer:
     @staticmethod
     def nbytes(M, N, has_db, has_q) -> int:
         """Device bytes this reducer holds at most (the matrices, their row-sum vectors, and
-        the packed iterate of the panel plan or the P^2 buffer of the BLAS path; for `min` on
-        the BLAS path S_q is held twice, row-major for the BLAS and packed for the kernel)."""
+        the packed iterate of the panel plan; S_q counts twice: while it is packed into panels
+        the row-major copy is still alive)."""
         pad = -(-N // SLACK_FLOATS) * SLACK_FLOATS
         return 4 * ((M * M + M + SLACK_FLOATS) * bool(has_db)
                     + (2 * N * pad + N + SLACK_FLOATS) * bool(has_q)
@@ -331,7 +382,7 @@ class DenseReducer:
                 B = self._panels if self.panel else P
             else:                           # A = P, B = Q0^T (N x N)
                 A, K = P, N
-                B = side.buf if side.panels is None else side.panels
+                B = side.buf
             if self.panel:
                 grid, local = (g1, -(-g0 // l0) * l0), (1, l0)
             else:

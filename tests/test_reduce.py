@@ -35,6 +35,7 @@ PATHS = [("opencl", None, None),
          ("opencl", None, Plan(vec=8, rows=8, local0=8, panel=False)),
          ("opencl", None, Plan(vec=8, rows=5, local0=2, panel=True)),
          ("opencl", None, Plan(vec=2, rows=3, local0=1, panel=True)),
+         ("opencl", None, Plan(vec=16, rows=16, local0=2, panel=True)),   # the most rows
          ("blas", False, None)]
 if HAVE_SCIPY:
     PATHS.append(("blas", True, None))
@@ -146,10 +147,74 @@ def test_path_env_and_errors(cl_handle, monkeypatch):
         DenseReducer(cl_handle, 9, 11, np.ones((9, 9)), S_q, params)
 
 
-def test_default_path_on_cpu_is_blas(cl_handle):
+def test_default_path_is_blas_only_for_mul_on_cpu(cl_handle):
     from prcl.reduce import default_path
+    assert default_path(cl_handle, "mul") == ("blas" if cl_handle.is_cpu else "opencl")
+    assert default_path(cl_handle, "min") == "opencl"
+
+
+def test_plan_table():
+    from prcl.reduce import PLAN_TABLE, lookup_plan
+    assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.1+debian  Linux", 16, "min") == Plan(16, 8, 4, True)
+    assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.0-rc2  Linux", 16, "mul") == Plan(16, 8, 4, True)
+    assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.0-rc2  Linux", 8, "mul") == Plan(16, 3, 4, True)
+    assert lookup_plan("CPU", "Intel(R) OpenCL", 16, "mul") == Plan(16, 8, 4, True)
+    assert lookup_plan("GPU", "OpenCL 3.0 CUDA 12.4", 4, "min") == Plan(4, 4, 64, False)
+    assert lookup_plan("ACC", "", 0, "mul") == Plan(4, 4, 64, False)
+    for *_key, plan in PLAN_TABLE:
+        assert plan.check() is plan
+
+
+def test_plan_for_device_is_the_table_row(cl_handle):
+    from prcl.reduce import device_kind, lookup_plan
     for method in ("mul", "min"):
-        assert default_path(cl_handle, method) == ("blas" if cl_handle.is_cpu else "opencl")
+        want = lookup_plan(device_kind(cl_handle), cl_handle.device.platform.version,
+                           cl_handle.device.native_vector_width_float, method)
+        assert Plan.for_device(cl_handle, method) == want
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("path", ["opencl", "blas"])
+@pytest.mark.parametrize("M,N", [(33, 47), (9, 17)])
+def test_unaligned_panel_loads(cl_handle, monkeypatch, M, N, method, path):
+    """The vloadN fallback of the panel loads (devices whose buffers are not float16-aligned)."""
+    import prcl.reduce as reduce_mod
+    monkeypatch.setattr(reduce_mod, "panels_aligned", lambda handle, vec: False)
+    S, S_db, S_q = random_problem(M, N, seed=M + 3 * N)
+    P = np.random.default_rng(N).random((M, N)).astype(np.float32)
+    P[:, 1] = P[0, 1]                                          # exact ties in a column ...
+    P[2, :] = P[2, 0]                                          # ... and in a row
+    params = make_params(method=method)
+    num, den = _one_call(cl_handle, S, S_db, S_q, P, params, path, None, Plan(16, 8, 4, True))
+    err = np.abs(num.astype(np.float64) / den - _reference(S, S_db, S_q, P, method)).max()
+    assert err < TOL_STEP, f"max abs error {err:.3g}"
+
+
+def test_min_kernels_define_what_the_path_needs(cl_handle):
+    """opencl `min` holds W = 1 - D0 for the database side (PRCL_DB_W); the blas path fuses the
+    query side's loop sum into its kernel and keeps S_q once (packed), never row-major too."""
+    S, S_db, S_q = random_problem(21, 34, seed=4)
+    params = make_params(method="min")
+    red = DenseReducer(cl_handle, 21, 34, S_db, S_q, params, path="opencl")
+    try:
+        db = next(side for k, side, *_ in red.sides if k == "db")
+        assert db.host is None
+        W = np.empty(21 * 21 + SLACK_FLOATS, dtype=np.float32)
+        cl_handle.cl.enqueue_copy(cl_handle.queue, W, db.buf)
+        D0 = normalized_float32(S_db, "S_db", True)
+        np.fill_diagonal(D0, 0.0)
+        assert np.array_equal(W[:21 * 21].reshape(21, 21), np.float32(1) - D0)
+    finally:
+        red.release()
+    if not cl_handle.is_cpu:
+        return
+    red = DenseReducer(cl_handle, 21, 34, S_db, S_q, params, path="blas")
+    try:
+        sides = {k: side for k, side, *_ in red.sides}
+        assert sides["db"].host is not None and sides["q"].host is None
+        assert red._host.QT is None and red._host.D0 is not None
+    finally:
+        red.release()
 
 
 def test_device_matrix_slack_is_zero(cl_handle):
