@@ -9,9 +9,10 @@ from .device import devices
 from .optimize import Result, optimize
 from .descriptors import optimize_descriptors
 from .seqconv import seqconv
+from .online import Online, OnlineResult, online_replay
 from . import baselines, metrics
 
 __version__ = "0.1.0"
 
-__all__ = ["optimize", "optimize_descriptors", "seqconv", "devices", "metrics", "Result", "PrclError", "InputError",
+__all__ = ["optimize", "optimize_descriptors", "seqconv", "Online", "OnlineResult", "online_replay", "devices", "metrics", "Result", "PrclError", "InputError",
            "DeviceError", "BuildError", "DeviceMemoryError", "DivergenceError", "__version__"]

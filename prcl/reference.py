@@ -245,3 +245,279 @@ def enhanced(S, enhance, L: int = 11, causal: bool = False, R: int = 10) -> np.n
     if enhance == "seqslam":
         return normalize(seqslam(S, L, R, causal), "seqslam(S)")
     raise InputError(f"enhance must be 'contrast' or 'seqslam', got {enhance!r}")
+
+
+# --- SPEC 8: online operation ---
+# The online protocol of prcl/online.py in float64, written for clarity: explicit windows,
+# explicit loops over the active columns. backend="numpy" of prcl.Online / online_replay runs
+# it; the tests hold the OpenCL path to it.
+
+from .errors import DivergenceError  # noqa: E402
+from .params import DIVERGENCE_THRESHOLD, backoff  # noqa: E402
+
+
+def online_line_offsets(L: int, causal: bool, lag: int):
+    """(dcol, drow) of SPEC 3's lines for online use: query offsets d = -(L-1-g) .. g with
+    g = 0 (causal) or g = min(lag, L // 2) (centred once L // 2 later queries are in: at the
+    answer, a column's line never reaches a query that has not arrived)."""
+    from .params import SLOPES_TENTHS
+    from .seqlines import round_half_away
+    g = 0 if causal else min(int(lag), L // 2)
+    d = np.arange(-(L - 1 - g), g + 1, dtype=np.int64)
+    drow = np.array([[round_half_away(p * int(dd), 10) for dd in d] for p in SLOPES_TENTHS],
+                    dtype=np.int32)
+    return d.astype(np.int32), drow
+
+
+def local_zscore(s, R: int = 10) -> np.ndarray:
+    """SPEC 7's contrast enhancement of one query column, before its global shift:
+    -DD_i = (s_i - mean) / std over rows max(0, i - R//2) .. min(M - 1, i + R//2) (ddof = 1;
+    0 where the window is constant or has one row). -DD does not depend on how s was
+    normalised (an affine map with positive slope), so it is column-local."""
+    s = np.asarray(s, dtype=np.float64)
+    M, h = s.shape[0], R // 2
+    out = np.zeros(M)
+    for i in range(M):
+        v = s[max(0, i - h):min(M - 1, i + h) + 1]
+        if v.shape[0] < 2 or np.all(v == v[0]):
+            continue
+        out[i] = (s[i] - v.mean()) / v.std(ddof=1)
+    return out
+
+
+class _RunningRange:
+    """A min-max normalisation whose range is fixed (lo, hi) or the running min / max of every
+    value seen so far. scale = 1 / (hi - lo), or 1 while the range is a single value."""
+
+    def __init__(self, fixed=None):
+        self.fixed = fixed
+        self.lo, self.hi = (None, None) if fixed is None else (float(fixed[0]), float(fixed[1]))
+
+    def update(self, values) -> bool:
+        """Take in new values; True if the range changed (never for a fixed range)."""
+        v = np.asarray(values, dtype=np.float64)
+        if self.fixed is not None or v.size == 0:
+            return False
+        lo, hi = float(v.min()), float(v.max())
+        if self.lo is not None:
+            lo, hi = min(lo, self.lo), max(hi, self.hi)
+        changed = (lo, hi) != (self.lo, self.hi)
+        self.lo, self.hi = lo, hi
+        return changed
+
+    @property
+    def scale(self) -> float:
+        return 1.0 / (self.hi - self.lo) if self.lo is not None and self.hi > self.lo else 1.0
+
+    def __call__(self, x):
+        return (np.asarray(x, dtype=np.float64) - self.lo) * self.scale
+
+
+class OnlineReference:
+    """SPEC 8, the protocol of prcl.Online, in float64.
+
+    State: the window of the last W query columns (raw values, iterates), the raw S_q among
+    them, running normalisation ranges, the current sequence weight. At the arrival of
+    query t (:meth:`add`):
+
+    1. normalisation: S_hat_t = (s_t - lo) / (hi - lo) with the running min / max of every
+       s seen (or ``s_range``); when the range widens, every stored iterate x (and the
+       far-field sums) is mapped to the new units, x -> (x (hi' - lo') + lo' - lo) / (hi - lo).
+       With ``enhance="contrast"`` s_t is replaced by its local z-score first (SPEC 7).
+       Q = norm(S_q) likewise over every s_q value seen (or ``q_range``).
+    2. column t joins the window with P = S_hat_t; past W columns the oldest one leaves
+       (its final iterate is added to the far-field sums acc1 = sum p, acc2 = sum p^2).
+    3. the active columns are the newest A (all columns of the window while t < warmup);
+       the others are frozen: fixed values for the lines and the query-side sums.
+    4. sweeps (budget: ``sweeps``; ``max_iter`` while t < warmup): one synchronous update of
+       the active columns (SPEC 2 from the current iterate); delta = max |S - P| over them;
+       delta > 2 (or non-finite) with w > 0 is a divergence (SPEC 4): w backs off, every
+       window column returns to its S_hat and the budget restarts; else S is committed and
+       delta < tol ends the arrival.
+    5. the answer is a copy of column t - lag (t >= lag).
+
+    The factors of an active node (i, j), SPEC 2 with these sets:
+    - database side: exactly SPEC 2 (sums over k of column j only);
+    - query side: the other window columns l, weights Q_jl and 1 - Q_jl, coefficients
+      w / (n_q - 1) with n_q = max(t + 1, q_count) (at least 2); with ``q_far`` the queries
+      that left the window count as well, with the assumed similarity qbar = norm(mean of
+      every s_q seen): loop + qbar acc1_i (num) and qbar n_out (den), `mul` exclusion
+      + (1 - qbar) acc2_i; `min` has no far-field exclusion (it needs the old values);
+    - sequence: SPEC 3's lines with query offsets :func:`online_line_offsets`, samples outside
+      the window (older than its first or newer than query t) or outside 0..M-1 dropped.
+    """
+
+    def __init__(self, D, params, *, lag, window, active, sweeps, warmup, q_count, q_far,
+                 causal, s_range=None, q_range=None, enhance=None, R: int = 10, M=None):
+        self.params = params
+        self.D = None if D is None else np.asarray(D, dtype=np.float64)
+        self.M = self.D.shape[0] if self.D is not None else M
+        if self.D is not None:
+            n = self.D.shape[0]
+            self.D0 = self.D * (1.0 - np.eye(n))                 # sums over k != i
+            self.W_db = (1.0 - self.D) * (1.0 - np.eye(n))       # (1 - D_ik), k != i
+        self.lag, self.W, self.A, self.K = int(lag), int(window), int(active), int(sweeps)
+        self.warmup, self.q_count, self.q_far = int(warmup), int(q_count), bool(q_far)
+        self.enhance, self.R = enhance, R
+        self.dcol, self.drow = online_line_offsets(params.L, causal, lag)
+        self.s_norm = _RunningRange(s_range if params.normalize else (0.0, 1.0))
+        self.q_norm = _RunningRange(q_range if params.normalize else (0.0, 1.0))
+        self.q_sum, self.q_n = 0.0, 0
+        self.w = params.w_seq if params.seq else 0.0
+        self.backoffs = 0
+        self.t = -1
+        self.raw, self.P, self.sq = [], [], []     # window columns, oldest first
+        self.acc1 = self.acc2 = None
+        self.n_out = 0
+        self.sweeps_done = []
+        self.use_q = None
+
+    # -- one arrival -----------------------------------------------------------------------
+    def add(self, s, s_q=None):
+        self.t += 1
+        t = self.t
+        raw = np.asarray(s, dtype=np.float64)
+        if self.enhance == "contrast":
+            raw = local_zscore(raw, self.R)
+        old = (self.s_norm.lo, self.s_norm.hi, self.s_norm.scale)
+        if self.s_norm.update(raw) and old[0] is not None:
+            # the stored iterates in the new units: x -> ((x / old scale) + old lo - lo) * scale
+            f = lambda x: ((x / old[2]) + old[0] - self.s_norm.lo) * self.s_norm.scale   # noqa: E731
+            self.P = [f(p) for p in self.P]
+            if self.acc1 is not None:
+                a = self.s_norm.scale / old[2]
+                b = (old[0] - self.s_norm.lo) * self.s_norm.scale
+                self.acc2 = a * a * self.acc2 + 2 * a * b * self.acc1 + b * b * self.n_out
+                self.acc1 = a * self.acc1 + b * self.n_out
+        prev = min(t, self.W - 1)                   # the previous queries the window keeps
+        if self.use_q is None and t > 0:
+            self.use_q = s_q is not None
+        sq = np.zeros(0)
+        if self.use_q and t > 0:
+            sq = np.asarray(s_q, dtype=np.float64)[len(s_q) - prev:]
+            self.q_norm.update(sq)
+            self.q_sum += float(sq.sum())
+            self.q_n += sq.size
+        self.raw.append(raw)
+        self.P.append(self.s_norm(raw))
+        self.sq.append(sq)
+        if len(self.P) > self.W:
+            self.raw.pop(0)
+            self.sq.pop(0)
+            gone = self.P.pop(0)
+            if self.acc1 is None:
+                self.acc1, self.acc2 = np.zeros_like(gone), np.zeros_like(gone)
+            self.acc1 = self.acc1 + gone
+            self.acc2 = self.acc2 + gone ** 2
+            self.n_out += 1
+        self._optimise()
+        if t >= self.lag:
+            return self.P[len(self.P) - 1 - self.lag].astype(np.float32)
+        return None
+
+    def flush(self):
+        """The answers still pending, oldest first (the last min(lag, t + 1) columns)."""
+        k = min(self.lag, self.t + 1)
+        return [self.P[len(self.P) - k + i].astype(np.float32) for i in range(k)]
+
+    # -- the sweeps --------------------------------------------------------------------------
+    def _Q(self):
+        """Normalised Q among the window columns (n x n), 0 on the diagonal; None without S_q."""
+        n = len(self.P)
+        if not self.use_q or self.q_norm.lo is None:
+            return None
+        Q = np.zeros((n, n))
+        for a in range(n):
+            k = min(len(self.sq[a]), a)             # column a's similarities to the k before it
+            if k:
+                Q[a, a - k:a] = self.q_norm(self.sq[a][len(self.sq[a]) - k:])
+        Q = Q + Q.T
+        np.fill_diagonal(Q, 0.0)
+        return Q
+
+    def _optimise(self):
+        p = self.params
+        n = len(self.P)
+        warm = self.t < self.warmup
+        A = n if warm else min(self.A, n)
+        act = list(range(n - A, n))
+        S_hat = [self.s_norm(r) for r in self.raw]
+        Q = self._Q()
+        budget = p.max_iter if warm else self.K
+        done = 0
+        while done < budget:
+            S = self._sweep(np.array(self.P), Q, act, self.w, S_hat)
+            delta = float(np.max(np.abs(S - np.array([self.P[c] for c in act]))))
+            done += 1
+            if not delta <= DIVERGENCE_THRESHOLD and self.w > 0:
+                self.w = backoff(self.w)
+                self.backoffs += 1
+                self.P = [x.copy() for x in S_hat]
+                done = 0
+                continue
+            if not np.isfinite(delta):
+                raise DivergenceError(f"the online iterate became non-finite at query {self.t} "
+                                      f"with w_seq = {self.w} and nothing left to back off")
+            for k, c in enumerate(act):
+                self.P[c] = S[k]
+            if delta < p.tol:
+                break
+        self.sweeps_done.append(done)
+
+    def _sweep(self, Pw, Q, act, w, S_hat):
+        """One synchronous update of the active columns act (window indices) from Pw (n x M)."""
+        p = self.params
+        n, M = Pw.shape
+        out = np.empty((len(act), M))
+        if Q is not None and n > 1:
+            nq = max(self.t + 1, self.q_count, 2)
+            c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
+            qbar = self.q_norm(self.q_sum / self.q_n) if self.q_n else 0.0
+        for k, j in enumerate(act):
+            pj = Pw[j]
+            a = np.ones(M)
+            b = -2.0 * S_hat[j]
+            if self.D is not None:                  # SPEC 2, database side: column j only
+                c = p.w_loop_db / (M - 1)
+                a += c * self.D0.sum(axis=1)
+                b += -2.0 * c * (self.D0 @ pj)
+                e = p.w_excl_db / (M - 1)
+                if p.method == "mul":
+                    a += e * (self.W_db @ pj ** 2)
+                else:
+                    greater = pj[:, None] < pj[None, :]          # p_ij < p_kj
+                    a += e * (self.W_db * greater).sum(axis=1)
+            if Q is not None and n > 1:             # query side: the other window columns
+                for l in range(n):
+                    if l == j:
+                        continue
+                    a += c_lq * Q[j, l]
+                    b += -2.0 * c_lq * Q[j, l] * Pw[l]
+                    if p.method == "mul":
+                        a += c_eq * (1.0 - Q[j, l]) * Pw[l] ** 2
+                    else:
+                        a += c_eq * (1.0 - Q[j, l]) * (pj < Pw[l])
+                if self.q_far and self.n_out:       # the queries that left the window
+                    a += c_lq * qbar * self.n_out
+                    b += -2.0 * c_lq * qbar * self.acc1
+                    if p.method == "mul":
+                        a += c_eq * (1.0 - qbar) * self.acc2
+            if w > 0:                               # SPEC 3 lines through (i, j), truncated
+                best = np.full(M, -np.inf)
+                for srow in self.drow:
+                    total, count = np.zeros(M), np.zeros(M)
+                    for d, o in zip(self.dcol, srow):
+                        col = j + int(d)
+                        if col < 0 or col >= n:
+                            continue                # outside the window: dropped
+                        rows = np.arange(M) + int(o)
+                        inside = (rows >= 0) & (rows < M)
+                        total[inside] += Pw[col][rows[inside]]
+                        count += inside
+                    if p.seq_target == "mean":
+                        total = total / np.maximum(count, 1.0)
+                    best = np.maximum(best, total)
+                a += w
+                b += -2.0 * w * best
+            out[k] = -b / (2.0 * a)
+        return out

@@ -1,0 +1,936 @@
+"""Online ICM (SPEC.md section 8): one query at a time, bounded latency and memory.
+
+A robot sees query t after queries 0..t-1 and must answer within its frame time. An
+:class:`Online` object keeps a window of the last ``window`` query columns in device memory
+and, at each arrival, optimises only the newest ``active`` columns, warm-started from their
+last iterate, for at most ``sweeps`` synchronous ICM sweeps; older window columns are frozen
+and serve as the fixed values of the sequence lines and the query-side sums. The answer for
+query j is a copy of its column at the arrival of query j + lag; it never changes.
+
+The protocol, exactly (the float64 reference is ``prcl.reference.OnlineReference``):
+
+- normalisation: S_hat = (s - lo) / (hi - lo) with the running min / max of every s seen so far
+  (or a fixed ``s_range``); when the range widens, the stored iterates are mapped to the new
+  units. S_q likewise (``q_range``). D = norm(S_db) as in SPEC 1.
+- database factors: SPEC 2 (they are column-local: sums over k of D_ik p_kj).
+- query factors: over the window columns, with coefficients w / (n_q - 1), n_q =
+  max(queries seen, q_count); with ``q_far`` the queries that left the window still count
+  through their per-row sums with the mean similarity (`mul` needs their exclusion term to stay
+  stable, as batch `mul` without S_q backs off to w_seq 0.1 on every packaged dataset).
+  Defaults, measured on the packaged data: `mul` q_count 1 (all seen queries) with q_far;
+  `min` q_count 200 without (its comparison sums of the window alone, weakly weighted).
+- sequence: SPEC 3's lines, trailing (``causal=True``, the default online) or centred once
+  L // 2 later queries are in (``causal=False``: offsets -(L-1-g)..g, g = min(lag, L // 2));
+  samples outside the window or the matrix are dropped.
+- while fewer than ``warmup`` queries have arrived every window column is active and each
+  arrival runs SPEC 4 to convergence (``max_iter``): `min` with the paper's w_seq = 0.2 is
+  unstable (batch backs off on every packaged dataset), and only a whole-prefix iteration shows
+  it as the divergence of SPEC 4 before answers are given (with frozen columns it grows along
+  the query axis instead). Default warmup: 0 for `mul`, the window for `min`.
+- divergence: delta > 2 backs off w_seq (SPEC 4) and resets the window to S_hat.
+
+On CPU devices (PoCL) the `mul` database sums are one host-BLAS GEMM on the mapped device
+buffers (``path="blas"``, the default there); the `min` comparison sums, the query side, the
+sequence lines and the update are OpenCL kernels (kernels/online.cl). With ``X_db`` the
+database side uses the low-rank identities of prcl/descriptors.py (O(M d) per column).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import DivergenceError, InputError
+from .optimize import Result
+from .params import DIVERGENCE_THRESHOLD, backoff, make_params
+
+KERNEL_FILE = "online.cl"
+BACKENDS = ("opencl", "numpy")
+PATHS = ("opencl", "blas")
+#: Leading zero floats of every row (>= the largest |row offset| of a sequence line, 12 for L = 11).
+PAD_LEFT = 16
+#: Method-dependent defaults of the query factors and the warm-up (see the module docstring).
+METHOD_DEFAULTS = {"mul": {"q_count": 1, "q_far": True, "warmup": 0},
+                   "min": {"q_count": 200, "q_far": False, "warmup": None}}   # None: the window
+#: SPEC 7's contrast-enhancement window (rows i - R//2 .. i + R//2).
+CONTRAST_R = 10
+
+
+def _integer(name, value, minimum):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        if isinstance(value, float) and value == int(value):
+            value = int(value)
+        else:
+            raise InputError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise InputError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _range(name, value):
+    if value is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a pair (lo, hi) of numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or not hi > lo:
+        raise InputError(f"{name} must be finite with lo < hi, got {value!r}")
+    return lo, hi
+
+
+def _vector(v, name, n=None):
+    a = np.asarray(v)
+    if a.dtype.kind not in "fiu":
+        raise InputError(f"{name} must hold real numbers, got dtype {a.dtype}")
+    if a.ndim != 1:
+        raise InputError(f"{name} must be a 1-D vector, got shape {a.shape}")
+    if n is not None and a.shape[0] != n:
+        raise InputError(f"{name} must have {n} values, got {a.shape[0]}")
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        k = int(np.flatnonzero(~np.isfinite(a))[0])
+        raise InputError(f"{name} has non-finite values (NaN/inf); the first is {a[k]} at [{k}]")
+    return a
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The resolved protocol parameters of an online run (what the reference needs too)."""
+    lag: int
+    window: int
+    active: int
+    sweeps: int
+    warmup: int
+    q_count: int
+    q_far: bool
+    causal: bool
+    s_range: tuple | None
+    q_range: tuple | None
+    enhance: str | None
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def make_plan(params, *, lag=5, window=None, active=None, sweeps=3, warmup="auto",
+              q_count=None, q_far=None, causal=True, s_range=None, q_range=None,
+              enhance=None) -> Plan:
+    """Check the online parameters and fill in the defaults (see the module docstring)."""
+    lag = _integer("lag", lag, 0)
+    active = lag + 1 if active is None else _integer("active", active, 1)
+    if active < lag + 1:
+        raise InputError(f"active must be >= lag + 1 = {lag + 1} (the answered column must still "
+                         f"be optimised when it is answered), got {active}")
+    causal = bool(causal)
+    L = params.L
+    g = 0 if causal else min(lag, L // 2)
+    need = active + (L - 1 - g)            # every active column sees its whole past line
+    if window is None:
+        window = max(need, 2 * L)
+    window = _integer("window", window, 2)
+    if window < need:
+        raise InputError(f"window must be >= active + (L - 1 - {g}) = {need} so that every active "
+                         f"column's sequence lines see their past, got {window}")
+    sweeps = _integer("sweeps", sweeps, 1)
+    d = METHOD_DEFAULTS[params.method]
+    if isinstance(warmup, str) and warmup == "auto":
+        warmup = d["warmup"]
+    warmup = window if warmup is None else _integer("warmup", warmup, 0)
+    q_count = d["q_count"] if q_count is None else _integer("q_count", q_count, 1)
+    q_far = d["q_far"] if q_far is None else bool(q_far)
+    if enhance not in (None, "contrast"):
+        if enhance == "seqslam":
+            raise InputError("enhance='seqslam' is not available online (SeqSLAM's centred line "
+                             "search over S_hat would need the later queries); use "
+                             "enhance='contrast' or None")
+        raise InputError(f"enhance must be None or 'contrast' online, got {enhance!r}")
+    return Plan(lag=lag, window=window, active=active, sweeps=sweeps, warmup=warmup,
+                q_count=q_count, q_far=q_far, causal=causal,
+                s_range=_range("s_range", s_range), q_range=_range("q_range", q_range),
+                enhance=enhance)
+
+
+def line_defines(L: int, causal: bool, lag: int, mean: bool) -> dict:
+    """-D constants of the sequence lines in kernels/online.cl (exact integer offsets)."""
+    from .reference import online_line_offsets
+    from .params import SLOPES_TENTHS
+    dcol, drow = online_line_offsets(L, causal, lag)
+    table = lambda a: "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"   # noqa: E731
+    return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(SLOPES_TENTHS), "PRCL_SEQ_MEAN": int(mean),
+            "PRCL_SEQ_DROW": table(drow), "PRCL_SEQ_DCOL": table(dcol)}
+
+
+class _Range:
+    """Running (or fixed) min-max normalisation; scale 1 while the range is one value."""
+
+    def __init__(self, fixed=None):
+        self.fixed = fixed
+        self.lo, self.hi = (None, None) if fixed is None else fixed
+
+    def update(self, vmin: float, vmax: float) -> bool:
+        if self.fixed is not None:
+            return False
+        lo = vmin if self.lo is None else min(self.lo, vmin)
+        hi = vmax if self.hi is None else max(self.hi, vmax)
+        changed = (lo, hi) != (self.lo, self.hi)
+        self.lo, self.hi = lo, hi
+        return changed
+
+    @property
+    def scale(self) -> float:
+        return 1.0 / (self.hi - self.lo) if self.lo is not None and self.hi > self.lo else 1.0
+
+
+# ------------------------------------------------------------------------------ Online
+
+
+class Online:
+    """ICM one query at a time (SPEC 8). See the module docstring for the protocol.
+
+    ``Online(S_db, method=..., lag=5)`` then, per query t, ``add(s, s_q)`` with s the M
+    similarities of query t to the database and s_q its similarities to the previous queries
+    (most recent last; only the last ``window - 1`` are used; None or omitted for every query:
+    no query factors); or ``add(x=descriptor)`` when built with ``X_db`` (database descriptors,
+    M x d; s and s_q are then computed on the device from X_db and the stored recent query
+    descriptors, all rows L2-normalised). Returns the float32 M scores of query t - lag (a new
+    array, never changed later), or None while t < lag. ``flush()`` returns the pending answers.
+    ``latency`` holds the seconds each add() took. Use as a context manager or call close().
+    """
+
+    def __init__(self, S_db=None, *, X_db=None, method="mul", lag=5, window=None, active=None,
+                 sweeps=3, warmup="auto", q_count=None, q_far=None, s_range=None, q_range=None,
+                 enhance=None, device=None, backend="opencl", path=None, seq=True, w_seq=None,
+                 w_loop_db=1.0, w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200,
+                 tol=1e-4, normalize=True, seq_target="sum", causal=True, L=11):
+        self._dev = None
+        self.closed = False
+        self.params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
+                                  w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
+                                  max_iter=max_iter, tol=tol, normalize=normalize,
+                                  seq_target=seq_target, causal=causal, L=L)
+        self.plan = make_plan(self.params, lag=lag, window=window, active=active, sweeps=sweeps,
+                              warmup=warmup, q_count=q_count, q_far=q_far, causal=causal,
+                              s_range=s_range, q_range=q_range, enhance=enhance)
+        if backend not in BACKENDS:
+            raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if path is not None and path not in PATHS:
+            raise InputError(f"path must be one of {', '.join(PATHS)} or None, got {path!r}")
+        if S_db is not None and X_db is not None:
+            raise InputError("give S_db or X_db, not both")
+        self.backend = backend
+        self.latency: list = []
+        self.t = -1
+        self.use_q = None
+        self.descriptors = X_db is not None
+        self.M = None
+        D = None
+        if S_db is not None:
+            from .validate import as_matrix, warn_if_asymmetric, normalization
+            S_db = as_matrix(S_db, "S_db")
+            if S_db.shape[0] != S_db.shape[1]:
+                raise InputError(f"S_db must be M x M, got {S_db.shape[0]} x {S_db.shape[1]}")
+            if S_db.shape[0] < 2:
+                raise InputError("S_db needs M >= 2 database images (its factors divide by M - 1)")
+            warn_if_asymmetric(S_db, "S_db", stacklevel=3)
+            lo, scale = normalization(S_db, "S_db", self.params.normalize)
+            D = np.asarray(S_db, dtype=np.float64)
+            if scale is not None:
+                D = (D - lo) * scale
+            self.M = D.shape[0]
+        X = None
+        if X_db is not None:
+            from .descriptors import l2_normalize_rows
+            X = l2_normalize_rows(X_db, "X_db")
+            if X.shape[0] < 2:
+                raise InputError("X_db needs M >= 2 descriptors (the database factors divide by M - 1)")
+            self.M = X.shape[0]
+        self.has_db = D is not None or X is not None
+        if backend == "numpy":
+            self._ref = None
+            self._ref_D = D
+            if X is not None:
+                Xd = X.astype(np.float64)
+                self._ref_D = Xd @ Xd.T
+                if self.params.normalize:
+                    from .reference import normalize as ref_norm
+                    self._ref_D = ref_norm(self._ref_D, "X_db X_db^T")
+                self._X = X
+                self._xq = []
+            self.device = "numpy (float64 reference)"
+            return
+        from .device import get_handle
+        self.handle = get_handle(device)
+        self.device = self.handle.description
+        if path is None:
+            path = "blas" if (self.handle.is_cpu and self.params.method == "mul") else "opencl"
+        self.path = "blas" if X is not None else path
+        self._pending_D, self._pending_X = D, X
+        if self.M is not None:
+            self._build()
+
+    # -- construction of the device state ---------------------------------------------------
+    def _build(self):
+        D, X = self._pending_D, self._pending_X
+        self._pending_D = self._pending_X = None
+        self._dev = _DeviceState(self.handle, self.M, D, X, self.params, self.plan, self.path)
+
+    # -- the public interface ---------------------------------------------------------------
+    def add(self, s=None, s_q=None, *, x=None):
+        """Query t: its M similarities s to the database (and s_q, see the class docstring),
+        or its descriptor x with X_db. Returns the answer for query t - lag (float32, M) or None."""
+        t0 = time.perf_counter()
+        if self.closed:
+            raise InputError("this Online object is closed")
+        if self.descriptors:
+            if s is not None or s_q is not None:
+                raise InputError("this Online was built with X_db: pass the query descriptor "
+                                 "as x=, not s / s_q")
+            if x is None:
+                raise InputError("x (the query descriptor) is required with X_db")
+        else:
+            if x is not None:
+                raise InputError("x needs an Online built with X_db (descriptor mode); pass the "
+                                 "similarities s (and s_q) instead")
+            if s is None:
+                raise InputError("s (the query's similarities to the database) is required")
+        t = self.t + 1
+        prev = min(t, self.plan.window - 1)
+        if self.descriptors:
+            xv = _vector(x, "x")
+            if self.backend == "numpy":
+                d = self._X.shape[1]
+            else:
+                d = self._dev.d_in
+            if xv.shape[0] != d:
+                raise InputError(f"x must have the descriptor length d = {d} of X_db, got {xv.shape[0]}")
+            nrm = float(np.linalg.norm(xv.astype(np.float64)))
+            if nrm == 0:
+                raise InputError("x is an all-zero descriptor: it cannot be L2-normalised")
+            xn = (xv / nrm).astype(np.float32)
+        else:
+            sv = _vector(s, "s", self.M)
+            if self.M is None:
+                self.M = sv.shape[0]
+                if self.backend == "opencl":
+                    self._build()
+            if s_q is not None:
+                s_q = _vector(s_q, "s_q")
+                if s_q.shape[0] > t:
+                    raise InputError(f"s_q has {s_q.shape[0]} values but only {t} queries came "
+                                     f"before query {t}")
+                if s_q.shape[0] < prev:
+                    raise InputError(f"s_q must hold the similarities to the {prev} most recent "
+                                     f"previous queries (most recent last), got {s_q.shape[0]}")
+            if t > 0:
+                given = s_q is not None
+                if self.use_q is None:
+                    self.use_q = given
+                elif given != self.use_q:
+                    raise InputError(f"s_q {'given' if given else 'missing'} at query {t} but "
+                                     f"{'not ' if given else ''}at query 1: the query factors are "
+                                     "on or off for the whole run")
+        if self.descriptors and t > 0:
+            self.use_q = True
+        self.t = t
+        if self.backend == "numpy":
+            out = self._add_numpy(sv if not self.descriptors else None, s_q,
+                                  xn if self.descriptors else None)
+        else:
+            out = self._dev.add(sv if not self.descriptors else None, s_q,
+                                xn if self.descriptors else None, bool(self.use_q))
+        self.latency.append(time.perf_counter() - t0)
+        return out
+
+    def _add_numpy(self, s, s_q, x):
+        from .reference import OnlineReference
+        if self._ref is None:
+            p = self.plan
+            self._ref = OnlineReference(self._ref_D, self.params, lag=p.lag, window=p.window,
+                                        active=p.active, sweeps=p.sweeps, warmup=p.warmup,
+                                        q_count=p.q_count, q_far=p.q_far, causal=p.causal,
+                                        s_range=p.s_range, q_range=p.q_range, enhance=p.enhance,
+                                        M=self.M)
+        if x is not None:
+            x64 = x.astype(np.float64)
+            s = self._X.astype(np.float64) @ x64
+            prev = min(self.t, self.plan.window - 1)
+            s_q = np.array([float(q @ x64) for q in self._xq[len(self._xq) - prev:]]) if self.t else None
+            self._xq.append(x.astype(np.float64))
+            if len(self._xq) > self.plan.window:
+                self._xq.pop(0)
+        return self._ref.add(s, s_q if self.use_q else None)
+
+    def flush(self) -> list:
+        """The answers still pending at the end of a run (queries t - lag + 1 .. t), oldest first."""
+        if self.closed:
+            raise InputError("this Online object is closed")
+        if self.t < 0:
+            return []
+        if self.backend == "numpy":
+            return self._ref.flush()
+        return self._dev.flush(min(self.plan.lag, self.t + 1))
+
+    @property
+    def w_seq(self) -> float:
+        """The current sequence weight (after backoffs)."""
+        if self.backend == "numpy":
+            return self._ref.w if self._ref is not None else (self.params.w_seq if self.params.seq else 0.0)
+        return self._dev.w if self._dev is not None else (self.params.w_seq if self.params.seq else 0.0)
+
+    @property
+    def backoffs(self) -> int:
+        if self.backend == "numpy":
+            return self._ref.backoffs if self._ref is not None else 0
+        return self._dev.backoffs if self._dev is not None else 0
+
+    @property
+    def sweeps_done(self) -> list:
+        """Sweeps run at each arrival (after the last backoff of that arrival)."""
+        if self.backend == "numpy":
+            return list(self._ref.sweeps_done) if self._ref is not None else []
+        return list(self._dev.sweeps_done) if self._dev is not None else []
+
+    def close(self):
+        if self._dev is not None:
+            self._dev.release()
+            self._dev = None
+        self.closed = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+# ------------------------------------------------------------------------------ device state
+
+
+class _DeviceState:
+    """Buffers, kernels and the per-arrival protocol of the OpenCL backend (one Online)."""
+
+    def __init__(self, h, M, D, X, params, plan: Plan, path: str):
+        self.h, self.M, self.params, self.plan, self.path = h, M, params, plan, path
+        self.bufs = []
+        self.maps = []
+        try:
+            self._setup(D, X)
+        except BaseException:
+            self.release()
+            raise
+
+    # ---------------------------------------------------------------- setup
+    def _buf(self, nfloats, host=False, dtype=np.float32):
+        from .reduce import _alloc
+        cl = self.h.cl
+        nbytes = int(nfloats) * np.dtype(dtype).itemsize
+        if host or self.h.is_cpu:
+            b = _alloc(self.h, -(-nbytes // 4))
+        else:
+            b = cl.Buffer(self.h.context, cl.mem_flags.READ_WRITE, nbytes)
+        cl.enqueue_fill_buffer(self.h.queue, b, np.float32(0), 0, 4 * (-(-nbytes // 4)))
+        self.bufs.append(b)
+        return b
+
+    def _setup(self, D, X):
+        h, M, p, plan = self.h, self.M, self.params, self.plan
+        cl = h.cl
+        V = 16 if h.is_cpu else 4
+        self.V = V
+        self.Ms = Ms = PAD_LEFT + -(-(M + 2 * V) // 32) * 32       # row stride (128-byte rows)
+        W = plan.window
+        # pa / pn rows: the active columns (all of the window during the warm-up) and squares
+        self.Acap = Acap = max(plan.active, min(plan.warmup, W))
+        self.W = W
+        self.has_db = D is not None or X is not None
+        self.lowrank = X is not None
+        self.w = p.w_seq if p.seq else 0.0
+        self.backoffs = 0
+        self.sweeps_done = []
+        self.t = -1
+        self.na = 0                 # active columns now
+        self.nw = 0                 # window columns now
+        self.s_rng = _Range(plan.s_range if p.normalize else (0.0, 1.0))
+        self.q_rng = _Range(plan.q_range if p.normalize else (0.0, 1.0))
+        self.q_sum, self.q_n = 0.0, 0
+        self.n_out = 0
+        self.qraw = np.zeros((W, W), dtype=np.float64)    # raw S_q among the window slots
+        # device buffers
+        self.ring_p = self._buf(2 * W * Ms)
+        self.ring_raw = self._buf(2 * W * Ms)
+        self.pa = [self._buf(2 * Acap * Ms), self._buf(2 * Acap * Ms)]
+        self.cur = 0
+        self.dbv = self._buf((2 * Acap + 1) * Ms)                  # + one row: colsum(P^2)
+        self.snew = self._buf(Ms)
+        self.qw = self._buf(2 * Acap * W + Acap + 16)
+        self.acc = self._buf(2 * Ms)
+        self.flags = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 8)
+        self.bufs.append(self.flags)
+        self._flags_host = np.zeros(2, dtype=np.int32)
+        self._zero2 = np.zeros(2, dtype=np.int32)
+        adb = np.ones(Ms, dtype=np.float32)
+        gdb = np.zeros(Ms, dtype=np.float32)
+        self.db_mode = 0
+        mean = p.seq_target == "mean"
+        defines = {"PRCL_V": V, "PRCL_MS": Ms, "PRCL_PADL": PAD_LEFT, "PRCL_A": Acap,
+                   "PRCL_W": W, "PRCL_MIN": int(p.method == "min")}
+        defines.update(line_defines(p.L, plan.causal, plan.lag, mean))
+        self.c_ldb = self.c_edb = 0.0
+        if D is not None:
+            D0 = np.array(D, dtype=np.float64)
+            np.fill_diagonal(D0, 0.0)
+            self.c_ldb = p.w_loop_db / (M - 1)
+            self.c_edb = p.w_excl_db / (M - 1)
+            adb[:M] = 1.0 + self.c_ldb * D0.sum(axis=1)
+            if self.path == "blas":
+                self.db_mode = 2
+                # Y (2A x Ms) = [P; P^2] (2A x Ms) @ DT (Ms x Ms): DT[k, i] = D0[i, k] on the
+                # padded index range, zero on the padding
+                DT = np.zeros((Ms, Ms), dtype=np.float32)
+                DT[PAD_LEFT:PAD_LEFT + M, PAD_LEFT:PAD_LEFT + M] = D0.T
+                self.DT = DT
+                from .blas import _scipy_sgemm
+                self._sgemm = _scipy_sgemm()
+            else:
+                self.db_mode = 1
+                Dp = np.ones((M, Ms), dtype=np.float32)             # padding 1: adds nothing
+                Dp[:, PAD_LEFT:PAD_LEFT + M] = D0
+                self.Dbuf = cl.Buffer(h.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                      hostbuf=Dp)
+                self.bufs.append(self.Dbuf)
+                rows = 2 if h.is_cpu else 1
+                cols = min(6, Acap) if h.is_cpu else 1
+                self.db_rows, self.db_cols = rows, cols
+                dd = dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=cols)
+                self.k_db = h.kernel([KERNEL_FILE], "prcl_online_db", dd)
+        elif X is not None:
+            self._setup_lowrank(X, adb, gdb)
+        defines["PRCL_DB_MODE"] = self.db_mode
+        self.defines = defines
+        self.adb = self._upload(adb)
+        self.gdb = self._upload(gdb)
+        self.k_sweep = h.kernel([KERNEL_FILE], "prcl_online_sweep", defines)
+        self.k_arrive = h.kernel([KERNEL_FILE], "prcl_online_arrive", defines)
+        self.k_affine = h.kernel([KERNEL_FILE], "prcl_online_affine", defines)
+        self.k_reset = h.kernel([KERNEL_FILE], "prcl_online_reset", defines)
+        self.k_acc = h.kernel([KERNEL_FILE], "prcl_online_acc_affine", defines)
+        self.l_sweep = h.local_size(self.k_sweep, 16 if h.is_cpu else 64, local_bytes_per_item=8)
+        self.l_row = h.local_size(self.k_arrive, 64)
+        if self.plan.enhance == "contrast":
+            from .baselines import _kernel as bl_kernel
+            self.k_z = bl_kernel(h, "prcl_zscore")
+            self.zin = self._buf(M + 16)
+        self.scan = None
+        h.queue.finish()
+
+    def _upload(self, host):
+        cl = self.h.cl
+        b = cl.Buffer(self.h.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                      hostbuf=np.ascontiguousarray(host, dtype=np.float32))
+        self.bufs.append(b)
+        return b
+
+    def _setup_lowrank(self, X, adb, gdb):
+        from .descriptors import Side
+        p, M, Ms = self.params, self.M, self.Ms
+        self.Xn = X                                      # L2-normalised M x d (float32)
+        self.d_in = X.shape[1]
+        side = Side(X, "X_db", p.w_loop_db, p.w_excl_db, p.normalize)
+        self.side = side
+        self.c_ldb, self.c_edb = side.c_loop, side.c_excl
+        K = side.d + 1
+        adb[:M] = 1.0 + side.a
+        gdb[:M] = side.g
+        # Y = [P; P^2] @ Xa_p @ LbT_p: Xa_p (Ms x K) and LbT_p (K x Ms), zero on the padding
+        self.Xa = np.zeros((Ms, K), dtype=np.float32)
+        self.Xa[PAD_LEFT:PAD_LEFT + M] = side.Xa
+        self.LbT = np.zeros((K, Ms), dtype=np.float32)
+        self.LbT[:, PAD_LEFT:PAD_LEFT + M] = side.Lb.T
+        self.Z = np.zeros((2 * self.Acap, K), dtype=np.float32)
+        self.db_mode = 2 if p.method == "mul" else 3
+        # the query descriptors of the window (host ring; similarities are computed from it)
+        self.xq = np.zeros((self.W, X.shape[1]), dtype=np.float32)
+        if p.method == "min":
+            self._setup_scan(side)
+
+    def _setup_scan(self, side):
+        """`min` with descriptors: sort each active column, scan it (lowrank.cl prcl_min_scan)."""
+        h, cl, M = self.h, self.h.cl, self.M
+        dv = -(-side.d // 8)
+        Xp = np.zeros((M, 8 * dv), dtype=np.float32)
+        Xp[:, :side.d] = side.X
+        self.scan_X = self._upload(Xp)
+        self.scan_a = self._upload(side.a.astype(np.float32))
+        self.scan_zero = self._upload(np.zeros(self.Acap, dtype=np.float32))
+        self.keys = cl.Buffer(h.context, cl.mem_flags.READ_WRITE | (cl.mem_flags.ALLOC_HOST_PTR if h.is_cpu else 0),
+                              8 * self.Acap * M)
+        self.bufs.append(self.keys)
+        self.scan = self._buf(self.Acap * M + 16)
+        base = {"PRCL_DV": dv, "PRCL_TILE": 1, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
+        self.k_scan = h.kernel(["lowrank.cl"], "prcl_min_scan", base)
+        self.l_scan = h.local_size(self.k_scan, 1 if h.is_cpu else 64)
+        self.k_pack = h.kernel([KERNEL_FILE], "prcl_online_pack", self.defines_base())
+        self.scan_c_cnt = np.float32(side.c_excl * (1.0 + side.lo / side.s))
+        self.scan_c_dot = np.float32(side.c_excl / side.s)
+
+    def defines_base(self):
+        p, plan = self.params, self.plan
+        d = {"PRCL_V": self.V, "PRCL_MS": self.Ms, "PRCL_PADL": PAD_LEFT, "PRCL_A": self.Acap,
+             "PRCL_W": self.W, "PRCL_MIN": int(p.method == "min"), "PRCL_DB_MODE": self.db_mode}
+        d.update(line_defines(p.L, plan.causal, plan.lag, p.seq_target == "mean"))
+        return d
+
+    # ---------------------------------------------------------------- helpers
+    def _grid_rows(self):
+        l0 = self.l_row
+        return (-(-self.M // l0) * l0,), (l0,)
+
+    def _map(self, buf, nrows, dtype=np.float32, ncols=None, read=True, write=True):
+        cl = self.h.cl
+        flags = 0
+        if read:
+            flags |= cl.map_flags.READ
+        if write:
+            flags |= cl.map_flags.WRITE if read else cl.map_flags.WRITE_INVALIDATE_REGION
+        arr, _ = cl.enqueue_map_buffer(self.h.queue, buf, flags, 0, (nrows, ncols or self.Ms), dtype)
+        return arr
+
+    def _unmap(self, arr):
+        arr.base.release(self.h.queue)
+
+    def _read_row(self, buf, row) -> np.ndarray:
+        out = np.empty(self.M, dtype=np.float32)
+        self.h.cl.enqueue_copy(self.h.queue, out, buf, src_offset=4 * (row * self.Ms + PAD_LEFT))
+        return out
+
+    def _slot(self, col) -> int:
+        return col % self.W
+
+    # ---------------------------------------------------------------- one arrival
+    def add(self, s, s_q, x, use_q):
+        h, cl, M, W, plan = self.h, self.h.cl, self.M, self.W, self.plan
+        i32, f32 = np.int32, np.float32
+        self.t += 1
+        t = self.t
+        # 1. the new column's raw values (similarities, or their contrast enhancement)
+        if x is not None:
+            s, s_q = self._similarities(x)
+        raw = self._raw(s)
+        old_lo, old_scale = self.s_rng.lo, self.s_rng.scale
+        changed = self.s_rng.update(float(raw.min()), float(raw.max()))
+        if changed and old_lo is not None:
+            self._rescale(old_lo, old_scale)
+        # 2. S_q of the new column
+        prev = min(t, W - 1)
+        if use_q and t > 0:
+            sq = np.asarray(s_q, dtype=np.float64)[len(s_q) - prev:]
+            self.q_rng.update(float(sq.min()), float(sq.max()))
+            self.q_sum += float(sq.sum())
+            self.q_n += sq.size
+            u = self._slot(t)
+            for k in range(prev):                   # column t - prev + k
+                v = self._slot(t - prev + k)
+                self.qraw[u, v] = self.qraw[v, u] = sq[k]
+        # 3. window bookkeeping: who freezes, who leaves
+        c0_old = max(0, t - W)                      # the window before this arrival: c0_old .. t-1
+        c0 = max(0, t - W + 1)
+        nw = t + 1 - c0
+        na_old = self.na
+        na = nw if t < plan.warmup else min(plan.active, nw)
+        first_old_active = t - na_old               # old active columns: t - na_old .. t - 1
+        n_leave = na_old - (na - 1)                 # old active columns that stop being active
+        retire_first = int(n_leave > 0 and first_old_active < c0)
+        retire_ring = -1
+        if c0 > c0_old and not retire_first and t > 0:
+            retire_ring = self._slot(c0_old)        # a frozen column leaves the window
+        use_acc = int(plan.q_far)
+        pa, pn = self.pa[self.cur], self.pa[1 - self.cur]
+        self._write_snew(raw)
+        g, l = self._grid_rows()
+        self.k_arrive(h.queue, g, l, i32(M), i32(max(n_leave, 0)), i32(self._slot(max(first_old_active, 0))),
+                      i32(retire_first), i32(retire_ring), i32(use_acc), i32(na_old), i32(na),
+                      i32(self._slot(t)), self.ring_p, self.ring_raw, pa, pn, self.acc,
+                      self.snew, f32(self.s_rng.lo), f32(self.s_rng.scale))
+        if retire_first or retire_ring >= 0:
+            self.n_out += 1
+        self.cur = 1 - self.cur
+        self.na, self.nw = na, nw
+        self.wbase = self._slot(c0)
+        # 4. the query-side weights of this arrival
+        self._q_weights(use_q)
+        # 5. sweeps
+        budget = self.params.max_iter if t < plan.warmup else plan.sweeps
+        done = 0
+        while done < budget:
+            delta = self._sweep()
+            done += 1
+            if not delta <= DIVERGENCE_THRESHOLD and self.w > 0:
+                self.w = backoff(self.w)
+                self.backoffs += 1
+                self._reset()
+                self._q_weights(use_q)
+                done = 0
+                continue
+            if not math.isfinite(delta):
+                raise DivergenceError(f"the online iterate became non-finite at query {t} with "
+                                      f"w_seq = {self.w} and nothing left to back off")
+            self.cur = 1 - self.cur             # commit
+            if delta < self.params.tol:
+                break
+        self.sweeps_done.append(done)
+        if t >= plan.lag:
+            return self._column(t - plan.lag)
+        return None
+
+    def _write_snew(self, raw):
+        buf = np.zeros(self.M, dtype=np.float32)
+        buf[:] = raw
+        self.h.cl.enqueue_copy(self.h.queue, self.snew, buf)
+
+    def _raw(self, s):
+        """The pre-normalisation values of the new column: s (float64), or its contrast z-score."""
+        if self.plan.enhance != "contrast":
+            return np.asarray(s, dtype=np.float64)
+        h, cl, M = self.h, self.h.cl, self.M
+        z = np.empty(M, dtype=np.float32)
+        cl.enqueue_copy(h.queue, self.zin, np.ascontiguousarray(s, dtype=np.float32))
+        l0 = h.local_size(self.k_z, 64)
+        vec = 8 if h.is_cpu else 1
+        # baselines.cl prcl_zscore on an M x 1 matrix: Z = -DD of the column (before the shift)
+        self.k_z(h.queue, (l0, -(-M // 1)), (l0, 1), np.int32(M), np.int32(1),
+                 np.int32(CONTRAST_R // 2), self.zin, self.snew)
+        cl.enqueue_copy(h.queue, z, self.snew)
+        return z.astype(np.float64)
+
+    def _rescale(self, old_lo, old_scale):
+        """The range widened: map every stored iterate x to the new units."""
+        h, i32, f32 = self.h, np.int32, np.float32
+        lo, scale = self.s_rng.lo, self.s_rng.scale
+        a = scale / old_scale
+        b = (old_lo - lo) * scale
+        g, l = self._grid_rows()
+        self.k_affine(h.queue, g, l, i32(self.M), self.ring_p, i32(0), i32(2 * self.W), f32(a), f32(b), i32(0))
+        self.k_affine(h.queue, g, l, i32(self.M), self.pa[self.cur], i32(0), i32(self.na), f32(a), f32(b),
+                      i32(self.na))
+        if self.plan.q_far and self.n_out:
+            self.k_acc(h.queue, g, l, i32(self.M), self.acc, f32(a), f32(b), f32(self.n_out))
+
+    def _q_weights(self, use_q):
+        """qw = [c_lq Q (A x W) | c_eq (1 - Q) (A x W) | row sums of the first] for this arrival."""
+        A, W, na, nw = self.Acap, self.W, self.na, self.nw
+        w = np.zeros(2 * A * W + A + 16, dtype=np.float32)
+        self.use_q_now = bool(use_q and nw > 1 and self.q_rng.lo is not None)
+        self.far = (0.0, 0.0, 0.0)
+        if self.use_q_now:
+            p = self.params
+            nq = max(self.t + 1, self.plan.q_count, 2)
+            c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
+            lo, sc = self.q_rng.lo, self.q_rng.scale
+            c0 = self.t + 1 - nw
+            slots = [self._slot(c0 + l) for l in range(nw)]
+            for a in range(na):
+                j = nw - na + a
+                q = (self.qraw[slots[j], slots] - lo) * sc
+                q[j] = 0.0
+                e = 1.0 - q
+                e[j] = 0.0
+                w[a * W:a * W + nw] = c_lq * q
+                w[A * W + a * W:A * W + a * W + nw] = c_eq * e
+                w[2 * A * W + a] = c_lq * q.sum()
+            if self.plan.q_far and self.n_out:
+                qbar = (self.q_sum / self.q_n - lo) * sc if self.q_n else 0.0
+                self.far = (c_lq * qbar, c_lq * qbar * self.n_out,
+                            c_eq * (1.0 - qbar) if p.method == "mul" else 0.0)
+        self.h.cl.enqueue_copy(self.h.queue, self.qw, w)
+
+    def _db_sums(self, pa):
+        """The database-side sums of the active columns of iterate pa into dbv."""
+        h, M, na, Acap = self.h, self.M, self.na, self.Acap
+        if self.db_mode == 1:
+            g0 = -(-M // self.db_rows)
+            g1 = -(-na // self.db_cols)
+            self.k_db(h.queue, (g0, g1), None, np.int32(M), np.int32(na), self.Dbuf, pa, self.dbv)
+            return
+        if self.db_mode in (2, 3):
+            rows = 2 * na if self.db_mode == 2 else na
+            P = self._map(pa, 2 * Acap, write=False)
+            Y = self._map(self.dbv, 2 * Acap + 1, read=False)
+            try:
+                X2 = P[:rows]
+                if self.lowrank:
+                    Z = np.matmul(X2, self.Xa, out=self.Z[:rows])
+                    np.matmul(Z, self.LbT, out=Y[:rows])
+                else:
+                    np.matmul(X2, self.DT, out=Y[:rows])
+                if self.db_mode == 2:
+                    Y[2 * Acap, :na] = P[na:2 * na].sum(axis=1)
+            finally:
+                self._unmap(P)
+                self._unmap(Y)
+            if self.db_mode == 3:
+                self._min_scan(pa)
+
+    def _min_scan(self, pa):
+        h, cl, M, na = self.h, self.h.cl, self.M, self.na
+        self.k_pack(h.queue, (-(-M // self.l_row) * self.l_row, na), (self.l_row, 1),
+                    np.int32(M), np.int32(na), pa, self.keys)
+        arr, _ = cl.enqueue_map_buffer(h.queue, self.keys, cl.map_flags.READ | cl.map_flags.WRITE,
+                                       0, (na, M), np.uint64)
+        try:
+            arr.sort(axis=1)
+        finally:
+            arr.base.release(h.queue)
+        ls = self.l_scan
+        self.k_scan(h.queue, (-(-na // ls) * ls,), (ls,), np.int32(M), np.int32(na), np.int32(0),
+                    self.keys, self.scan_X, self.scan_a, self.scan_zero, self.scan_c_cnt,
+                    self.scan_c_dot, np.int64(M), np.int64(1), self.scan)
+
+    def _sweep(self) -> float:
+        h, cl, M = self.h, self.h.cl, self.M
+        i32, f32 = np.int32, np.float32
+        pa, pn = self.pa[self.cur], self.pa[1 - self.cur]
+        if self.db_mode:
+            self._db_sums(pa)
+        cl.enqueue_copy(h.queue, self.flags, self._zero2, is_blocking=False)
+        l0 = self.l_sweep
+        g0 = -(-(-(-M // self.V)) // l0) * l0
+        nf = self.nw - self.na
+        far = self.far
+        self.k_sweep(h.queue, (g0, self.na), (l0, 1), i32(M), i32(nf), i32(self.na),
+                     i32(self.wbase), self.ring_p, self.ring_raw, pa, pn,
+                     f32(self.s_rng.lo), f32(self.s_rng.scale), self.dbv,
+                     i32((2 * self.Acap) * self.Ms), self.adb, self.gdb,
+                     self.scan if self.scan is not None else self.gdb,
+                     f32(self.c_ldb), f32(self.c_edb), self.qw, i32(int(self.use_q_now)),
+                     self.acc, f32(far[0]), f32(far[1]), f32(far[2]),
+                     f32(self.w), self.flags, cl.LocalMemory(8 * l0))
+        cl.enqueue_copy(h.queue, self._flags_host, self.flags)
+        return float(self._flags_host.view(np.float32)[0])
+
+    def _reset(self):
+        """Divergence: every window column back to its S_hat (frozen ones in the ring too)."""
+        h, i32, f32 = self.h, np.int32, np.float32
+        g, l = self._grid_rows()
+        self.k_reset(h.queue, g, l, i32(self.M), i32(self.wbase), i32(self.nw - self.na),
+                     i32(self.na), self.ring_p, self.ring_raw, self.pa[self.cur],
+                     f32(self.s_rng.lo), f32(self.s_rng.scale))
+
+    def _column(self, col) -> np.ndarray:
+        """A copy of the current iterate of window column col."""
+        first_active = self.t + 1 - self.na
+        if col >= first_active:
+            return self._read_row(self.pa[self.cur], col - first_active)
+        return self._read_row(self.ring_p, self._slot(col))
+
+    def flush(self, k) -> list:
+        return [self._column(self.t - k + 1 + i) for i in range(k)]
+
+    def _similarities(self, x):
+        """s = X_db x and s_q = (window query descriptors) x for descriptor x (L2-normalised)."""
+        t, W = self.t, self.W
+        s = self.Xn @ x
+        prev = min(t, W - 1)
+        idx = [self._slot(t - prev + k) for k in range(prev)]
+        s_q = self.xq[idx] @ x if prev else np.zeros(0, dtype=np.float32)
+        self.xq[self._slot(t)] = x
+        return s.astype(np.float64), s_q.astype(np.float64)
+
+    def release(self):
+        for b in self.bufs:
+            try:
+                b.release()
+            except Exception:
+                pass
+        self.bufs = []
+
+
+# ------------------------------------------------------------------------------ replay
+
+
+@dataclass(repr=False)
+class OnlineResult(Result):
+    """What online_replay returns: a Result whose S is the online matrix (SPEC 8: column j is
+    the answer given at the arrival of query j + lag, the last ones from flush()), with the
+    seconds each query took (latency) and the sweeps each arrival ran. ``iterations`` is the
+    total number of sweeps; ``converged`` is True when every arrival stopped below tol."""
+    latency: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    sweeps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def __repr__(self):
+        lat = self.latency
+        med = float(np.median(lat)) * 1e3 if lat.size else math.nan
+        return (f"OnlineResult(S={self.S.shape[0]}x{self.S.shape[1]}, sweeps={self.iterations}, "
+                f"w_seq={self.w_seq}, backoffs={self.backoffs}, median latency={med:.2f} ms, "
+                f"device={self.device!r})")
+
+
+def latency_stats(latency) -> dict:
+    """median, p95, p99 and max of per-query seconds (NaN for an empty run)."""
+    lat = np.asarray(latency, dtype=np.float64)
+    if lat.size == 0:
+        return {k: math.nan for k in ("median", "p95", "p99", "max")}
+    return {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
+            "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+
+
+def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None, progress=None,
+                  **kwargs) -> OnlineResult:
+    """Replay a recorded run query by query through :class:`Online` (same keyword arguments).
+
+    S (M x N, rows = database) with optional S_db (M x M) and S_q (N x N), or descriptors
+    X_db (M x d) and X_q (N x d). ``progress(t, answer_column_index, answer, seconds)`` is
+    called after each query (answer None while t < lag). Returns an :class:`OnlineResult`.
+    """
+    from .validate import as_matrix
+    if progress is not None and not callable(progress):
+        raise InputError("progress must be a callable (t, j, answer, seconds) or None")
+    t0 = time.perf_counter()
+    if X_db is not None or X_q is not None:
+        if S is not None or S_db is not None or S_q is not None:
+            raise InputError("give S (with S_db, S_q) or X_db and X_q, not both")
+        if X_db is None or X_q is None:
+            raise InputError("X_db and X_q go together: give both")
+        X_q = as_matrix(X_q, "X_q")
+        N = X_q.shape[0]
+        feed = lambda t: {"x": X_q[t]}                       # noqa: E731
+        on = Online(X_db=X_db, **kwargs)
+        M = on.M
+    else:
+        if S is None:
+            raise InputError("S (M x N similarities) is required, or X_db and X_q")
+        from .validate import check_inputs
+        S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
+        on = Online(S_db, **kwargs)
+        W = on.plan.window
+        feed = lambda t: {"s": S[:, t],                      # noqa: E731
+                          "s_q": None if S_q is None else S_q[t, max(0, t - W + 1):t]}
+    out = np.empty((M, N), dtype=np.float32)
+    lag = on.plan.lag
+    try:
+        for t in range(N):
+            a = on.add(**feed(t))
+            if a is not None:
+                out[:, t - lag] = a
+            if progress is not None:
+                progress(t, t - lag if a is not None else None, a, on.latency[-1])
+        for k, col in enumerate(on.flush()):
+            out[:, N - min(lag, N) + k] = col
+        sweeps = np.asarray(on.sweeps_done, dtype=np.int64)
+        budget = np.array([on.params.max_iter if t < on.plan.warmup else on.plan.sweeps
+                           for t in range(N)])
+        params = dict(on.params.as_dict(), **on.plan.as_dict())
+        return OnlineResult(S=out, iterations=int(sweeps.sum()), converged=bool(np.all(sweeps < budget)),
+                            w_seq=on.w_seq, backoffs=on.backoffs, backend=on.backend,
+                            device=on.device, seconds=time.perf_counter() - t0, params=params,
+                            latency=np.asarray(on.latency, dtype=np.float64), sweeps=sweeps)
+    finally:
+        on.close()
