@@ -480,6 +480,7 @@ class _DeviceState:
         adb = np.ones(Ms, dtype=np.float32)
         gdb = np.zeros(Ms, dtype=np.float32)
         self.db_mode = 0
+        self.scan = None
         mean = p.seq_target == "mean"
         defines = {"PRCL_V": V, "PRCL_MS": Ms, "PRCL_PADL": PAD_LEFT, "PRCL_A": Acap,
                    "PRCL_W": W, "PRCL_MIN": int(p.method == "min")}
@@ -512,6 +513,7 @@ class _DeviceState:
                 self.db_rows, self.db_cols = rows, cols
                 dd = dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=cols)
                 self.k_db = h.kernel([KERNEL_FILE], "prcl_online_db", dd)
+                self.l_db = h.local_size(self.k_db, 8 if h.is_cpu else 64)
         elif X is not None:
             self._setup_lowrank(X, adb, gdb)
         defines["PRCL_DB_MODE"] = self.db_mode
@@ -529,7 +531,6 @@ class _DeviceState:
             from .baselines import _kernel as bl_kernel
             self.k_z = bl_kernel(h, "prcl_zscore")
             self.zin = self._buf(M + 16)
-        self.scan = None
         h.queue.finish()
 
     def _upload(self, host):
@@ -756,9 +757,10 @@ class _DeviceState:
         """The database-side sums of the active columns of iterate pa into dbv."""
         h, M, na, Acap = self.h, self.M, self.na, self.Acap
         if self.db_mode == 1:
-            g0 = -(-M // self.db_rows)
+            l0 = self.l_db
+            g0 = -(-(-(-M // self.db_rows)) // l0) * l0
             g1 = -(-na // self.db_cols)
-            self.k_db(h.queue, (g0, g1), None, np.int32(M), np.int32(na), self.Dbuf, pa, self.dbv)
+            self.k_db(h.queue, (g0, g1), (l0, 1), np.int32(M), np.int32(na), self.Dbuf, pa, self.dbv)
             return
         if self.db_mode in (2, 3):
             rows = 2 * na if self.db_mode == 2 else na
