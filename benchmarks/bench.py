@@ -13,7 +13,8 @@ processes hits all of them alike. Columns:
 
   device      the OpenCL device id (`prcl devices`); numpy runs on the host
   config      numpy/BLAS (the baseline `mul` iteration, benchmarks/numpy_icm.py),
-              prcl <path> (OpenCLStepper steps with DenseReducer(path=...)),
+              prcl <path> (OpenCLStepper steps with DenseReducer(path=...)); blas/numpy:
+              the blas path with numpy.matmul instead of scipy's sgemm (PRCL_HOST_BLAS),
               prcl default (the stepper prcl.optimize builds: default path and storage),
               prcl.optimize to convergence (--converge)
   s/iter      best wall time of one iteration over --iters iterations (after one warm-up)
@@ -25,7 +26,8 @@ processes hits all of them alike. Columns:
   GFLOP/s     4 M N (M + N) / (s/iter): the GEMM-equivalent work of a `mul` iteration
   reduce s    the reducer call alone (wall); update s: the rest of the iteration (SeqSum, the
               update, delta)
-  RSS MB      peak resident set of that child process
+  RSS MB      peak resident set of that child process; PRCL_ICD=one: the child loaded only
+              the OpenCL driver of its device (prcl.device.load_one_icd), =all: every driver
 """
 from __future__ import annotations
 
@@ -64,11 +66,23 @@ def cpu_model():
     return platform.processor() or "?"
 
 
-def _inputs(M, N, seed):
+def _inputs(M, N, seed, folder=None):
+    """S, S_db, S_q (float32) from benchmarks/gen.py, read from the parent's .npy files where
+    given (what a user's np.load does; generating them in the child would leave the
+    generator's temporaries in its heap)."""
+    import numpy as np
+    if folder:
+        return tuple(np.load(Path(folder) / f"{name}.npy") for name in ("S", "S_db", "S_q"))
     sys.path.insert(0, str(HERE))
     from gen import make_inputs
     S, S_db, S_q, gt = make_inputs(M, N, seed=seed)
     return S, S_db, S_q
+
+
+def write_inputs(M, N, seed, folder):
+    import numpy as np
+    for name, A in zip(("S", "S_db", "S_q"), _inputs(M, N, seed)):
+        np.save(Path(folder) / f"{name}.npy", A)
 
 
 def _time_steps(step, iters):
@@ -101,7 +115,7 @@ def child(cfg):
         sys.path.insert(0, str(HERE))
         from numpy_icm import NumpyMul
         from prcl import reference
-        S, S_db, S_q = _inputs(M, N, cfg["seed"])
+        S, S_db, S_q = _inputs(M, N, cfg["seed"], cfg.get("inputs"))
         norm = lambda X: ((X - X.min()) / (X.max() - X.min())).astype(np.float32)   # noqa: E731
         it = NumpyMul(norm(S), norm(S_db), norm(S_q))
         state = {"P": it.shat}
@@ -120,7 +134,7 @@ def child(cfg):
         from prcl.optimize import opencl_stepper
         from prcl.params import make_params
         from prcl.validate import check_inputs
-        S, S_db, S_q = _inputs(M, N, cfg["seed"])
+        S, S_db, S_q = _inputs(M, N, cfg["seed"], cfg.get("inputs"))
         params = make_params(method=cfg["method"], storage=cfg.get("storage", "float"))
         S, S_db, S_q, _, _ = check_inputs(S, S_db, S_q)
         with warnings.catch_warnings():
@@ -143,7 +157,7 @@ def child(cfg):
                    reducer=desc, device=h.description)
     elif kind == "converge":
         import prcl
-        S, S_db, S_q = _inputs(M, N, cfg["seed"])
+        S, S_db, S_q = _inputs(M, N, cfg["seed"], cfg.get("inputs"))
         t0, c0 = time.perf_counter(), _cpu()
         r = prcl.optimize(S, S_db, S_q, method=cfg["method"], device=cfg.get("device"))
         t, c = time.perf_counter() - t0, _cpu() - c0
@@ -160,6 +174,7 @@ def child(cfg):
 def run_child(cfg, timeout):
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.update(cfg.get("env", {}))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(cfg)]
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
@@ -185,20 +200,36 @@ def _ratio(a, b):
     return None if a is None or not b else a / b
 
 
+#: path variants: "<path>[/numpy|/scipy]" (the host GEMM of the blas path, PRCL_HOST_BLAS)
+def _path_env(path):
+    path, _, blas = path.partition("/")
+    return path, ({"PRCL_HOST_BLAS": blas} if blas else {})
+
+
 def bench_size(M, N, args, devices):
-    base = {"M": M, "N": N, "seed": args.seed, "iters": args.iters}
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix="prcl-bench-") as folder:
+        write_inputs(M, N, args.seed, folder)
+        return _bench_size(M, N, args, devices, folder)
+
+
+def _bench_size(M, N, args, devices, folder):
+    base = {"M": M, "N": N, "seed": args.seed, "iters": args.iters, "inputs": folder}
     flops = 4.0 * M * N * (M + N)
     res, order = {}, []
     for rep in range(args.repeat):       # interleaved: each configuration once per round
         jobs = [("gemm", dict(base, kind="gemm")), ("numpy", dict(base, kind="numpy"))]
         for dev in devices:
             for method in args.methods:
-                for path in args.paths:
+                for pspec in args.paths:
+                    path, env = _path_env(pspec)
                     kind = "default" if path == "default" else "path"
                     for storage in args.storages:
-                        jobs.append(((dev, method, path, storage),
-                                     dict(base, kind=kind, method=method, path=path,
-                                          device=dev, storage=storage)))
+                        for icd in args.icds:
+                            jobs.append(((dev, method, pspec, storage, icd),
+                                         dict(base, kind=kind, method=method, path=path,
+                                              device=dev, storage=storage,
+                                              env=dict(env, PRCL_ICD=icd))))
         for name, cfg in jobs:
             r = run_child(cfg, args.timeout)
             old = res.get(name)
@@ -216,9 +247,9 @@ def bench_size(M, N, args, devices):
     if args.converge:
         for dev in devices:
             for method in args.methods:
-                name = (dev, method, "converge", "float")
-                res[name] = run_child(dict(base, kind="converge", method=method, device=dev),
-                                      args.timeout)
+                name = (dev, method, "converge", "float", args.icds[-1])
+                res[name] = run_child(dict(base, kind="converge", method=method, device=dev,
+                                           env={"PRCL_ICD": args.icds[-1]}), args.timeout)
                 order.append(name)
     gemm = res["gemm"].get("gflops")
     t_np, c_np = res["numpy"].get("seconds"), res["numpy"].get("cpu")
@@ -236,9 +267,11 @@ def bench_size(M, N, args, devices):
     rows = [("host", "mul", "numpy/BLAS", res["numpy"])]
     for name in order:
         if isinstance(name, tuple):
-            dev, method, path, storage = name
+            dev, method, path, storage, icd = name
             label = ("prcl.optimize to convergence" if path == "converge"
                      else f"prcl {path}" + (f", storage={storage}" if storage != "float" else ""))
+            if len(args.icds) > 1 or icd == "one":
+                label += f", PRCL_ICD={icd}"
             rows.append((dev, method, label, res[name]))
     for dev, method, label, r in rows:
         if "error" in r:
@@ -272,6 +305,9 @@ def main(argv=None):
     ap.add_argument("--paths", default="default",
                     help="comma list of default, blas, opencl (default: default)")
     ap.add_argument("--storages", default="float", help="comma list of float, half")
+    ap.add_argument("--icds", default="all",
+                    help="comma list of all, one: PRCL_ICD of the child (one = load only the "
+                         "chosen device's OpenCL driver)")
     ap.add_argument("--iters", type=int, default=3, help="timed iterations per configuration")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds over all configurations (interleaved; the best round counts)")
@@ -293,6 +329,7 @@ def main(argv=None):
     args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     args.paths = [p.strip() for p in args.paths.split(",") if p.strip()]
     args.storages = [p.strip() for p in args.storages.split(",") if p.strip()]
+    args.icds = [p.strip() for p in args.icds.split(",") if p.strip()]
     devices = [d.strip() for d in args.devices.split(",")] if args.devices else [None]
     sizes = [parse_size(s) for s in (args.sizes or DEFAULT_SIZES).split(",")]
     import numpy as np

@@ -213,7 +213,7 @@ class OpenCLStepper:
         first, so that the copy does not add to the peak memory (on CPU devices every buffer
         is host memory). The stepper cannot step after this; close() releases P."""
         self.reducer.release()
-        for name in ("shat", "S", "den"):
+        for name in ("shat", "S", "den", "H"):
             buf = getattr(self, name, None)
             if buf is not None:
                 buf.release()

@@ -83,3 +83,82 @@ def test_local_size_respects_the_built_kernel(cl_handle):
     for want in (1, 3, 64, 10 ** 6):
         size = cl_handle.local_size(k, want)
         assert size & (size - 1) == 0 and 1 <= size <= min(max(want, 1), limit)
+
+
+# --- PRCL_ICD=one: load only the chosen device's OpenCL driver (subprocesses: the ICD loader
+# reads its environment once per process) ---------------------------------------------------
+ICD_PROBE = r"""
+import json, os, sys
+import pyopencl as cl
+from prcl import device
+from prcl.errors import DeviceError
+spec = sys.argv[1] or None
+h = device.get_handle(spec)
+others = []
+for d in json.loads(sys.argv[2]):
+    try:
+        device.get_handle(d)
+        others.append([d, "ok"])
+    except DeviceError as e:
+        others.append([d, str(e)])
+print("PROBE " + json.dumps(dict(name=h.device.name, version=h.device.platform.version,
+      ids=[d.id for d in device.devices()], platforms=len(cl.get_platforms()), others=others)))
+"""
+
+
+def _probe(spec, others=(), **env):
+    import json
+    import os
+    import subprocess
+    import sys
+    full = {k: v for k, v in os.environ.items()
+            if k not in ("PRCL_DEVICE", "PYOPENCL_CTX", "PRCL_ICD", "OCL_ICD_FILENAMES", "OCL_ICD_VENDORS")}
+    full.update(env)
+    p = subprocess.run([sys.executable, "-c", ICD_PROBE, spec or "", json.dumps(list(others))],
+                       capture_output=True, text=True, env=full, timeout=300)
+    line = next((ln for ln in p.stdout.splitlines() if ln.startswith("PROBE ")), None)
+    assert p.returncode == 0 and line, p.stderr[-2000:]
+    return json.loads(line[len("PROBE "):])
+
+
+def test_icd_inventory_is_the_platform_list(cl_handle):
+    inv = device.icd_inventory()
+    assert inv is not None
+    assert [(e[0], e[2].name) for e in inv] == [(d.id, d.name) for d in prcl.devices()]
+    assert all(e[3] is None or e[3].startswith("/") for e in inv)
+
+
+def test_one_icd_per_device_keeps_the_ids(cl_handle):
+    devs = prcl.devices()
+    libs = {e[0]: e[3] for e in device.icd_inventory()}
+    for d in devs:
+        others = [o.id for o in devs if libs[o.id] != libs[d.id]]
+        r = _probe(d.id, others, PRCL_ICD="one")
+        assert r["name"] == d.name and d.id in r["ids"]
+        if libs[d.id] is not None:       # only the platforms of that driver are loaded
+            assert r["platforms"] == len({o.id.split(":")[0] for o in devs if libs[o.id] == libs[d.id]})
+            for oid, msg in r["others"]:
+                assert "PRCL_ICD=one" in msg and "unknown OpenCL device id" in msg, msg
+    # the environment picks the device as before: PYOPENCL_CTX, PRCL_DEVICE over it
+    last = devs[-1]
+    assert _probe(None, PRCL_ICD="one", PYOPENCL_CTX=last.id)["name"] == last.name
+    assert _probe(None, PRCL_ICD="one", PYOPENCL_CTX=last.id,
+                  PRCL_DEVICE=devs[0].id)["name"] == devs[0].name
+    default = next(d for d in devs if d.default)
+    assert _probe(None, PRCL_ICD="one")["name"] == default.name
+
+
+def test_one_icd_leaves_a_user_choice_of_the_loader_alone(cl_handle):
+    """OCL_ICD_VENDORS set by the user: nothing restricted, every platform listed."""
+    import os
+    vendors = os.environ.get("OPENCL_VENDOR_PATH") or "/etc/OpenCL/vendors"
+    r = _probe(None, PRCL_ICD="one", OCL_ICD_VENDORS=vendors)
+    assert r == _probe(None, OCL_ICD_VENDORS=vendors)  # as if PRCL_ICD were not set
+    r_all = _probe(None)                              # without PRCL_ICD: every driver
+    assert r_all["ids"] == [d.id for d in prcl.devices()]
+
+
+def test_one_icd_is_too_late_after_a_listing(cl_handle):
+    """Once this process listed the platforms, load_one_icd changes nothing."""
+    prcl.devices()
+    assert device.load_one_icd(None) is False
