@@ -2,7 +2,7 @@
  * The host side and the protocol are in prcl/online.py; the float64 reference of the same
  * protocol is prcl/reference.py (section "SPEC 8: online operation").
  *
- * Everything is stored query-major: one row of PRCL_MS floats per query column, the database
+ * Everything is stored query-major: one row of ms floats per query column, the database
  * image i at offset PRCL_PADL + i. The PRCL_PADL floats before and the floats after the M
  * values are zero in every iterate row (never written), so a SeqConv sample whose database
  * row leaves 0..M-1 reads a 0: for the line SUM that is exactly SPEC 3's truncation, and the
@@ -10,7 +10,7 @@
  * zero diagonal) have 1.0 in their padding: every database-side term of a padded k is then 0
  * (loop D_ik p_k = 1 * 0, exclusion (1 - D_ik) ... = 0).
  *
- * Buffers of an Online object (rows of PRCL_MS floats):
+ * Buffers of an Online object (rows of ms floats, ms a multiple of 32):
  *   ring_p    2W rows: the frozen window columns, each stored twice (rows u and u + W for
  *             the column t with t mod W = u), so any W consecutive columns are W contiguous
  *             rows (the window starts at row wbase = its first column mod W)
@@ -23,8 +23,8 @@
  *
  * Compile-time constants (-D):
  *   PRCL_V        float vector width of the row-parallel kernels (16 on CPUs, 4 on GPUs)
- *   PRCL_MS       floats per row (a multiple of 32), PRCL_PADL the leading zeros
- *   PRCL_A        capacity of pa in active columns, PRCL_W the window (ring slots)
+ *   PRCL_PADL     the leading zeros of a row (the row stride ms, the window W and the
+ *                 capacity capA of pa in active columns are kernel arguments)
  *   PRCL_MIN      0: `mul` exclusion, 1: `min`
  *   PRCL_DB_MODE  0: no database factors; 1: dbv = loop sums sum_k D_ik p_k and exclusion
  *                 sums (prcl_online_db); 2: dbv = D~ P and D~ P^2 with D~ = D0 + diag(g) from
@@ -48,7 +48,8 @@
 #define PRCL_STORE(v, p) PRCL_CAT(vstore, PRCL_V)((v), 0, (p))
 #endif
 
-#define PRCL_ROW(buf, r) ((buf) + (size_t)(r) * PRCL_MS + PRCL_PADL)
+/* row r of a buffer, at its first database image (every kernel has the row stride ms) */
+#define PRCL_ROW(buf, r) ((buf) + (size_t)(r) * ms + PRCL_PADL)
 
 __constant int prcl_on_drow[PRCL_SEQ_SLOPES * PRCL_SEQ_LEN] = PRCL_SEQ_DROW;
 __constant int prcl_on_dcol[PRCL_SEQ_LEN] = PRCL_SEQ_DCOL;
@@ -106,7 +107,8 @@ inline void prcl_reduce2(float a, float b, __local float *scratch, __global int 
  * Global size (ceil(M / PRCL_V) rounded to the group, na); lanes past M are computed on the
  * zero padding and never stored.
  * --------------------------------------------------------------------------------------- */
-__kernel void prcl_online_sweep(const int M, const int nf, const int na, const int wbase,
+__kernel void prcl_online_sweep(const int M, const int ms, const int W, const int capA,
+                                const int nf, const int na, const int wbase,
                                 __global const float *restrict ring_p,
                                 __global const float *restrict ring_raw,
                                 __global const float *restrict pa,
@@ -151,9 +153,9 @@ __kernel void prcl_online_sweep(const int M, const int nf, const int na, const i
 #endif
 #endif
         if (use_q) {
-            __global const float *ql = qw + a * PRCL_W;
-            __global const float *qe = qw + PRCL_A * PRCL_W + a * PRCL_W;
-            den += qw[2 * PRCL_A * PRCL_W + a];
+            __global const float *ql = qw + a * W;
+            __global const float *qe = qw + capA * W + a * W;
+            den += qw[2 * capA * W + a];
             for (int l = 0; l < nw; ++l) {
                 __global const float *r = l < nf ? PRCL_ROW(ring_p, wbase + l) : PRCL_ROW(pa, l - nf);
                 const PRCL_FV v = PRCL_LOAD(r + i0);
@@ -242,7 +244,8 @@ __kernel void prcl_online_sweep(const int M, const int nf, const int na, const i
  *     column's raw value x = snew[i] goes to ring_raw slots new_slot, new_slot + W, with
  *     S_hat = (x - lo) * scale as its iterate in pn row na_new - 1.
  * --------------------------------------------------------------------------------------- */
-__kernel void prcl_online_arrive(const int M, const int n_leave, const int slot0,
+__kernel void prcl_online_arrive(const int M, const int ms, const int W,
+                                 const int n_leave, const int slot0,
                                  const int retire_first, const int retire_ring, const int use_acc,
                                  const int na_old, const int na_new, const int new_slot,
                                  __global float *restrict ring_p, __global float *restrict ring_raw,
@@ -261,9 +264,9 @@ __kernel void prcl_online_arrive(const int M, const int n_leave, const int slot0
             a2 += v * v;
             continue;
         }
-        const int u = (slot0 + r) % PRCL_W;
+        const int u = (slot0 + r) % W;
         PRCL_ROW(ring_p, u)[i] = v;
-        PRCL_ROW(ring_p, u + PRCL_W)[i] = v;
+        PRCL_ROW(ring_p, u + W)[i] = v;
     }
     if (retire_ring >= 0) {
         const float v = PRCL_ROW(ring_p, retire_ring)[i];
@@ -281,14 +284,15 @@ __kernel void prcl_online_arrive(const int M, const int n_leave, const int slot0
     const float x = snew[i];
     const float sh = (x - lo) * scale;
     PRCL_ROW(ring_raw, new_slot)[i] = x;
-    PRCL_ROW(ring_raw, new_slot + PRCL_W)[i] = x;
+    PRCL_ROW(ring_raw, new_slot + W)[i] = x;
     PRCL_ROW(pn, na_new - 1)[i] = sh;
     PRCL_ROW(pn, 2 * na_new - 1)[i] = sh * sh;
 }
 
 /* Divergence (SPEC 4): every window column back to its S_hat: the nf frozen ones in their
  * ring slots (rows wbase + l and their twins), the na active ones in pa (and squares). */
-__kernel void prcl_online_reset(const int M, const int wbase, const int nf, const int na,
+__kernel void prcl_online_reset(const int M, const int ms, const int W, const int wbase,
+                                const int nf, const int na,
                                 __global float *restrict ring_p,
                                 __global const float *restrict ring_raw,
                                 __global float *restrict pa, const float lo, const float scale)
@@ -299,9 +303,9 @@ __kernel void prcl_online_reset(const int M, const int wbase, const int nf, cons
     for (int l = 0; l < nf + na; ++l) {
         const float sh = (PRCL_ROW(ring_raw, wbase + l)[i] - lo) * scale;
         if (l < nf) {
-            const int u = (wbase + l) % PRCL_W;
+            const int u = (wbase + l) % W;
             PRCL_ROW(ring_p, u)[i] = sh;
-            PRCL_ROW(ring_p, u + PRCL_W)[i] = sh;
+            PRCL_ROW(ring_p, u + W)[i] = sh;
         } else {
             PRCL_ROW(pa, l - nf)[i] = sh;
             PRCL_ROW(pa, na + l - nf)[i] = sh * sh;
@@ -312,8 +316,8 @@ __kernel void prcl_online_reset(const int M, const int wbase, const int nf, cons
 /* x = ca x + cb on rows row0 .. row0 + nrows - 1 of buf (the M values only; the zero padding
  * stays zero); with sq > 0 also buf row r + sq = x^2 (the squares of an iterate). A widened
  * running range maps the stored iterates to the new units this way. */
-__kernel void prcl_online_affine(const int M, __global float *restrict buf, const int row0,
-                                 const int nrows, const float ca, const float cb, const int sq)
+__kernel void prcl_online_affine(const int M, const int ms, __global float *restrict buf,
+                                 const int row0, const int nrows, const float ca, const float cb, const int sq)
 {
     const int i = (int)get_global_id(0);
     if (i >= M)
@@ -328,8 +332,8 @@ __kernel void prcl_online_affine(const int M, __global float *restrict buf, cons
 
 /* The far-field sums under x -> ca x + cb: acc2 = ca^2 acc2 + 2 ca cb acc1 + cb^2 n,
  * acc1 = ca acc1 + cb n (n = the number of queries in them). */
-__kernel void prcl_online_acc_affine(const int M, __global float *restrict acc, const float ca,
-                                     const float cb, const float n)
+__kernel void prcl_online_acc_affine(const int M, const int ms, __global float *restrict acc,
+                                     const float ca, const float cb, const float n)
 {
     const int i = (int)get_global_id(0);
     if (i >= M)
@@ -348,8 +352,8 @@ inline uint prcl_on_order_bits(float p)
 
 /* `min` with descriptors: keys[a M + i] = order(P[a][i]) << 32 | i for the sort of each active
  * column (then kernels/lowrank.cl prcl_min_scan). Global size (>= M, na). */
-__kernel void prcl_online_pack(const int M, const int na, __global const float *restrict pa,
-                               __global ulong *restrict keys)
+__kernel void prcl_online_pack(const int M, const int ms, const int na,
+                               __global const float *restrict pa, __global ulong *restrict keys)
 {
     const int i = (int)get_global_id(0);
     const int a = (int)get_global_id(1);
@@ -427,7 +431,7 @@ __kernel void prcl_online_pack(const int M, const int na, __global const float *
     PRCL_DBC4(X, r) PRCL_DBC5(X, r) PRCL_DBC6(X, r) PRCL_DBC7(X, r)
 #define PRCL_DBC_ONLY(X) PRCL_FOR_DBC(X, 0)
 
-/* the vector operands are read with aligned dereferences (rows are PRCL_MS-float aligned) */
+/* the vector operands are read with aligned dereferences (rows are ms floats, a multiple of 32) */
 #define PRCL_VLD(p) (*(__global const PRCL_FV *)(p))
 
 inline float prcl_hsum(const PRCL_FV v)
@@ -444,7 +448,7 @@ inline float prcl_hsum(const PRCL_FV v)
 #endif
 }
 
-__kernel void prcl_online_db(const int M, const int na, __global const float *restrict D,
+__kernel void prcl_online_db(const int M, const int ms, const int na, __global const float *restrict D,
                              __global const float *restrict pa, __global float *restrict dbv)
 {
     const int ib = (int)get_global_id(0) * PRCL_DB_ROWS;
@@ -453,11 +457,11 @@ __kernel void prcl_online_db(const int M, const int na, __global const float *re
         return;
     /* rows past M and columns past na are clamped for loading and never stored */
 #define PRCL_DB_IDX(r) const int i##r = min(ib + r, M - 1); \
-    __global const float *d##r = D + (size_t)i##r * PRCL_MS;
+    __global const float *d##r = D + (size_t)i##r * ms;
     PRCL_FOR_DBR(PRCL_DB_IDX)
 #define PRCL_DB_CIDX(r, c) const int a##c = min(cb + c, na - 1); \
-    __global const float *p##c = pa + (size_t)a##c * PRCL_MS; \
-    __global const float *q##c = pa + (size_t)(na + a##c) * PRCL_MS;
+    __global const float *p##c = pa + (size_t)a##c * ms; \
+    __global const float *q##c = pa + (size_t)(na + a##c) * ms;
     PRCL_DBC_ONLY(PRCL_DB_CIDX)
 #define PRCL_DB_ACC(r, c) PRCL_FV L##r##_##c = (PRCL_FV)(0.0f), E##r##_##c = (PRCL_FV)(0.0f);
 #define PRCL_DB_ACC_R(r) PRCL_FOR_DBC(PRCL_DB_ACC, r)
@@ -467,7 +471,7 @@ __kernel void prcl_online_db(const int M, const int na, __global const float *re
 #define PRCL_DB_PI_R(r) PRCL_FOR_DBC(PRCL_DB_PI, r)
     PRCL_FOR_DBR(PRCL_DB_PI_R)
 #endif
-    for (int k = 0; k < PRCL_MS; k += PRCL_V) {
+    for (int k = 0; k < ms; k += PRCL_V) {
 #define PRCL_DB_LD(r) const PRCL_FV dv##r = PRCL_VLD(d##r + k), wv##r = 1.0f - dv##r;
         PRCL_FOR_DBR(PRCL_DB_LD)
 #define PRCL_DB_PLD(r, c) const PRCL_FV pv##c = PRCL_VLD(p##c + k);
@@ -490,8 +494,8 @@ __kernel void prcl_online_db(const int M, const int na, __global const float *re
 #define PRCL_DB_EX(r, c) hsumE = prcl_hsum(E##r##_##c) - q##c[PRCL_PADL + i##r];
 #endif
 #define PRCL_DB_OUT(r, c) if (ib + r < M && cb + c < na) { float hsumE; PRCL_DB_EX(r, c) \
-        dbv[(size_t)a##c * PRCL_MS + PRCL_PADL + i##r] = prcl_hsum(L##r##_##c); \
-        dbv[(size_t)(na + a##c) * PRCL_MS + PRCL_PADL + i##r] = hsumE; }
+        dbv[(size_t)a##c * ms + PRCL_PADL + i##r] = prcl_hsum(L##r##_##c); \
+        dbv[(size_t)(na + a##c) * ms + PRCL_PADL + i##r] = hsumE; }
 #define PRCL_DB_OUT_R(r) PRCL_FOR_DBC(PRCL_DB_OUT, r)
     PRCL_FOR_DBR(PRCL_DB_OUT_R)
 }

@@ -263,9 +263,17 @@ class Online:
         from .device import get_handle
         self.handle = get_handle(device)
         self.device = self.handle.description
-        if path is None:
+        if X is not None:
+            if path == "opencl":
+                raise InputError("path='opencl' is not available with X_db: the descriptor mode's "
+                                 "database sums run in the host BLAS (path='blas' or None)")
+            path = "blas"
+        elif path == "blas" and self.params.method == "min":
+            raise InputError("path='blas' is for method 'mul': the `min` comparison sums have no "
+                             "GEMM form (path='opencl' or None)")
+        elif path is None:
             path = "blas" if (self.handle.is_cpu and self.params.method == "mul") else "opencl"
-        self.path = "blas" if X is not None else path
+        self.path = path
         self._pending_D, self._pending_X = D, X
         if self.M is not None:
             self._build()
@@ -482,8 +490,7 @@ class _DeviceState:
         self.db_mode = 0
         self.scan = None
         mean = p.seq_target == "mean"
-        defines = {"PRCL_V": V, "PRCL_MS": Ms, "PRCL_PADL": PAD_LEFT, "PRCL_A": Acap,
-                   "PRCL_W": W, "PRCL_MIN": int(p.method == "min")}
+        defines = {"PRCL_V": V, "PRCL_PADL": PAD_LEFT, "PRCL_MIN": int(p.method == "min")}
         defines.update(line_defines(p.L, plan.causal, plan.lag, mean))
         self.c_ldb = self.c_edb = 0.0
         if D is not None:
@@ -585,8 +592,8 @@ class _DeviceState:
 
     def defines_base(self):
         p, plan = self.params, self.plan
-        d = {"PRCL_V": self.V, "PRCL_MS": self.Ms, "PRCL_PADL": PAD_LEFT, "PRCL_A": self.Acap,
-             "PRCL_W": self.W, "PRCL_MIN": int(p.method == "min"), "PRCL_DB_MODE": self.db_mode}
+        d = {"PRCL_V": self.V, "PRCL_PADL": PAD_LEFT, "PRCL_MIN": int(p.method == "min"),
+             "PRCL_DB_MODE": self.db_mode}
         d.update(line_defines(p.L, plan.causal, plan.lag, p.seq_target == "mean"))
         return d
 
@@ -657,7 +664,7 @@ class _DeviceState:
         pa, pn = self.pa[self.cur], self.pa[1 - self.cur]
         self._write_snew(raw)
         g, l = self._grid_rows()
-        self.k_arrive(h.queue, g, l, i32(M), i32(max(n_leave, 0)), i32(self._slot(max(first_old_active, 0))),
+        self.k_arrive(h.queue, g, l, i32(M), i32(self.Ms), i32(W), i32(max(n_leave, 0)), i32(self._slot(max(first_old_active, 0))),
                       i32(retire_first), i32(retire_ring), i32(use_acc), i32(na_old), i32(na),
                       i32(self._slot(t)), self.ring_p, self.ring_raw, pa, pn, self.acc,
                       self.snew, f32(self.s_rng.lo), f32(self.s_rng.scale))
@@ -719,11 +726,13 @@ class _DeviceState:
         a = scale / old_scale
         b = (old_lo - lo) * scale
         g, l = self._grid_rows()
-        self.k_affine(h.queue, g, l, i32(self.M), self.ring_p, i32(0), i32(2 * self.W), f32(a), f32(b), i32(0))
-        self.k_affine(h.queue, g, l, i32(self.M), self.pa[self.cur], i32(0), i32(self.na), f32(a), f32(b),
-                      i32(self.na))
+        ms = i32(self.Ms)
+        self.k_affine(h.queue, g, l, i32(self.M), ms, self.ring_p, i32(0), i32(2 * self.W), f32(a),
+                      f32(b), i32(0))
+        self.k_affine(h.queue, g, l, i32(self.M), ms, self.pa[self.cur], i32(0), i32(self.na), f32(a),
+                      f32(b), i32(self.na))
         if self.plan.q_far and self.n_out:
-            self.k_acc(h.queue, g, l, i32(self.M), self.acc, f32(a), f32(b), f32(self.n_out))
+            self.k_acc(h.queue, g, l, i32(self.M), ms, self.acc, f32(a), f32(b), f32(self.n_out))
 
     def _q_weights(self, use_q):
         """qw = [c_lq Q (A x W) | c_eq (1 - Q) (A x W) | row sums of the first] for this arrival."""
@@ -760,7 +769,8 @@ class _DeviceState:
             l0 = self.l_db
             g0 = -(-(-(-M // self.db_rows)) // l0) * l0
             g1 = -(-na // self.db_cols)
-            self.k_db(h.queue, (g0, g1), (l0, 1), np.int32(M), np.int32(na), self.Dbuf, pa, self.dbv)
+            self.k_db(h.queue, (g0, g1), (l0, 1), np.int32(M), np.int32(self.Ms), np.int32(na),
+                      self.Dbuf, pa, self.dbv)
             return
         if self.db_mode in (2, 3):
             rows = 2 * na if self.db_mode == 2 else na
@@ -784,7 +794,7 @@ class _DeviceState:
     def _min_scan(self, pa):
         h, cl, M, na = self.h, self.h.cl, self.M, self.na
         self.k_pack(h.queue, (-(-M // self.l_row) * self.l_row, na), (self.l_row, 1),
-                    np.int32(M), np.int32(na), pa, self.keys)
+                    np.int32(M), np.int32(self.Ms), np.int32(na), pa, self.keys)
         arr, _ = cl.enqueue_map_buffer(h.queue, self.keys, cl.map_flags.READ | cl.map_flags.WRITE,
                                        0, (na, M), np.uint64)
         try:
@@ -807,7 +817,8 @@ class _DeviceState:
         g0 = -(-(-(-M // self.V)) // l0) * l0
         nf = self.nw - self.na
         far = self.far
-        self.k_sweep(h.queue, (g0, self.na), (l0, 1), i32(M), i32(nf), i32(self.na),
+        self.k_sweep(h.queue, (g0, self.na), (l0, 1), i32(M), i32(self.Ms), i32(self.W),
+                     i32(self.Acap), i32(nf), i32(self.na),
                      i32(self.wbase), self.ring_p, self.ring_raw, pa, pn,
                      f32(self.s_rng.lo), f32(self.s_rng.scale), self.dbv,
                      i32((2 * self.Acap) * self.Ms), self.adb, self.gdb,
@@ -822,7 +833,8 @@ class _DeviceState:
         """Divergence: every window column back to its S_hat (frozen ones in the ring too)."""
         h, i32, f32 = self.h, np.int32, np.float32
         g, l = self._grid_rows()
-        self.k_reset(h.queue, g, l, i32(self.M), i32(self.wbase), i32(self.nw - self.na),
+        self.k_reset(h.queue, g, l, i32(self.M), i32(self.Ms), i32(self.W), i32(self.wbase),
+                     i32(self.nw - self.na),
                      i32(self.na), self.ring_p, self.ring_raw, self.pa[self.cur],
                      f32(self.s_rng.lo), f32(self.s_rng.scale))
 
