@@ -778,13 +778,14 @@ class _DeviceState:
             Y = self._map(self.dbv, 2 * Acap + 1, read=False)
             try:
                 X2 = P[:rows]
-                if self.lowrank:
-                    Z = np.matmul(X2, self.Xa, out=self.Z[:rows])
-                    np.matmul(Z, self.LbT, out=Y[:rows])
-                else:
-                    np.matmul(X2, self.DT, out=Y[:rows])
-                if self.db_mode == 2:
-                    Y[2 * Acap, :na] = P[na:2 * na].sum(axis=1)
+                with np.errstate(all="ignore"):     # overflow shows up as a divergence (delta)
+                    if self.lowrank:
+                        Z = np.matmul(X2, self.Xa, out=self.Z[:rows])
+                        np.matmul(Z, self.LbT, out=Y[:rows])
+                    else:
+                        np.matmul(X2, self.DT, out=Y[:rows])
+                    if self.db_mode == 2:
+                        Y[2 * Acap, :na] = P[na:2 * na].sum(axis=1)
             finally:
                 self._unmap(P)
                 self._unmap(Y)

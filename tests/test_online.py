@@ -1,0 +1,375 @@
+"""prcl.Online / online_replay (SPEC 8): the OpenCL path against the float64 reference of the
+same protocol (prcl.reference.OnlineReference), causality, immutability, the window, the
+descriptor mode, the backoff, and the input checks.
+
+Tolerance as in test_opencl_vs_reference.py: `mul` within 2e-4 everywhere; `min` may decide a
+strict comparison of nearly equal float32 / float64 values differently, so at most
+MIN_FLIP_FRACTION of the answered nodes may differ by more than 2e-4 (and the run's backoffs
+and final w_seq must agree).
+"""
+import numpy as np
+import pytest
+
+import prcl
+import prcl.io
+from prcl.errors import DivergenceError, InputError
+from prcl.online import Online, make_plan, online_replay
+from prcl.params import make_params
+
+from conftest import random_problem
+
+TOL = 2e-4
+MIN_FLIP_FRACTION = 2e-3
+
+
+def _compare(a, b, method):
+    assert a.dtype == np.float32 and a.shape == b.shape
+    assert np.all(np.isfinite(a))
+    err = np.abs(a.astype(np.float64) - b.astype(np.float64))
+    if method == "mul":
+        assert err.max() < TOL, f"max abs error {err.max():.3g}"
+    else:
+        frac = np.mean(err > TOL)
+        assert frac <= MIN_FLIP_FRACTION, f"{frac:.4f} of nodes differ (max {err.max():.3g})"
+
+
+def _both(S, S_db, S_q, **kw):
+    dev = online_replay(S, S_db, S_q, **kw)
+    ref = online_replay(S, S_db, S_q, backend="numpy", **kw)
+    assert (dev.backoffs, dev.w_seq) == (ref.backoffs, ref.w_seq)
+    return dev, ref
+
+
+# ------------------------------------------------------------------------------ the reference
+
+# primes, one off the 16-float vectors, tiny; N crosses the window (and the warm-up of min)
+CASES = [(37, 41, "mul", {}), (37, 41, "min", {}), (17, 30, "mul", {"lag": 0}),
+         (15, 33, "min", {"lag": 3}), (33, 29, "mul", {"lag": 10}), (5, 26, "min", {"lag": 1}),
+         (37, 41, "mul", {"causal": False}), (37, 41, "min", {"causal": False}),
+         (23, 40, "mul", {"seq_target": "mean"}), (23, 40, "min", {"seq": False}),
+         (29, 37, "mul", {"enhance": "contrast"}), (29, 37, "min", {"enhance": "contrast"}),
+         (31, 44, "mul", {"q_far": False, "q_count": 50}), (31, 44, "min", {"warmup": 0, "sweeps": 5}),
+         (19, 35, "mul", {"window": 16, "active": 6}), (19, 35, "mul", {"normalize": False}),
+         (19, 35, "min", {"s_range": (0.0, 1.0), "q_range": (0.0, 1.0)})]
+
+
+@pytest.mark.parametrize("M,N,method,kw", CASES,
+                         ids=[f"{m}x{n}-{me}-{'-'.join(f'{k}={v}' for k, v in kw.items()) or 'default'}"
+                              for m, n, me, kw in CASES])
+def test_opencl_matches_reference(cl_handle, M, N, method, kw):
+    S, S_db, S_q = random_problem(M, N, seed=M * 100 + N)
+    dev, ref = _both(S, S_db, S_q, method=method, **kw)
+    _compare(dev.S, ref.S, method)
+    assert dev.latency.shape == (N,) and np.all(dev.latency > 0)
+    assert list(dev.sweeps) == list(ref.sweeps)
+
+
+@pytest.mark.parametrize("sides", ["db", "q", "none"])
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_factor_subsets_match_reference(cl_handle, sides, method):
+    S, S_db, S_q = random_problem(21, 30, seed=5)
+    S_db = S_db if sides == "db" else None
+    S_q = S_q if sides == "q" else None
+    dev, ref = _both(S, S_db, S_q, method=method)
+    _compare(dev.S, ref.S, method)
+
+
+@pytest.mark.parametrize("path", ["opencl", "blas"])
+def test_mul_paths_match_reference(cl_handle, path):
+    S, S_db, S_q = random_problem(37, 35, seed=9)
+    dev, ref = _both(S, S_db, S_q, method="mul", path=path)
+    _compare(dev.S, ref.S, "mul")
+
+
+def test_reference_is_batch_icm_when_everything_is_active():
+    """With the window, the active set and the query normaliser spanning the whole run, fixed
+    ranges and the seq lines centred, the last arrival's sweeps are SPEC 2 steps of the batch
+    problem: one sweep from P equals reference.icm_step on the full matrix."""
+    from prcl import reference
+    S, S_db, S_q = random_problem(13, 17, seed=2)
+    for method in ("mul", "min"):
+        params = make_params(method=method, tol=0)
+        D, Q = reference.normalize(S_db), reference.normalize(S_q)
+        on = reference.OnlineReference(D, params, lag=8, window=17, active=17, sweeps=1,
+                                       warmup=0, q_count=17, q_far=False, causal=False,
+                                       s_range=(S.min(), S.max()), q_range=(S_q.min(), S_q.max()))
+        for t in range(17):
+            on.add(S[:, t], S_q[t, :t])
+        rng = np.random.default_rng(0)
+        P = rng.random(S.shape)
+        on.P = [P[:, j].copy() for j in range(17)]
+        S_hat = [on.s_norm(r) for r in on.raw]
+        got = on._sweep(np.array(on.P), on._Q(), list(range(17)), params.w_seq, S_hat).T
+        want = reference.icm_step(P, reference.normalize(S), D, Q, method=method,
+                                  w_seq=params.w_seq, L=11)
+        assert np.abs(got - want).max() < 1e-12
+
+
+# ------------------------------------------------------------------------------ SPEC 8 rules
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_answers_never_depend_on_later_queries(request, method, backend):
+    """Replay twice with every query after t replaced: each answer given at or before the
+    arrival of query t is bit-identical."""
+    if backend == "opencl":
+        request.getfixturevalue("cl_handle")
+    S, S_db, S_q = random_problem(29, 40, seed=3)
+    lag = 4
+    a = online_replay(S, S_db, S_q, method=method, lag=lag, backend=backend)
+    for t in (4, 17, 31):
+        S2, S_q2 = S.copy(), S_q.copy()
+        rng = np.random.default_rng(t)
+        S2[:, t + 1:] = rng.random((S.shape[0], S.shape[1] - t - 1)) * 3.0 - 1.0
+        S_q2[t + 1:, :] = rng.random((S.shape[1] - t - 1, S.shape[1]))
+        S_q2[:, t + 1:] = S_q2[t + 1:, :].T
+        b = online_replay(S2, S_db, S_q2, method=method, lag=lag, backend=backend)
+        given = t - lag + 1                       # answers for queries 0 .. t - lag
+        assert np.array_equal(a.S[:, :given], b.S[:, :given])
+        assert not np.array_equal(a.S[:, given:], b.S[:, given:])   # the later ones did change
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_returned_answers_are_never_modified(cl_handle, method):
+    S, S_db, S_q = random_problem(23, 36, seed=4)
+    got, copies = [], []
+    with Online(S_db, method=method, lag=3) as on:
+        for t in range(S.shape[1]):
+            a = on.add(S[:, t], S_q[t, :t])
+            if t < 3:
+                assert a is None
+            else:
+                assert a.dtype == np.float32 and a.shape == (23,)
+                got.append(a)
+                copies.append(a.copy())
+        rest = on.flush()
+    assert len(rest) == 3
+    for a, c in zip(got, copies):
+        assert np.array_equal(a, c)
+    # the online matrix is exactly those answers, column by column
+    r = online_replay(S, S_db, S_q, method=method, lag=3)
+    assert np.array_equal(r.S[:, :len(got)], np.stack(got, axis=1))
+    assert np.array_equal(r.S[:, len(got):], np.stack(rest, axis=1))
+
+
+def test_lag_zero_answers_at_once(cl_handle):
+    S, S_db, S_q = random_problem(19, 25, seed=6)
+    with Online(S_db, lag=0) as on:
+        for t in range(25):
+            assert on.add(S[:, t], S_q[t, :t]) is not None
+        assert on.flush() == []
+        assert len(on.latency) == 25
+
+
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_flush_with_fewer_queries_than_the_lag(request, backend):
+    if backend == "opencl":
+        request.getfixturevalue("cl_handle")
+    S, S_db, S_q = random_problem(11, 3, seed=7)
+    with Online(S_db, lag=5, backend=backend) as on:
+        for t in range(3):
+            assert on.add(S[:, t], S_q[t, :t]) is None
+        rest = on.flush()
+    assert len(rest) == 3 and all(r.shape == (11,) for r in rest)
+    r = online_replay(S, S_db, S_q, lag=5, backend=backend)
+    assert np.array_equal(r.S, np.stack(rest, axis=1))
+
+
+def test_only_the_window_of_s_q_is_used(cl_handle):
+    """Similarities to queries older than the window change nothing."""
+    S, S_db, S_q = random_problem(17, 40, seed=8)
+    W = 22
+    outs = []
+    for junk in (False, True):
+        with Online(S_db, lag=5, window=W) as on:
+            cols = []
+            for t in range(40):
+                sq = S_q[t, :t].copy()
+                if junk and t > W - 1:
+                    sq[:t - (W - 1)] = 1e6              # beyond the window: ignored
+                a = on.add(S[:, t], sq)
+                if a is not None:
+                    cols.append(a)
+            outs.append(np.stack(cols, axis=1))
+    assert np.array_equal(outs[0], outs[1])
+
+
+def test_device_memory_does_not_grow_with_the_stream(cl_handle):
+    S, S_db, S_q = random_problem(17, 90, seed=10)
+    with Online(S_db, lag=5) as on:
+        sizes = []
+        for t in range(90):
+            on.add(S[:, t], S_q[t, max(0, t - 30):t])
+            if t in (30, 89):
+                sizes.append(sum(b.size for b in on._dev.bufs))
+        assert sizes[0] == sizes[1]
+
+
+def test_window_default_and_bounds():
+    p = make_params(method="mul")
+    plan = make_plan(p, lag=5)
+    assert plan.active == 6 and plan.window >= plan.active + 10      # causal lines: L - 1 back
+    centred = make_plan(make_params(method="mul", causal=False), lag=5, causal=False)
+    assert centred.window >= centred.active + 5
+    with pytest.raises(InputError, match="window must be >="):
+        make_plan(p, lag=5, window=10)
+    with pytest.raises(InputError, match="active must be >= lag"):
+        make_plan(p, lag=5, active=3)
+    assert make_plan(make_params(method="min"), lag=5).warmup == make_plan(make_params(method="min"), lag=5).window
+    assert make_plan(p, lag=5).warmup == 0
+
+
+# ------------------------------------------------------------------------------ descriptors
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_descriptor_mode_matches_similarity_mode(cl_handle, method):
+    rng = np.random.default_rng(11)
+    X_db, X_q = rng.standard_normal((41, 9)), rng.standard_normal((38, 9))
+    a = online_replay(X_db=X_db, X_q=X_q, method=method)
+    S, S_db, S_q = prcl.descriptors.similarities(X_db, X_q)
+    b = online_replay(S, S_db, S_q, method=method)
+    ref = online_replay(X_db=X_db, X_q=X_q, method=method, backend="numpy")
+    _compare(a.S, b.S, method)
+    _compare(a.S, ref.S, method)
+    assert a.backoffs == b.backoffs == ref.backoffs
+
+
+def test_descriptor_mode_with_more_dimensions_than_images(cl_handle):
+    rng = np.random.default_rng(12)
+    X_db, X_q = rng.standard_normal((20, 50)), rng.standard_normal((30, 50))   # d > M: reduced rank
+    a = online_replay(X_db=X_db, X_q=X_q, method="mul")
+    ref = online_replay(X_db=X_db, X_q=X_q, method="mul", backend="numpy")
+    _compare(a.S, ref.S, "mul")
+
+
+# ------------------------------------------------------------------------------ backoff
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_backoff_matches_reference(cl_handle, method):
+    """A large w_seq diverges: the run backs off (SPEC 4) like the reference does."""
+    S, S_db, S_q = random_problem(27, 40, seed=13)
+    dev, ref = _both(S, S_db, S_q, method=method, w_seq=3.0)
+    assert dev.backoffs >= 5 and dev.w_seq < 2.5
+    _compare(dev.S, ref.S, method)
+
+
+def test_min_paper_weight_backs_off_in_the_warm_up(cl_handle):
+    """`min` with w_seq = 0.2 is unstable on a sequence (as in batch): the warm-up shows it."""
+    d = np.load(prcl.io.packaged_path("gardenspoint_day_right__night_right"))
+    S, S_db, S_q = d["S"][:60, :40], d["S_db"][:60, :60], d["S_q"][:40, :40]
+    r = online_replay(S, S_db, S_q, method="min")
+    assert r.backoffs == 1 and r.w_seq == 0.1
+
+
+def test_nothing_left_to_back_off_is_an_error(cl_handle):
+    S, S_db, S_q = random_problem(9, 12, seed=14)
+    with pytest.raises(DivergenceError, match="non-finite"):
+        online_replay(S * 3e38, S_db, S_q, normalize=False, seq=False)
+
+
+# ------------------------------------------------------------------------------ errors
+
+
+@pytest.fixture
+def on(cl_handle):
+    S, S_db, S_q = random_problem(13, 8, seed=15)
+    o = Online(S_db, lag=2)
+    o.add(S[:, 0])
+    o.add(S[:, 1], S_q[1, :1])
+    yield o
+    o.close()
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda o: o.add(np.zeros(12), np.zeros(2)), "s must have 13 values"),
+    (lambda o: o.add(np.zeros((13, 1)), np.zeros(2)), "s must be a 1-D vector"),
+    (lambda o: o.add(np.full(13, np.nan), np.zeros(2)), "s has non-finite"),
+    (lambda o: o.add(np.zeros(13), np.zeros(3)), "s_q has 3 values but only 2 queries came before"),
+    (lambda o: o.add(np.zeros(13), np.zeros(1)), "s_q must hold the similarities to the 2 most recent"),
+    (lambda o: o.add(np.zeros(13)), "s_q missing at query 2"),
+    (lambda o: o.add(np.zeros(13), np.array(["a", "b"])), "s_q must hold real numbers"),
+    (lambda o: o.add(x=np.zeros(4)), "x needs an Online built with X_db"),
+    (lambda o: o.add(), "s .* is required"),
+])
+def test_add_errors(on, call, match):
+    with pytest.raises(InputError, match=match):
+        call(on)
+    assert on.t == 1                               # a rejected query is not counted
+
+
+def test_s_q_given_later_is_an_error(cl_handle):
+    with Online(lag=1) as o:
+        o.add(np.arange(5.0))
+        o.add(np.arange(5.0))
+        with pytest.raises(InputError, match="s_q given at query 2 but not at query 1"):
+            o.add(np.arange(5.0), np.zeros(2))
+
+
+def test_descriptor_mode_errors(cl_handle):
+    rng = np.random.default_rng(16)
+    with Online(X_db=rng.standard_normal((10, 4))) as o:
+        with pytest.raises(InputError, match="pass the query descriptor as x="):
+            o.add(np.zeros(10))
+        with pytest.raises(InputError, match="descriptor length d = 4"):
+            o.add(x=np.zeros(5))
+        with pytest.raises(InputError, match="all-zero descriptor"):
+            o.add(x=np.zeros(4))
+    with pytest.raises(InputError, match="path='opencl' is not available with X_db"):
+        Online(X_db=rng.standard_normal((10, 4)), path="opencl")
+
+
+@pytest.mark.parametrize("kw,match", [
+    ({"lag": -1}, "lag must be >= 0"),
+    ({"lag": 2.5}, "lag must be an integer"),
+    ({"window": 5}, "window must be >="),
+    ({"active": 1, "lag": 3}, "active must be >= lag"),
+    ({"sweeps": 0}, "sweeps must be >= 1"),
+    ({"enhance": "seqslam"}, "not available online"),
+    ({"enhance": "sharpen"}, "enhance must be None or 'contrast'"),
+    ({"method": "max"}, "method must be one of"),
+    ({"backend": "cuda"}, "backend must be one of"),
+    ({"path": "gpu"}, "path must be one of"),
+    ({"method": "min", "path": "blas"}, "path='blas' is for method 'mul'"),
+    ({"s_range": (1.0, 1.0)}, "s_range must be finite with lo < hi"),
+    ({"q_range": "ab"}, "q_range must be a pair"),
+    ({"L": 4}, "L must be odd"),
+])
+def test_constructor_errors(cl_handle, kw, match):
+    S, S_db, _ = random_problem(13, 8, seed=17)
+    with pytest.raises(InputError, match=match):
+        Online(S_db, **kw)
+
+
+def test_s_db_checks(cl_handle):
+    with pytest.raises(InputError, match="S_db must be M x M"):
+        Online(np.zeros((3, 4)))
+    with pytest.raises(InputError, match="S_db is constant"):
+        Online(np.ones((4, 4)))
+    with pytest.raises(InputError, match="give S_db or X_db, not both"):
+        Online(np.eye(3), X_db=np.eye(3))
+
+
+def test_closed_object_refuses_work(cl_handle):
+    S, S_db, S_q = random_problem(13, 8, seed=18)
+    o = Online(S_db)
+    o.close()
+    with pytest.raises(InputError, match="closed"):
+        o.add(S[:, 0])
+    with pytest.raises(InputError, match="closed"):
+        o.flush()
+
+
+def test_replay_checks(cl_handle):
+    S, S_db, S_q = random_problem(13, 8, seed=19)
+    with pytest.raises(InputError, match="S_db must be M x M"):
+        online_replay(S, S_db[:5, :5], S_q)
+    with pytest.raises(InputError, match="X_db and X_q go together"):
+        online_replay(X_db=np.eye(4))
+    with pytest.raises(InputError, match="not both"):
+        online_replay(S, X_db=np.eye(13), X_q=np.eye(8))
+    r = online_replay(S, S_db, S_q, lag=2)
+    assert isinstance(r, prcl.Result) and r.params["lag"] == 2 and r.S.shape == (13, 8)
+    assert r.iterations == int(r.sweeps.sum())
