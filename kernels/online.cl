@@ -95,8 +95,9 @@ inline void prcl_reduce2(float a, float b, __local float *scratch, __global int 
 /* ---------------------------------------------------------------------------------------
  * One synchronous sweep over the na active columns: s = -b / 2a of SPEC 2 for every node
  * from the current iterate (frozen window columns in ring_p, active ones in pa), written to
- * pn (iterate rows 0..na-1, squares rows na..2na-1); flags[0] = max |s - p| (as float bits;
- * +inf for a non-finite s), flags[1] = max |s - s_hat|.
+ * pn (iterate rows 0..na-1, squares rows na..2na-1); flags[slot] = max |s - p| (as float
+ * bits; +inf for a non-finite s), flags[slot + 1] = max |s - s_hat| (slot 0 or 2: the sweeps
+ * alternate, each zeroes the other pair for the next, so the host only reads).
  *
  * Window column l (0 = the oldest, nf + na - 1 = the newest query) is ring_p row wbase + l
  * for l < nf, else pa row l - nf; its raw values are ring_raw row wbase + l (S_hat =
@@ -124,11 +125,15 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
                                 __global const float *restrict acc,
                                 const float far0, const float far1, const float far2,
                                 const float w_seq,
-                                __global int *restrict flags,
+                                __global int *restrict flags, const int slot,
                                 __local float *scratch)
 {
     const int a = (int)get_global_id(1);
     const int i0 = (int)get_global_id(0) * PRCL_V;
+    if (a == 0 && i0 == 0) {             /* the next sweep's slot starts from 0 */
+        flags[2 - slot] = 0;
+        flags[3 - slot] = 0;
+    }
     float dmax = 0.0f, fmx = 0.0f;
     if (a < na && i0 < M) {
         const int nw = nf + na, col = nf + a;
@@ -230,7 +235,7 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
         }
 #endif
     }
-    prcl_reduce2(dmax, fmx, scratch, flags);
+    prcl_reduce2(dmax, fmx, scratch, flags + slot);
 }
 
 /* ---------------------------------------------------------------------------------------

@@ -29,10 +29,14 @@ The protocol, exactly (the float64 reference is ``prcl.reference.OnlineReference
   the query axis instead). Default warmup: 0 for `mul`, the window for `min`.
 - divergence: delta > 2 backs off w_seq (SPEC 4) and resets the window to S_hat.
 
-On CPU devices (PoCL) the `mul` database sums are one host-BLAS GEMM on the mapped device
-buffers (``path="blas"``, the default there); the `min` comparison sums, the query side, the
-sequence lines and the update are OpenCL kernels (kernels/online.cl). With ``X_db`` the
-database side uses the low-rank identities of prcl/descriptors.py (O(M d) per column).
+Everything runs in OpenCL kernels (kernels/online.cl): the database sums of the active
+columns (one pass over D per sweep, all active columns at once), the query side, the sequence
+lines and the update (one kernel), the bookkeeping of an arrival (one kernel); per sweep one
+pair of floats is read back, per arrival the answer column. ``path="blas"`` computes the `mul`
+database sums as a host-BLAS GEMM on the mapped buffers instead (as batch mode does on CPUs):
+for these skinny products (2A rows) it measured slower on PoCL (map / unmap per sweep, BLAS
+threads beside PoCL's; benchmarks/bench_online.py --latency). With ``X_db`` the database side
+uses the low-rank identities of prcl/descriptors.py (O(M d) per column, host BLAS).
 """
 from __future__ import annotations
 
@@ -272,7 +276,7 @@ class Online:
             raise InputError("path='blas' is for method 'mul': the `min` comparison sums have no "
                              "GEMM form (path='opencl' or None)")
         elif path is None:
-            path = "blas" if (self.handle.is_cpu and self.params.method == "mul") else "opencl"
+            path = "opencl"
         self.path = path
         self._pending_D, self._pending_X = D, X
         if self.M is not None:
@@ -481,10 +485,11 @@ class _DeviceState:
         self.snew = self._buf(Ms)
         self.qw = self._buf(2 * Acap * W + Acap + 16)
         self.acc = self._buf(2 * Ms)
-        self.flags = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 8)
+        self.flags = cl.Buffer(h.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
+                               hostbuf=np.zeros(4, dtype=np.int32))
         self.bufs.append(self.flags)
+        self.slot = 0
         self._flags_host = np.zeros(2, dtype=np.int32)
-        self._zero2 = np.zeros(2, dtype=np.int32)
         adb = np.ones(Ms, dtype=np.float32)
         gdb = np.zeros(Ms, dtype=np.float32)
         self.db_mode = 0
@@ -745,17 +750,17 @@ class _DeviceState:
             nq = max(self.t + 1, self.plan.q_count, 2)
             c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
             lo, sc = self.q_rng.lo, self.q_rng.scale
-            c0 = self.t + 1 - nw
-            slots = [self._slot(c0 + l) for l in range(nw)]
-            for a in range(na):
-                j = nw - na + a
-                q = (self.qraw[slots[j], slots] - lo) * sc
-                q[j] = 0.0
-                e = 1.0 - q
-                e[j] = 0.0
-                w[a * W:a * W + nw] = c_lq * q
-                w[A * W + a * W:A * W + a * W + nw] = c_eq * e
-                w[2 * A * W + a] = c_lq * q.sum()
+            slots = (np.arange(nw) + (self.t + 1 - nw)) % W
+            q = (self.qraw[np.ix_(slots[nw - na:], slots)] - lo) * sc     # na x nw
+            e = 1.0 - q
+            own = (np.arange(na), np.arange(nw - na, nw))                 # each column itself
+            q[own] = 0.0
+            e[own] = 0.0
+            ql = w[:A * W].reshape(A, W)
+            qe = w[A * W:2 * A * W].reshape(A, W)
+            ql[:na, :nw] = c_lq * q
+            qe[:na, :nw] = c_eq * e
+            w[2 * A * W:2 * A * W + na] = c_lq * q.sum(axis=1)
             if self.plan.q_far and self.n_out:
                 qbar = (self.q_sum / self.q_n - lo) * sc if self.q_n else 0.0
                 self.far = (c_lq * qbar, c_lq * qbar * self.n_out,
@@ -813,7 +818,6 @@ class _DeviceState:
         pa, pn = self.pa[self.cur], self.pa[1 - self.cur]
         if self.db_mode:
             self._db_sums(pa)
-        cl.enqueue_copy(h.queue, self.flags, self._zero2, is_blocking=False)
         l0 = self.l_sweep
         g0 = -(-(-(-M // self.V)) // l0) * l0
         nf = self.nw - self.na
@@ -826,8 +830,9 @@ class _DeviceState:
                      self.scan if self.scan is not None else self.gdb,
                      f32(self.c_ldb), f32(self.c_edb), self.qw, i32(int(self.use_q_now)),
                      self.acc, f32(far[0]), f32(far[1]), f32(far[2]),
-                     f32(self.w), self.flags, cl.LocalMemory(8 * l0))
-        cl.enqueue_copy(h.queue, self._flags_host, self.flags)
+                     f32(self.w), self.flags, i32(self.slot), cl.LocalMemory(8 * l0))
+        cl.enqueue_copy(h.queue, self._flags_host, self.flags, src_offset=4 * self.slot)
+        self.slot = 2 - self.slot
         return float(self._flags_host.view(np.float32)[0])
 
     def _reset(self):
