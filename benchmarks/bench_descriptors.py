@@ -1,8 +1,15 @@
 """Descriptor-space mode (prcl.optimize_descriptors, mode="lowrank") against the dense path.
 
     python benchmarks/bench_descriptors.py                 # equality, nordland, 10k rows
-    python benchmarks/bench_descriptors.py --cases full    # 27,600 x 27,600, d = 256 (15+ GB!)
+    python benchmarks/bench_descriptors.py --cases profile # one iteration, phase by phase, 6000^2
+    python benchmarks/bench_descriptors.py --cases full    # 27,600 x 27,600, d = 256 (~10-13 GB!)
     python benchmarks/bench_descriptors.py --quick         # small sizes, a smoke run
+
+`full` runs mul (accelerate=True) to convergence and min for --full-min-iters iterations, each in
+its own process, after checking MemAvailable (>= 17 GiB); it prints the machine (CPU model,
+PoCL, load), numpy's sgemm rate in the same process, wall and CPU seconds, the per-iteration
+profile, the GEMM-limit check and the peak RSS. `profile` compares the layouts / options side by
+side in one process (best of --rounds), with the sgemm rates measured between the runs.
 
 Every heavy row runs in its own subprocess (one at a time) so that its peak RSS is its own.
 Inputs are synthetic descriptor sequences with revisits (routes of benchmarks/gen.py; the latent
@@ -13,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import subprocess
@@ -71,6 +79,103 @@ def timed_run(fn):
     per = its[1:] if len(its) > 1 else its
     setup = its[0] - float(np.median(per)) if its else 0.0
     return res, max(setup, 0.0), per, t1 - t0
+
+
+def cpu_seconds():
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+def cpu_model():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "?"
+
+
+def machine():
+    """CPU model, core count, OpenCL platform + device, load average, MemAvailable."""
+    from prcl.device import get_handle
+    h = get_handle()
+    return (f"{cpu_model()}, {os.cpu_count()} cores; {h.description} "
+            f"({h.device.platform.version}); load {', '.join(f'{x:.2f}' for x in os.getloadavg())}; "
+            f"MemAvailable {mem_available() / 2 ** 30:.1f} GiB")
+
+
+_SG = {}
+
+
+def sgemm_rate(n=4096, reps=3):
+    """numpy's sgemm rate in this process: best of reps n x n x n products, GFLOP/s."""
+    if n not in _SG:
+        rng = np.random.default_rng(0)
+        _SG[n] = (rng.random((n, n), dtype=np.float32), rng.random((n, n), dtype=np.float32),
+                  np.empty((n, n), dtype=np.float32))
+    a, b, c = _SG[n]
+    best = math.inf
+    for _ in range(reps):
+        t = time.perf_counter()
+        np.matmul(a, b, out=c)
+        best = min(best, time.perf_counter() - t)
+    return 2.0 * n ** 3 / best / 1e9
+
+
+def phase_work(M, N, d, method, stored_shat=False):
+    """Flops (GEMMs) or bytes moved (elementwise passes) of each timed phase of one call."""
+    K = d + 1
+    work = {"gemm_Z": ("flop", 2 * M * N * K), "gemm_Y": ("flop", 2 * M * N * K),
+            "gemm_num": ("flop", 4 * M * N * K),
+            "update": ("byte", (16 + 4 * stored_shat) * M * N),
+            "extrapolate": ("byte", 12 * M * N)}
+    if method == "mul":
+        work.update({"square": ("byte", 8 * M * N), "gemm_Z2": ("flop", 2 * M * N * K),
+                     "gemm_Y2": ("flop", 2 * M * N * K), "gemm_den": ("flop", 2 * M * N * (2 * K + 2))})
+    else:
+        work.update({"pack": ("byte", 2 * 12 * M * N), "sort": ("key", 2 * M * N),
+                     "scan": ("flop", 2 * 3 * M * N * d)})
+    return work
+
+
+def gemm_limit(M, N, d, rate):
+    """Seconds of 16 M N d flops (a `mul` iteration's GEMMs) at rate GFLOP/s."""
+    return 16.0 * M * N * d / (rate * 1e9)
+
+
+def shape_rates(M, N, d, reps=2):
+    """numpy's sgemm rates (GFLOP/s) on host arrays of the iteration's own GEMM shapes, and the
+    [P ; P^2] query-side compress as one GEMM against two."""
+    rng = np.random.default_rng(1)
+    K = d + 1
+    P = rng.random((M, N), dtype=np.float32)
+    Xa, Xq = rng.standard_normal((M, K)).astype(np.float32), rng.standard_normal((N, K)).astype(np.float32)
+    L, R = rng.standard_normal((M, 2 * K)).astype(np.float32), rng.standard_normal((2 * K, N)).astype(np.float32)
+    out = np.empty((M, N), dtype=np.float32)
+    Z, Y = np.empty((K, N), dtype=np.float32), np.empty((M, K), dtype=np.float32)
+
+    def best(f):
+        b = math.inf
+        for _ in range(reps):
+            t = time.perf_counter()
+            f()
+            b = min(b, time.perf_counter() - t)
+        return b
+    r = {"compress Xa^T P": 2 * M * N * K / best(lambda: np.matmul(Xa.T, P, out=Z)) / 1e9,
+         "compress P Xq": 2 * M * N * K / best(lambda: np.matmul(P, Xq, out=Y)) / 1e9,
+         "expand L R": 4 * M * N * K / best(lambda: np.matmul(L, R, out=out)) / 1e9}
+    del out
+    PP = np.empty((2 * M, N), dtype=np.float32)
+    PP[:M] = P
+    np.multiply(P, P, out=PP[M:])
+    YY = np.empty((2 * M, K), dtype=np.float32)
+    two = best(lambda: (np.matmul(PP[:M], Xq, out=YY[:M]), np.matmul(PP[M:], Xq, out=YY[M:])))
+    one = best(lambda: np.matmul(PP, Xq, out=YY))
+    r["[P;P^2] Xq one GEMM"] = 4 * M * N * K / one / 1e9
+    r["[P;P^2] Xq two GEMMs"] = 4 * M * N * K / two / 1e9
+    return r
 
 
 # ---------------------------------------------------------------------------------------------
@@ -142,12 +247,82 @@ def w_dense_peer(M, N, d, iters, method):
             "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
 
 
-WORKERS = {"equality": w_equality, "nordland": w_nordland, "big": w_big, "dense_peer": w_dense_peer}
+def _run_profiled(X_db, X_q, method, max_iter, tol, accelerate, variant=None):
+    """One optimize_descriptors run with per-iteration wall / CPU stamps and the phase timings."""
+    import prcl
+    from prcl import descriptors as desc
+    variant = variant or {}
+    desc.LAYOUT = variant.get("layout", "panel")
+    desc.SQUARE = variant.get("square", "opencl")
+    desc._stepper_class().vec = variant.get("vec", 16)
+    marks = []
+    t0, c0 = time.perf_counter(), cpu_seconds()
+    res = prcl.optimize_descriptors(
+        X_db, X_q, method=method, max_iter=max_iter, tol=tol, accelerate=accelerate,
+        progress=lambda it, delta, w: marks.append((time.perf_counter(), cpu_seconds(), delta)))
+    t1, c1 = time.perf_counter(), cpu_seconds()
+    walls = np.diff([t0] + [m[0] for m in marks])
+    cpus = np.diff([c0] + [m[1] for m in marks])
+    tim = dict(desc.last_timings)
+    calls = max(1, tim.pop("calls", 1))
+    return {"iterations": res.iterations, "converged": res.converged, "delta": res.delta,
+            "backoffs": res.backoffs, "w_seq": res.w_seq,
+            "total_s": t1 - t0, "total_cpu_s": c1 - c0,
+            "first_s": float(walls[0]) if len(walls) else math.nan,
+            "s_per_iter": float(np.median(walls[1:])) if len(walls) > 1 else float(walls[0]),
+            "cpu_per_iter": float(np.median(cpus[1:])) if len(cpus) > 1 else float(cpus[0]),
+            "phases": {k: v / calls for k, v in tim.items()},
+            "deltas": [m[2] for m in marks]}, res
 
 
-def spawn(name, **kw):
+def w_profile(M, N, d, method, iters, variants, rounds, shapes=True):
+    """Every variant `rounds` times, interleaved, in this one process; the best round of each
+    (the machine is shared), with numpy's sgemm rate measured just before and after it."""
+    X_db, X_q, _ = make_descriptors(M, N, d, seed=2)
+    best = {}
+    for _ in range(rounds):
+        for i, v in enumerate(variants):
+            before = sgemm_rate()
+            r, _ = _run_profiled(X_db, X_q, method, iters, 0.0, v.get("accelerate", False), v)
+            r["sgemm"] = max(before, sgemm_rate())
+            r["load"] = os.getloadavg()[0]
+            if i not in best or r["s_per_iter"] < best[i]["s_per_iter"]:
+                best[i] = r
+    out = {"variants": [best[i] for i in range(len(variants))],
+           "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+    if shapes:
+        out["shape_rates"] = shape_rates(M, N, d)
+        out["sgemm_after_shapes"] = sgemm_rate()
+    return out
+
+
+def w_full(M, N, d, method, accelerate, max_iter, tol, min_free_gib=17.0):
+    """The full-size case: refuses to start below min_free_gib of MemAvailable."""
+    from prcl import descriptors as desc
+    avail = mem_available() / 2 ** 30
+    est = desc.estimate_bytes(M, N, d, method, accelerate)
+    if avail < min_free_gib:
+        return {"error": f"only {avail:.1f} GiB available (needs {min_free_gib:.0f}: the run takes "
+                         f"~{(est['device'] + est['host']) / 2 ** 30:.1f} GiB)"}
+    info = {"machine_before": machine(), "sgemm_before": sgemm_rate()}
+    X_db, X_q, _ = make_descriptors(M, N, d, seed=2)
+    r, res = _run_profiled(X_db, X_q, method, max_iter, tol, accelerate)
+    del res
+    info.update(r)
+    info["sgemm_after"] = sgemm_rate()
+    info["machine_after"] = machine()
+    info["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    info["est_gib"] = (est["device"] + est["host"]) / 2 ** 30
+    return info
+
+
+WORKERS = {"equality": w_equality, "nordland": w_nordland, "big": w_big, "dense_peer": w_dense_peer,
+           "profile": w_profile, "full": w_full}
+
+
+def spawn(name, env=None, **kw):
     cmd = [sys.executable, __file__, "--worker", name, json.dumps(kw)]
-    out = subprocess.run(cmd, capture_output=True, text=True)
+    out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **(env or {})})
     if out.returncode != 0:
         return {"error": (out.stderr.strip().splitlines() or ["?"])[-1]}
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -166,10 +341,16 @@ def table(title, header, rows):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cases", default="equality,nordland,10k",
-                    help="comma list of: equality, nordland, 10k, dense10k, full")
+                    help="comma list of: equality, nordland, 10k, dense10k, profile, full")
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     ap.add_argument("--iters", type=int, default=3, help="iterations of the timed rows")
-    ap.add_argument("--full-iters", type=int, default=200, help="max_iter of the full-size row")
+    ap.add_argument("--full-iters", type=int, default=200, help="max_iter of the full-size mul rows")
+    ap.add_argument("--full-min-iters", type=int, default=3,
+                    help="max_iter of the full-size min row (its iterations take minutes)")
+    ap.add_argument("--full-plain", action="store_true", help="also the plain mul run at full size")
+    ap.add_argument("--profile-n", type=int, default=6000, help="M = N of the profile case")
+    ap.add_argument("--methods", default="mul,min", help="methods of the profile case")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the profile case")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("args", nargs="?", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -179,8 +360,7 @@ def main():
     cases = a.cases.split(",")
     import prcl
     from prcl.device import get_handle
-    print(f"device: {get_handle().description}; {os.cpu_count()} CPUs; load average at start "
-          f"{load_avg():.2f}")
+    print(f"machine: {machine()}")
     eq_n, big_n, full_n = (300, 1500, 3000) if a.quick else (2000, 10000, 27600)
 
     if "equality" in cases:
@@ -239,19 +419,123 @@ def main():
               ["run", "s/iter (all)", "s/iter reducer", "reducer phases (s/iter)", "setup s",
                "peak RSS GiB", "ratio"], rows)
 
-    if "full" in cases:
-        r = spawn("big", M=full_n, N=full_n, d=256, iters=a.full_iters, method="mul", tol=1e-4)
-        if "error" in r:
-            rows = [["mul+seq", r["error"]] + [""] * 7]
-        else:
-            rows = [["mul+seq", f"{r['iterations']} ({'converged' if r['converged'] else 'not converged'})",
-                     f"{r['total_s']:.0f}", f"{r['s_per_iter']:.1f}", f"{r['reducer_s']:.1f}",
-                     f"{r['setup_s']:.0f}", f"{r['peak_rss_gib']:.2f}",
-                     f"{r['est_device_gib']:.2f} + {r['est_host_gib']:.2f}", f"{r['gflop_per_iter']:.0f}"]]
-        table(f"{full_n} x {full_n}, d = 256, synthetic sequences with revisits (load {load_avg():.1f})",
-              ["run", "iterations", "total s", "s/iter", "reducer s/iter", "setup s", "peak RSS GiB",
-               "estimate device + host GiB", "GEMM Gflop/iter"], rows)
+    if "profile" in cases:
+        n = 1500 if a.quick else a.profile_n
+        for method in a.methods.split(","):
+            profile(n, n, 256, method, a.iters, a.rounds)
 
+    if "full" in cases:
+        full(full_n, a)
+
+
+def fmt_rate(kind, amount, seconds):
+    if seconds <= 0 or not math.isfinite(seconds):
+        return ""
+    unit = {"flop": "GFLOP/s", "byte": "GB/s", "key": "Mkeys/s"}[kind]
+    scale = 1e6 if kind == "key" else 1e9
+    return f"{amount / seconds / scale:.1f} {unit}"
+
+
+def phase_rows(r, M, N, d, method, stored_shat=False):
+    work = phase_work(M, N, d, method, stored_shat)
+    rows = []
+    for k, v in r["phases"].items():
+        kind, amount = work.get(k, (None, 0))
+        rows.append([k, f"{v:.3f}", fmt_rate(kind, amount, v) if kind else ""])
+    rows.append(["sum of phases", f"{sum(r['phases'].values()):.3f}", ""])
+    return rows
+
+
+PROFILE_VARIANTS = {
+    "mul": [("blocks (16 MB row blocks, numpy elementwise, S_hat buffer)", {"layout": "blocks"}),
+            ("panel, fused, P^2 by OpenCL", {"layout": "panel", "square": "opencl"}),
+            ("panel, fused, P^2 by numpy (1 thread)", {"layout": "panel", "square": "numpy"}),
+            ("panel, fused, update kernel 8 wide", {"layout": "panel", "vec": 8}),
+            ("panel + accelerate (extrapolate pass)", {"layout": "panel", "accelerate": True})],
+    "min": [("blocks", {"layout": "blocks"}), ("panel, fused", {"layout": "panel"})],
+}
+ENV_VARIANTS = [("OpenBLAS default", {}), ("OPENBLAS_THREAD_TIMEOUT=4", {"OPENBLAS_THREAD_TIMEOUT": "4"})]
+
+
+def profile(M, N, d, method, iters, rounds):
+    names = [n for n, _ in PROFILE_VARIANTS[method]]
+    r = spawn("profile", M=M, N=N, d=d, method=method, iters=iters, rounds=rounds,
+              variants=[v for _, v in PROFILE_VARIANTS[method]])
+    if "error" in r:
+        print(f"\nprofile {method}: {r['error']}")
+        return
+    rows = []
+    for name, v in zip(names, r["variants"]):
+        lim = gemm_limit(M, N, d, v["sgemm"])
+        rows.append([name, f"{v['s_per_iter']:.3f}", f"{v['cpu_per_iter']:.2f}", f"{v['sgemm']:.0f}",
+                     f"{lim:.3f}", f"{lim / v['s_per_iter']:.2f}" if method == "mul" else "",
+                     f"{v['load']:.1f}"])
+    table(f"{M} x {N}, d = {d}, {method}+seq: {iters} iterations per run, best of {rounds} interleaved "
+          f"rounds in one process; {machine()}",
+          ["variant", "s/iter", "CPU s/iter", "numpy sgemm GFLOP/s (same process)",
+           "GEMM limit 16 M N d s", "of the limit", "load"], rows)
+    for name, v in zip(names, r["variants"]):
+        table(f"phases of '{name}' (s per iteration)", ["phase", "s", "rate"],
+              phase_rows(v, M, N, d, method, stored_shat=v is r["variants"][0]))
+    if "shape_rates" in r:
+        table(f"numpy sgemm on host arrays of the iteration's shapes ({M} x {N}, K = {d + 1}); "
+              f"square 4096 sgemm just after: {r['sgemm_after_shapes']:.0f} GFLOP/s",
+              ["GEMM", "GFLOP/s"], [[k, f"{v:.1f}"] for k, v in r["shape_rates"].items()])
+    if method == "mul":           # BLAS / PoCL thread settings: one process each, alternating
+        best = {}
+        for _ in range(rounds):
+            for name, env in ENV_VARIANTS:
+                e = spawn("profile", env=env, M=M, N=N, d=d, method=method, iters=iters, rounds=1,
+                          variants=[{"layout": "panel"}], shapes=False)
+                if "error" not in e:
+                    v = e["variants"][0]
+                    if name not in best or v["s_per_iter"] < best[name]["s_per_iter"]:
+                        best[name] = v
+        rows = []
+        for name, v in best.items():
+            lim = gemm_limit(M, N, d, v["sgemm"])
+            ph = v["phases"]
+            gemm = sum(t for k, t in ph.items() if k.startswith("gemm"))
+            rows.append([name, f"{v['s_per_iter']:.3f}", f"{v['cpu_per_iter']:.2f}", f"{gemm:.3f}",
+                         f"{ph.get('update', 0):.3f}", f"{v['sgemm']:.0f}", f"{lim / v['s_per_iter']:.2f}"])
+        table(f"BLAS thread settings (panel layout, separate processes, best of {rounds})",
+              ["OpenBLAS", "s/iter", "CPU s/iter", "GEMMs s", "update kernel s", "sgemm GFLOP/s",
+               "of the limit"], rows)
+
+
+def full(n, a):
+    d = 256
+    runs = [("mul+seq, accelerate=True", "mul", True, a.full_iters)]
+    if a.full_plain:
+        runs.append(("mul+seq, plain SPEC", "mul", False, a.full_iters))
+    runs.append(("min+seq (plain SPEC; accelerate is mul-only)", "min", False, a.full_min_iters))
+    rows, profiles = [], []
+    for name, method, acc, iters in runs:
+        r = spawn("full", M=n, N=n, d=d, method=method, accelerate=acc, max_iter=iters, tol=1e-4,
+                  min_free_gib=17.0 if n >= 20000 else 2.0)
+        if "error" in r:
+            rows.append([name, r["error"]] + [""] * 10)
+            continue
+        rate = max(r["sgemm_before"], r["sgemm_after"])
+        lim = gemm_limit(n, n, d, rate)
+        ratio = lim / r["s_per_iter"]
+        check = (f"{ratio:.2f} ({'>=' if ratio >= 0.8 else '<'} 0.8)" if method == "mul" else "")
+        rows.append([name, f"{r['iterations']} ({'converged' if r['converged'] else 'not converged'}, "
+                     f"delta {r['delta']:.2e}, backoffs {r['backoffs']})",
+                     f"{r['total_s']:.0f}", f"{r['total_cpu_s']:.0f}", f"{r['first_s']:.0f}",
+                     f"{r['s_per_iter']:.1f}", f"{r['cpu_per_iter']:.1f}",
+                     f"{r['sgemm_before']:.0f} / {r['sgemm_after']:.0f}", f"{lim:.1f}", check,
+                     f"{r['peak_rss_gib']:.2f} (est. {r['est_gib']:.2f})"])
+        profiles.append((name, method, r))
+        print(f"\n{name}: before: {r['machine_before']}\n{' ' * len(name)}  after:  {r['machine_after']}")
+        print(f"  delta per iteration: {' '.join(f'{x:.2e}' for x in r['deltas'])}", flush=True)
+    table(f"{n} x {n}, d = {d}, synthetic route descriptors (make_descriptors, seed 2), tol 1e-4",
+          ["run", "iterations", "wall s", "CPU s", "setup + 1st iteration s", "s/iter (median)",
+           "CPU s/iter", "numpy sgemm GFLOP/s before / after", "GEMM limit s (16 M N d)",
+           "of the limit", "peak RSS GiB"], rows)
+    for name, method, r in profiles:
+        table(f"phases of '{name}' (s per iteration, mean over the run)", ["phase", "s", "rate"],
+              phase_rows(r, n, n, d, method))
 
 if __name__ == "__main__":
     main()

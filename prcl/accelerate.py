@@ -11,11 +11,17 @@ for a spectrum in [-rho, rho] needs one earlier iterate and no other history:
     omega_1 = 1, omega_2 = 1 / (1 - rho^2 / 2), omega_{t+1} = 1 / (1 - rho^2 omega_t / 4)
 
 (asymptotic rate rho / (1 + sqrt(1 - rho^2)) instead of rho: 0.58 instead of 0.87). rho is
-not known in advance: it starts at RHO0 and is raised when the measured decay of delta over
-WINDOW iterations is slower than the Chebyshev rate predicts (the slowest mode lambda then
-follows from the measured rate r: lambda = (r^2 + omega - 1) / (omega r), the larger root of
-z^2 - omega lambda z + (omega - 1) = 0). If delta stops decreasing altogether (a `min` run
-whose near-ties flip), the controller falls back to plain steps.
+not known in advance. The first WARMUP updates are plain (and all further ones while delta grows);
+rho starts at the two-step decay rate of delta over the last of them plus RHO_BIAS (the early decay is faster than the asymptotic
+one), clamped to [RHO_MIN, RHO_MAX], and is raised whenever the measured decay of delta over
+WINDOW updates is slower than the Chebyshev rate sqrt(omega - 1) predicts: the slowest mode
+lambda then follows from the measured rate r, lambda = (r^2 + omega - 1) / (omega r), the larger
+root of z^2 - omega lambda z + (omega - 1) = 0. If delta stops decreasing altogether over a
+window, the controller falls back to plain steps.
+
+Measured (iterations plain -> accelerated, tol 1e-4, mul): Gardens Point 156 -> 36, 79 -> 28,
+50 -> 23, Nordland 357 43 -> 19, generated route descriptors 1200^2 35 -> 18, random problems
+23-39 -> 14-20; problems that converge plainly in 11-19 iterations take 8-23 (no gain there).
 
 Nothing here changes what is computed: every iteration still evaluates the plain update
 S = F(P) of the current iterate and delta = max |S - P|; the run stops, as in SPEC 4, on the
@@ -27,10 +33,12 @@ from __future__ import annotations
 
 import math
 
-#: The first guess of the spectral radius, and its cap.
-RHO0 = 0.8
-RHO_MAX = 0.99
-#: Iterations over which the observed decay rate of delta is measured.
+#: Plain updates before the first extrapolation, and the bias added to their measured rate.
+WARMUP = 4
+RHO_BIAS = 0.15
+RHO_MIN, RHO_MAX = 0.3, 0.99
+RHO_START_MAX = 0.95
+#: Updates over which the observed decay rate of delta is measured.
 WINDOW = 5
 #: The observed rate must exceed the predicted one by this factor before rho is raised.
 MARGIN = 1.03
@@ -44,9 +52,12 @@ def omega_limit(rho: float) -> float:
 class Chebyshev:
     """The weights omega_t of one attempt (a run, or the part after a reset)."""
 
-    def __init__(self, rho0: float = RHO0, window: int = WINDOW, margin: float = MARGIN,
-                 rho_max: float = RHO_MAX):
-        self.rho, self.window, self.margin, self.rho_max = rho0, window, margin, rho_max
+    def __init__(self, rho0: float | None = None, window: int = WINDOW, margin: float = MARGIN,
+                 warmup: int = WARMUP):
+        """rho0: a fixed start (no warm-up) instead of the measured one."""
+        self.rho = rho0
+        self.window, self.margin = window, margin
+        self.warmup = 1 if rho0 is not None else max(2, warmup)   # plain updates first
         self.deltas: list[float] = []
         self.omega = 1.0
         self.since_change = 0
@@ -60,16 +71,22 @@ class Chebyshev:
         self.deltas.append(delta)
         n = len(self.deltas)
         self.since_change += 1
-        if self.off or n == 1:           # the first update of an attempt has no earlier iterate
-            self.omega = 1.0
+        if self.off or n <= self.warmup:
             return 1.0
-        if n == 2:
+        if not self.extrapolated:        # the first extrapolated iterate, once delta decreases
+            d = self.deltas
+            rate = math.sqrt(d[-1] / d[-3]) if n >= 3 and d[-3] > 0 else d[-1] / max(d[-2], 1e-300)
+            if not rate < 1.0:           # growing (a divergence to come, or a transient): plain
+                return 1.0
+            if self.rho is None:
+                self.rho = min(RHO_START_MAX, max(RHO_MIN, rate + RHO_BIAS))
             self.omega = 1.0 / (1.0 - self.rho ** 2 / 2.0)
+            self.since_change = 0
         else:
             self.omega = 1.0 / (1.0 - self.rho ** 2 * self.omega / 4.0)
-        if self.since_change > self.window + 1:
-            rate = (delta / self.deltas[-1 - self.window]) ** (1.0 / self.window) \
-                if self.deltas[-1 - self.window] > 0 else 0.0
+        if self.since_change > self.window:
+            old = self.deltas[-1 - self.window]
+            rate = (delta / old) ** (1.0 / self.window) if old > 0 else 0.0
             lim = omega_limit(self.rho)
             if rate >= 1.0:              # no progress over a whole window: plain from here on
                 self.off = True
@@ -77,7 +94,7 @@ class Chebyshev:
                 return 1.0
             if rate > math.sqrt(lim - 1.0) * self.margin:
                 lam = (rate * rate + lim - 1.0) / (lim * rate)
-                self.rho = min(self.rho_max, max(lam, self.rho + 0.01))
+                self.rho = min(RHO_MAX, max(lam, self.rho + 0.01))
                 self.omega = omega_limit(self.rho)
                 self.since_change = 0
                 self.raised.append((n, self.rho))

@@ -607,6 +607,9 @@ def _stepper_class():
         accelerate, +1 for a stored S_hat). The update kernel is kernels/update.cl's
         prcl_update_lowrank (the elementwise terms of the algebra fused into the update)."""
 
+        #: consecutive nodes per work-item of the update kernel on CPU devices
+        vec = 16
+
         def __init__(self, handle, reducer, params, shat=None):
             cl = handle.cl
             self.h, self.params, self.reducer = handle, params, reducer
@@ -627,7 +630,7 @@ def _stepper_class():
                     padded = np.zeros(v.size + SLACK_FLOATS, dtype=np.float32)
                     padded[:v.size] = v
                     self.vecs.append(cl.Buffer(handle.context, ro, hostbuf=padded))
-                self.cols = UPDATE_VEC if handle.is_cpu else 1
+                self.cols = self.vec if handle.is_cpu else 1
                 defines = {"PRCL_HAS_SUMS": 1, "PRCL_UPDATE_VEC": self.cols,
                            "PRCL_LOWRANK": 2 if params.method == "mul" else 1,
                            "PRCL_LOWRANK_SHAT": int(shat is not None)}

@@ -4,6 +4,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, asdict
 
+import numpy as np
+
 from .errors import InputError
 
 METHODS = ("mul", "min")
@@ -86,8 +88,13 @@ def make_params(*, method="mul", seq=True, w_seq=None, w_loop_db=1.0, w_excl_db=
     for name, value in (("w_seq", w_seq), ("w_loop_db", w_loop_db), ("w_excl_db", w_excl_db),
                         ("w_loop_q", w_loop_q), ("w_excl_q", w_excl_q)):
         weights[name] = _number(name, value, minimum=0.0)
-    if not isinstance(accelerate, bool) and type(accelerate).__name__ != "bool_":
+    if not isinstance(accelerate, (bool, np.bool_)):
         raise InputError(f"accelerate must be True or False, got {accelerate!r}")
+    if accelerate and method != "mul":
+        # measured (prcl/accelerate.py): min's update is discontinuous and its accelerated
+        # iterates settle on another fixed point than SPEC's plain iteration
+        raise InputError("accelerate=True is for method 'mul' only: the `min` update is "
+                         "discontinuous, and accelerated iterates reach another fixed point")
     L = _number("L", L, integer=True, minimum=1)
     if L % 2 == 0:
         raise InputError(f"L must be odd (a centred window has L // 2 samples each side), got {L}")
