@@ -30,7 +30,8 @@ def _register():
     from .demo import demo
     from .devices import devices
     from .compare import compare
-    for cmd in (optimize, seqconv, eval_cmd, demo, devices, compare):
+    from .online import online
+    for cmd in (optimize, seqconv, eval_cmd, demo, devices, compare, online):
         cli.add_command(cmd)
 
 
