@@ -26,6 +26,11 @@
  *               neighbouring work-items read neighbouring memory)
  *   PRCL_ALIGNED 1 (default): panel vectors are read as aligned PRCL_FLOATV (the buffers'
  *               base alignment allows it); 0: vloadN
+ *   PRCL_HALF   1: S_db / S_q are stored as IEEE half (storage="half"): the database side's A
+ *               (D0 or W) row-major as half bits, the query side's B (QT) as panels of uint
+ *               pairs (lane t in the low 16 bits, lane t + VEC/2 in the high ones) or, without
+ *               panels, row-major half (vload_halfN). Panels and A are converted by integer
+ *               operations (prcl_h2f), not by a built-in.
  *   PRCL_DB_W   1: (database side of `min`) A holds W = 1 - D0 (diagonal 1) instead of D0:
  *               the comparison sum adds W_ik directly and the loop sum is
  *               colsum(P)_j - sum_k W_ik p_kj (three vector operations per k and row, not five)
@@ -35,7 +40,8 @@
  * Rows past M are clamped for loading and never stored.
  *
  * Outputs, per node (i, j):
- *   num_ij = s_hat_ij + c_loop * loop_ij                 (-b/2 without the seq term)
+ *   num_ij = s_hat_ij + c_loop * loop_ij                 (-b/2 without the seq term,
+ *            s_hat_ij = (shat_ij - shat_lo) * shat_scale: see prcl_store_block)
  *   den_ij = 1 + a_loop + c_excl * excl_ij                (a without the seq term)
  * and with PRCL_FIRST == 0 these are added to num/den (without the prior terms).
  */
@@ -55,6 +61,9 @@
 #ifndef PRCL_DB_W
 #define PRCL_DB_W 0
 #endif
+#ifndef PRCL_HALF
+#define PRCL_HALF 0
+#endif
 #if PRCL_DB_W && (!PRCL_MIN || PRCL_SIDE_Q)
 #error "PRCL_DB_W is for the database side of min"
 #endif
@@ -64,6 +73,77 @@
 #define PRCL_FLOATV PRCL_CAT(float, PRCL_VEC)
 #define PRCL_LOADV(p) PRCL_CAT(vload, PRCL_VEC)(0, (p))
 #define PRCL_STOREV(v, p) PRCL_CAT(vstore, PRCL_VEC)((v), 0, (p))
+
+/* Half storage: element types of A and B, and the conversion. */
+#if PRCL_HALF && !PRCL_SIDE_Q
+#define PRCL_A_T ushort
+#define PRCL_AVAL(r) prcl_h2f(arow##r[k])
+#else
+#define PRCL_A_T float
+#define PRCL_AVAL(r) (arow##r[k])
+#endif
+#define PRCL_HALF_PANELS (PRCL_HALF && PRCL_SIDE_Q && PRCL_PANEL)
+#if PRCL_HALF_PANELS
+#define PRCL_B_T uint
+#define PRCL_B_PER_K (PRCL_VEC / 2)
+#elif PRCL_HALF && PRCL_SIDE_Q
+#define PRCL_B_T half
+#define PRCL_B_PER_K PRCL_VEC
+#else
+#define PRCL_B_T float
+#define PRCL_B_PER_K PRCL_VEC
+#endif
+#if PRCL_VEC == 2
+#define PRCL_UINTH uint
+#define PRCL_FLOATH float
+#define PRCL_AS_FLOATH as_float
+#define PRCL_AS_UINTH as_uint
+#define PRCL_LOADH(p) (*(p))
+#elif PRCL_VEC == 4
+#define PRCL_UINTH uint2
+#define PRCL_FLOATH float2
+#define PRCL_AS_FLOATH as_float2
+#define PRCL_AS_UINTH as_uint2
+#define PRCL_LOADH(p) vload2(0, (p))
+#elif PRCL_VEC == 8
+#define PRCL_UINTH uint4
+#define PRCL_FLOATH float4
+#define PRCL_AS_FLOATH as_float4
+#define PRCL_AS_UINTH as_uint4
+#define PRCL_LOADH(p) vload4(0, (p))
+#else
+#define PRCL_UINTH uint8
+#define PRCL_FLOATH float8
+#define PRCL_AS_FLOATH as_float8
+#define PRCL_AS_UINTH as_uint8
+#define PRCL_LOADH(p) vload8(0, (p))
+#endif
+
+/* IEEE half bits (finite: the host checks |x| <= 65504) to float, exactly, subnormals too. */
+inline float prcl_h2f(const uint h)
+{
+    const uint em = h & 0x7fffu;
+    const float mag = em >= 0x400u ? as_float((em << 13) + (112u << 23))
+                                   : as_float((em << 13) | (113u << 23)) - 0x1p-14f;
+    return as_float(as_uint(mag) | ((h & 0x8000u) << 16));
+}
+
+#if PRCL_HALF_PANELS
+inline PRCL_FLOATH prcl_h2f_v(const PRCL_UINTH h)
+{
+    const PRCL_UINTH em = h & 0x7fffu;
+    const PRCL_FLOATH norm = PRCL_AS_FLOATH((em << 13) + (112u << 23));
+    const PRCL_FLOATH sub = PRCL_AS_FLOATH((em << 13) | (113u << 23)) - 0x1p-14f;
+    const PRCL_FLOATH mag = (em >= 0x400u) ? norm : sub;
+    return PRCL_AS_FLOATH(PRCL_AS_UINTH(mag) | ((h & 0x8000u) << 16));
+}
+
+/* One panel row of packed half pairs: lanes 0 .. VEC/2-1 low, VEC/2 .. VEC-1 high. */
+inline PRCL_FLOATV prcl_h2f_pairs(const PRCL_UINTH x)
+{
+    return (PRCL_FLOATV)(prcl_h2f_v(x & 0xffffu), prcl_h2f_v(x >> 16));
+}
+#endif
 
 /* PRCL_FOR_ROWS(X) expands to X(0) X(1) ... X(PRCL_ROWS - 1) */
 #define PRCL_R0(X) X(0)
@@ -144,9 +224,12 @@
 #endif
 #define PRCL_FOR_ROWS(X) PRCL_R0(X) PRCL_R1(X) PRCL_R2(X) PRCL_R3(X) PRCL_R4(X) PRCL_R5(X) PRCL_R6(X) PRCL_R7(X) PRCL_R8(X) PRCL_R9(X) PRCL_R10(X) PRCL_R11(X) PRCL_R12(X) PRCL_R13(X) PRCL_R14(X) PRCL_R15(X)
 
-/* Write one PRCL_VEC-wide block of num/den, guarded against the right border. */
+/* Write one PRCL_VEC-wide block of num/den, guarded against the right border. s_hat is
+ * (shat - shat_lo) * shat_scale: shat holds the caller's S on CPU devices (no normalised copy),
+ * else the normalised S_hat with shat_lo = 0, shat_scale = 1 (exact). */
 inline void prcl_store_block(__global float *num, __global float *den,
-                             __global const float *shat, const size_t off, const int lanes,
+                             __global const float *shat, const float shat_lo,
+                             const float shat_scale, const size_t off, const int lanes,
                              const PRCL_FLOATV n, const PRCL_FLOATV d)
 {
     float nv[PRCL_VEC], dv[PRCL_VEC];
@@ -155,7 +238,8 @@ inline void prcl_store_block(__global float *num, __global float *den,
     for (int t = 0; t < lanes; ++t) {
 #if PRCL_FIRST
 #if PRCL_LOOP
-        num[off + t] = shat[off + t] + nv[t];
+        const float prior = (shat[off + t] - shat_lo) * shat_scale;   /* own statement: no FMA */
+        num[off + t] = prior + nv[t];
 #endif
         den[off + t] = 1.0f + dv[t];
 #else
@@ -209,7 +293,13 @@ __kernel void prcl_pack_panels(const int R, const int C, __global const float *r
         dst[t] = t < lanes ? src[t] : 0.0f;
 }
 
-#if PRCL_PANEL && PRCL_ALIGNED
+#if PRCL_HALF_PANELS && PRCL_ALIGNED
+#define PRCL_LOAD_B(k) prcl_h2f_pairs(bv[(k)])
+#elif PRCL_HALF_PANELS
+#define PRCL_LOAD_B(k) prcl_h2f_pairs(PRCL_LOADH(bp + (size_t)(k) * PRCL_B_PER_K))
+#elif PRCL_HALF && PRCL_SIDE_Q
+#define PRCL_LOAD_B(k) PRCL_CAT(vload_half, PRCL_VEC)(0, bp + (size_t)(k) * PRCL_B_STRIDE)
+#elif PRCL_PANEL && PRCL_ALIGNED
 #define PRCL_LOAD_B(k) (bv[(k)])
 #else
 #define PRCL_LOAD_B(k) PRCL_LOADV(bp + (size_t)(k) * PRCL_B_STRIDE)
@@ -224,7 +314,7 @@ __kernel void prcl_pack_panels(const int R, const int C, __global const float *r
 #define PRCL_ROW_EXTRA(r)
 #endif
 #define PRCL_DECL(r) \
-    __global const float *arow##r = A + (size_t)min(i0 + (r), M - 1) * K; \
+    __global const PRCL_A_T *arow##r = A + (size_t)min(i0 + (r), M - 1) * K; \
     PRCL_FLOATV loop##r = (PRCL_FLOATV)(0.0f), excl##r = (PRCL_FLOATV)(0.0f); \
     PRCL_ROW_EXTRA(r)
 
@@ -236,19 +326,19 @@ __kernel void prcl_pack_panels(const int R, const int C, __global const float *r
 
 /* One k for row r (b: the vector operand at k). */
 #if PRCL_MIN && PRCL_SIDE_Q
-#define PRCL_STEP(r) { const PRCL_FLOATV a = (PRCL_FLOATV)(arow##r[k]); PRCL_LOOP_ACC(r, a) \
+#define PRCL_STEP(r) { const PRCL_FLOATV a = (PRCL_FLOATV)(PRCL_AVAL(r)); PRCL_LOOP_ACC(r, a) \
     excl##r = (self##r < a) ? excl##r + omb : excl##r; }
 #elif PRCL_MIN && PRCL_DB_W
-#define PRCL_STEP(r) { const PRCL_FLOATV w = (PRCL_FLOATV)(arow##r[k]); PRCL_LOOP_ACC(r, w) \
+#define PRCL_STEP(r) { const PRCL_FLOATV w = (PRCL_FLOATV)(PRCL_AVAL(r)); PRCL_LOOP_ACC(r, w) \
     excl##r = (self##r < b) ? excl##r + w : excl##r; }
 #elif PRCL_MIN
-#define PRCL_STEP(r) { const float a = arow##r[k]; PRCL_LOOP_ACC(r, (PRCL_FLOATV)(a)) \
+#define PRCL_STEP(r) { const float a = PRCL_AVAL(r); PRCL_LOOP_ACC(r, (PRCL_FLOATV)(a)) \
     excl##r = (self##r < b) ? excl##r + (PRCL_FLOATV)(1.0f - a) : excl##r; }
 #elif PRCL_SIDE_Q
-#define PRCL_STEP(r) { const float a = arow##r[k]; const float a2 = a * a; sq##r += a2; \
+#define PRCL_STEP(r) { const float a = PRCL_AVAL(r); const float a2 = a * a; sq##r += a2; \
     PRCL_LOOP_ACC(r, (PRCL_FLOATV)(a)) excl##r = (PRCL_FLOATV)(a2) * b + excl##r; }
 #else
-#define PRCL_STEP(r) { const PRCL_FLOATV a = (PRCL_FLOATV)(arow##r[k]); PRCL_LOOP_ACC(r, a) \
+#define PRCL_STEP(r) { const PRCL_FLOATV a = (PRCL_FLOATV)(PRCL_AVAL(r)); PRCL_LOOP_ACC(r, a) \
     excl##r = a * b2 + excl##r; }
 #endif
 
@@ -276,32 +366,35 @@ __kernel void prcl_pack_panels(const int R, const int C, __global const float *r
 #define PRCL_PIJ(r) const PRCL_FLOATV pij = PRCL_LOADV(P + (size_t)(i0 + (r)) * N + j0);
 #endif
 #define PRCL_OUT(r) if (i0 + (r) < M) { PRCL_PIJ(r) \
-    prcl_store_block(num, den, shat, (size_t)(i0 + (r)) * N + j0, lanes, \
+    prcl_store_block(num, den, shat, shat_lo, shat_scale, (size_t)(i0 + (r)) * N + j0, lanes, \
                      c_loop * PRCL_LOOPSUM(r), PRCL_ABASE(r) + c_excl * PRCL_EXCL(r)); }
 
 __kernel void prcl_reduce(const int M, const int N, const int K,
-                          __global const float *restrict A,
-                          __global const float *restrict B,
+                          __global const PRCL_A_T *restrict A,
+                          __global const PRCL_B_T *restrict B,
                           __global const float *restrict P,
                           __global const float *restrict shat,
                           __global const float *restrict a_vec,
                           const float c_loop, const float c_excl,
-                          __global float *restrict num, __global float *restrict den)
+                          __global float *restrict num, __global float *restrict den,
+                          const float shat_lo, const float shat_scale)
 {
 #if PRCL_PANEL
     const int i0 = (int)get_global_id(0) * PRCL_ROWS;
     const int jb = (int)get_global_id(1);
-    /* panel jb: element (k, t) at bp[k * PRCL_VEC + t] */
-    __global const float *bp = B + (size_t)jb * K * PRCL_VEC;
-#define PRCL_B_STRIDE PRCL_VEC
+    /* panel jb: element (k, t) at bp[k * PRCL_VEC + t] (half pairs: PRCL_VEC / 2 uints per k) */
+    __global const PRCL_B_T *bp = B + (size_t)jb * K * PRCL_B_PER_K;
+#define PRCL_B_STRIDE PRCL_B_PER_K
 #else
     const int jb = (int)get_global_id(0);
     const int i0 = (int)get_global_id(1) * PRCL_ROWS;
     /* row-major K x N: element (k, t) at bp[k * N + t] */
-    __global const float *bp = B + (size_t)jb * PRCL_VEC;
+    __global const PRCL_B_T *bp = B + (size_t)jb * PRCL_VEC;
 #define PRCL_B_STRIDE N
 #endif
-#if PRCL_PANEL && PRCL_ALIGNED
+#if PRCL_HALF_PANELS && PRCL_ALIGNED
+    __global const PRCL_UINTH *bv = (__global const PRCL_UINTH *)bp;
+#elif PRCL_PANEL && PRCL_ALIGNED
     __global const PRCL_FLOATV *bv = (__global const PRCL_FLOATV *)bp;
 #endif
     const int j0 = jb * PRCL_VEC;

@@ -44,8 +44,13 @@ class HostSums:
     """
 
     def __init__(self, M, N, D0, a_row, c_loop_db, c_excl_db, QT, a_col, c_loop_q, c_excl_q,
-                 excl: bool, use_scipy: bool | None = None):
+                 excl: bool, use_scipy: bool | None = None, shat_norm=None):
+        """shat_norm: (lo, scale) float32: the shat view given to __call__ holds the raw S,
+        S_hat = (S - lo) * scale (float32, as the kernels compute it); None: shat is S_hat."""
         self.M, self.N = M, N
+        self.shat_norm = None
+        if shat_norm is not None and (shat_norm[0] != 0 or shat_norm[1] != 1):
+            self.shat_norm = (np.float32(shat_norm[0]), np.float32(shat_norm[1]))
         self.D0, self.QT = D0, QT
         self.a_row = None if a_row is None else np.asarray(a_row, dtype=np.float32)
         self.a_col = None if a_col is None else np.asarray(a_col, dtype=np.float32)
@@ -123,7 +128,11 @@ class HostSums:
                 self._gemm_acc(-self.c_excl_db, self.D0, T, den)
             if self.QT is not None:
                 self._gemm_acc(-self.c_excl_q, T, self.QT, den)
-        np.copyto(num, shat)
+        if self.shat_norm is None:
+            np.copyto(num, shat)
+        else:
+            np.subtract(shat, self.shat_norm[0], out=num)
+            np.multiply(num, self.shat_norm[1], out=num)
         if self.D0 is not None:
             self._gemm_acc(self.c_loop_db, self.D0, P, num)
         if self.QT is not None:

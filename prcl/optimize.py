@@ -15,7 +15,8 @@ import numpy as np
 from .errors import DivergenceError, InputError, DeviceMemoryError
 from .accelerate import Chebyshev
 from .params import DIVERGENCE_THRESHOLD, Params, backoff, make_params
-from .reduce import PATHS, DenseReducer, SLACK_FLOATS, device_matrix, empty_matrix
+from .reduce import (PATHS, DenseReducer, SLACK_FLOATS, borrow_matrix, borrowable, device_matrix,
+                     empty_matrix, map_matrix, unmap_matrix)
 from .seqconv import KERNEL_FILE as SEQ_FILE, seq_defines
 from .validate import AsymmetryWarning, check_inputs, normalization, warn_if_asymmetric
 
@@ -159,7 +160,20 @@ class OpenCLStepper:
             return "no intra-set factors"
         return getattr(self.reducer, "description", type(self.reducer).__name__)
 
+    #: (S, lo, scale) where self.shat is the caller's float32 S itself (prcl.reduce.borrow_matrix,
+    #: CPU devices): S_hat = (S - lo) * scale in float32, computed where it is read.
+    shat_norm = None
+
     def reset(self):
+        if self.shat_norm is not None:
+            S, lo, scale = self.shat_norm
+            view = map_matrix(self.h, self.P, self.M, self.N, read=False)
+            try:
+                np.subtract(S, lo, out=view)
+                np.multiply(view, scale, out=view)
+            finally:
+                unmap_matrix(self.h, view)
+            return
         nbytes = 4 * (self.M * self.N + SLACK_FLOATS)
         self.h.cl.enqueue_copy(self.h.queue, self.P, self.shat, byte_count=nbytes)
 
@@ -310,22 +324,31 @@ def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "Ope
     handle = get_handle(device)
     M, N = S.shape
     history = 4 * (M * N + SLACK_FLOATS) if params.accelerate else 0     # accelerate's H buffer
-    check_memory(handle, M, N, DenseReducer.nbytes(M, N, S_db is not None, S_q is not None) + history,
+    check_memory(handle, M, N, DenseReducer.nbytes(M, N, S_db is not None, S_q is not None,
+                                                   params.storage) + history,
                  largest_side=max(M * M if S_db is not None else 0, N * N if S_q is not None else 0))
     lo, scale = normalization(S, "S", params.normalize)
-    shat = device_matrix(handle, S, lo=lo, scale=scale)    # the only float32 copy of S_hat
+    # CPU devices, float32 S, intra-set sums: no S_hat copy; the kernels normalise S on the fly
+    borrowed = (borrow_matrix(handle, S) if params.enhance is None and borrowable(handle, S)
+                and (S_db is not None or S_q is not None) else None)
+    norm = None if borrowed is None else (lo, 1.0 if scale is None else scale)
+    shat = borrowed if borrowed is not None else device_matrix(handle, S, lo=lo, scale=scale)
     if params.enhance is not None:     # SPEC 7: norm(-DD) / norm(seqslam(S)), in device memory
         from .baselines import enhance_buffer
         shat = enhance_buffer(handle, shat, M, N, params.enhance, params.L, params.causal)
     try:
         with warnings.catch_warnings():        # optimize() has reported asymmetry once already
             warnings.simplefilter("ignore", AsymmetryWarning)
-            return make_stepper(handle, shat,
-                                lambda: DenseReducer(handle, M, N, S_db, S_q, params, path=path),
-                                params, shape=(M, N))
+            stepper = make_stepper(handle, shat,
+                                   lambda: DenseReducer(handle, M, N, S_db, S_q, params, path=path,
+                                                        shat_norm=norm),
+                                   params, shape=(M, N))
     except BaseException:
         shat.release()
         raise
+    if norm is not None:
+        stepper.shat_norm = (S, np.float32(norm[0]), np.float32(norm[1]))
+    return stepper
 
 
 def check_backend(backend, progress, path=None):

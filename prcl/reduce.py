@@ -180,6 +180,25 @@ def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
     return buf
 
 
+def borrowable(handle, A) -> bool:
+    """Whether A can back a device buffer as it is: a CPU device (host memory, zero-copy
+    USE_HOST_PTR) and a C-contiguous, aligned float32 array."""
+    return (handle.is_cpu and isinstance(A, np.ndarray) and A.dtype == np.float32
+            and A.ndim == 2 and A.flags.c_contiguous and A.flags.aligned and A.size > 0)
+
+
+def borrow_matrix(handle, A):
+    """A read-only device buffer on the caller's float32 array itself (CPU devices: PoCL uses
+    the host memory, no copy), or None where the driver refuses it. Kernels must not read
+    past its end (no slack): only the prior term of the reducer and the reset read it."""
+    cl = handle.cl
+    try:
+        return cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.USE_HOST_PTR,
+                         hostbuf=A)
+    except (cl.Error, TypeError, ValueError):
+        return None
+
+
 def empty_matrix(handle, M: int, N: int):
     """A zero-filled M x N float32 device matrix with slack (host memory on CPU devices)."""
     cl = handle.cl
@@ -246,15 +265,108 @@ class _Side:
         self.buf.release()
 
 
+#: Largest finite IEEE half.
+HALF_MAX = 65504.0
+
+
+class _HalfSide:
+    """One intra-set matrix in half precision (storage="half"), filled in row blocks straight
+    into the device layout: row-major half (the database side; the query side without panels)
+    or, with ``panels_vec``, panels of packed half pairs (kernels/reduce.cl, PRCL_HALF).
+    rowsum is that of the half-rounded matrix the kernels see (1 - W for the complement)."""
+
+    host = None
+
+    def __init__(self, handle, A, name, normalize, transpose_if_asym, complement=False,
+                 panels_vec=None):
+        cl = handle.cl
+        n = A.shape[0]
+        lo, scale = normalization(A, name, normalize)
+        if scale is None:
+            big = max(abs(float(np.min(A))), abs(float(np.max(A))))
+            if big > HALF_MAX:
+                raise InputError(f"{name} has values up to {big:g}: storage='half' holds at most "
+                                 f"{HALF_MAX:g} (normalise it, or use storage='float')")
+        transpose = bool(transpose_if_asym and warn_if_asymmetric(A, name))
+        if panels_vec:
+            nb = -(-n // panels_vec)
+            count, dtype = nb * n * (panels_vec // 2), np.uint32
+        else:
+            count, dtype = n * n, np.uint16
+        total = count + 2 * SLACK_FLOATS
+        nbytes = total * np.dtype(dtype).itemsize
+        self.buf = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE | (
+            cl.mem_flags.ALLOC_HOST_PTR if handle.is_cpu else 0), nbytes)
+        try:
+            if handle.is_cpu:
+                flat, _ = cl.enqueue_map_buffer(handle.queue, self.buf,
+                                                cl.map_flags.WRITE_INVALIDATE_REGION,
+                                                0, (total,), dtype)
+            else:
+                flat = np.empty(total, dtype=dtype)
+            flat[count:] = 0
+            rowsum = np.zeros(n, dtype=np.float64)
+            for r0 in range(0, n, 512):
+                r1 = min(n, r0 + 512)
+                blk = np.empty((r1 - r0, n), dtype=np.float32)
+                fill_normalized(blk, A[:, r0:r1] if transpose else A[r0:r1], lo, scale, transpose)
+                blk[np.arange(r1 - r0), np.arange(r0, r1)] = 0.0
+                if complement:
+                    np.subtract(np.float32(1.0), blk, out=blk)
+                h = blk.astype(np.float16)
+                eff = h.astype(np.float64)
+                if complement:
+                    eff = 1.0 - eff
+                if transpose:
+                    rowsum += eff.sum(axis=0)
+                else:
+                    rowsum[r0:r1] = eff.sum(axis=1)
+                bits = h.view(np.uint16)
+                if panels_vec:
+                    v, half = panels_vec, panels_vec // 2
+                    pad = np.zeros((r1 - r0, nb * v), dtype=np.uint32)
+                    pad[:, :n] = bits
+                    pad = pad.reshape(r1 - r0, nb, v)
+                    packed = pad[:, :, :half] | (pad[:, :, half:] << 16)
+                    flat[:count].reshape(nb, n, half)[:, r0:r1, :] = packed.transpose(1, 0, 2)
+                else:
+                    flat[:count].reshape(n, n)[r0:r1] = bits
+            self.rowsum = rowsum
+            if handle.is_cpu:
+                flat.base.release(handle.queue)
+            else:
+                cl.enqueue_copy(handle.queue, self.buf, flat)
+                handle.queue.finish()
+        except BaseException:
+            self.buf.release()
+            raise
+
+    def release(self, handle):
+        self.buf.release()
+
+
 class DenseReducer:
     """Dense S_db / S_q: O(M N (M + N)) work per iteration, M^2 + N^2 floats."""
 
     def __init__(self, handle, M, N, S_db, S_q, params, plan: Plan | None = None,
-                 path: str | None = None, use_scipy: bool | None = None):
+                 path: str | None = None, use_scipy: bool | None = None, shat_norm=None):
+        """shat_norm: (lo, scale) where the S_hat buffer given to __call__ holds the raw S
+        (borrow_matrix): S_hat = (S - lo) * scale is then computed on the fly, in float32."""
         self.handle, self.M, self.N, self.params = handle, M, N, params
+        lo, scale = (0.0, 1.0) if shat_norm is None else shat_norm
+        self.shat_norm = None if shat_norm is None else (np.float32(lo), np.float32(scale))
+        self._shat_args = (np.float32(lo), np.float32(1.0 if scale is None else scale))
+        half = getattr(params, "storage", "float") == "half"
+        if path is None and half:
+            path = "opencl"     # half storage: the host BLAS would need float32 (and
+            #                     PRCL_REDUCE_PATH is a default for float storage only)
         self.path = default_path(handle, params.method) if path is None else path
         if self.path not in PATHS:
             raise InputError(f"path must be one of {', '.join(PATHS)}, got {self.path!r}")
+        if half and self.path != "opencl":
+            raise InputError("storage='half' needs path='opencl': the host BLAS of path "
+                             f"{self.path!r} reads float32")
+        self.half = half
         self.plan = (plan or Plan.for_device(handle, params.method)).check()
         self.sides = []   # (side tag 'db' / 'q', _Side, a-vector buffer, c_loop, c_excl, a-vector host)
         self._host = self._panels = self._pack = None
@@ -277,8 +389,13 @@ class DenseReducer:
                 continue
             # the host BLAS reads D0 (and for `mul` Q0^T); `min` sums S_q's loop in the kernel
             host = blas and (kname == "db" or not is_min)
-            side = _Side(handle, A, name, params.normalize, name == "S_q", want_host=host,
-                         complement=is_min and not blas and kname == "db")
+            if self.half:
+                side = _HalfSide(handle, A, name, params.normalize, name == "S_q",
+                                 complement=is_min and kname == "db",
+                                 panels_vec=self.plan.vec if self.plan.panel and kname == "q" else None)
+            else:
+                side = _Side(handle, A, name, params.normalize, name == "S_q", want_host=host,
+                             complement=is_min and not blas and kname == "db")
             c_loop = w_loop / (n - 1)
             a_vec = (c_loop * side.rowsum).astype(np.float32)
             try:
@@ -299,7 +416,7 @@ class DenseReducer:
                 0.0 if db is None else db[3], 0.0 if db is None else db[4],
                 None if q is None else q[1].host, None if q is None else q[5],
                 0.0 if q is None else q[3], 0.0 if q is None else q[4],
-                excl=not is_min, use_scipy=use_scipy)
+                excl=not is_min, use_scipy=use_scipy, shat_norm=self._shat_args)
         # kernels: every side on the opencl path; on the blas path for `min` the comparison
         # sums, and the query side's loop sum too (fused: cheaper than its GEMM, and S_q is
         # then held once, as panels)
@@ -312,7 +429,8 @@ class DenseReducer:
                            "PRCL_LOOP": int(not blas or kname == "q"),
                            "PRCL_SIDE_Q": int(kname == "q"), "PRCL_PANEL": int(self.panel),
                            "PRCL_ALIGNED": aligned,
-                           "PRCL_DB_W": int(is_min and not blas and kname == "db")}
+                           "PRCL_DB_W": int(is_min and not blas and kname == "db"),
+                           "PRCL_HALF": int(self.half)}
                 self._kernels.append(handle.kernel([KERNEL_FILE], "prcl_reduce", defines))
                 self._defines = defines
         if self.panel and self.sides:
@@ -325,7 +443,7 @@ class DenseReducer:
         for kname, side, *_rest in self.sides:
             if kname == "db":
                 self._panels = _alloc(h, nb * pl.vec * self.M + SLACK_FLOATS)
-            else:   # Q0^T is constant: pack it once, keep only the panels
+            elif not self.half:   # Q0^T is constant: pack it once, keep only the panels
                 qp = _alloc(h, nb * pl.vec * self.N + SLACK_FLOATS, read_only=False)
                 self._pack(h.queue, (nb, self.N), None, np.int32(self.N), np.int32(self.N),
                            side.buf, qp)
@@ -342,14 +460,19 @@ class DenseReducer:
             extra = " + OpenCL comparison sums and S_q loop sums" if self._kernels else ""
             return f"blas ({self._host.backend}{extra})"
         p = self.plan
-        return f"opencl (vec={p.vec}, rows={p.rows}, local0={p.local0}{', panels' if self.panel else ''})"
+        return (f"opencl (vec={p.vec}, rows={p.rows}, local0={p.local0}"
+                f"{', panels' if self.panel else ''}{', half S_db / S_q' if self.half else ''})")
 
     @staticmethod
-    def nbytes(M, N, has_db, has_q) -> int:
+    def nbytes(M, N, has_db, has_q, storage: str = "float") -> int:
         """Device bytes this reducer holds at most (the matrices, their row-sum vectors, and
-        the packed iterate of the panel plan; S_q counts twice: while it is packed into panels
-        the row-major copy is still alive)."""
+        the packed iterate of the panel plan; S_q counts twice in float: while it is packed
+        into panels the row-major copy is still alive; half storage packs it on the host)."""
         pad = -(-N // SLACK_FLOATS) * SLACK_FLOATS
+        if storage == "half":
+            return (2 * (M * M + 2 * SLACK_FLOATS) + 4 * M) * bool(has_db) \
+                + (2 * (N * pad + 2 * SLACK_FLOATS) + 4 * N) * bool(has_q) \
+                + 4 * (M * pad + SLACK_FLOATS) * bool(has_db or has_q)
         return 4 * ((M * M + M + SLACK_FLOATS) * bool(has_db)
                     + (2 * N * pad + N + SLACK_FLOATS) * bool(has_q)
                     + (M * pad + SLACK_FLOATS) * bool(has_db or has_q))
@@ -387,7 +510,8 @@ class DenseReducer:
                 grid, local = (g1, -(-g0 // l0) * l0), (1, l0)
             else:
                 grid, local = (-(-g0 // l0) * l0, g1), (l0, 1)
-            kern(h.queue, grid, local, M, N, K, A, B, P, shat, abuf, c_loop, c_excl, num, den)
+            kern(h.queue, grid, local, M, N, K, A, B, P, shat, abuf, c_loop, c_excl, num, den,
+                 *self._shat_args)
 
     def release(self):
         if getattr(self, "_host", None) is not None:

@@ -236,3 +236,61 @@ def test_map_matrix_is_the_buffer(cl_handle):
     cl_handle.cl.enqueue_copy(cl_handle.queue, out, buf)
     buf.release()
     assert np.array_equal(out, np.arange(24, dtype=np.float32).reshape(4, 6))
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("path", ["opencl", "blas"])
+def test_float32_input_is_borrowed_not_copied(cl_handle, method, path):
+    """CPU devices, float32 S: the stepper's S_hat buffer is the caller's array itself and the
+    kernels normalise it on the fly; results match the reference, the input is untouched, and a
+    reset (as after a backoff) puts P = (S - lo) * scale back exactly."""
+    from prcl.optimize import opencl_stepper
+    if not cl_handle.is_cpu:
+        pytest.skip("borrowing S is for CPU devices")
+    M, N = 37, 41
+    S, S_db, S_q = random_problem(M, N, seed=12)
+    S32 = (3.0 * S - 1.0).astype(np.float32)           # not in [0, 1]: the normalisation matters
+    keep = S32.copy()
+    params = make_params(method=method, max_iter=3, tol=0.0)
+    st = opencl_stepper(S32, S_db, S_q, params, None, path=path)
+    try:
+        assert st.shat_norm is not None and st.shat_norm[0] is S32
+        lo, scale = np.float32(S32.min()), np.float32(1.0 / (float(S32.max()) - float(S32.min())))
+        st.reset()
+        want = (S32 - lo) * scale
+        assert np.array_equal(st.read("P"), want)
+        assert np.abs(want - reference.normalize(S32.astype(np.float64))).max() < 2e-7
+    finally:
+        st.close()
+    res = prcl.optimize(S32, S_db, S_q, method=method, max_iter=3, tol=0.0, path=path)
+    ref = prcl.optimize(S32.astype(np.float64), S_db, S_q, method=method, max_iter=3, tol=0.0,
+                        backend="numpy")
+    assert np.array_equal(S32, keep)
+    err = np.abs(res.S - ref.S)
+    if method == "mul":
+        assert err.max() < TOL, f"max abs error {err.max():.3g}"
+    else:
+        assert np.mean(err > TOL) <= 2e-3
+    # float64 input: the normalised copy as before
+    st = opencl_stepper(S, S_db, S_q, params, None, path=path)
+    try:
+        assert st.shat_norm is None
+    finally:
+        st.close()
+
+
+def test_reducer_normalises_a_borrowed_shat(cl_handle):
+    """One reducer call whose S_hat buffer holds the raw S: num uses (S - lo) * scale."""
+    M, N = 29, 35
+    S, S_db, S_q = random_problem(M, N, seed=8)
+    Sraw = (S * 5.0 + 2.0).astype(np.float32)
+    lo, hi = float(Sraw.min()), float(Sraw.max())
+    P = np.random.default_rng(4).random((M, N)).astype(np.float32)
+    for method, path in itertools.product(("mul", "min"), ("opencl", "blas")):
+        params = make_params(method=method)
+        red = DenseReducer(cl_handle, M, N, S_db, S_q, params, path=path,
+                           shat_norm=(lo, 1.0 / (hi - lo)))
+        num, den = call_reducer(cl_handle, red, P, Sraw)
+        want = _reference(Sraw.astype(np.float64), S_db, S_q, P, method)
+        err = np.abs(num.astype(np.float64) / den - want).max()
+        assert err < TOL_STEP, f"{method} {path}: max abs error {err:.3g}"
