@@ -70,6 +70,20 @@ inline float prcl_hmax(const PRCL_FV v)
 #endif
 }
 
+inline float prcl_hsum(const PRCL_FV v)
+{
+#if PRCL_V == 1
+    return v;
+#else
+    float t[PRCL_V];
+    PRCL_STORE(v, t);
+    float s = 0.0f;
+    for (int k = 0; k < PRCL_V; ++k)
+        s += t[k];
+    return s;
+#endif
+}
+
 /* Max-reduce two floats over the work-group and fold them into flags[0], flags[1] (the bits
  * of non-negative floats: atomic_max on them is the float maximum, independent of order). */
 inline void prcl_reduce2(float a, float b, __local float *scratch, __global int *flags)
@@ -439,20 +453,6 @@ __kernel void prcl_online_pack(const int M, const int ms, const int na,
 /* the vector operands are read with aligned dereferences (rows are ms floats, a multiple of 32) */
 #define PRCL_VLD(p) (*(__global const PRCL_FV *)(p))
 
-inline float prcl_hsum(const PRCL_FV v)
-{
-#if PRCL_V == 1
-    return v;
-#else
-    float t[PRCL_V];
-    PRCL_STORE(v, t);
-    float s = 0.0f;
-    for (int k = 0; k < PRCL_V; ++k)
-        s += t[k];
-    return s;
-#endif
-}
-
 __kernel void prcl_online_db(const int M, const int ms, const int na, __global const float *restrict D,
                              __global const float *restrict pa, __global float *restrict dbv)
 {
@@ -505,3 +505,118 @@ __kernel void prcl_online_db(const int M, const int ms, const int na, __global c
     PRCL_FOR_DBR(PRCL_DB_OUT_R)
 }
 #endif
+
+/* ---------------------------------------------------------------------------------------
+ * Descriptor mode (X_db): the database sums through the low-rank form of prcl/descriptors.py,
+ * D~ Y = Lb (Xa^T Y) for the R rows Y of pa ([P; P^2], or P for `min`), in three passes:
+ *   compress  part[c][r][k] = sum over the images i of chunk c of Y_r[i] Xa[i][k]
+ *   reduce    Z[r][k] = sum_c part[c][r][k]
+ *   expand    dbv_r[i] = sum_k Z[r][k] LbT[k][i]
+ * Xa: M x kp (row-major, kp = K rounded up to PRCL_V, zero-padded), LbT: K rows of ms floats
+ * (image i at PRCL_PADL + i, zero padding). Rows are processed in groups of PRCL_LR_ROWS
+ * (unrolled: the partial sums stay in registers); dimension 2 of the grid runs over groups.
+ * --------------------------------------------------------------------------------------- */
+#ifdef PRCL_LR_ROWS
+#define PRCL_LRR(X, r) X(r)
+#define PRCL_LR0(X) X(0)
+#if PRCL_LR_ROWS > 1
+#define PRCL_LR1(X) X(1)
+#else
+#define PRCL_LR1(X)
+#endif
+#if PRCL_LR_ROWS > 2
+#define PRCL_LR2(X) X(2)
+#else
+#define PRCL_LR2(X)
+#endif
+#if PRCL_LR_ROWS > 3
+#define PRCL_LR3(X) X(3)
+#else
+#define PRCL_LR3(X)
+#endif
+#if PRCL_LR_ROWS > 4
+#define PRCL_LR4(X) X(4)
+#else
+#define PRCL_LR4(X)
+#endif
+#if PRCL_LR_ROWS > 5
+#define PRCL_LR5(X) X(5)
+#else
+#define PRCL_LR5(X)
+#endif
+#define PRCL_FOR_LR(X) PRCL_LR0(X) PRCL_LR1(X) PRCL_LR2(X) PRCL_LR3(X) PRCL_LR4(X) PRCL_LR5(X)
+
+/* Global size (kp / PRCL_V, chunks, ceil(R / PRCL_LR_ROWS)). */
+__kernel void prcl_online_lr_compress(const int M, const int ms, const int R, const int kp,
+                                      const int chunk, __global const float *restrict Y,
+                                      __global const float *restrict Xa,
+                                      __global float *restrict part)
+{
+    const int kb = (int)get_global_id(0) * PRCL_V;
+    const int c = (int)get_global_id(1);
+    const int r0 = (int)get_global_id(2) * PRCL_LR_ROWS;
+    if (kb >= kp || r0 >= R)
+        return;
+    const int i0 = c * chunk, i1 = min(M, i0 + chunk);
+#define PRCL_LR_DECL(r) PRCL_FV acc##r = (PRCL_FV)(0.0f); \
+    __global const float *y##r = PRCL_ROW(Y, min(r0 + r, R - 1));
+    PRCL_FOR_LR(PRCL_LR_DECL)
+    for (int i = i0; i < i1; ++i) {
+        const PRCL_FV x = PRCL_LOAD(Xa + (size_t)i * kp + kb);
+#define PRCL_LR_ACC(r) acc##r += y##r[i] * x;
+        PRCL_FOR_LR(PRCL_LR_ACC)
+    }
+#define PRCL_LR_OUT(r) if (r0 + r < R) PRCL_STORE(acc##r, part + ((size_t)c * R + r0 + r) * kp + kb);
+    PRCL_FOR_LR(PRCL_LR_OUT)
+}
+
+/* Z[r][k] = sum_c part[c][r][k], global size (R * kp). */
+__kernel void prcl_online_lr_reduce(const int n, const int chunks, __global const float *restrict part,
+                                    __global float *restrict Z)
+{
+    const int e = (int)get_global_id(0);
+    if (e >= n)
+        return;
+    float s = 0.0f;
+    for (int c = 0; c < chunks; ++c)
+        s += part[(size_t)c * n + e];
+    Z[e] = s;
+}
+
+/* dbv_r[i] = sum_k Z[r][k] LbT[k][i]; global size (ceil(M / PRCL_V) rounded, ceil(R / PRCL_LR_ROWS)). */
+__kernel void prcl_online_lr_expand(const int M, const int ms, const int R, const int K, const int kp,
+                                    __global const float *restrict Z,
+                                    __global const float *restrict LbT,
+                                    __global float *restrict dbv)
+{
+    const int i0 = (int)get_global_id(0) * PRCL_V;
+    const int r0 = (int)get_global_id(1) * PRCL_LR_ROWS;
+    if (i0 >= M || r0 >= R)
+        return;
+#define PRCL_LE_DECL(r) PRCL_FV acc##r = (PRCL_FV)(0.0f); \
+    __global const float *z##r = Z + (size_t)min(r0 + r, R - 1) * kp;
+    PRCL_FOR_LR(PRCL_LE_DECL)
+    for (int k = 0; k < K; ++k) {
+        const PRCL_FV l = PRCL_LOAD(PRCL_ROW(LbT, k) + i0);
+#define PRCL_LE_ACC(r) acc##r += z##r[k] * l;
+        PRCL_FOR_LR(PRCL_LE_ACC)
+    }
+#define PRCL_LE_OUT(r) if (r0 + r < R) PRCL_STORE(acc##r, PRCL_ROW(dbv, r0 + r) + i0);
+    PRCL_FOR_LR(PRCL_LE_OUT)
+}
+#endif
+
+/* out[i] = X[i] . x for the n rows of X (row stride dp, zero-padded to PRCL_V): the new
+ * query's similarities to the database (and to the window's query descriptors). */
+__kernel void prcl_online_dots(const int n, const int dp, __global const float *restrict X,
+                               __global const float *restrict x, __global float *restrict out)
+{
+    const int i = (int)get_global_id(0);
+    if (i >= n)
+        return;
+    __global const float *row = X + (size_t)i * dp;
+    PRCL_FV acc = (PRCL_FV)(0.0f);
+    for (int k = 0; k < dp; k += PRCL_V)
+        acc += PRCL_LOAD(row + k) * PRCL_LOAD(x + k);
+    out[i] = prcl_hsum(acc);
+}

@@ -532,6 +532,15 @@ class _DeviceState:
         self.defines = defines
         self.adb = self._upload(adb)
         self.gdb = self._upload(gdb)
+        if self.lowrank:
+            lr = dict(defines, PRCL_LR_ROWS=6)
+            self.lr_rows = 6
+            self.k_comp = h.kernel([KERNEL_FILE], "prcl_online_lr_compress", lr)
+            self.k_red = h.kernel([KERNEL_FILE], "prcl_online_lr_reduce", lr)
+            self.k_exp = h.kernel([KERNEL_FILE], "prcl_online_lr_expand", lr)
+            self.k_dots = h.kernel([KERNEL_FILE], "prcl_online_dots", defines)
+            self.l_1d = h.local_size(self.k_red, 64)
+            self.l_exp = h.local_size(self.k_exp, 4 if h.is_cpu else 64)
         self.k_sweep = h.kernel([KERNEL_FILE], "prcl_online_sweep", defines)
         self.k_arrive = h.kernel([KERNEL_FILE], "prcl_online_arrive", defines)
         self.k_affine = h.kernel([KERNEL_FILE], "prcl_online_affine", defines)
@@ -542,6 +551,7 @@ class _DeviceState:
         if self.plan.enhance == "contrast":
             from .baselines import _kernel as bl_kernel
             self.k_z = bl_kernel(h, "prcl_zscore")
+            self.l_z = h.local_size(self.k_z, 64)
             self.zin = self._buf(M + 16)
         h.queue.finish()
 
@@ -555,23 +565,40 @@ class _DeviceState:
     def _setup_lowrank(self, X, adb, gdb):
         from .descriptors import Side
         p, M, Ms = self.params, self.M, self.Ms
-        self.Xn = X                                      # L2-normalised M x d (float32)
-        self.d_in = X.shape[1]
+        self.d_in = X.shape[1]                          # X: L2-normalised M x d (float32)
         side = Side(X, "X_db", p.w_loop_db, p.w_excl_db, p.normalize)
         self.side = side
         self.c_ldb, self.c_edb = side.c_loop, side.c_excl
         K = side.d + 1
         adb[:M] = 1.0 + side.a
         gdb[:M] = side.g
-        # Y = [P; P^2] @ Xa_p @ LbT_p: Xa_p (Ms x K) and LbT_p (K x Ms), zero on the padding
-        self.Xa = np.zeros((Ms, K), dtype=np.float32)
-        self.Xa[PAD_LEFT:PAD_LEFT + M] = side.Xa
-        self.LbT = np.zeros((K, Ms), dtype=np.float32)
-        self.LbT[:, PAD_LEFT:PAD_LEFT + M] = side.Lb.T
-        self.Z = np.zeros((2 * self.Acap, K), dtype=np.float32)
+        # dbv = D~ Y = Lb (Xa^T Y) in kernels (compress, reduce, expand): Xa (M x kp) and
+        # LbT (K rows of Ms floats), zero-padded
+        V = self.V
+        kp = -(-K // V) * V
+        self.K, self.kp = K, kp
+        Xa = np.zeros((M, kp), dtype=np.float32)
+        Xa[:, :K] = side.Xa
+        self.Xa = self._upload(Xa)
+        LbT = np.zeros((K, Ms), dtype=np.float32)
+        LbT[:, PAD_LEFT:PAD_LEFT + M] = side.Lb.T
+        self.LbT = self._upload(LbT)
+        cu = int(self.h.device.max_compute_units)
+        self.chunks = max(1, min(-(-M // 256), 16 * cu))
+        self.chunk = -(-M // self.chunks)
+        self.part = self._buf(self.chunks * 2 * self.Acap * kp)
+        self.Zb = self._buf(2 * self.Acap * kp)
         self.db_mode = 2 if p.method == "mul" else 3
-        # the query descriptors of the window (host ring; similarities are computed from it)
-        self.xq = np.zeros((self.W, X.shape[1]), dtype=np.float32)
+        # the similarities of a new query: dots with X_db and with the window's query
+        # descriptors (a device ring of W rows), zero-padded to dp
+        dp = -(-X.shape[1] // V) * V
+        self.dp = dp
+        Xn = np.zeros((M, dp), dtype=np.float32)
+        Xn[:, :X.shape[1]] = X
+        self.Xn = self._upload(Xn)
+        self.xq = self._buf(self.W * dp)
+        self.xbuf = self._buf(dp)
+        self.sqbuf = self._buf(self.W + 16)
         if p.method == "min":
             self._setup_scan(side)
 
@@ -635,9 +662,10 @@ class _DeviceState:
         self.t += 1
         t = self.t
         # 1. the new column's raw values (similarities, or their contrast enhancement)
-        if x is not None:
+        on_device = x is not None                   # X_db: s was computed in device memory
+        if on_device:
             s, s_q = self._similarities(x)
-        raw = self._raw(s)
+        raw, on_device = self._raw(s, on_device)
         old_lo, old_scale = self.s_rng.lo, self.s_rng.scale
         changed = self.s_rng.update(float(raw.min()), float(raw.max()))
         if changed and old_lo is not None:
@@ -667,7 +695,8 @@ class _DeviceState:
             retire_ring = self._slot(c0_old)        # a frozen column leaves the window
         use_acc = int(plan.q_far)
         pa, pn = self.pa[self.cur], self.pa[1 - self.cur]
-        self._write_snew(raw)
+        if not on_device:
+            self._write_snew(raw)
         g, l = self._grid_rows()
         self.k_arrive(h.queue, g, l, i32(M), i32(self.Ms), i32(W), i32(max(n_leave, 0)), i32(self._slot(max(first_old_active, 0))),
                       i32(retire_first), i32(retire_ring), i32(use_acc), i32(na_old), i32(na),
@@ -709,20 +738,22 @@ class _DeviceState:
         buf[:] = raw
         self.h.cl.enqueue_copy(self.h.queue, self.snew, buf)
 
-    def _raw(self, s):
-        """The pre-normalisation values of the new column: s (float64), or its contrast z-score."""
+    def _raw(self, s, on_device):
+        """The pre-normalisation values of the new column (float64 on the host) and whether
+        they are in snew already: s, or its contrast enhancement -DD (SPEC 7, computed by
+        kernels/baselines.cl's prcl_zscore on the M x 1 column in zin: with X_db the dots
+        wrote s there)."""
         if self.plan.enhance != "contrast":
-            return np.asarray(s, dtype=np.float64)
+            return np.asarray(s, dtype=np.float64), on_device
         h, cl, M = self.h, self.h.cl, self.M
+        if not on_device:
+            cl.enqueue_copy(h.queue, self.zin, np.ascontiguousarray(s, dtype=np.float32))
+        l0 = self.l_z
+        self.k_z(h.queue, (l0, M), (l0, 1), np.int32(M), np.int32(1), np.int32(CONTRAST_R // 2),
+                 self.zin, self.snew)
         z = np.empty(M, dtype=np.float32)
-        cl.enqueue_copy(h.queue, self.zin, np.ascontiguousarray(s, dtype=np.float32))
-        l0 = h.local_size(self.k_z, 64)
-        vec = 8 if h.is_cpu else 1
-        # baselines.cl prcl_zscore on an M x 1 matrix: Z = -DD of the column (before the shift)
-        self.k_z(h.queue, (l0, -(-M // 1)), (l0, 1), np.int32(M), np.int32(1),
-                 np.int32(CONTRAST_R // 2), self.zin, self.snew)
         cl.enqueue_copy(h.queue, z, self.snew)
-        return z.astype(np.float64)
+        return z.astype(np.float64), True
 
     def _rescale(self, old_lo, old_scale):
         """The range widened: map every stored iterate x to the new units."""
@@ -777,6 +808,9 @@ class _DeviceState:
             self.k_db(h.queue, (g0, g1), (l0, 1), np.int32(M), np.int32(self.Ms), np.int32(na),
                       self.Dbuf, pa, self.dbv)
             return
+        if self.lowrank:
+            self._lowrank_sums(pa)
+            return
         if self.db_mode in (2, 3):
             rows = 2 * na if self.db_mode == 2 else na
             P = self._map(pa, 2 * Acap, write=False)
@@ -784,18 +818,41 @@ class _DeviceState:
             try:
                 X2 = P[:rows]
                 with np.errstate(all="ignore"):     # overflow shows up as a divergence (delta)
-                    if self.lowrank:
-                        Z = np.matmul(X2, self.Xa, out=self.Z[:rows])
-                        np.matmul(Z, self.LbT, out=Y[:rows])
-                    else:
-                        np.matmul(X2, self.DT, out=Y[:rows])
+                    np.matmul(X2, self.DT, out=Y[:rows])
                     if self.db_mode == 2:
                         Y[2 * Acap, :na] = P[na:2 * na].sum(axis=1)
             finally:
                 self._unmap(P)
                 self._unmap(Y)
-            if self.db_mode == 3:
-                self._min_scan(pa)
+
+    def _lowrank_sums(self, pa):
+        """dbv = D~ [P; P^2] (`mul`) or D~ P (`min`, then its scan) from the descriptors."""
+        h, M, na, i32 = self.h, self.M, self.na, np.int32
+        R = 2 * na if self.db_mode == 2 else na
+        V, kp, G = self.V, self.kp, -(-R // self.lr_rows)
+        self.k_comp(h.queue, (kp // V, self.chunks, G), (1, 1, 1), i32(M), i32(self.Ms), i32(R), i32(kp),
+                    i32(self.chunk), pa, self.Xa, self.part)
+        n = R * kp
+        l0 = self.l_1d
+        self.k_red(h.queue, (-(-n // l0) * l0,), (l0,), i32(n), i32(self.chunks), self.part, self.Zb)
+        l0 = self.l_exp
+        g0 = -(-(-(-M // V)) // l0) * l0
+        self.k_exp(h.queue, (g0, G), (l0, 1), i32(M), i32(self.Ms), i32(R), i32(self.K), i32(kp),
+                   self.Zb, self.LbT, self.dbv)
+        if self.db_mode == 2:
+            self._colsum2(pa)
+        else:
+            self._min_scan(pa)
+
+    def _colsum2(self, pa):
+        """colsum(P^2) of the active columns into dbv row 2 Acap (the `mul` exclusion)."""
+        P = self._map(pa, 2 * self.Acap, write=False)
+        try:
+            sums = P[self.na:2 * self.na].sum(axis=1, dtype=np.float32)
+        finally:
+            self._unmap(P)
+        self.h.cl.enqueue_copy(self.h.queue, self.dbv, np.ascontiguousarray(sums),
+                               dst_offset=4 * (2 * self.Acap) * self.Ms)
 
     def _min_scan(self, pa):
         h, cl, M, na = self.h, self.h.cl, self.M, self.na
@@ -855,13 +912,24 @@ class _DeviceState:
         return [self._column(self.t - k + 1 + i) for i in range(k)]
 
     def _similarities(self, x):
-        """s = X_db x and s_q = (window query descriptors) x for descriptor x (L2-normalised)."""
-        t, W = self.t, self.W
-        s = self.Xn @ x
+        """s = X_db x and s_q = (the window's query descriptors) x on the device, for the
+        L2-normalised descriptor x of query t; x joins the ring of query descriptors."""
+        h, cl, t, W, M, i32 = self.h, self.h.cl, self.t, self.W, self.M, np.int32
+        xp = np.zeros(self.dp, dtype=np.float32)
+        xp[:x.shape[0]] = x
+        cl.enqueue_copy(h.queue, self.xbuf, xp)
+        l0 = self.l_row
+        out = self.zin if self.plan.enhance == "contrast" else self.snew
+        self.k_dots(h.queue, (-(-M // l0) * l0,), (l0,), i32(M), i32(self.dp), self.Xn, self.xbuf, out)
+        self.k_dots(h.queue, (-(-W // l0) * l0,), (l0,), i32(W), i32(self.dp), self.xq, self.xbuf,
+                    self.sqbuf)
+        s = np.empty(M, dtype=np.float32)
+        cl.enqueue_copy(h.queue, s, out)
+        ring = np.empty(W, dtype=np.float32)
+        cl.enqueue_copy(h.queue, ring, self.sqbuf)
+        cl.enqueue_copy(h.queue, self.xq, xp, dst_offset=4 * self._slot(t) * self.dp)
         prev = min(t, W - 1)
-        idx = [self._slot(t - prev + k) for k in range(prev)]
-        s_q = self.xq[idx] @ x if prev else np.zeros(0, dtype=np.float32)
-        self.xq[self._slot(t)] = x
+        s_q = ring[[self._slot(t - prev + k) for k in range(prev)]]
         return s.astype(np.float64), s_q.astype(np.float64)
 
     def release(self):
