@@ -89,8 +89,8 @@ class LiveLine:
 @options.nonneg("--w-excl-db", "Database exclusion weight.", 20.0)
 @options.nonneg("--w-loop-q", "Query loop-closure weight.", 1.0)
 @options.nonneg("--w-excl-q", "Query exclusion weight.", 20.0)
-@click.option("--max-iter", type=click.IntRange(min=1), default=200, show_default=True, metavar="N",
-              help="Iteration budget of a warm-up arrival.")
+@click.option("--max-iter", type=click.IntRange(min=1), default=10, show_default=True, metavar="N",
+              help="Sweep budget of a warm-up arrival (restarts after a divergence backoff).")
 @click.option("--tol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True, metavar="X",
               help="An arrival stops when max |S - P| < tol.")
 @click.option("--centred", is_flag=True,

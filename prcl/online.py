@@ -23,10 +23,12 @@ The protocol, exactly (the float64 reference is ``prcl.reference.OnlineReference
   L // 2 later queries are in (``causal=False``: offsets -(L-1-g)..g, g = min(lag, L // 2));
   samples outside the window or the matrix are dropped.
 - while fewer than ``warmup`` queries have arrived every window column is active and each
-  arrival runs SPEC 4 to convergence (``max_iter``): `min` with the paper's w_seq = 0.2 is
-  unstable (batch backs off on every packaged dataset), and only a whole-prefix iteration shows
-  it as the divergence of SPEC 4 before answers are given (with frozen columns it grows along
-  the query axis instead). Default warmup: 0 for `mul`, the window for `min`.
+  arrival runs SPEC 4 on them for up to ``max_iter`` sweeps (online default 10): `min` with
+  the paper's w_seq = 0.2 is unstable (batch backs off on every packaged dataset), and only an
+  iteration over the whole prefix shows it as SPEC 4's divergence before many answers are
+  given (with frozen columns it grows along the query axis instead, and delta > 2 comes late).
+  10 sweeps suffice for that (the same AP as 200 on the packaged data). Default warmup: 0 for
+  `mul` (a warm-up measured worse there), the window for `min`.
 - divergence: delta > 2 backs off w_seq (SPEC 4) and resets the window to S_hat.
 
 Everything runs in OpenCL kernels (kernels/online.cl): the database sums of the active
@@ -206,7 +208,7 @@ class Online:
     def __init__(self, S_db=None, *, X_db=None, method="mul", lag=5, window=None, active=None,
                  sweeps=3, warmup="auto", q_count=None, q_far=None, s_range=None, q_range=None,
                  enhance=None, device=None, backend="opencl", path=None, seq=True, w_seq=None,
-                 w_loop_db=1.0, w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200,
+                 w_loop_db=1.0, w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=10,
                  tol=1e-4, normalize=True, seq_target="sum", causal=True, L=11):
         self._dev = None
         self.closed = False
