@@ -83,17 +83,19 @@ def ap(S, d):
 # ------------------------------------------------------------------------------ quality
 
 
-def quality(lags=(0, 5, 10), methods=("mul", "min")):
-    print("## Quality: AP on the packaged data (batch = prcl.optimize; online = online_replay)\n")
+def quality(lags=(0, 5, 10), methods=("mul", "min"), enhance=None):
+    what = f", enhance={enhance!r} (batch and online)" if enhance else ""
+    print(f"## Quality: AP on the packaged data (batch = prcl.optimize; online = online_replay){what}\n")
     rows = []
     for name in packaged_datasets():
         d = dataset(name)
         for m in methods:
-            bc = ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=m).S, d)
-            bk = ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=m, causal=True).S, d)
+            kw = {"enhance": enhance} if enhance else {}
+            bc = ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=m, **kw).S, d)
+            bk = ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=m, causal=True, **kw).S, d)
             on = []
             for lag in lags:
-                r = prcl.online_replay(d["S"], d["S_db"], d["S_q"], method=m, lag=lag)
+                r = prcl.online_replay(d["S"], d["S_db"], d["S_q"], method=m, lag=lag, **kw)
                 on.append(ap(r.S, d))
             i5 = lags.index(5) if 5 in lags else None
             ok = "yes" if i5 is None or on[i5] >= bk - 0.02 else "NO"
@@ -274,12 +276,14 @@ def main(argv=None):
     ap_.add_argument("--repeats", type=int, default=1)
     ap_.add_argument("--paths", default=None, help="latency: comma-separated paths (blas, opencl)")
     ap_.add_argument("--only", default=None, help="choices: comma-separated row labels")
+    ap_.add_argument("--enhance", default=None, choices=["contrast"],
+                     help="quality: batch and online ICM on the contrast-enhanced S (SPEC 7)")
     a = ap_.parse_args(argv)
     methods = tuple(a.methods.split(","))
     every = not (a.quality or a.choices or a.latency or a.memory or a.descriptors)
     print(machine(), "|", load(), "\n")
     if a.quality or every:
-        quality(methods=methods)
+        quality(methods=methods, enhance=a.enhance)
     if a.choices or every:
         choices(methods=methods, only=a.only.split(",") if a.only else None)
     if a.latency or every:

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import time
+from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -226,7 +227,7 @@ class Online:
         if S_db is not None and X_db is not None:
             raise InputError("give S_db or X_db, not both")
         self.backend = backend
-        self.latency: list = []
+        self.latency = array("d")           # seconds per add(), 8 bytes a query
         self.t = -1
         self.use_q = None
         self.descriptors = X_db is not None
@@ -469,7 +470,7 @@ class _DeviceState:
         self.lowrank = X is not None
         self.w = p.w_seq if p.seq else 0.0
         self.backoffs = 0
-        self.sweeps_done = []
+        self.sweeps_done = array("i")
         self.t = -1
         self.na = 0                 # active columns now
         self.nw = 0                 # window columns now
