@@ -70,17 +70,25 @@ inline float prcl_hmax(const PRCL_FV v)
 #endif
 }
 
+/* Horizontal sum of a vector, by halves (a few vector adds, no trip through memory). */
 inline float prcl_hsum(const PRCL_FV v)
 {
 #if PRCL_V == 1
     return v;
+#elif PRCL_V == 2
+    return v.x + v.y;
+#elif PRCL_V == 4
+    const float2 b = v.lo + v.hi;
+    return b.x + b.y;
+#elif PRCL_V == 8
+    const float4 a = v.lo + v.hi;
+    const float2 b = a.lo + a.hi;
+    return b.x + b.y;
 #else
-    float t[PRCL_V];
-    PRCL_STORE(v, t);
-    float s = 0.0f;
-    for (int k = 0; k < PRCL_V; ++k)
-        s += t[k];
-    return s;
+    const float8 h = v.lo + v.hi;
+    const float4 a = h.lo + h.hi;
+    const float2 b = a.lo + a.hi;
+    return b.x + b.y;
 #endif
 }
 
@@ -512,12 +520,13 @@ __kernel void prcl_online_db(const int M, const int ms, const int na, __global c
  *   compress  part[c][r][k] = sum over the images i of chunk c of Y_r[i] Xa[i][k]
  *   reduce    Z[r][k] = sum_c part[c][r][k]
  *   expand    dbv_r[i] = sum_k Z[r][k] LbT[k][i]
- * Xa: M x kp (row-major, kp = K rounded up to PRCL_V, zero-padded), LbT: K rows of ms floats
- * (image i at PRCL_PADL + i, zero padding). Rows are processed in groups of PRCL_LR_ROWS
- * (unrolled: the partial sums stay in registers); dimension 2 of the grid runs over groups.
+ * XaT: K rows of ms floats (image i at PRCL_PADL + i, zero padding), Lb in panels of PRCL_V
+ * images (see prcl_online_lr_expand); part and Z rows are kp = K rounded up to PRCL_V long. Rows are processed in groups of PRCL_LR_ROWS
+ * (<= 12, unrolled: the partial sums stay in registers; one group reads Xa / LbT once, so
+ * the whole [P; P^2] of `mul`, 12 rows at lag 5, is one group); the last grid dimension runs
+ * over groups.
  * --------------------------------------------------------------------------------------- */
 #ifdef PRCL_LR_ROWS
-#define PRCL_LRR(X, r) X(r)
 #define PRCL_LR0(X) X(0)
 #if PRCL_LR_ROWS > 1
 #define PRCL_LR1(X) X(1)
@@ -544,29 +553,64 @@ __kernel void prcl_online_db(const int M, const int ms, const int na, __global c
 #else
 #define PRCL_LR5(X)
 #endif
-#define PRCL_FOR_LR(X) PRCL_LR0(X) PRCL_LR1(X) PRCL_LR2(X) PRCL_LR3(X) PRCL_LR4(X) PRCL_LR5(X)
+#if PRCL_LR_ROWS > 6
+#define PRCL_LR6(X) X(6)
+#else
+#define PRCL_LR6(X)
+#endif
+#if PRCL_LR_ROWS > 7
+#define PRCL_LR7(X) X(7)
+#else
+#define PRCL_LR7(X)
+#endif
+#if PRCL_LR_ROWS > 8
+#define PRCL_LR8(X) X(8)
+#else
+#define PRCL_LR8(X)
+#endif
+#if PRCL_LR_ROWS > 9
+#define PRCL_LR9(X) X(9)
+#else
+#define PRCL_LR9(X)
+#endif
+#if PRCL_LR_ROWS > 10
+#define PRCL_LR10(X) X(10)
+#else
+#define PRCL_LR10(X)
+#endif
+#if PRCL_LR_ROWS > 11
+#define PRCL_LR11(X) X(11)
+#else
+#define PRCL_LR11(X)
+#endif
+#define PRCL_FOR_LR(X) PRCL_LR0(X) PRCL_LR1(X) PRCL_LR2(X) PRCL_LR3(X) PRCL_LR4(X) PRCL_LR5(X) PRCL_LR6(X) PRCL_LR7(X) PRCL_LR8(X) PRCL_LR9(X) PRCL_LR10(X) PRCL_LR11(X)
 
-/* Global size (kp / PRCL_V, chunks, ceil(R / PRCL_LR_ROWS)). */
-__kernel void prcl_online_lr_compress(const int M, const int ms, const int R, const int kp,
-                                      const int chunk, __global const float *restrict Y,
-                                      __global const float *restrict Xa,
+/* part[c][r][k] = sum over the images i of chunk c of Y_r[i] XaT[k][i]: dot products along
+ * contiguous rows (XaT: K rows of ms floats, image i at PRCL_PADL + i, zero padding; the Y
+ * rows of a chunk stay in cache for the consecutive k of dimension 0). Global size
+ * (K, chunks, ceil(R / PRCL_LR_ROWS)); chunk is a multiple of PRCL_V. */
+__kernel void prcl_online_lr_compress(const int M, const int ms, const int R, const int K,
+                                      const int kp, const int chunk,
+                                      __global const float *restrict Y,
+                                      __global const float *restrict XaT,
                                       __global float *restrict part)
 {
-    const int kb = (int)get_global_id(0) * PRCL_V;
+    const int k = (int)get_global_id(0);
     const int c = (int)get_global_id(1);
     const int r0 = (int)get_global_id(2) * PRCL_LR_ROWS;
-    if (kb >= kp || r0 >= R)
+    if (k >= K || r0 >= R)
         return;
     const int i0 = c * chunk, i1 = min(M, i0 + chunk);
+    __global const float *x = PRCL_ROW(XaT, k);
 #define PRCL_LR_DECL(r) PRCL_FV acc##r = (PRCL_FV)(0.0f); \
     __global const float *y##r = PRCL_ROW(Y, min(r0 + r, R - 1));
     PRCL_FOR_LR(PRCL_LR_DECL)
-    for (int i = i0; i < i1; ++i) {
-        const PRCL_FV x = PRCL_LOAD(Xa + (size_t)i * kp + kb);
-#define PRCL_LR_ACC(r) acc##r += y##r[i] * x;
+    for (int i = i0; i < i1; i += PRCL_V) {          /* past M: the zero padding */
+        const PRCL_FV xv = PRCL_LOAD(x + i);
+#define PRCL_LR_ACC(r) acc##r += PRCL_LOAD(y##r + i) * xv;
         PRCL_FOR_LR(PRCL_LR_ACC)
     }
-#define PRCL_LR_OUT(r) if (r0 + r < R) PRCL_STORE(acc##r, part + ((size_t)c * R + r0 + r) * kp + kb);
+#define PRCL_LR_OUT(r) if (r0 + r < R) part[((size_t)c * R + r0 + r) * kp + k] = prcl_hsum(acc##r);
     PRCL_FOR_LR(PRCL_LR_OUT)
 }
 
@@ -583,25 +627,30 @@ __kernel void prcl_online_lr_reduce(const int n, const int chunks, __global cons
     Z[e] = s;
 }
 
-/* dbv_r[i] = sum_k Z[r][k] LbT[k][i]; global size (ceil(M / PRCL_V) rounded, ceil(R / PRCL_LR_ROWS)). */
-__kernel void prcl_online_lr_expand(const int M, const int ms, const int R, const int K, const int kp,
-                                    __global const float *restrict Z,
-                                    __global const float *restrict LbT,
+/* dbv_r[i] = sum_k Z[r][k] Lb[i][k] for the PRCL_V images of block ib per work-item. Lb is
+ * stored in panels, LbP[(ib K + k) PRCL_V + t] = Lb[ib PRCL_V + t][k] (zero past M): each
+ * work-item streams its contiguous panel once, Z (R x kp) comes from cache, no horizontal
+ * sums. Global size (ceil(M / PRCL_V) rounded to the group, ceil(R / PRCL_LR_ROWS)). */
+__kernel void prcl_online_lr_expand(const int M, const int ms, const int R, const int K,
+                                    const int kp, __global const float *restrict Z,
+                                    __global const float *restrict LbP,
                                     __global float *restrict dbv)
 {
-    const int i0 = (int)get_global_id(0) * PRCL_V;
+    const int ib = (int)get_global_id(0);
     const int r0 = (int)get_global_id(1) * PRCL_LR_ROWS;
-    if (i0 >= M || r0 >= R)
+    if (ib * PRCL_V >= M || r0 >= R)
         return;
-#define PRCL_LE_DECL(r) PRCL_FV acc##r = (PRCL_FV)(0.0f); \
+    __global const float *panel = LbP + (size_t)ib * K * PRCL_V;
+#define PRCL_LE_DECL(r) PRCL_FV a##r = (PRCL_FV)(0.0f); \
     __global const float *z##r = Z + (size_t)min(r0 + r, R - 1) * kp;
     PRCL_FOR_LR(PRCL_LE_DECL)
     for (int k = 0; k < K; ++k) {
-        const PRCL_FV l = PRCL_LOAD(PRCL_ROW(LbT, k) + i0);
-#define PRCL_LE_ACC(r) acc##r += z##r[k] * l;
+        const PRCL_FV u = PRCL_LOAD(panel + (size_t)k * PRCL_V);
+#define PRCL_LE_ACC(r) a##r += z##r[k] * u;
         PRCL_FOR_LR(PRCL_LE_ACC)
     }
-#define PRCL_LE_OUT(r) if (r0 + r < R) PRCL_STORE(acc##r, PRCL_ROW(dbv, r0 + r) + i0);
+    /* past M the panel is zero: the padding of dbv gets zeros */
+#define PRCL_LE_OUT(r) if (r0 + r < R) PRCL_STORE(a##r, PRCL_ROW(dbv, r0 + r) + ib * PRCL_V);
     PRCL_FOR_LR(PRCL_LE_OUT)
 }
 #endif

@@ -536,14 +536,14 @@ class _DeviceState:
         self.adb = self._upload(adb)
         self.gdb = self._upload(gdb)
         if self.lowrank:
-            lr = dict(defines, PRCL_LR_ROWS=6)
-            self.lr_rows = 6
+            self.lr_rows = min(12, 2 * self.Acap if self.db_mode == 2 else self.Acap)
+            lr = dict(defines, PRCL_LR_ROWS=self.lr_rows)
             self.k_comp = h.kernel([KERNEL_FILE], "prcl_online_lr_compress", lr)
             self.k_red = h.kernel([KERNEL_FILE], "prcl_online_lr_reduce", lr)
             self.k_exp = h.kernel([KERNEL_FILE], "prcl_online_lr_expand", lr)
             self.k_dots = h.kernel([KERNEL_FILE], "prcl_online_dots", defines)
             self.l_1d = h.local_size(self.k_red, 64)
-            self.l_exp = h.local_size(self.k_exp, 4 if h.is_cpu else 64)
+            self.l_exp = h.local_size(self.k_exp, 16 if h.is_cpu else 64)
         self.k_sweep = h.kernel([KERNEL_FILE], "prcl_online_sweep", defines)
         self.k_arrive = h.kernel([KERNEL_FILE], "prcl_online_arrive", defines)
         self.k_affine = h.kernel([KERNEL_FILE], "prcl_online_affine", defines)
@@ -580,15 +580,15 @@ class _DeviceState:
         V = self.V
         kp = -(-K // V) * V
         self.K, self.kp = K, kp
-        Xa = np.zeros((M, kp), dtype=np.float32)
-        Xa[:, :K] = side.Xa
-        self.Xa = self._upload(Xa)
-        LbT = np.zeros((K, Ms), dtype=np.float32)
-        LbT[:, PAD_LEFT:PAD_LEFT + M] = side.Lb.T
-        self.LbT = self._upload(LbT)
-        cu = int(self.h.device.max_compute_units)
-        self.chunks = max(1, min(-(-M // 256), 16 * cu))
-        self.chunk = -(-M // self.chunks)
+        XaT = np.zeros((K, Ms), dtype=np.float32)
+        XaT[:, PAD_LEFT:PAD_LEFT + M] = side.Xa.T
+        self.XaT = self._upload(XaT)
+        nb = -(-M // V)
+        LbP = np.zeros((nb * V, K), dtype=np.float32)         # panels: LbP[ib, k, t] = Lb[ib V + t, k]
+        LbP[:M] = side.Lb
+        self.Lb = self._upload(np.ascontiguousarray(LbP.reshape(nb, V, K).transpose(0, 2, 1)))
+        self.chunk = 512                                       # [P; P^2] of a chunk stays in L1
+        self.chunks = -(-M // self.chunk)
         self.part = self._buf(self.chunks * 2 * self.Acap * kp)
         self.Zb = self._buf(2 * self.Acap * kp)
         self.db_mode = 2 if p.method == "mul" else 3
@@ -833,15 +833,15 @@ class _DeviceState:
         h, M, na, i32 = self.h, self.M, self.na, np.int32
         R = 2 * na if self.db_mode == 2 else na
         V, kp, G = self.V, self.kp, -(-R // self.lr_rows)
-        self.k_comp(h.queue, (kp // V, self.chunks, G), (1, 1, 1), i32(M), i32(self.Ms), i32(R), i32(kp),
-                    i32(self.chunk), pa, self.Xa, self.part)
+        self.k_comp(h.queue, (self.K, self.chunks, G), None, i32(M), i32(self.Ms), i32(R),
+                    i32(self.K), i32(kp), i32(self.chunk), pa, self.XaT, self.part)
         n = R * kp
         l0 = self.l_1d
         self.k_red(h.queue, (-(-n // l0) * l0,), (l0,), i32(n), i32(self.chunks), self.part, self.Zb)
         l0 = self.l_exp
         g0 = -(-(-(-M // V)) // l0) * l0
         self.k_exp(h.queue, (g0, G), (l0, 1), i32(M), i32(self.Ms), i32(R), i32(self.K), i32(kp),
-                   self.Zb, self.LbT, self.dbv)
+                   self.Zb, self.Lb, self.dbv)
         if self.db_mode == 2:
             self._colsum2(pa)
         else:
