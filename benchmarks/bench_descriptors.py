@@ -255,23 +255,31 @@ def _run_profiled(X_db, X_q, method, max_iter, tol, accelerate, variant=None):
     desc.LAYOUT = variant.get("layout", "panel")
     desc.SQUARE = variant.get("square", "opencl")
     desc._stepper_class().vec = variant.get("vec", 16)
-    marks = []
+    marks, first = [], {}
+
+    def progress(it, delta, w):
+        marks.append((time.perf_counter(), cpu_seconds(), delta))
+        if it == 1:                    # the phases after the first iteration (page faults, builds)
+            first.update(desc.last_timings)
     t0, c0 = time.perf_counter(), cpu_seconds()
-    res = prcl.optimize_descriptors(
-        X_db, X_q, method=method, max_iter=max_iter, tol=tol, accelerate=accelerate,
-        progress=lambda it, delta, w: marks.append((time.perf_counter(), cpu_seconds(), delta)))
+    res = prcl.optimize_descriptors(X_db, X_q, method=method, max_iter=max_iter, tol=tol,
+                                    accelerate=accelerate, progress=progress)
     t1, c1 = time.perf_counter(), cpu_seconds()
     walls = np.diff([t0] + [m[0] for m in marks])
     cpus = np.diff([c0] + [m[1] for m in marks])
     tim = dict(desc.last_timings)
-    calls = max(1, tim.pop("calls", 1))
+    calls = tim.pop("calls", 1)
+    if calls > 1:
+        tim = {k: v - first.get(k, 0.0) for k, v in tim.items()}
+        calls -= 1
+    tim = {k: v for k, v in tim.items() if v > 0}
     return {"iterations": res.iterations, "converged": res.converged, "delta": res.delta,
             "backoffs": res.backoffs, "w_seq": res.w_seq,
             "total_s": t1 - t0, "total_cpu_s": c1 - c0,
             "first_s": float(walls[0]) if len(walls) else math.nan,
             "s_per_iter": float(np.median(walls[1:])) if len(walls) > 1 else float(walls[0]),
             "cpu_per_iter": float(np.median(cpus[1:])) if len(cpus) > 1 else float(cpus[0]),
-            "phases": {k: v / calls for k, v in tim.items()},
+            "phases": {k: v / calls for k, v in tim.items()},   # iterations 2.. (1 if only one)
             "deltas": [m[2] for m in marks]}, res
 
 
@@ -349,7 +357,7 @@ def main():
                     help="max_iter of the full-size min row (its iterations take minutes)")
     ap.add_argument("--full-plain", action="store_true", help="also the plain mul run at full size")
     ap.add_argument("--profile-n", type=int, default=6000, help="M = N of the profile case")
-    ap.add_argument("--methods", default="mul,min", help="methods of the profile case")
+    ap.add_argument("--methods", default="mul,min", help="methods of the profile and full cases")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the profile case")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("args", nargs="?", help=argparse.SUPPRESS)
@@ -509,6 +517,7 @@ def full(n, a):
     if a.full_plain:
         runs.append(("mul+seq, plain SPEC", "mul", False, a.full_iters))
     runs.append(("min+seq (plain SPEC; accelerate is mul-only)", "min", False, a.full_min_iters))
+    runs = [r for r in runs if r[1] in a.methods.split(",")]
     rows, profiles = [], []
     for name, method, acc, iters in runs:
         r = spawn("full", M=n, N=n, d=d, method=method, accelerate=acc, max_iter=iters, tol=1e-4,

@@ -112,12 +112,27 @@ __kernel void prcl_min_scan(const int n, const int nseg, const int seg0,
         if (key_next != key) {                     /* no tie: score and add in one pass */
             const uint e = (uint)k[r];
             __global const float *x = X + (size_t)e * (8 * PRCL_DV);
-            float8 acc = (float8)(0.0f);
-            for (int t = 0; t < PRCL_DV; ++t) {
+            /* four independent accumulators: the dot product is not one serial FMA chain */
+            float8 a0 = (float8)(0.0f), a1 = (float8)(0.0f), a2 = (float8)(0.0f), a3 = (float8)(0.0f);
+            int t = 0;
+            for (; t + 3 < PRCL_DV; t += 4) {
+                const float8 x0 = vload8(t, x), x1 = vload8(t + 1, x);
+                const float8 x2 = vload8(t + 2, x), x3 = vload8(t + 3, x);
+                a0 = fma(x0, C[t], a0);
+                a1 = fma(x1, C[t + 1], a1);
+                a2 = fma(x2, C[t + 2], a2);
+                a3 = fma(x3, C[t + 3], a3);
+                C[t] += x0;
+                C[t + 1] += x1;
+                C[t + 2] += x2;
+                C[t + 3] += x3;
+            }
+            for (; t < PRCL_DV; ++t) {
                 const float8 xv = vload8(t, x);
-                acc = fma(xv, C[t], acc);
+                a0 = fma(xv, C[t], a0);
                 C[t] += xv;
             }
+            const float8 acc = (a0 + a1) + (a2 + a3);
             const float4 hh = acc.lo + acc.hi;
             const float v = (hh.x + hh.y) + (hh.z + hh.w);
             PRCL_EMIT(e, c_cnt * (float)cnt - c_dot * v);
@@ -132,9 +147,17 @@ __kernel void prcl_min_scan(const int n, const int nseg, const int seg0,
         for (int q = r; q >= r1; --q) {
             const uint e = (uint)k[q];
             __global const float *x = X + (size_t)e * (8 * PRCL_DV);
-            float8 acc = (float8)(0.0f);
-            for (int t = 0; t < PRCL_DV; ++t)
-                acc = fma(vload8(t, x), C[t], acc);
+            float8 a0 = (float8)(0.0f), a1 = (float8)(0.0f), a2 = (float8)(0.0f), a3 = (float8)(0.0f);
+            int t = 0;
+            for (; t + 3 < PRCL_DV; t += 4) {
+                a0 = fma(vload8(t, x), C[t], a0);
+                a1 = fma(vload8(t + 1, x), C[t + 1], a1);
+                a2 = fma(vload8(t + 2, x), C[t + 2], a2);
+                a3 = fma(vload8(t + 3, x), C[t + 3], a3);
+            }
+            for (; t < PRCL_DV; ++t)
+                a0 = fma(vload8(t, x), C[t], a0);
+            const float8 acc = (a0 + a1) + (a2 + a3);
             const float4 hh = acc.lo + acc.hi;
             const float v = (hh.x + hh.y) + (hh.z + hh.w);
             PRCL_EMIT(e, excl_cnt - c_dot * v);

@@ -42,8 +42,9 @@ from .reduce import SLACK_FLOATS, empty_matrix, map_matrix, unmap_matrix
 from .validate import as_matrix, min_max_finite
 
 KERNEL_FILE = "lowrank.cl"
-#: Seconds per phase of the last LowRankReducer run (compress, expand, pack, sort, scan) and
-#: its number of calls: set when the reducer is released (for benchmarks/bench_descriptors.py).
+#: Seconds per phase of the last LowRankReducer run (the GEMMs, square, update, pack, sort,
+#: scan, ...): the live dict while it runs, then a copy with its number of calls when the
+#: reducer is released (for benchmarks/bench_descriptors.py).
 last_timings: dict = {}
 MODES = ("lowrank", "dense")
 #: Rows of P per block of the host GEMM passes (bounded to ~32 MB per temporary).
@@ -244,6 +245,8 @@ class LowRankReducer:
         self.pool = ThreadPoolExecutor(threads) if threads > 1 and pooled else None
         self.timings = {}
         self.calls = 0
+        global last_timings
+        last_timings = self.timings          # live while the run goes (benchmarks), then a copy
         if self.method != "mul":
             self._setup_min()
         if self.fused:
@@ -326,11 +329,13 @@ class LowRankReducer:
     def write_shat(self, P):
         """P = S_hat = Xa_db @ shat_factor, straight into the mapped device buffer P."""
         h = self.h
+        t = time.perf_counter()
         Pm = map_matrix(h, P, self.M, self.N, read=False)
         try:
             np.matmul(self.db.Xa, self.shat_factor, out=Pm)
         finally:
             unmap_matrix(h, Pm)
+        self._tick("reset", t)
 
     def _square(self, P, num, Pm=None, Nm=None):
         """num = P o P (the num buffer is scratch until the num GEMM): the OpenCL kernel on the

@@ -324,3 +324,127 @@ def test_nordland_ap_equals_dense(nordland, method, max_iter):
         assert a.converged and np.abs(a.S - b.S).max() < 1e-4
     assert abs(ap_a - ap_b) < 1e-3
     assert ap_a > raw + 0.05                 # and the optimisation does help on real data
+
+
+# ----------------------------------------------------------------------------------------------
+# the panel layout (LowRankStepper): whole-matrix GEMMs, S_hat in the num GEMM, the elementwise
+# terms in the update kernel (kernels/update.cl, PRCL_LOWRANK)
+
+def panel_stepper(handle, A, B, params, stored=False, **kw):
+    """A LowRankStepper as optimize_descriptors builds it (stored=True: S_hat in a buffer)."""
+    from prcl.reduce import device_matrix
+    db = desc.Side(A, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+    q = desc.Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
+    shat = device_matrix(handle, desc.similarity_matrix(A, B, params.normalize)) if stored else None
+    factor = None if stored else desc.shat_factor(A, B, params.normalize)
+    red = desc.LowRankReducer(handle, db, q, params, fused=True, shat_factor=factor, **kw)
+    return desc.LowRankStepper(handle, red, params, shat=shat)
+
+
+def dense_oracle_step(P, A, B, params, w_seq):
+    """SPEC 2 in float64 (prcl.reference.icm_step) on the dense normalised matrices."""
+    from prcl import reference
+    A64, B64 = A.astype(np.float64), B.astype(np.float64)
+    S, G_db, G_q = A64 @ B64.T, A64 @ A64.T, B64 @ B64.T
+    if params.normalize:
+        S, G_db, G_q = (reference.normalize(X) for X in (S, G_db, G_q))
+    return reference.icm_step(P, S, G_db, G_q, method=params.method, w_loop_db=params.w_loop_db,
+                              w_excl_db=params.w_excl_db, w_loop_q=params.w_loop_q,
+                              w_excl_q=params.w_excl_q, w_seq=w_seq, seq=w_seq > 0), S
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("M,N,d,stored", [(37, 29, 5, False), (23, 41, 64, True), (70, 66, 16, False),
+                                          (53, 17, 9, True)])
+@pytest.mark.parametrize("normalize", [True, False])
+def test_panel_step_matches_the_dense_update(cl_handle, method, M, N, d, stored, normalize):
+    """One update s = F(P) of the fused stepper against the float64 oracle, from the same
+    float32 iterate (same `min` branches); seq on and off; S_hat folded or stored; d > M runs on
+    the rank-reduced database side (then S_hat must be stored)."""
+    Xd, Xq = descriptors(M, N, d, seed=M + N + d)
+    A, B = unit(Xd), unit(Xq)
+    if not normalize:
+        A, B = unit(np.abs(Xd)), unit(np.abs(Xq))
+    params = make_params(method=method, normalize=normalize, w_loop_db=0.7, w_excl_db=13.0,
+                         w_loop_q=1.3, w_excl_q=27.0)
+    st = panel_stepper(cl_handle, A, B, params, stored=stored or d > M)
+    try:
+        st.reset()
+        P0 = st.read("P")
+        P = np.random.default_rng(3).random((M, N)).astype(np.float32)
+        for w in (0.0, 0.4):
+            st.load(P)
+            delta = st.step(w)
+            got = st.read("S").astype(np.float64)
+            want, S_hat = dense_oracle_step(P, A, B, params, w)
+            assert np.abs(got - want).max() <= 2e-5 * max(1.0, np.abs(want).max())
+            assert delta == pytest.approx(np.abs(want - P).max(), abs=2e-5)
+        np.testing.assert_allclose(P0, S_hat, atol=2e-6)        # reset: P = S_hat
+    finally:
+        st.close()
+
+
+@pytest.mark.parametrize("square", ["opencl", "numpy", "threads"])
+def test_panel_square_paths_agree(cl_handle, square):
+    Xd, Xq = descriptors(45, 38, 7, seed=21)
+    A, B = unit(Xd), unit(Xq)
+    params = make_params(method="mul")
+    P = np.random.default_rng(4).random((45, 38)).astype(np.float32)
+    st = panel_stepper(cl_handle, A, B, params, square=square, threads=2)
+    try:
+        st.load(P)
+        st.step(0.5)
+        got = st.read("S").astype(np.float64)
+    finally:
+        st.close()
+    want, _ = dense_oracle_step(P, A, B, params, 0.5)
+    assert np.abs(got - want).max() <= 2e-5
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_layouts_agree_on_whole_runs(method):
+    Xd, Xq = descriptors(61, 43, 11, seed=22)
+    kw = dict(method=method, max_iter=4, tol=0.0)
+    runs = {}
+    try:
+        for layout in desc.LAYOUTS:
+            desc.LAYOUT = layout
+            runs[layout] = prcl.optimize_descriptors(Xd, Xq, **kw)
+    finally:
+        desc.LAYOUT = "panel"
+    diff = np.abs(runs["panel"].S - runs["blocks"].S)
+    if method == "mul":
+        assert diff.max() < 2e-5
+    else:
+        assert (diff > 2e-4).mean() <= 0.01          # near-tie flips only
+
+
+def test_panel_buffers_and_estimate(cl_handle):
+    """Three M x N buffers (S_hat is a term of the num GEMM), four with accelerate=True, one
+    more where S_hat is stored; estimate_bytes counts the same."""
+    Xd, Xq = descriptors(30, 26, 6, seed=23)
+    A, B = unit(Xd), unit(Xq)
+    for acc, stored, n in ((False, False, 3), (True, False, 4), (False, True, 4), (True, True, 5)):
+        params = make_params(accelerate=acc)
+        st = panel_stepper(cl_handle, A, B, params, stored=stored)
+        try:
+            bufs = [b for b in (st.P, st.S, st.den, st.H, st.shat) if b is not None]
+            assert len(bufs) == n and all(b.size == 4 * (30 * 26 + 16) for b in bufs)
+        finally:
+            st.close()
+        est = desc.estimate_bytes(30, 26, 6, "mul", accelerate=acc, stored_shat=stored)
+        assert est["device"] == n * 4 * (30 * 26 + 16) + 16 * (30 + 16)
+    big = desc.estimate_bytes(27600, 27600, 256, "mul", accelerate=True)
+    assert 11.0 < big["device"] / 2 ** 30 < 11.5 and big["host"] < 2 ** 30     # 4 x 3.05 GB
+
+
+def test_enhance_and_rank_reduced_inputs_keep_s_hat_stored():
+    """enhance= and d > M make S_hat a buffer of its own; the result still equals the dense mode."""
+    Xd, Xq = descriptors(24, 28, 40, seed=24)        # d = 40 > M = 24: rank-reduced database side
+    a = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0)
+    b = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, mode="dense")
+    assert np.abs(a.S - b.S).max() < 2e-4
+    Xd, Xq = descriptors(30, 34, 8, seed=25)
+    a = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, enhance="contrast")
+    b = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, enhance="contrast", mode="dense")
+    assert np.abs(a.S - b.S).max() < 2e-4
