@@ -52,6 +52,9 @@ from . import options
 @click.option("--on-stall", type=click.Choice(["stop", "backoff"]), default="stop", show_default=True,
               help="When the budget runs out unconverged: stop (SPEC 4), or back off w_seq as "
                    "for a divergence and restart (never down to w_seq 0).")
+@click.option("--accelerate", is_flag=True,
+              help="Chebyshev-accelerated iterates (mul only): the same fixed point and stopping "
+                   "rule as SPEC 4, fewer iterations (one more M x N buffer).")
 @click.option("--storage", type=click.Choice(["float", "half"]), default="float", show_default=True,
               help="Device storage of the normalised S_db / S_q: float32, or half precision "
                    "(half their memory; the sums are computed by the OpenCL kernels then).")
@@ -60,7 +63,7 @@ from . import options
 @options.handle_errors
 def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc, method,
              no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q, w_excl_q, max_iter, tol, causal, L,
-             seq_target, no_normalize, enhance, on_stall, storage, device):
+             seq_target, no_normalize, enhance, on_stall, accelerate, storage, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -89,7 +92,7 @@ def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_d
     params = dict(method=method, seq=not no_seq, w_seq=w_seq, w_loop_db=w_loop_db,
                   w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q, max_iter=max_iter,
                   tol=tol, normalize=not no_normalize, seq_target=seq_target, causal=causal, L=L,
-                  enhance=enhance, on_stall=on_stall, storage=storage)
+                  enhance=enhance, on_stall=on_stall, storage=storage, accelerate=accelerate)
 
     if desc_mode:
         X_db, lab_db = io.load_array(db_desc, db_key, ("D_db", "X_db"), "--db-key")

@@ -177,6 +177,20 @@ def test_optimize_on_stall_backoff(files, tmp_path):
           "-o", tmp_path / "p.npy")
 
 
+def test_optimize_accelerate(files, tmp_path):
+    out = tmp_path / "o.npz"
+    run("optimize", files["bundle"], "--accelerate", "-o", out)
+    S, D, Q = files["arrays"]
+    want = prcl.optimize(S, D, Q, accelerate=True)
+    plain = prcl.optimize(S, D, Q)
+    z = np.load(out)
+    assert bool(z["param_accelerate"]) is True and int(z["iterations"]) == want.iterations
+    np.testing.assert_allclose(z["S"], want.S, atol=1e-6)
+    assert np.abs(z["S"] - plain.S).max() <= 1e-3              # the same fixed point (10 tol)
+    fails(1, r"accelerate=True is for method .mul. only", "optimize", files["bundle"],
+          "--accelerate", "--method", "min", "-o", tmp_path / "p.npy")
+
+
 def test_bundle_equals_separate_files_and_no_db_no_q(files, tmp_path):
     run("optimize", files["bundle"], "-o", tmp_path / "a.npy")
     run("optimize", files["S"], "--db", files["db"], "--q", files["q"], "-o", tmp_path / "b.npy")
