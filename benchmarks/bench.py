@@ -38,6 +38,7 @@ import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -173,11 +174,13 @@ def child(cfg):
 
 def run_child(cfg, timeout):
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    tree = cfg.get("tree") or str(ROOT)       # the prcl source tree the child imports
+    env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
     env.update(cfg.get("env", {}))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(cfg)]
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env,
+                           cwd=tempfile.gettempdir())   # not the checkout: PYTHONPATH decides
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout} s"}
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
@@ -221,11 +224,19 @@ def _bench_size(M, N, args, devices, folder):
         jobs = [("gemm", dict(base, kind="gemm")), ("numpy", dict(base, kind="numpy"))]
         for dev in devices:
             for method in args.methods:
+                for label, tree in args.trees:        # other prcl trees: their default only
+                    jobs.append(((dev, method, f"default [{label}]", "float", "all"),
+                                 dict(base, kind="default", method=method, device=dev, tree=tree)))
                 for pspec in args.paths:
                     path, env = _path_env(pspec)
                     kind = "default" if path == "default" else "path"
                     for storage in args.storages:
                         for icd in args.icds:
+                            if storage == "half" and path != "default":
+                                continue         # half storage runs the opencl path anyway
+                            if icd == "all" and len(args.icds) > 1 and (
+                                    path != "default" or storage != "float"):
+                                continue         # the ICD comparison: default float only
                             jobs.append(((dev, method, pspec, storage, icd),
                                          dict(base, kind=kind, method=method, path=path,
                                               device=dev, storage=storage,
@@ -315,6 +326,9 @@ def main(argv=None):
                     help="also run prcl.optimize to convergence (defaults) per device and method")
     ap.add_argument("--devices", "--device", dest="devices", default=None,
                     help="comma list of OpenCL device ids (see `prcl devices`; default: the default)")
+    ap.add_argument("--tree", dest="trees", action="append", default=[], metavar="LABEL=PATH",
+                    help="also run the default stepper of the prcl source tree at PATH (e.g. an "
+                         "older commit from `git archive`), labelled LABEL, in the same table")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=int, default=3600, help="seconds per child process")
     ap.add_argument("--quick", action="store_true", help="sizes 300,500 and 2 timed iterations")
@@ -330,6 +344,7 @@ def main(argv=None):
     args.paths = [p.strip() for p in args.paths.split(",") if p.strip()]
     args.storages = [p.strip() for p in args.storages.split(",") if p.strip()]
     args.icds = [p.strip() for p in args.icds.split(",") if p.strip()]
+    args.trees = [tuple(t.split("=", 1)) for t in args.trees]
     devices = [d.strip() for d in args.devices.split(",")] if args.devices else [None]
     sizes = [parse_size(s) for s in (args.sizes or DEFAULT_SIZES).split(",")]
     import numpy as np

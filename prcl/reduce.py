@@ -14,7 +14,9 @@ Two paths compute the same numbers (tests/test_reduce.py holds both to the float
   for `mul` because it measured faster (benchmarks/README.md); `min` defaults to ``opencl``.
 
 The path is chosen by the ``path`` argument, else the environment variable ``PRCL_REDUCE_PATH``
-(``opencl`` / ``blas``), else :func:`default_path`.
+(``opencl`` / ``blas``), else :func:`default_path`. ``storage="half"`` (Params.storage) holds
+S_db / S_q as IEEE half on the device and runs the ``opencl`` path (the host BLAS needs
+float32). The register blocking is a per-device :class:`Plan` from :data:`PLAN_TABLE`.
 """
 from __future__ import annotations
 
@@ -306,21 +308,23 @@ class _HalfSide:
                 flat = np.empty(total, dtype=dtype)
             flat[count:] = 0
             rowsum = np.zeros(n, dtype=np.float64)
-            for r0 in range(0, n, 512):
-                r1 = min(n, r0 + 512)
+            rows = max(1, min(n, (1 << 20) // max(n, 1)))      # ~4 MB float32 blocks
+            for r0 in range(0, n, rows):
+                r1 = min(n, r0 + rows)
                 blk = np.empty((r1 - r0, n), dtype=np.float32)
                 fill_normalized(blk, A[:, r0:r1] if transpose else A[r0:r1], lo, scale, transpose)
                 blk[np.arange(r1 - r0), np.arange(r0, r1)] = 0.0
                 if complement:
                     np.subtract(np.float32(1.0), blk, out=blk)
                 h = blk.astype(np.float16)
-                eff = h.astype(np.float64)
+                eff = blk
+                eff[...] = h                          # the half values, exactly, as float32
                 if complement:
-                    eff = 1.0 - eff
+                    np.subtract(np.float32(1.0), eff, out=eff)   # exact: 1 - W with W in [0, 1]
                 if transpose:
-                    rowsum += eff.sum(axis=0)
+                    rowsum += eff.sum(axis=0, dtype=np.float64)
                 else:
-                    rowsum[r0:r1] = eff.sum(axis=1)
+                    rowsum[r0:r1] = eff.sum(axis=1, dtype=np.float64)
                 bits = h.view(np.uint16)
                 if panels_vec:
                     v, half = panels_vec, panels_vec // 2
