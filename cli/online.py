@@ -75,7 +75,7 @@ class LiveLine:
 @click.option("--window", type=click.IntRange(min=2), default=None, metavar="W",
               help="Query columns kept (default: enough for the lines of the active columns, >= 2L).")
 @click.option("--active", type=click.IntRange(min=1), default=None, metavar="A",
-              help="Newest columns optimised at each arrival (default: lag + 1).")
+              help="Newest columns optimised at each arrival (default: max(lag + 1, L // 2 + 1)).")
 @click.option("--sweeps", type=click.IntRange(min=1), default=3, show_default=True, metavar="N",
               help="ICM sweeps per arrival (after the warm-up).")
 @click.option("--warmup", type=click.IntRange(min=0), default=None, metavar="N",

@@ -2,8 +2,9 @@
 
 A robot sees query t after queries 0..t-1 and must answer within its frame time. An
 :class:`Online` object keeps a window of the last ``window`` query columns in device memory
-and, at each arrival, optimises only the newest ``active`` columns, warm-started from their
-last iterate, for at most ``sweeps`` synchronous ICM sweeps; older window columns are frozen
+and, at each arrival, optimises only the newest ``active`` columns (default
+max(lag + 1, L // 2 + 1)), warm-started from their last iterate, for at most ``sweeps``
+synchronous ICM sweeps (default 3); older window columns are frozen
 and serve as the fixed values of the sequence lines and the query-side sums. The answer for
 query j is a copy of its column at the arrival of query j + lag; it never changes.
 
@@ -126,7 +127,9 @@ def make_plan(params, *, lag=5, window=None, active=None, sweeps=3, warmup="auto
               enhance=None) -> Plan:
     """Check the online parameters and fill in the defaults (see the module docstring)."""
     lag = _integer("lag", lag, 0)
-    active = lag + 1 if active is None else _integer("active", active, 1)
+    # default: the answered column and every column within half a line of the newest stay
+    # active (lag 0 with 1 active column measured far worse: mul AP 0.44 vs 0.74 on gp dl/dr)
+    active = max(lag + 1, params.L // 2 + 1) if active is None else _integer("active", active, 1)
     if active < lag + 1:
         raise InputError(f"active must be >= lag + 1 = {lag + 1} (the answered column must still "
                          f"be optimised when it is answered), got {active}")

@@ -210,6 +210,8 @@ def test_window_default_and_bounds():
     p = make_params(method="mul")
     plan = make_plan(p, lag=5)
     assert plan.active == 6 and plan.window >= plan.active + 10      # causal lines: L - 1 back
+    assert make_plan(p, lag=0).active == 6 and make_plan(p, lag=8).active == 9
+    assert make_plan(make_params(method="mul", L=5), lag=0).active == 3
     centred = make_plan(make_params(method="mul", causal=False), lag=5, causal=False)
     assert centred.window >= centred.active + 5
     with pytest.raises(InputError, match="window must be >="):
