@@ -159,6 +159,15 @@ def unmap_matrix(handle, arr):
     arr.base.release(handle.queue)
 
 
+def _fill(dst, A, lo, scale, transpose=False):
+    """fill_normalized in row blocks of ~2 MB of float64 (its temporaries would otherwise stay
+    in the heap, counted in the peak RSS, for the rest of the run)."""
+    rows = max(1, (1 << 18) // max(dst.shape[1], 1))
+    for r0 in range(0, dst.shape[0], rows):
+        r1 = min(dst.shape[0], r0 + rows)
+        fill_normalized(dst[r0:r1], A[:, r0:r1] if transpose else A[r0:r1], lo, scale, transpose)
+
+
 def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
     """Upload a matrix as float32, (A - lo) * scale if scale is given, with SLACK_FLOATS zeroed
     floats after it. On CPU devices the buffer is mapped and filled in row blocks: the device
@@ -169,7 +178,7 @@ def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
         buf = _alloc(handle, M * N + SLACK_FLOATS, read_only=False)
         flat, _ = cl.enqueue_map_buffer(handle.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION,
                                         0, (M * N + SLACK_FLOATS,), np.float32)
-        fill_normalized(flat[:M * N].reshape(M, N), A, lo, scale)
+        _fill(flat[:M * N].reshape(M, N), A, lo, scale)
         flat[M * N:] = 0.0
         flat.base.release(handle.queue)
         return buf
@@ -231,7 +240,7 @@ class _Side:
         else:
             flat = np.empty(n * n + SLACK_FLOATS, dtype=np.float32)
             X = flat[:n * n].reshape(n, n)
-        fill_normalized(X, A, lo, scale, transpose)
+        _fill(X, A, lo, scale, transpose)
         flat[n * n:] = 0.0
         np.fill_diagonal(X, 0.0)
         # row sums of the original orientation: rowsum(D0) for S_db, rowsum(Q0)_j = column sums
