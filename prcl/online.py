@@ -156,10 +156,17 @@ def make_plan(params, *, lag=5, window=None, active=None, sweeps=3, warmup="auto
                              "search over S_hat would need the later queries); use "
                              "enhance='contrast' or None")
         raise InputError(f"enhance must be None or 'contrast' online, got {enhance!r}")
+    s_range = _range("s_range", s_range)
+    if enhance == "contrast" and s_range is None and params.normalize:
+        # -DD is a z-score over at most n = R + 1 rows: |z| <= (n - 1) / sqrt(n) (3.015 for
+        # R = 10; the packaged data reach 2.76..3.00). A fixed range from the bound instead of
+        # a running one: measured far better (the running range of z-scores keeps widening)
+        n = CONTRAST_R + 1
+        b = (n - 1) / math.sqrt(n)
+        s_range = (-b, b)
     return Plan(lag=lag, window=window, active=active, sweeps=sweeps, warmup=warmup,
-                q_count=q_count, q_far=q_far, causal=causal,
-                s_range=_range("s_range", s_range), q_range=_range("q_range", q_range),
-                enhance=enhance)
+                q_count=q_count, q_far=q_far, causal=causal, s_range=s_range,
+                q_range=_range("q_range", q_range), enhance=enhance)
 
 
 def line_defines(L: int, causal: bool, lag: int, mean: bool) -> dict:
