@@ -76,8 +76,8 @@ class LiveLine:
               help="Query columns kept (default: enough for the lines of the active columns, >= 2L).")
 @click.option("--active", type=click.IntRange(min=1), default=None, metavar="A",
               help="Newest columns optimised at each arrival (default: max(lag + 1, L // 2 + 1)).")
-@click.option("--sweeps", type=click.IntRange(min=1), default=3, show_default=True, metavar="N",
-              help="ICM sweeps per arrival (after the warm-up).")
+@click.option("--sweeps", type=click.IntRange(min=1), default=None, metavar="N",
+              help="ICM sweeps per arrival after the warm-up (default: 2 for mul, 3 for min).")
 @click.option("--warmup", type=click.IntRange(min=0), default=None, metavar="N",
               help="First N queries: the whole window optimised to convergence (default: 0 for "
                    "mul, the window for min).")

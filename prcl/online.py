@@ -4,7 +4,8 @@ A robot sees query t after queries 0..t-1 and must answer within its frame time.
 :class:`Online` object keeps a window of the last ``window`` query columns in device memory
 and, at each arrival, optimises only the newest ``active`` columns (default
 max(lag + 1, L // 2 + 1)), warm-started from their last iterate, for at most ``sweeps``
-synchronous ICM sweeps (default 3); older window columns are frozen
+synchronous ICM sweeps (default 2 for `mul`, 3 for `min`: the latency targets at M = 2133
+with the AP of 3 sweeps within 0.03); older window columns are frozen
 and serve as the fixed values of the sequence lines and the query-side sums. The answer for
 query j is a copy of its column at the arrival of query j + lag; it never changes.
 
@@ -60,8 +61,9 @@ PATHS = ("opencl", "blas")
 #: Leading zero floats of every row (>= the largest |row offset| of a sequence line, 12 for L = 11).
 PAD_LEFT = 16
 #: Method-dependent defaults of the query factors and the warm-up (see the module docstring).
-METHOD_DEFAULTS = {"mul": {"q_count": 1, "q_far": True, "warmup": 0},
-                   "min": {"q_count": 200, "q_far": False, "warmup": None}}   # None: the window
+METHOD_DEFAULTS = {"mul": {"q_count": 1, "q_far": True, "warmup": 0, "sweeps": 2},
+                   "min": {"q_count": 200, "q_far": False, "warmup": None, "sweeps": 3}}
+#                                                         (warmup None: the window)
 #: SPEC 7's contrast-enhancement window (rows i - R//2 .. i + R//2).
 CONTRAST_R = 10
 
@@ -122,7 +124,7 @@ class Plan:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def make_plan(params, *, lag=5, window=None, active=None, sweeps=3, warmup="auto",
+def make_plan(params, *, lag=5, window=None, active=None, sweeps=None, warmup="auto",
               q_count=None, q_far=None, causal=True, s_range=None, q_range=None,
               enhance=None) -> Plan:
     """Check the online parameters and fill in the defaults (see the module docstring)."""
@@ -143,8 +145,8 @@ def make_plan(params, *, lag=5, window=None, active=None, sweeps=3, warmup="auto
     if window < need:
         raise InputError(f"window must be >= active + (L - 1 - {g}) = {need} so that every active "
                          f"column's sequence lines see their past, got {window}")
-    sweeps = _integer("sweeps", sweeps, 1)
     d = METHOD_DEFAULTS[params.method]
+    sweeps = d["sweeps"] if sweeps is None else _integer("sweeps", sweeps, 1)
     if isinstance(warmup, str) and warmup == "auto":
         warmup = d["warmup"]
     warmup = window if warmup is None else _integer("warmup", warmup, 0)
@@ -217,7 +219,7 @@ class Online:
     """
 
     def __init__(self, S_db=None, *, X_db=None, method="mul", lag=5, window=None, active=None,
-                 sweeps=3, warmup="auto", q_count=None, q_far=None, s_range=None, q_range=None,
+                 sweeps=None, warmup="auto", q_count=None, q_far=None, s_range=None, q_range=None,
                  enhance=None, device=None, backend="opencl", path=None, seq=True, w_seq=None,
                  w_loop_db=1.0, w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=10,
                  tol=1e-4, normalize=True, seq_target="sum", causal=True, L=11):
