@@ -200,6 +200,30 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
         }
         if (w_seq > 0.0f) {
             PRCL_FV best = (PRCL_FV)(-INFINITY);
+            /* the rows of the line's columns; every column inside the window (the usual case:
+             * the window holds the active columns' past) takes the unrolled path, where the
+             * compiler sees every offset and loads each distinct sample once */
+            __global const float *rp[PRCL_SEQ_LEN];
+            int inside = 1;
+#pragma unroll
+            for (int t = 0; t < PRCL_SEQ_LEN; ++t) {
+                const int c = col + prcl_on_dcol[t], cc = clamp(c, 0, nw - 1);
+                inside &= (c >= 0) & (c < nw);
+                rp[t] = (cc < nf ? PRCL_ROW(ring_p, wbase + cc) : PRCL_ROW(pa, cc - nf)) + i0;
+            }
+#if !PRCL_SEQ_MEAN
+            if (inside) {
+#pragma unroll
+                for (int s = 0; s < PRCL_SEQ_SLOPES; ++s) {
+                    PRCL_FV sum = (PRCL_FV)(0.0f);
+#pragma unroll
+                    for (int t = 0; t < PRCL_SEQ_LEN; ++t)
+                        sum += PRCL_LOAD(rp[t] + prcl_on_drow[s * PRCL_SEQ_LEN + t]);
+                    best = fmax(best, sum);
+                }
+            } else
+#endif
+            {
 #if PRCL_SEQ_MEAN
             const PRCL_FV lane = PRCL_LOAD(prcl_on_lanes) + (float)i0;
 #endif
@@ -224,6 +248,7 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
                 sum /= fmax(cnt, (PRCL_FV)(1.0f));
 #endif
                 best = fmax(best, sum);
+            }
             }
             num += w_seq * best;
             den += w_seq;
@@ -518,7 +543,7 @@ __kernel void prcl_online_db(const int M, const int ms, const int na, __global c
  * Descriptor mode (X_db): the database sums through the low-rank form of prcl/descriptors.py,
  * D~ Y = Lb (Xa^T Y) for the R rows Y of pa ([P; P^2], or P for `min`), in three passes:
  *   compress  part[c][r][k] = sum over the images i of chunk c of Y_r[i] Xa[i][k]
- *   reduce    Z[r][k] = sum_c part[c][r][k]
+ *   reduce    Z[r][k] = sum_c part[c][r][k] (stored transposed)
  *   expand    dbv_r[i] = sum_k Z[r][k] LbT[k][i]
  * XaT: K rows of ms floats (image i at PRCL_PADL + i, zero padding), Lb in panels of PRCL_V
  * images (see prcl_online_lr_expand); part and Z rows are kp = K rounded up to PRCL_V long. Rows are processed in groups of PRCL_LR_ROWS
@@ -614,25 +639,28 @@ __kernel void prcl_online_lr_compress(const int M, const int ms, const int R, co
     PRCL_FOR_LR(PRCL_LR_OUT)
 }
 
-/* Z[r][k] = sum_c part[c][r][k], global size (R * kp). */
-__kernel void prcl_online_lr_reduce(const int n, const int chunks, __global const float *restrict part,
-                                    __global float *restrict Z)
+/* ZT[k][r] = sum_c part[c][r][k] (transposed: the R values of one k are contiguous for the
+ * expand pass), global size (R * kp). */
+__kernel void prcl_online_lr_reduce(const int R, const int kp, const int chunks,
+                                    __global const float *restrict part,
+                                    __global float *restrict ZT)
 {
     const int e = (int)get_global_id(0);
+    const int n = R * kp;
     if (e >= n)
         return;
     float s = 0.0f;
     for (int c = 0; c < chunks; ++c)
         s += part[(size_t)c * n + e];
-    Z[e] = s;
+    ZT[(e % kp) * R + e / kp] = s;
 }
 
 /* dbv_r[i] = sum_k Z[r][k] Lb[i][k] for the PRCL_V images of block ib per work-item. Lb is
  * stored in panels, LbP[(ib K + k) PRCL_V + t] = Lb[ib PRCL_V + t][k] (zero past M): each
- * work-item streams its contiguous panel once, Z (R x kp) comes from cache, no horizontal
+ * work-item streams its contiguous panel once, ZT (kp x R) comes from cache, no horizontal
  * sums. Global size (ceil(M / PRCL_V) rounded to the group, ceil(R / PRCL_LR_ROWS)). */
 __kernel void prcl_online_lr_expand(const int M, const int ms, const int R, const int K,
-                                    const int kp, __global const float *restrict Z,
+                                    __global const float *restrict ZT,
                                     __global const float *restrict LbP,
                                     __global float *restrict dbv)
 {
@@ -641,12 +669,13 @@ __kernel void prcl_online_lr_expand(const int M, const int ms, const int R, cons
     if (ib * PRCL_V >= M || r0 >= R)
         return;
     __global const float *panel = LbP + (size_t)ib * K * PRCL_V;
-#define PRCL_LE_DECL(r) PRCL_FV a##r = (PRCL_FV)(0.0f); \
-    __global const float *z##r = Z + (size_t)min(r0 + r, R - 1) * kp;
+#define PRCL_LE_DECL(r) PRCL_FV a##r = (PRCL_FV)(0.0f);
     PRCL_FOR_LR(PRCL_LE_DECL)
+    const int last = R - 1 - r0;                       /* rows past R repeat the last one */
     for (int k = 0; k < K; ++k) {
         const PRCL_FV u = PRCL_LOAD(panel + (size_t)k * PRCL_V);
-#define PRCL_LE_ACC(r) a##r += z##r[k] * u;
+        __global const float *zk = ZT + (size_t)k * R + r0;
+#define PRCL_LE_ACC(r) a##r += zk[min(r, last)] * u;
         PRCL_FOR_LR(PRCL_LE_ACC)
     }
     /* past M the panel is zero: the padding of dbv gets zeros */

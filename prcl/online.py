@@ -849,10 +849,11 @@ class _DeviceState:
                     i32(self.K), i32(kp), i32(self.chunk), pa, self.XaT, self.part)
         n = R * kp
         l0 = self.l_1d
-        self.k_red(h.queue, (-(-n // l0) * l0,), (l0,), i32(n), i32(self.chunks), self.part, self.Zb)
+        self.k_red(h.queue, (-(-n // l0) * l0,), (l0,), i32(R), i32(kp), i32(self.chunks),
+                   self.part, self.Zb)
         l0 = self.l_exp
         g0 = -(-(-(-M // V)) // l0) * l0
-        self.k_exp(h.queue, (g0, G), (l0, 1), i32(M), i32(self.Ms), i32(R), i32(self.K), i32(kp),
+        self.k_exp(h.queue, (g0, G), (l0, 1), i32(M), i32(self.Ms), i32(R), i32(self.K),
                    self.Zb, self.Lb, self.dbv)
         if self.db_mode == 2:
             self._colsum2(pa)
