@@ -29,7 +29,7 @@
  *   PRCL_DB_MODE  0: no database factors; 1: dbv = loop sums sum_k D_ik p_k and exclusion
  *                 sums (prcl_online_db); 2: dbv = D~ P and D~ P^2 with D~ = D0 + diag(g) from
  *                 a GEMM (host BLAS: dense, g = 0, or the descriptor form), `mul` exclusion
- *                 from colsum(P^2) (dbv[aux + a]); 3: dbv rows 0..na-1 = D~ P, the `min`
+ *                 from colsum(P^2) (aux[aux0 + a]); 3: dbv rows 0..na-1 = D~ P, the `min`
  *                 den of the database side from the descriptor scan (kernels/lowrank.cl
  *                 prcl_min_scan) in scan (rows of M floats)
  *   PRCL_SEQ_*    the line geometry: exact integer offsets (prcl.online.line_defines)
@@ -138,7 +138,8 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
                                 __global float *restrict pn,
                                 const float lo, const float scale,
                                 __global const float *restrict dbv,
-                                const int aux,                         /* dbv[aux + a]: colsum(P^2) */
+                                __global const float *restrict aux,    /* aux[aux0 + a]: colsum(P^2) */
+                                const int aux0,
                                 __global const float *restrict adb,    /* 1 + c_loop_db rowsum(D0) */
                                 __global const float *restrict gdb,    /* g (modes 2, 3) */
                                 __global const float *restrict scan,   /* mode 3: den rows, stride M */
@@ -174,7 +175,7 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
 #if PRCL_DB_MODE == 2
         const PRCL_FV p2 = PRCL_LOAD(PRCL_ROW(pa, na + a) + i0);
         /* sum_{k != i} (1 - D_ik) p_k^2 = colsum(P^2) - p_i^2 - (D0 P^2)_i */
-        den += c_excl_db * ((dbv[aux + a] - p2) - (PRCL_LOAD(PRCL_ROW(dbv, na + a) + i0) - g * p2));
+        den += c_excl_db * ((aux[aux0 + a] - p2) - (PRCL_LOAD(PRCL_ROW(dbv, na + a) + i0) - g * p2));
 #else
         den = PRCL_LOAD(scan + (size_t)a * M + i0);
 #endif
@@ -545,8 +546,8 @@ __kernel void prcl_online_db(const int M, const int ms, const int na, __global c
  *   compress  part[c][r][k] = sum over the images i of chunk c of Y_r[i] Xa[i][k]
  *   reduce    Z[r][k] = sum_c part[c][r][k] (stored transposed)
  *   expand    dbv_r[i] = sum_k Z[r][k] LbT[k][i]
- * XaT: K rows of ms floats (image i at PRCL_PADL + i, zero padding), Lb in panels of PRCL_V
- * images (see prcl_online_lr_expand); part and Z rows are kp = K rounded up to PRCL_V long. Rows are processed in groups of PRCL_LR_ROWS
+ * Xa in panels of PRCL_V columns, Lb in panels of PRCL_V images (see the kernels); part and
+ * Z rows are kp = K rounded up to PRCL_V long. Rows are processed in groups of PRCL_LR_ROWS
  * (<= 12, unrolled: the partial sums stay in registers; one group reads Xa / LbT once, so
  * the whole [P; P^2] of `mul`, 12 rows at lag 5, is one group); the last grid dimension runs
  * over groups.
@@ -610,32 +611,33 @@ __kernel void prcl_online_db(const int M, const int ms, const int na, __global c
 #endif
 #define PRCL_FOR_LR(X) PRCL_LR0(X) PRCL_LR1(X) PRCL_LR2(X) PRCL_LR3(X) PRCL_LR4(X) PRCL_LR5(X) PRCL_LR6(X) PRCL_LR7(X) PRCL_LR8(X) PRCL_LR9(X) PRCL_LR10(X) PRCL_LR11(X)
 
-/* part[c][r][k] = sum over the images i of chunk c of Y_r[i] XaT[k][i]: dot products along
- * contiguous rows (XaT: K rows of ms floats, image i at PRCL_PADL + i, zero padding; the Y
- * rows of a chunk stay in cache for the consecutive k of dimension 0). Global size
- * (K, chunks, ceil(R / PRCL_LR_ROWS)); chunk is a multiple of PRCL_V. */
-__kernel void prcl_online_lr_compress(const int M, const int ms, const int R, const int K,
+/* part[c][r][kb V + t] = sum over the images i of chunk c of Y_r[i] Xa[i][kb V + t]. Xa is
+ * stored in panels of PRCL_V columns, XaP[(kb mp + i) PRCL_V + t] = Xa[i][kb PRCL_V + t]
+ * (mp = M rounded up to the chunk, zero past M): each work-item streams a contiguous panel
+ * slice, the Y values are broadcast from cache, the partial sums stay vectors. Global size
+ * (kp / PRCL_V, chunks, ceil(R / PRCL_LR_ROWS)). */
+__kernel void prcl_online_lr_compress(const int M, const int ms, const int R, const int mp,
                                       const int kp, const int chunk,
                                       __global const float *restrict Y,
-                                      __global const float *restrict XaT,
+                                      __global const float *restrict XaP,
                                       __global float *restrict part)
 {
-    const int k = (int)get_global_id(0);
+    const int kb = (int)get_global_id(0);
     const int c = (int)get_global_id(1);
     const int r0 = (int)get_global_id(2) * PRCL_LR_ROWS;
-    if (k >= K || r0 >= R)
+    if (kb * PRCL_V >= kp || r0 >= R)
         return;
     const int i0 = c * chunk, i1 = min(M, i0 + chunk);
-    __global const float *x = PRCL_ROW(XaT, k);
+    __global const float *x = XaP + ((size_t)kb * mp) * PRCL_V;
 #define PRCL_LR_DECL(r) PRCL_FV acc##r = (PRCL_FV)(0.0f); \
     __global const float *y##r = PRCL_ROW(Y, min(r0 + r, R - 1));
     PRCL_FOR_LR(PRCL_LR_DECL)
-    for (int i = i0; i < i1; i += PRCL_V) {          /* past M: the zero padding */
-        const PRCL_FV xv = PRCL_LOAD(x + i);
-#define PRCL_LR_ACC(r) acc##r += PRCL_LOAD(y##r + i) * xv;
+    for (int i = i0; i < i1; ++i) {
+        const PRCL_FV xv = PRCL_LOAD(x + (size_t)i * PRCL_V);
+#define PRCL_LR_ACC(r) acc##r += y##r[i] * xv;
         PRCL_FOR_LR(PRCL_LR_ACC)
     }
-#define PRCL_LR_OUT(r) if (r0 + r < R) part[((size_t)c * R + r0 + r) * kp + k] = prcl_hsum(acc##r);
+#define PRCL_LR_OUT(r) if (r0 + r < R) PRCL_STORE(acc##r, part + ((size_t)c * R + r0 + r) * kp + kb * PRCL_V);
     PRCL_FOR_LR(PRCL_LR_OUT)
 }
 

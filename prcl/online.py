@@ -473,7 +473,10 @@ class _DeviceState:
         cl = h.cl
         V = 16 if h.is_cpu else 4
         self.V = V
-        self.Ms = Ms = PAD_LEFT + -(-(M + 2 * V) // 32) * 32       # row stride (128-byte rows)
+        Ms = PAD_LEFT + -(-(M + 2 * V) // 32) * 32                # row stride (128-byte rows)
+        if Ms % 256 == 0:               # rows a multiple of 1 KB apart share L1 sets (4K aliasing)
+            Ms += 32
+        self.Ms = Ms
         W = plan.window
         # pa / pn rows: the active columns (all of the window during the warm-up) and squares
         self.Acap = Acap = max(plan.active, min(plan.warmup, W))
@@ -592,15 +595,16 @@ class _DeviceState:
         V = self.V
         kp = -(-K // V) * V
         self.K, self.kp = K, kp
-        XaT = np.zeros((K, Ms), dtype=np.float32)
-        XaT[:, PAD_LEFT:PAD_LEFT + M] = side.Xa.T
-        self.XaT = self._upload(XaT)
+        self.chunk = 512
+        self.chunks = -(-M // self.chunk)
+        self.mp = mp = self.chunks * self.chunk
+        XaP = np.zeros((mp, kp), dtype=np.float32)            # panels: XaP[kb, i, t] = Xa[i, kb V + t]
+        XaP[:M, :K] = side.Xa
+        self.XaP = self._upload(np.ascontiguousarray(XaP.reshape(mp, kp // V, V).transpose(1, 0, 2)))
         nb = -(-M // V)
         LbP = np.zeros((nb * V, K), dtype=np.float32)         # panels: LbP[ib, k, t] = Lb[ib V + t, k]
         LbP[:M] = side.Lb
         self.Lb = self._upload(np.ascontiguousarray(LbP.reshape(nb, V, K).transpose(0, 2, 1)))
-        self.chunk = 512                                       # [P; P^2] of a chunk stays in L1
-        self.chunks = -(-M // self.chunk)
         self.part = self._buf(self.chunks * 2 * self.Acap * kp)
         self.Zb = self._buf(2 * self.Acap * kp)
         self.db_mode = 2 if p.method == "mul" else 3
@@ -845,8 +849,8 @@ class _DeviceState:
         h, M, na, i32 = self.h, self.M, self.na, np.int32
         R = 2 * na if self.db_mode == 2 else na
         V, kp, G = self.V, self.kp, -(-R // self.lr_rows)
-        self.k_comp(h.queue, (self.K, self.chunks, G), None, i32(M), i32(self.Ms), i32(R),
-                    i32(self.K), i32(kp), i32(self.chunk), pa, self.XaT, self.part)
+        self.k_comp(h.queue, (kp // V, self.chunks, G), None, i32(M), i32(self.Ms), i32(R),
+                    i32(self.mp), i32(kp), i32(self.chunk), pa, self.XaP, self.part)
         n = R * kp
         l0 = self.l_1d
         self.k_red(h.queue, (-(-n // l0) * l0,), (l0,), i32(R), i32(kp), i32(self.chunks),
@@ -855,20 +859,16 @@ class _DeviceState:
         g0 = -(-(-(-M // V)) // l0) * l0
         self.k_exp(h.queue, (g0, G), (l0, 1), i32(M), i32(self.Ms), i32(R), i32(self.K),
                    self.Zb, self.Lb, self.dbv)
-        if self.db_mode == 2:
-            self._colsum2(pa)
-        else:
+        if self.db_mode == 3:
             self._min_scan(pa)
 
-    def _colsum2(self, pa):
-        """colsum(P^2) of the active columns into dbv row 2 Acap (the `mul` exclusion)."""
-        P = self._map(pa, 2 * self.Acap, write=False)
-        try:
-            sums = P[self.na:2 * self.na].sum(axis=1, dtype=np.float32)
-        finally:
-            self._unmap(P)
-        self.h.cl.enqueue_copy(self.h.queue, self.dbv, np.ascontiguousarray(sums),
-                               dst_offset=4 * (2 * self.Acap) * self.Ms)
+    def _aux(self):
+        """(buffer, offset) of colsum(P^2) of the active columns for the `mul` exclusion: the
+        extra row of dbv (dense GEMM path), or the ones column of Xa in Z: Z[r][d] = sum_i
+        Y_r[i] (descriptor mode, rows na.. of [P; P^2])."""
+        if self.lowrank and self.db_mode == 2:
+            return self.Zb, np.int32((self.K - 1) * 2 * self.na + self.na)
+        return self.dbv, np.int32(2 * self.Acap * self.Ms)
 
     def _min_scan(self, pa):
         h, cl, M, na = self.h, self.h.cl, self.M, self.na
@@ -898,8 +898,8 @@ class _DeviceState:
         self.k_sweep(h.queue, (g0, self.na), (l0, 1), i32(M), i32(self.Ms), i32(self.W),
                      i32(self.Acap), i32(nf), i32(self.na),
                      i32(self.wbase), self.ring_p, self.ring_raw, pa, pn,
-                     f32(self.s_rng.lo), f32(self.s_rng.scale), self.dbv,
-                     i32((2 * self.Acap) * self.Ms), self.adb, self.gdb,
+                     f32(self.s_rng.lo), f32(self.s_rng.scale), self.dbv, *self._aux(),
+                     self.adb, self.gdb,
                      self.scan if self.scan is not None else self.gdb,
                      f32(self.c_ldb), f32(self.c_edb), self.qw, i32(int(self.use_q_now)),
                      self.acc, f32(far[0]), f32(far[1]), f32(far[2]),
