@@ -67,6 +67,20 @@ def cpu_model():
     return platform.processor() or "?"
 
 
+def cpu_isa():
+    """The widest x86 vector extension the kernel reports (the model name is often generic
+    under a hypervisor)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((ln.split(":", 1)[1].split() for ln in f if ln.startswith("flags")), [])
+    except OSError:
+        return "?"
+    for isa in ("avx512f", "avx2", "avx", "sse4_2"):
+        if isa in flags:
+            return isa.upper()
+    return "?"
+
+
 def _inputs(M, N, seed, folder=None):
     """S, S_db, S_q (float32) from benchmarks/gen.py, read from the parent's .npy files where
     given (what a user's np.load does; generating them in the child would leave the
@@ -349,11 +363,11 @@ def main(argv=None):
     sizes = [parse_size(s) for s in (args.sizes or DEFAULT_SIZES).split(",")]
     import numpy as np
     try:
-        from threadpoolctl import threadpool_info       # optional: which BLAS numpy uses
-        blas = ", ".join(f"{i.get('internal_api')} {i.get('version')}" for i in threadpool_info())
+        b = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        blas = f"{b.get('name')} {b.get('version')}"
     except Exception:
         blas = "?"
-    print(f"prcl dense ICM benchmark; CPU: {cpu_model()}; {os.cpu_count()} CPUs; "
+    print(f"prcl dense ICM benchmark; CPU: {cpu_model()} ({cpu_isa()}); {os.cpu_count()} CPUs; "
           f"python {sys.version.split()[0]}; numpy {np.__version__} (BLAS: {blas}); "
           f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     for dev in devices:
