@@ -112,8 +112,12 @@ CHOICES = [
     ("default", {}),
     ("centred lines (causal=False)", {"causal": False}),
     ("sweeps=1", {"sweeps": 1}),
+    ("sweeps=2", {"sweeps": 2}),
+    ("sweeps=3", {"sweeps": 3}),
     ("sweeps=6", {"sweeps": 6}),
+    ("active=8", {"active": 8}),
     ("active=11", {"active": 11}),
+    ("sweeps=1, active=11", {"sweeps": 1, "active": 11}),
     ("window=44", {"window": 44}),
     ("no warm-up (warmup=0)", {"warmup": 0}),
     ("warm-up = window", {"warmup": None}),
@@ -123,6 +127,7 @@ CHOICES = [
     ("q_count=200", {"q_count": 200}),
     ("q_count=1000", {"q_count": 1000}),
     ("s_range, q_range = batch's (oracle)", {"oracle": True}),
+    ("warm-up budget max_iter=200", {"max_iter": 200}),
     ("no S_q", {"no_q": True}),
 ]
 

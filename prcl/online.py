@@ -753,9 +753,10 @@ class _DeviceState:
         return None
 
     def _write_snew(self, raw):
-        buf = np.zeros(self.M, dtype=np.float32)
-        buf[:] = raw
-        self.h.cl.enqueue_copy(self.h.queue, self.snew, buf)
+        # not blocking: the host copy lives until the next arrival, and the flags read of the
+        # first sweep (in-order queue) completes the transfer first
+        self._snew_host = np.ascontiguousarray(raw, dtype=np.float32)
+        self.h.cl.enqueue_copy(self.h.queue, self.snew, self._snew_host, is_blocking=False)
 
     def _raw(self, s, on_device):
         """The pre-normalisation values of the new column (float64 on the host) and whether
@@ -815,7 +816,8 @@ class _DeviceState:
                 qbar = (self.q_sum / self.q_n - lo) * sc if self.q_n else 0.0
                 self.far = (c_lq * qbar, c_lq * qbar * self.n_out,
                             c_eq * (1.0 - qbar) if p.method == "mul" else 0.0)
-        self.h.cl.enqueue_copy(self.h.queue, self.qw, w)
+        self._qw_host = w                   # kept alive: the copy is not blocking
+        self.h.cl.enqueue_copy(self.h.queue, self.qw, w, is_blocking=False)
 
     def _db_sums(self, pa):
         """The database-side sums of the active columns of iterate pa into dbv."""
