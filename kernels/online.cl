@@ -686,14 +686,16 @@ __kernel void prcl_online_lr_expand(const int M, const int ms, const int R, cons
 }
 #endif
 
-/* out[i] = X[i] . x for the n rows of X (row stride dp, zero-padded to PRCL_V): the new
- * query's similarities to the database (and to the window's query descriptors). */
+/* out[off + i] = X[i] . x for the n rows of X (row stride dp, zero-padded to PRCL_V): the
+ * new query's similarities to the database (and to the window's query descriptors). */
 __kernel void prcl_online_dots(const int n, const int dp, __global const float *restrict X,
-                               __global const float *restrict x, __global float *restrict out)
+                               __global const float *restrict x, __global float *restrict out,
+                               const int off)
 {
     const int i = (int)get_global_id(0);
     if (i >= n)
         return;
+    out += off;
     __global const float *row = X + (size_t)i * dp;
     PRCL_FV acc = (PRCL_FV)(0.0f);
     for (int k = 0; k < dp; k += PRCL_V)

@@ -500,7 +500,7 @@ class _DeviceState:
         self.pa = [self._buf(2 * Acap * Ms), self._buf(2 * Acap * Ms)]
         self.cur = 0
         self.dbv = self._buf((2 * Acap + 1) * Ms)                  # + one row: colsum(P^2)
-        self.snew = self._buf(Ms)
+        self.snew = self._buf(max(Ms, M + W + 16))    # + the similarities to the query ring
         self.qw = self._buf(2 * Acap * W + Acap + 16)
         self.acc = self._buf(2 * Ms)
         self.flags = cl.Buffer(h.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
@@ -570,7 +570,7 @@ class _DeviceState:
             from .baselines import _kernel as bl_kernel
             self.k_z = bl_kernel(h, "prcl_zscore")
             self.l_z = h.local_size(self.k_z, 64)
-            self.zin = self._buf(M + 16)
+            self.zin = self._buf(M + self.W + 16)
         h.queue.finish()
 
     def _upload(self, host):
@@ -617,7 +617,6 @@ class _DeviceState:
         self.Xn = self._upload(Xn)
         self.xq = self._buf(self.W * dp)
         self.xbuf = self._buf(dp)
-        self.sqbuf = self._buf(self.W + 16)
         if p.method == "min":
             self._setup_scan(side)
 
@@ -767,7 +766,8 @@ class _DeviceState:
             return np.asarray(s, dtype=np.float64), on_device
         h, cl, M = self.h, self.h.cl, self.M
         if not on_device:
-            cl.enqueue_copy(h.queue, self.zin, np.ascontiguousarray(s, dtype=np.float32))
+            self._z_host = np.ascontiguousarray(s, dtype=np.float32)
+            cl.enqueue_copy(h.queue, self.zin, self._z_host, is_blocking=False)
         l0 = self.l_z
         self.k_z(h.queue, (l0, M), (l0, 1), np.int32(M), np.int32(1), np.int32(CONTRAST_R // 2),
                  self.zin, self.snew)
@@ -935,20 +935,22 @@ class _DeviceState:
         h, cl, t, W, M, i32 = self.h, self.h.cl, self.t, self.W, self.M, np.int32
         xp = np.zeros(self.dp, dtype=np.float32)
         xp[:x.shape[0]] = x
-        cl.enqueue_copy(h.queue, self.xbuf, xp)
+        self._x_host = xp                   # kept alive: the uploads are not blocking
+        cl.enqueue_copy(h.queue, self.xbuf, xp, is_blocking=False)
         l0 = self.l_row
         out = self.zin if self.plan.enhance == "contrast" else self.snew
-        self.k_dots(h.queue, (-(-M // l0) * l0,), (l0,), i32(M), i32(self.dp), self.Xn, self.xbuf, out)
+        # s into out[0:M], the similarities to the ring of query descriptors after it
+        self.k_dots(h.queue, (-(-M // l0) * l0,), (l0,), i32(M), i32(self.dp), self.Xn, self.xbuf,
+                    out, i32(0))
         self.k_dots(h.queue, (-(-W // l0) * l0,), (l0,), i32(W), i32(self.dp), self.xq, self.xbuf,
-                    self.sqbuf)
-        s = np.empty(M, dtype=np.float32)
-        cl.enqueue_copy(h.queue, s, out)
-        ring = np.empty(W, dtype=np.float32)
-        cl.enqueue_copy(h.queue, ring, self.sqbuf)
-        cl.enqueue_copy(h.queue, self.xq, xp, dst_offset=4 * self._slot(t) * self.dp)
+                    out, i32(M))
+        both = np.empty(M + W, dtype=np.float32)
+        cl.enqueue_copy(h.queue, both, out)           # one read (blocking) for both
+        cl.enqueue_copy(h.queue, self.xq, xp, dst_offset=4 * self._slot(t) * self.dp,
+                        is_blocking=False)
         prev = min(t, W - 1)
-        s_q = ring[[self._slot(t - prev + k) for k in range(prev)]]
-        return s.astype(np.float64), s_q.astype(np.float64)
+        s_q = both[M + np.array([self._slot(t - prev + k) for k in range(prev)], dtype=np.int64)]
+        return both[:M].astype(np.float64), s_q.astype(np.float64)
 
     def release(self):
         for b in self.bufs:
