@@ -551,7 +551,8 @@ class _DeviceState:
         self.adb = self._upload(adb)
         self.gdb = self._upload(gdb)
         if self.lowrank:
-            self.lr_rows = min(12, 2 * self.Acap if self.db_mode == 2 else self.Acap)
+            # one group holds the rows of a steady-state sweep: [P; P^2] (mul), P (min)
+            self.lr_rows = min(12, 2 * self.plan.active if self.db_mode == 2 else self.plan.active)
             lr = dict(defines, PRCL_LR_ROWS=self.lr_rows)
             self.k_comp = h.kernel([KERNEL_FILE], "prcl_online_lr_compress", lr)
             self.k_red = h.kernel([KERNEL_FILE], "prcl_online_lr_reduce", lr)
