@@ -254,10 +254,8 @@ class Online:
                 raise InputError("S_db needs M >= 2 database images (its factors divide by M - 1)")
             warn_if_asymmetric(S_db, "S_db", stacklevel=3)
             lo, scale = normalization(S_db, "S_db", self.params.normalize)
-            D = np.asarray(S_db, dtype=np.float64)
-            if scale is not None:
-                D = (D - lo) * scale
-            self.M = D.shape[0]
+            D = (S_db, lo, scale)           # normalised block by block where it is stored
+            self.M = S_db.shape[0]
         X = None
         if X_db is not None:
             from .descriptors import l2_normalize_rows
@@ -268,7 +266,12 @@ class Online:
         self.has_db = D is not None or X is not None
         if backend == "numpy":
             self._ref = None
-            self._ref_D = D
+            self._ref_D = None
+            if D is not None:
+                S_db, lo, scale = D
+                self._ref_D = np.asarray(S_db, dtype=np.float64)
+                if scale is not None:
+                    self._ref_D = (self._ref_D - lo) * scale
             if X is not None:
                 Xd = X.astype(np.float64)
                 self._ref_D = Xd @ Xd.T
@@ -283,10 +286,10 @@ class Online:
         self.handle = get_handle(device)
         self.device = self.handle.description
         if X is not None:
-            if path == "opencl":
-                raise InputError("path='opencl' is not available with X_db: the descriptor mode's "
-                                 "database sums run in the host BLAS (path='blas' or None)")
-            path = "blas"
+            if path is not None:
+                raise InputError(f"path={path!r} does not apply with X_db: the descriptor mode has "
+                                 "one path (the low-rank kernels); leave path=None")
+            path = "lowrank"
         elif path == "blas" and self.params.method == "min":
             raise InputError("path='blas' is for method 'mul': the `min` comparison sums have no "
                              "GEMM form (path='opencl' or None)")
@@ -448,7 +451,6 @@ class _DeviceState:
     def __init__(self, h, M, D, X, params, plan: Plan, path: str):
         self.h, self.M, self.params, self.plan, self.path = h, M, params, plan, path
         self.bufs = []
-        self.maps = []
         try:
             self._setup(D, X)
         except BaseException:
@@ -517,33 +519,39 @@ class _DeviceState:
         defines.update(line_defines(p.L, plan.causal, plan.lag, mean))
         self.c_ldb = self.c_edb = 0.0
         if D is not None:
-            D0 = np.array(D, dtype=np.float64)
-            np.fill_diagonal(D0, 0.0)
+            from .validate import fill_normalized
+            S_db, lo, scale = D
             self.c_ldb = p.w_loop_db / (M - 1)
             self.c_edb = p.w_excl_db / (M - 1)
-            adb[:M] = 1.0 + self.c_ldb * D0.sum(axis=1)
+            idx = np.arange(M)
             if self.path == "blas":
                 self.db_mode = 2
                 # Y (2A x Ms) = [P; P^2] (2A x Ms) @ DT (Ms x Ms): DT[k, i] = D0[i, k] on the
-                # padded index range, zero on the padding
+                # padded index range, zero on the padding (one float32 copy, filled in blocks)
                 DT = np.zeros((Ms, Ms), dtype=np.float32)
-                DT[PAD_LEFT:PAD_LEFT + M, PAD_LEFT:PAD_LEFT + M] = D0.T
+                view = DT[PAD_LEFT:PAD_LEFT + M, PAD_LEFT:PAD_LEFT + M]
+                fill_normalized(view, S_db, lo, scale, transpose=True)
+                view[idx, idx] = 0.0
+                rowsum = view.sum(axis=0, dtype=np.float64)       # sum_k D0_ik (column i of DT)
                 self.DT = DT
-                from .blas import _scipy_sgemm
-                self._sgemm = _scipy_sgemm()
             else:
                 self.db_mode = 1
                 Dp = np.ones((M, Ms), dtype=np.float32)             # padding 1: adds nothing
-                Dp[:, PAD_LEFT:PAD_LEFT + M] = D0
+                view = Dp[:, PAD_LEFT:PAD_LEFT + M]
+                fill_normalized(view, S_db, lo, scale)
+                view[idx, idx] = 0.0
+                rowsum = view.sum(axis=1, dtype=np.float64)
                 self.Dbuf = cl.Buffer(h.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
                                       hostbuf=Dp)
                 self.bufs.append(self.Dbuf)
+                del Dp, view
                 rows = 2 if h.is_cpu else 1
                 cols = min(6, Acap) if h.is_cpu else 1
                 self.db_rows, self.db_cols = rows, cols
                 dd = dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=cols)
                 self.k_db = h.kernel([KERNEL_FILE], "prcl_online_db", dd)
                 self.l_db = h.local_size(self.k_db, 8 if h.is_cpu else 64)
+            adb[:M] = 1.0 + self.c_ldb * rowsum
         elif X is not None:
             self._setup_lowrank(X, adb, gdb)
         defines["PRCL_DB_MODE"] = self.db_mode

@@ -319,7 +319,7 @@ def test_descriptor_mode_errors(cl_handle):
             o.add(x=np.zeros(5))
         with pytest.raises(InputError, match="all-zero descriptor"):
             o.add(x=np.zeros(4))
-    with pytest.raises(InputError, match="path='opencl' is not available with X_db"):
+    with pytest.raises(InputError, match="path='opencl' does not apply with X_db"):
         Online(X_db=rng.standard_normal((10, 4)), path="opencl")
 
 
