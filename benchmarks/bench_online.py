@@ -176,7 +176,7 @@ def latency(M=2133, N=600, methods=("mul", "min"), paths=None, repeats=1):
     S, S_db, S_q = synthetic(M, N)
     rows = []
     for m in methods:
-        for path in (paths or (["blas", "opencl"] if m == "mul" else ["opencl"])):
+        for path in [p for p in (paths or ["opencl", "blas"]) if m == "mul" or p != "blas"]:
             for rep in range(repeats):
                 on = prcl.Online(S_db, method=m, lag=5, path=path)
                 W, warm = on.plan.window, on.plan.warmup
