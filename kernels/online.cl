@@ -38,8 +38,13 @@
 
 #define PRCL_CAT_(a, b) a##b
 #define PRCL_CAT(a, b) PRCL_CAT_(a, b)
+#if PRCL_V == 1
+#define PRCL_FV float
+#define PRCL_IV int
+#else
 #define PRCL_FV PRCL_CAT(float, PRCL_V)
 #define PRCL_IV PRCL_CAT(int, PRCL_V)
+#endif
 #if PRCL_V == 1
 #define PRCL_LOAD(p) (*(p))
 #define PRCL_STORE(v, p) (*(p) = (v))

@@ -66,6 +66,8 @@ METHOD_DEFAULTS = {"mul": {"q_count": 1, "q_far": True, "warmup": 0, "sweeps": 2
 #                                                         (warmup None: the window)
 #: SPEC 7's contrast-enhancement window (rows i - R//2 .. i + R//2).
 CONTRAST_R = 10
+#: Float vector width of the row kernels: CPU devices (PoCL, AVX-512), other devices.
+CPU_VEC, OTHER_VEC = 16, 4
 
 
 def _integer(name, value, minimum):
@@ -473,7 +475,7 @@ class _DeviceState:
     def _setup(self, D, X):
         h, M, p, plan = self.h, self.M, self.params, self.plan
         cl = h.cl
-        V = 16 if h.is_cpu else 4
+        V = CPU_VEC if h.is_cpu else OTHER_VEC
         self.V = V
         Ms = PAD_LEFT + -(-(M + 2 * V) // 32) * 32                # row stride (128-byte rows)
         if Ms % 256 == 0:               # rows a multiple of 1 KB apart share L1 sets (4K aliasing)
@@ -546,7 +548,7 @@ class _DeviceState:
                 self.bufs.append(self.Dbuf)
                 del Dp, view
                 rows = 2 if h.is_cpu else 1
-                cols = min(6, Acap) if h.is_cpu else 1
+                cols = min(6, Acap) if h.is_cpu and V > 1 else 1
                 self.db_rows, self.db_cols = rows, cols
                 dd = dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=cols)
                 self.k_db = h.kernel([KERNEL_FILE], "prcl_online_db", dd)

@@ -81,6 +81,22 @@ def test_mul_paths_match_reference(cl_handle, path):
     _compare(dev.S, ref.S, "mul")
 
 
+@pytest.mark.parametrize("vec", [1, 4, 8])
+def test_other_vector_widths_match_reference(cl_handle, monkeypatch, vec):
+    """The kernels at the widths of other devices (GPUs get 4), on PoCL."""
+    import prcl.online as online
+    monkeypatch.setattr(online, "CPU_VEC", vec)
+    rng = np.random.default_rng(vec)
+    X_db, X_q = rng.standard_normal((23, 5)), rng.standard_normal((27, 5))
+    for method in ("mul", "min"):
+        S, S_db, S_q = random_problem(21, 30, seed=vec)
+        dev, ref = _both(S, S_db, S_q, method=method)
+        _compare(dev.S, ref.S, method)
+        dev = online_replay(X_db=X_db, X_q=X_q, method=method)
+        ref = online_replay(X_db=X_db, X_q=X_q, method=method, backend="numpy")
+        _compare(dev.S, ref.S, method)
+
+
 def test_reference_is_batch_icm_when_everything_is_active():
     """With the window, the active set and the query normaliser spanning the whole run, fixed
     ranges and the seq lines centred, the last arrival's sweeps are SPEC 2 steps of the batch
