@@ -40,7 +40,11 @@ pair of floats is read back, per arrival the answer column. ``path="blas"`` comp
 database sums as a host-BLAS GEMM on the mapped buffers instead (as batch mode does on CPUs):
 for these skinny products (2A rows) it measured slower on PoCL (map / unmap per sweep, BLAS
 threads beside PoCL's; benchmarks/bench_online.py --latency). With ``X_db`` the database side
-uses the low-rank identities of prcl/descriptors.py (O(M d) per column, host BLAS).
+uses the low-rank identities of prcl/descriptors.py (O(M d) per column) in kernels, `min`'s
+comparison sums by a per-column sort (host, on the mapped keys) and kernels/lowrank.cl's scan;
+s and s_q of a new descriptor are dot products on the device (X_db and a ring of the window's
+query descriptors). ``enhance="contrast"`` (SPEC 7, column-local) runs kernels/baselines.cl's
+z-score kernel on each new column, normalised with the fixed range of the z-score bound.
 """
 from __future__ import annotations
 
