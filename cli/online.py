@@ -216,6 +216,8 @@ def _evaluate(result, inputs, params, GThard, GTsoft, handle, files):
     import prcl
     from .eval import check_shapes, evaluate, table
     check_shapes(result.S, "the online matrix", GThard, "ground truth")
+    # batch ICM with its own iteration budget (the online --max-iter is the warm-up's)
+    params = {k: v for k, v in params.items() if k != "max_iter"}
     rows = []
     try:
         if "X_db" in inputs:

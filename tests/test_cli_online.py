@@ -87,6 +87,10 @@ def test_eval_prints_online_beside_batch(bundle, tmp_path):
                                                np.load(p)["GThard"], np.load(p)["GTsoft"])
     line = next(l for l in r.output.splitlines() if l.startswith("online ICM"))
     assert line.split()[4] == f"{online_ap:.3f}"
+    G = np.load(p)
+    batch = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q).S, G["GThard"], G["GTsoft"])
+    line = next(l for l in r.output.splitlines() if l.startswith("batch ICM (centred)"))
+    assert line.split()[3] == f"{batch:.3f}"
 
 
 def test_descriptor_input(tmp_path):
