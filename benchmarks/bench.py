@@ -26,8 +26,9 @@ processes hits all of them alike. Columns:
   GFLOP/s     4 M N (M + N) / (s/iter): the GEMM-equivalent work of a `mul` iteration
   reduce s    the reducer call alone (wall); update s: the rest of the iteration (SeqSum, the
               update, delta)
-  RSS MB      peak resident set of that child process; PRCL_ICD=one: the child loaded only
-              the OpenCL driver of its device (prcl.device.load_one_icd), =all: every driver
+  RSS MB      peak resident set of that child process; "one driver" (--icds one): the child
+              ran in prcl.device.one_driver_env(device) (`prcl devices --env ID`), so its ICD
+              loader opened only the OpenCL driver of its device; otherwise every installed one
 """
 from __future__ import annotations
 
@@ -223,6 +224,15 @@ def _path_env(path):
     return path, ({"PRCL_HOST_BLAS": blas} if blas else {})
 
 
+def _with_icd(cfg, icd, args):
+    """cfg for a child that loads every OpenCL driver (icd "all") or only its device's: the
+    environment of prcl.device.one_driver_env, where the device has another id."""
+    if icd != "one":
+        return cfg
+    one = args.one_env[cfg.get("device")]
+    return dict(cfg, device=one["PRCL_DEVICE"], env=dict(cfg.get("env", {}), **one))
+
+
 def bench_size(M, N, args, devices):
     import tempfile
     with tempfile.TemporaryDirectory(prefix="prcl-bench-") as folder:
@@ -252,9 +262,9 @@ def _bench_size(M, N, args, devices, folder):
                                     path != "default" or storage != "float"):
                                 continue         # the ICD comparison: default float only
                             jobs.append(((dev, method, pspec, storage, icd),
-                                         dict(base, kind=kind, method=method, path=path,
-                                              device=dev, storage=storage,
-                                              env=dict(env, PRCL_ICD=icd))))
+                                         _with_icd(dict(base, kind=kind, method=method, path=path,
+                                                        device=dev, storage=storage, env=env),
+                                                   icd, args)))
         for name, cfg in jobs:
             r = run_child(cfg, args.timeout)
             old = res.get(name)
@@ -273,8 +283,9 @@ def _bench_size(M, N, args, devices, folder):
         for dev in devices:
             for method in args.methods:
                 name = (dev, method, "converge", "float", args.icds[-1])
-                res[name] = run_child(dict(base, kind="converge", method=method, device=dev,
-                                           env={"PRCL_ICD": args.icds[-1]}), args.timeout)
+                res[name] = run_child(_with_icd(dict(base, kind="converge", method=method,
+                                                     device=dev), args.icds[-1], args),
+                                      args.timeout)
                 order.append(name)
     gemm = res["gemm"].get("gflops")
     t_np, c_np = res["numpy"].get("seconds"), res["numpy"].get("cpu")
@@ -296,7 +307,7 @@ def _bench_size(M, N, args, devices, folder):
             label = ("prcl.optimize to convergence" if path == "converge"
                      else f"prcl {path}" + (f", storage={storage}" if storage != "float" else ""))
             if len(args.icds) > 1 or icd == "one":
-                label += f", PRCL_ICD={icd}"
+                label += ", one driver" if icd == "one" else ", all drivers"
             rows.append((dev, method, label, res[name]))
     for dev, method, label, r in rows:
         if "error" in r:
@@ -331,8 +342,8 @@ def main(argv=None):
                     help="comma list of default, blas, opencl (default: default)")
     ap.add_argument("--storages", default="float", help="comma list of float, half")
     ap.add_argument("--icds", default="all",
-                    help="comma list of all, one: PRCL_ICD of the child (one = load only the "
-                         "chosen device's OpenCL driver)")
+                    help="comma list of all, one: the child loads every installed OpenCL driver, "
+                         "or (one) only its device's, in prcl.device.one_driver_env(device)")
     ap.add_argument("--iters", type=int, default=3, help="timed iterations per configuration")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds over all configurations (interleaved; the best round counts)")
@@ -358,6 +369,8 @@ def main(argv=None):
     args.paths = [p.strip() for p in args.paths.split(",") if p.strip()]
     args.storages = [p.strip() for p in args.storages.split(",") if p.strip()]
     args.icds = [p.strip() for p in args.icds.split(",") if p.strip()]
+    if not args.icds or set(args.icds) - {"all", "one"}:
+        ap.error(f"--icds takes a comma list of all, one; got {','.join(args.icds)!r}")
     args.trees = [tuple(t.split("=", 1)) for t in args.trees]
     devices = [d.strip() for d in args.devices.split(",")] if args.devices else [None]
     sizes = [parse_size(s) for s in (args.sizes or DEFAULT_SIZES).split(",")]
@@ -370,10 +383,18 @@ def main(argv=None):
     print(f"prcl dense ICM benchmark; CPU: {cpu_model()} ({cpu_isa()}); {os.cpu_count()} CPUs; "
           f"python {sys.version.split()[0]}; numpy {np.__version__} (BLAS: {blas}); "
           f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    args.one_env = {}
+    if "one" in args.icds:       # the parent lists every driver; the children need not
+        from prcl.device import one_driver_env
+        args.one_env = {dev: one_driver_env(dev) for dev in devices}
     for dev in devices:
-        info = run_child({"M": 2, "N": 2, "kind": "info", "device": dev}, 300)
-        print(f"device {dev or '(default)'}: {info.get('device', info.get('error'))}; "
-              f"RSS after creating the context: {fmt(info.get('rss_mb'), '.0f')} MB")
+        for icd in args.icds:
+            info = run_child(_with_icd({"M": 2, "N": 2, "kind": "info", "device": dev}, icd, args),
+                             300)
+            extra = (f" (one driver: {' '.join(f'{k}={v}' for k, v in args.one_env[dev].items())})"
+                     if icd == "one" else "")
+            print(f"device {dev or '(default)'}: {info.get('device', info.get('error'))}{extra}; "
+                  f"RSS after creating the context: {fmt(info.get('rss_mb'), '.0f')} MB")
     print(f"command: {' '.join([Path(sys.argv[0]).name] + sys.argv[1:])}")
     for M, N in sizes:
         bench_size(M, N, args, devices)

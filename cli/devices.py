@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 
 import click
 
@@ -12,12 +13,34 @@ from . import options
 
 
 @click.command(short_help="List OpenCL devices and their ids.")
-@click.option("--json", "as_json", is_flag=True, help="Print the list as JSON.")
+@click.option("--json", "as_json", is_flag=True, help="Print the list (or with --env the variables) as JSON.")
+@click.option("--env", "env_for", metavar="ID", default=None,
+              help="Print the shell assignments that make a new process load only the OpenCL "
+                   "driver of device ID and use it (less memory): "
+                   "eval \"$(prcl devices --env ID)\". Checked by listing each driver alone.")
 @options.verbosity_opts
 @options.handle_errors
-def devices(as_json):
+def devices(as_json, env_for):
     """List the OpenCL platforms and devices with the ids that --device takes; the default
-    (used when --device is not given) is marked with *."""
+    (used when --device is not given) is marked with *.
+
+    With --env ID: the environment (OCL_ICD_FILENAMES, OCL_ICD_VENDORS, PRCL_DEVICE) in which a
+    new process sees only the OpenCL driver of device ID, where that device has the id in
+    PRCL_DEVICE (the ids are renumbered there; undo with
+    unset OCL_ICD_FILENAMES OCL_ICD_VENDORS PRCL_DEVICE).
+    """
+    from prcl.device import loader_restriction, one_driver_env
+    if env_for is not None:
+        env = one_driver_env(env_for)
+        if as_json:
+            click.echo(json.dumps(env, indent=2))
+            return
+        dev = next(d for d in prcl.devices() if d.id == env_for) if ":" in env_for else None
+        name = f"{env_for} ({dev.name}, {dev.platform})" if dev else repr(env_for)
+        click.echo(f"# only the OpenCL driver of device {name}; there it is {env['PRCL_DEVICE']}")
+        for k, v in env.items():
+            click.echo(f"export {k}={shlex.quote(v)}")
+        return
     devs = prcl.devices()
     if as_json:
         click.echo(json.dumps([dataclasses.asdict(d) for d in devs], indent=2))
@@ -37,3 +60,6 @@ def devices(as_json):
         click.echo(line)
     if any(d.default for d in devs):
         click.echo("* default: used when --device is not given (override with --device ID or $PRCL_DEVICE)")
+    if loader_restriction():
+        options.info(f"note: only some OpenCL drivers are offered to this process "
+                     f"({loader_restriction()}); unset them to list every installed driver")

@@ -5,6 +5,9 @@ substrings "platform[:device]" of the platform and device names (e.g. "portable:
 "pocl 3.1", "nvidia"), or passed as a pyopencl.Device. With no id, ``PRCL_DEVICE`` and then
 ``PYOPENCL_CTX`` are read; failing those the best device found is taken: a GPU, else the
 newest PoCL CPU device (Debian's PoCL 3.1 ran our kernels 2-3x faster than the 3.0 wheel).
+
+:func:`one_driver_env` gives the environment in which a new process loads only the OpenCL
+driver of one device (less resident memory; `prcl devices --env ID` prints it for a shell).
 """
 from __future__ import annotations
 
@@ -44,13 +47,12 @@ def kernel_dir() -> Path:
 
 def _platforms():
     cl = _cl()
-    _icd["queried"] = True
     try:
         plats = cl.get_platforms()
     except cl.Error as e:
-        raise DeviceError(f"no OpenCL platform found ({e}); {INSTALL_HINT}") from None
+        raise DeviceError(f"no OpenCL platform found ({e}); {INSTALL_HINT}{loader_note()}") from None
     if not plats:
-        raise DeviceError(f"no OpenCL platform found; {INSTALL_HINT}")
+        raise DeviceError(f"no OpenCL platform found; {INSTALL_HINT}{loader_note()}")
     return plats
 
 
@@ -90,12 +92,10 @@ def _all_devices():
             devs = plat.get_devices()
         except _cl().Error:
             continue
-        if _icd["platforms"] is not None and p_i < len(_icd["platforms"]):
-            p_i = _icd["platforms"][p_i]     # one ICD loaded: keep the ids of the full list
         for d_i, dev in enumerate(devs):
             out.append((f"{p_i}:{d_i}", plat, dev))
     if not out:
-        raise DeviceError(f"OpenCL platforms exist but offer no device; {INSTALL_HINT}")
+        raise DeviceError(f"OpenCL platforms exist but offer no device; {INSTALL_HINT}{loader_note()}")
     return out
 
 
@@ -122,7 +122,7 @@ def _match(spec: str, entries):
             if e[0] == want:
                 return e
         raise DeviceError(f"unknown OpenCL device id {spec!r}; available: "
-                          + ", ".join(e[0] for e in entries) + " (see `prcl devices`)" + _icd_note())
+                          + ", ".join(e[0] for e in entries) + " (see `prcl devices`)" + loader_note())
     pspec, _, dspec = spec.partition(":")
     for e in sorted(entries, key=_rank, reverse=True):
         _, plat, dev = e
@@ -132,7 +132,7 @@ def _match(spec: str, entries):
             return e
     raise DeviceError(f"no OpenCL device matches {spec!r}; available: "
                       + ", ".join(f"{e[0]} {e[2].name}" for e in entries) + " (see `prcl devices`)"
-                      + _icd_note())
+                      + loader_note())
 
 
 def _select(device=None):
@@ -143,8 +143,6 @@ def _select(device=None):
         device = os.environ.get("PRCL_DEVICE") or os.environ.get("PYOPENCL_CTX") or None
     if device is not None and not isinstance(device, str):
         raise DeviceError(f"device must be an id string like '0:0' or a pyopencl.Device, got {device!r}")
-    if os.environ.get(ICD_ENV, "").strip().lower() == "one":
-        load_one_icd(device)                  # a no-op once the platforms were listed
     entries = _all_devices()
     if device is None or device == "":
         return max(entries, key=_rank)[2]
@@ -239,180 +237,209 @@ def get_handle(device=None) -> Handle:
         return h
 
 
-# --- Loading one ICD ------------------------------------------------------------------------
-# The ICD loader (ocl-icd, bundled with pyopencl's wheels) maps every installed OpenCL driver
-# at the first platform query: with Debian's PoCL and the PyPI wheel's both installed (libLLVM-15
-# + libclang-cpp, and the wheel's libpocl) that is 22 MB of resident memory more than Debian's
-# alone and 61 MB more than the wheel's alone (benchmarks/README.md). load_one_icd() (or
-# PRCL_ICD=one, read at the first device
-# choice) loads only the driver of the device prcl is going to use. Which driver library holds
-# which platform is found once, in a subprocess that loads them all (the library is the file
-# that maps the platform's ICD dispatch functions), and cached; the ids stay those of the full
-# list (`prcl devices`, PYOPENCL_CTX, PRCL_DEVICE). The ICD loader reads its environment only
-# once per process, so this works only before anything in the process listed the platforms,
-# and afterwards only the loaded platform is visible to the process (pyopencl included).
+# --- One OpenCL driver for a new process ------------------------------------------------------
+# The ICD loader (ocl-icd, bundled with pyopencl's wheels) opens every installed OpenCL driver
+# at the first platform query of a process: with Debian's PoCL and the PyPI wheel's both
+# installed that is 22 MB of resident memory more than Debian's alone and 61 MB more than the
+# wheel's alone (benchmarks/README.md). The loader reads its environment once, at that first
+# query, and then shows the process only what it loaded, so the restriction is for a NEW
+# process: one_driver_env(device) returns the environment that makes a new process load only
+# the driver of that device (and choose it there); `prcl devices --env ID` prints it for a
+# shell. Which library offers the device is not inferred: every candidate library is listed
+# by a probe subprocess under exactly the environment returned, and the device's platform must
+# be among what that probe lists, in one library only. Nothing is cached.
 
-#: ``one``: load only the OpenCL driver (ICD) of the chosen device; anything else: all of them.
-ICD_ENV = "PRCL_ICD"
-_ICD_LOADER_ENV = ("OCL_ICD_FILENAMES", "OCL_ICD_VENDORS")
-_icd = {"queried": False, "platforms": None, "library": None}
+#: The restricted environment's OCL_ICD_VENDORS: a path that cannot exist (below a character
+#: device), so the loader reads no .icd file at all (ocl-icd then tries it as a library name,
+#: which fails too). Measured with the pyopencl wheel's patched ocl-icd: an existing empty
+#: folder still leaves the wheel's own PoCL, which it finds through PYOPENCL_HOME; a missing
+#: path leaves only what OCL_ICD_FILENAMES names.
+NO_VENDORS = "/dev/null/prcl-no-icd-vendors"
+#: The ICD loader's variables that one_driver_env sets (and whose presence loader_note reports).
+LOADER_ENV = ("OCL_ICD_FILENAMES", "OCL_ICD_VENDORS")
 
-_INVENTORY_CODE = r"""
-import ctypes, json, pyopencl as cl
-plats = cl.get_platforms()                  # loads every driver; then see where they are mapped
-maps = []
-with open("/proc/self/maps") as f:
-    for line in f:
-        parts = line.split()
-        if len(parts) >= 6 and parts[5].startswith("/"):
-            lo, hi = (int(x, 16) for x in parts[0].split("-"))
-            maps.append((lo, hi, parts[5]))
-def library(plat):
-    disp = ctypes.c_void_p.from_address(plat.int_ptr).value      # KHR ICD: dispatch table first
-    for k in range(1, 8):                                        # clGetPlatformInfo, ...
-        fn = ctypes.c_void_p.from_address(disp + 8 * k).value
-        for lo, hi, path in maps:
-            if fn and lo <= fn < hi:
-                return path
-    return None
+_PROBE_CODE = r"""
+import json
+import pyopencl as cl
+try:
+    plats = cl.get_platforms()
+except cl.Error:                       # PLATFORM_NOT_FOUND_KHR: the library offers none
+    plats = []
 out = []
-for plat in plats:
-    devs = []
-    for d in plat.get_devices():
-        devs.append(dict(name=d.name, type=int(d.type), max_compute_units=int(d.max_compute_units)))
-    out.append(dict(name=plat.name, vendor=plat.vendor, version=plat.version, library=library(plat),
-                    devices=devs))
-print("PRCL-ICD " + json.dumps(out))
+for p in plats:
+    try:
+        devs = p.get_devices()
+    except cl.Error:                   # a platform without devices
+        devs = []
+    out.append([p.name, p.vendor, p.version,
+                [[d.name, int(d.type), int(d.max_compute_units)] for d in devs]])
+print("PRCL-PROBE " + json.dumps(out))
 """
 
 
-def _icd_note() -> str:
-    if _icd["platforms"] is None:
+def loader_restriction() -> str:
+    """'OCL_ICD_FILENAMES=... OCL_ICD_VENDORS=...' where this process's environment sets them
+    (the ICD loader then offers only some drivers), else ''."""
+    return " ".join(f"{k}={os.environ[k]}" for k in LOADER_ENV if os.environ.get(k))
+
+
+def loader_note() -> str:
+    """The note device errors end with while the ICD loader is restricted by the environment."""
+    what = loader_restriction()
+    if not what:
         return ""
-    return (f"; only the OpenCL driver {_icd['library']} is loaded in this process "
-            f"({ICD_ENV}=one): unset {ICD_ENV} to use the others")
+    return (f"; note: the OpenCL ICD loader is restricted by {what} (e.g. from `prcl devices "
+            f"--env`): unset {' '.join(LOADER_ENV)} (and PRCL_DEVICE) to use every installed driver")
 
 
-def _icd_files():
-    """The .icd files the loader would read (system vendors directory, pyopencl's own)."""
-    dirs = [os.environ.get("OPENCL_VENDOR_PATH") or "/etc/OpenCL/vendors"]
+def _platform_identity(plat):
+    """[name, vendor, version, [[device name, type, compute units], ...]]: what a probe lists."""
+    cl = _cl()
+    try:
+        devs = plat.get_devices()
+    except cl.Error:
+        devs = []
+    return [plat.name, plat.vendor, plat.version,
+            [[d.name, int(d.type), int(d.max_compute_units)] for d in devs]]
+
+
+def driver_libraries() -> list:
+    """The OpenCL driver libraries an ICD loader could open here, in the loader's order:
+    the entries of OCL_ICD_FILENAMES; the Library line of each .icd file in OCL_ICD_VENDORS
+    (else OPENCL_VENDOR_PATH, else /etc/OpenCL/vendors); pyopencl's own driver (its wheel's
+    pyopencl/.libs/*.icd, resolved in that folder). Candidates only: one_driver_env probes them."""
+    out = [x.strip() for x in os.environ.get("OCL_ICD_FILENAMES", "").split(":") if x.strip()]
+    vendors = (os.environ.get("OCL_ICD_VENDORS") or os.environ.get("OPENCL_VENDOR_PATH")
+               or "/etc/OpenCL/vendors")
+    folders = [(Path(vendors), False)]
     try:
         import pyopencl
-        dirs.append(str(Path(pyopencl.__file__).resolve().parent / ".libs"))
+        folders.append((Path(pyopencl.__file__).resolve().parent / ".libs", True))
     except ImportError:   # pragma: no cover
         pass
-    out = []
-    for d in dirs:
+    for folder, local in folders:
         try:
-            for f in sorted(Path(d).glob("*.icd")):
-                st = f.stat()
-                out.append((str(f), st.st_size, st.st_mtime_ns, f.read_text(errors="replace").strip()))
+            files = sorted(folder.glob("*.icd")) if folder.is_dir() else []
         except OSError:
-            continue
-    return out
+            files = []
+        for f in files:
+            try:
+                lib = next((ln.strip() for ln in f.read_text(errors="replace").splitlines()
+                            if ln.strip()), "")
+            except OSError:
+                continue
+            if lib and local and not os.path.isabs(lib) and (folder / lib).is_file():
+                lib = str(folder / lib)
+            if lib:
+                out.append(lib)
+    seen, unique = set(), []
+    for lib in out:                  # a file named twice (a bare soname is not resolved)
+        key = os.path.realpath(lib) if "/" in lib else lib
+        if key not in seen:
+            seen.add(key)
+            unique.append(lib)
+    return unique
 
 
-def _cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "prcl"
+def restricted_env(library: str) -> dict:
+    """The ICD loader's environment that offers a new process only ``library``."""
+    return {"OCL_ICD_FILENAMES": library, "OCL_ICD_VENDORS": NO_VENDORS}
 
 
-def icd_inventory(refresh: bool = False):
-    """[(id, platform, device, library)] of the full platform list, from a subprocess (cached
-    per set of installed .icd files and driver libraries), or None where it cannot be found."""
+def probe_drivers(libraries=None, timeout: float = 120.0) -> dict:
+    """{library: its platforms as _platform_identity lists, or a str saying why the probe
+    failed}, each listed by a subprocess (in parallel) under restricted_env(library) on top of
+    this process's environment (POCL_DEVICES, CUDA_VISIBLE_DEVICES... apply as here)."""
     import json
     import subprocess
     import sys
-    from types import SimpleNamespace
-    files = _icd_files()
-    key_src = repr((sys.executable, files, sorted(os.environ.get(k, "") for k in _ICD_LOADER_ENV)))
-    key = hashlib.sha1(key_src.encode()).hexdigest()[:16]
-    cache = _cache_dir() / f"icd-{key}.json"
-    data = None
-    if not refresh:
+    import time
+    libs = driver_libraries() if libraries is None else list(libraries)
+    out, procs = {}, {}
+    for lib in libs:
+        env = dict(os.environ, **restricted_env(lib))
         try:
-            data = json.loads(cache.read_text())
-            for plat in data:                 # a driver library replaced since: look again
-                lib = plat.get("library")
-                if lib and os.stat(lib).st_mtime_ns != plat.get("library_mtime"):
-                    data = None
-                    break
-        except (OSError, ValueError, TypeError, AttributeError):
-            data = None
-    if data is None:
-        env = {k: v for k, v in os.environ.items() if k not in _ICD_LOADER_ENV}
+            procs[lib] = subprocess.Popen([sys.executable, "-c", _PROBE_CODE], env=env, text=True,
+                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        except OSError as e:
+            out[lib] = f"the probe did not start ({e})"
+    deadline = time.monotonic() + timeout
+    for lib, p in procs.items():
         try:
-            p = subprocess.run([sys.executable, "-c", _INVENTORY_CODE], capture_output=True,
-                               text=True, timeout=120, env=env)
-        except (OSError, subprocess.SubprocessError):
-            return None
-        line = next((ln for ln in p.stdout.splitlines() if ln.startswith("PRCL-ICD ")), None)
+            stdout, stderr = p.communicate(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
+            out[lib] = f"the probe timed out after {timeout:g} s"
+            continue
+        line = next((ln for ln in stdout.splitlines() if ln.startswith("PRCL-PROBE ")), None)
         if p.returncode != 0 or line is None:
-            return None
-        data = json.loads(line[len("PRCL-ICD "):])
-        for plat in data:
-            try:
-                plat["library_mtime"] = os.stat(plat["library"]).st_mtime_ns if plat["library"] else None
-            except OSError:
-                plat["library"] = None
-        try:
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cache.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps(data))
-            os.replace(tmp, cache)
-        except OSError:
-            pass                               # no cache: look again next time
-    out = []
-    for p_i, plat in enumerate(data):
-        pl = SimpleNamespace(name=plat["name"], vendor=plat["vendor"], version=plat["version"])
-        for d_i, dev in enumerate(plat["devices"]):
-            out.append((f"{p_i}:{d_i}", pl, SimpleNamespace(**dev), plat["library"]))
-    return out
+            tail = (stderr.strip().splitlines() or [""])[-1][:200]
+            out[lib] = f"the probe failed (exit {p.returncode}{': ' + tail if tail else ''})"
+        else:
+            out[lib] = json.loads(line[len("PRCL-PROBE "):])
+    return {lib: out[lib] for lib in libs}
 
 
-def load_one_icd(device=None) -> bool:
-    """Make the process load only the OpenCL driver that holds the device prcl would choose
-    for ``device`` (an id, a name substring or None: PRCL_DEVICE / PYOPENCL_CTX / the best).
+def _describe_probe(result) -> str:
+    if isinstance(result, str):
+        return result
+    if not result:
+        return "no OpenCL platform"
+    return ", ".join(f"{p[0]} ({p[2].split('  ')[0]}, {len(p[3])} device{'s' * (len(p[3]) != 1)})"
+                     for p in result)
 
-    Must run before anything in the process lists the OpenCL platforms; afterwards only that
-    driver's platforms are visible to the process, with the ids of the full list. Returns True
-    where only that driver is loaded; False (nothing changed) where the platforms were already
-    listed, the user set OCL_ICD_FILENAMES / OCL_ICD_VENDORS, or the driver library could not
-    be told apart. Raises DeviceError for a device that does not exist.
+
+def pick_driver(target, occurrence: int, probes: dict, what: str = "the device"):
+    """(library, platform index under restricted_env(library)) of the platform ``target`` (a
+    _platform_identity list), the ``occurrence``-th of that identity in the full list, from
+    probe_drivers() results. DeviceError where no library or more than one offers it."""
+    offers = {}
+    for lib, plats in probes.items():
+        if isinstance(plats, list):
+            idx = [i for i, p in enumerate(plats) if p == target]
+            if idx:
+                offers[lib] = idx
+    report = "; ".join(f"{lib}: {_describe_probe(r)}" for lib, r in probes.items()) or "none found"
+    if not offers:
+        raise DeviceError(f"no OpenCL driver library offers {what} ({target[0]}, "
+                          f"{target[2].split('  ')[0]}) on its own, so no environment restricts a "
+                          f"process to its driver; libraries probed: {report}")
+    if len(offers) > 1:
+        raise DeviceError(f"more than one OpenCL driver library offers {what} ({target[0]}, "
+                          f"{target[2].split('  ')[0]}): {', '.join(offers)}; set "
+                          f"OCL_ICD_FILENAMES=<library> OCL_ICD_VENDORS={NO_VENDORS} by hand")
+    (lib, idx), = offers.items()
+    if occurrence >= len(idx):
+        raise DeviceError(f"{lib} offers {len(idx)} platform(s) like that of {what} but the "
+                          f"full list has more; libraries probed: {report}")
+    return lib, idx[occurrence]
+
+
+def one_driver_env(device=None, timeout: float = 120.0) -> dict:
+    """The environment variables that make a NEW process load only the OpenCL driver of
+    ``device`` and use that device there::
+
+        {"OCL_ICD_FILENAMES": <driver library>, "OCL_ICD_VENDORS": NO_VENDORS,
+         "PRCL_DEVICE": <the device's id in that process>}
+
+    ``device`` as get_handle takes it (an id of this process's list, `prcl devices`; a name
+    substring; a pyopencl.Device; None: the default). In the new process only that driver's
+    platforms exist, so ids are renumbered (PRCL_DEVICE carries the new one) and other devices
+    are unknown there (their errors say that the loader is restricted). Verified, not inferred:
+    each candidate library (driver_libraries) is listed by a probe subprocess under exactly
+    this environment, and the one that lists the device's platform (same name, vendor, version
+    and devices) is taken; none or several is a DeviceError. The probes inherit this process's
+    environment (POCL_DEVICES, CUDA_VISIBLE_DEVICES, ...): apply the result on top of it. This
+    process is not changed. Saves the resident memory of the other drivers (prcl's peak RSS).
     """
-    cl = _cl()
-    with _lock:
-        if _icd["queried"]:
-            return _icd["platforms"] is not None
-        if any(os.environ.get(k) for k in _ICD_LOADER_ENV):
-            return False
-        inv = icd_inventory()
-        if not inv:
-            return False
-        entries = [e[:3] for e in inv]
-        if device is None:
-            device = os.environ.get("PRCL_DEVICE") or os.environ.get("PYOPENCL_CTX") or None
-        chosen = max(entries, key=_rank) if not device else _match(str(device), entries)
-        lib = inv[entries.index(chosen)][3]
-        if not lib:
-            return False
-        keep = sorted({int(e[0].split(":")[0]) for e in inv if e[3] == lib})
-        want = [(inv[i][1].name, inv[i][1].version) for i in
-                sorted({next(j for j, e in enumerate(inv) if e[0].startswith(f"{p}:")) for p in keep})]
-        saved = {k: os.environ.get(k) for k in _ICD_LOADER_ENV}
-        os.environ["OCL_ICD_FILENAMES"] = lib
-        # a vendors path that does not exist: the loader then reads no .icd file at all
-        os.environ["OCL_ICD_VENDORS"] = os.path.join(tempfile.gettempdir(), f"prcl-no-icd-{os.getpid()}")
-        try:
-            plats = _platforms()
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-        got = [(p.name, p.version) for p in plats]
-        if got == want:
-            _icd["platforms"], _icd["library"] = keep, lib
-            return True
-        return False          # the loader did something else (or was initialised already)
+    dev = _select(device)
+    plats = _platforms()
+    entry = next(e for e in _all_devices() if e[2] == dev)
+    p_i, d_i = (int(x) for x in entry[0].split(":"))
+    idents = [_platform_identity(p) for p in plats]
+    target = idents[p_i]
+    occurrence = sum(1 for x in idents[:p_i] if x == target)
+    lib, new_p = pick_driver(target, occurrence, probe_drivers(timeout=timeout),
+                             what=f"device {entry[0]} ({dev.name})")
+    return dict(restricted_env(lib), PRCL_DEVICE=f"{new_p}:{d_i}")

@@ -85,80 +85,227 @@ def test_local_size_respects_the_built_kernel(cl_handle):
         assert size & (size - 1) == 0 and 1 <= size <= min(max(want, 1), limit)
 
 
-# --- PRCL_ICD=one: load only the chosen device's OpenCL driver (subprocesses: the ICD loader
-# reads its environment once per process) ---------------------------------------------------
-ICD_PROBE = r"""
-import json, os, sys
+# --- one_driver_env: the environment that restricts a NEW process to one OpenCL driver. The
+# ICD loader reads its environment once per process, so every check runs in a subprocess.
+CHILD = r"""
+import json, sys
 import pyopencl as cl
 from prcl import device
 from prcl.errors import DeviceError
-spec = sys.argv[1] or None
-h = device.get_handle(spec)
-others = []
-for d in json.loads(sys.argv[2]):
+out = {}
+try:
+    h = device.get_handle(None)
+    out["device"] = [h.device.name, h.device.platform.version,
+                     next(e[0] for e in device._all_devices() if e[2] == h.device)]
+except DeviceError as e:
+    out["error"] = str(e)
+try:
+    out["platforms"] = [p.version for p in cl.get_platforms()]
+except cl.Error:
+    out["platforms"] = []
+out["others"] = {}
+for spec in json.loads(sys.argv[1]):
     try:
-        device.get_handle(d)
-        others.append([d, "ok"])
+        device.get_handle(spec)
+        out["others"][spec] = "ok"
     except DeviceError as e:
-        others.append([d, str(e)])
-print("PROBE " + json.dumps(dict(name=h.device.name, version=h.device.platform.version,
-      ids=[d.id for d in device.devices()], platforms=len(cl.get_platforms()), others=others)))
+        out["others"][spec] = str(e)
+print("CHILD " + json.dumps(out))
 """
 
+ENV_CODE = r"""
+import json, sys
+from prcl import device
+from prcl.errors import DeviceError
+out = {}
+for spec in json.loads(sys.argv[1]):
+    try:
+        out[spec] = device.one_driver_env(spec)
+    except DeviceError as e:
+        out[spec] = str(e)
+print("CHILD " + json.dumps(out))
+"""
 
-def _probe(spec, others=(), **env):
+_CLEAN = ("PRCL_DEVICE", "PYOPENCL_CTX", "OCL_ICD_FILENAMES", "OCL_ICD_VENDORS", "POCL_DEVICES")
+
+
+def _run(code, arg, **env):
     import json
     import os
     import subprocess
     import sys
-    full = {k: v for k, v in os.environ.items()
-            if k not in ("PRCL_DEVICE", "PYOPENCL_CTX", "PRCL_ICD", "OCL_ICD_FILENAMES", "OCL_ICD_VENDORS")}
+    full = {k: v for k, v in os.environ.items() if k not in _CLEAN}
     full.update(env)
-    p = subprocess.run([sys.executable, "-c", ICD_PROBE, spec or "", json.dumps(list(others))],
-                       capture_output=True, text=True, env=full, timeout=300)
-    line = next((ln for ln in p.stdout.splitlines() if ln.startswith("PROBE ")), None)
+    p = subprocess.run([sys.executable, "-c", code, json.dumps(arg)], capture_output=True,
+                       text=True, env=full, timeout=300)
+    line = next((ln for ln in p.stdout.splitlines() if ln.startswith("CHILD ")), None)
     assert p.returncode == 0 and line, p.stderr[-2000:]
-    return json.loads(line[len("PROBE "):])
+    return json.loads(line[len("CHILD "):])
 
 
-def test_icd_inventory_is_the_platform_list(cl_handle):
-    inv = device.icd_inventory()
-    assert inv is not None
-    assert [(e[0], e[2].name) for e in inv] == [(d.id, d.name) for d in prcl.devices()]
-    assert all(e[3] is None or e[3].startswith("/") for e in inv)
+def _platform_versions():
+    return [p.version for p in device._platforms()]
 
 
-def test_one_icd_per_device_keeps_the_ids(cl_handle):
-    devs = prcl.devices()
-    libs = {e[0]: e[3] for e in device.icd_inventory()}
-    for d in devs:
-        others = [o.id for o in devs if libs[o.id] != libs[d.id]]
-        r = _probe(d.id, others, PRCL_ICD="one")
-        assert r["name"] == d.name and d.id in r["ids"]
-        if libs[d.id] is not None:       # only the platforms of that driver are loaded
-            assert r["platforms"] == len({o.id.split(":")[0] for o in devs if libs[o.id] == libs[d.id]})
-            for oid, msg in r["others"]:
-                assert "PRCL_ICD=one" in msg and "unknown OpenCL device id" in msg, msg
-    # the environment picks the device as before: PYOPENCL_CTX, PRCL_DEVICE over it
-    last = devs[-1]
-    assert _probe(None, PRCL_ICD="one", PYOPENCL_CTX=last.id)["name"] == last.name
-    assert _probe(None, PRCL_ICD="one", PYOPENCL_CTX=last.id,
-                  PRCL_DEVICE=devs[0].id)["name"] == devs[0].name
-    default = next(d for d in devs if d.default)
-    assert _probe(None, PRCL_ICD="one")["name"] == default.name
-
-
-def test_one_icd_leaves_a_user_choice_of_the_loader_alone(cl_handle):
-    """OCL_ICD_VENDORS set by the user: nothing restricted, every platform listed."""
+def test_one_driver_env_restricts_a_new_process(cl_handle, monkeypatch):
     import os
-    vendors = os.environ.get("OPENCL_VENDOR_PATH") or "/etc/OpenCL/vendors"
-    r = _probe(None, PRCL_ICD="one", OCL_ICD_VENDORS=vendors)
-    assert r == _probe(None, OCL_ICD_VENDORS=vendors)  # as if PRCL_ICD were not set
-    r_all = _probe(None)                              # without PRCL_ICD: every driver
-    assert r_all["ids"] == [d.id for d in prcl.devices()]
+    for k in _CLEAN:
+        monkeypatch.delenv(k, raising=False)
+    devs = prcl.devices()
+    full = _platform_versions()
+    seen = {}
+    for d in devs:
+        env = device.one_driver_env(d.id)
+        assert set(env) == {"OCL_ICD_FILENAMES", "OCL_ICD_VENDORS", "PRCL_DEVICE"}
+        assert env["OCL_ICD_VENDORS"] == device.NO_VENDORS and not os.path.exists(device.NO_VENDORS)
+        assert env["OCL_ICD_FILENAMES"] in device.driver_libraries()
+        r = _run(CHILD, ["9:0"], **env)
+        version = full[int(d.id.split(":")[0])]
+        # the new process chose this very device (PRCL_DEVICE is its id there) ...
+        assert r["device"][:2] == [d.name, version] and r["device"][2] == env["PRCL_DEVICE"]
+        assert env["PRCL_DEVICE"].split(":")[1] == d.id.split(":")[1]
+        # ... and sees only platforms of the full list, its device's among them
+        assert version in r["platforms"] and set(r["platforms"]) <= set(full)
+        assert "restricted by OCL_ICD_FILENAMES=" in r["others"]["9:0"]
+        seen.setdefault(env["OCL_ICD_FILENAMES"], r["platforms"])
+    # distinct drivers: disjoint platform lists that together are the full list
+    merged = [v for plats in seen.values() for v in plats]
+    assert sorted(merged) == sorted(full)
+    if len(seen) > 1:
+        assert all(len(plats) < len(full) for plats in seen.values())
+    # no device argument: the default (PRCL_DEVICE / PYOPENCL_CTX / the best), as get_handle
+    default = next(d for d in devs if d.default)
+    assert device.one_driver_env(None) == device.one_driver_env(default.id)
+    monkeypatch.setenv("PYOPENCL_CTX", devs[-1].id)
+    assert device.one_driver_env(None) == device.one_driver_env(devs[-1].id)
+    with pytest.raises(DeviceError, match="unknown OpenCL device id '99:0'"):
+        device.one_driver_env("99:0")
 
 
-def test_one_icd_is_too_late_after_a_listing(cl_handle):
-    """Once this process listed the platforms, load_one_icd changes nothing."""
-    prcl.devices()
-    assert device.load_one_icd(None) is False
+def test_without_the_environment_every_driver_is_loaded(cl_handle):
+    r = _run(CHILD, [d.id for d in prcl.devices()])
+    assert r["platforms"] == _platform_versions()
+    assert all(v == "ok" for v in r["others"].values())
+
+
+def test_one_driver_env_follows_the_driver_environment(cl_handle):
+    """POCL_DEVICES="pthread pthread": two devices per PoCL platform; the probes inherit the
+    environment, so the second device of platform 0 is found (nothing is cached)."""
+    env = {"POCL_DEVICES": "pthread pthread"}
+    got = _run(ENV_CODE, ["0:1"], **env)["0:1"]
+    assert isinstance(got, dict), got
+    assert got["PRCL_DEVICE"].endswith(":1")
+    r = _run(CHILD, [], **env, **got)
+    assert r["device"][1] == _platform_versions()[0] and r["device"][2] == got["PRCL_DEVICE"]
+    # the same id without that driver environment does not exist: an error, not a stale answer
+    assert "unknown OpenCL device id '0:1'" in _run(ENV_CODE, ["0:1"])["0:1"]
+
+
+def test_platforms_without_devices_are_an_error_not_a_crash(cl_handle, monkeypatch):
+    monkeypatch.setenv("POCL_DEVICES", "none")             # PoCL: platforms with no device
+    probes = device.probe_drivers()
+    assert probes and all(isinstance(r, list) for r in probes.values()), probes
+    assert any(r for r in probes.values()) and all(not p[3] for r in probes.values() for p in r)
+    msg = _run(ENV_CODE, [""], POCL_DEVICES="none")[""]
+    assert isinstance(msg, str) and "offer no device" in msg
+
+
+def test_a_library_that_is_not_an_icd_offers_nothing(cl_handle, tmp_path):
+    probes = device.probe_drivers(["libm.so.6", str(tmp_path / "libnothing.so")])
+    assert probes == {"libm.so.6": [], str(tmp_path / "libnothing.so"): []}
+
+
+def test_a_wrong_or_missing_library_is_an_error(cl_handle, monkeypatch):
+    """The reviewer's case: the library list does not hold the device's driver (e.g. a wrong
+    mapping). The probe shows it, and one_driver_env refuses instead of another device."""
+    for k in _CLEAN:
+        monkeypatch.delenv(k, raising=False)
+    libs = device.driver_libraries()
+    for d in prcl.devices():
+        mine = device.one_driver_env(d.id)["OCL_ICD_FILENAMES"]
+        others = [lib for lib in libs if lib != mine] + ["libm.so.6"]
+        monkeypatch.setattr(device, "driver_libraries", lambda others=others: others)
+        with pytest.raises(DeviceError, match=rf"no OpenCL driver library offers device {d.id} .*"
+                                              r"libm\.so\.6: no OpenCL platform"):
+            device.one_driver_env(d.id)
+        monkeypatch.undo()
+
+
+def test_two_libraries_offering_the_device_are_an_error(cl_handle, monkeypatch):
+    """Two candidates list the same platform (here one file as a bare soname and as a path):
+    which one holds the device is not decided silently; the error names both. The same path
+    named twice is one candidate."""
+    import os
+    for k in _CLEAN:
+        monkeypatch.delenv(k, raising=False)
+    with open("/proc/self/maps") as f:
+        mapped = [ln.split()[-1] for ln in f if ln.split()[-1].startswith("/")]
+    for d in prcl.devices():
+        lib = device.one_driver_env(d.id)["OCL_ICD_FILENAMES"]
+        path = next((m for m in mapped if os.path.basename(m) == lib), None)
+        if "/" not in lib and path is not None:
+            break
+    else:
+        pytest.skip("no driver here is named by a bare soname")
+    monkeypatch.setattr(device, "driver_libraries", lambda: [lib, path])
+    with pytest.raises(DeviceError, match=f"more than one OpenCL driver library offers device "
+                                          f"{d.id} .*{lib}, {path}"):
+        device.one_driver_env(d.id)
+    monkeypatch.undo()
+    monkeypatch.setenv("OCL_ICD_FILENAMES", f"{path}:{os.path.dirname(path)}/./{lib}")
+    assert [x for x in device.driver_libraries() if x.endswith(lib)] == [path, lib]
+
+
+def test_pick_driver_rules():
+    a = ["P", "V", "OpenCL 3.0 A", [["cpu", 2, 4]]]
+    b = ["P", "V", "OpenCL 3.0 B", [["cpu", 2, 4]]]
+    assert device.pick_driver(a, 0, {"x": [b], "y": [b, a]}) == ("y", 1)
+    assert device.pick_driver(a, 1, {"x": [a, b, a]}) == ("x", 2)      # the 2nd of two alike
+    with pytest.raises(DeviceError, match=r"no OpenCL driver library .*x: the probe failed"):
+        device.pick_driver(a, 0, {"x": "the probe failed (exit 1)", "y": [b]})
+    with pytest.raises(DeviceError, match="more than one"):
+        device.pick_driver(a, 0, {"x": [a], "y": [a]})
+    with pytest.raises(DeviceError, match="full list has more"):
+        device.pick_driver(a, 1, {"x": [a]})
+    changed = ["P", "V", "OpenCL 3.0 A", [["cpu", 2, 2]]]        # another device set: no match
+    with pytest.raises(DeviceError, match="no OpenCL driver library"):
+        device.pick_driver(a, 0, {"x": [changed]})
+
+
+def test_cli_devices_env(cl_handle, monkeypatch):
+    import json
+    import shlex
+    import shutil
+    import subprocess
+    import sys
+    from click.testing import CliRunner
+    from cli.main import cli
+    for k in _CLEAN:
+        monkeypatch.delenv(k, raising=False)
+    d = prcl.devices()[-1]
+    runner = CliRunner()
+    r = runner.invoke(cli, ["devices", "--env", d.id])
+    assert r.exit_code == 0, r.output
+    lines = [ln for ln in r.output.splitlines() if not ln.startswith("#")]
+    assigned = dict(shlex.split(ln)[1].split("=", 1) for ln in lines)
+    assert all(ln.startswith("export ") for ln in lines)
+    want = device.one_driver_env(d.id)
+    assert assigned == want
+    r = runner.invoke(cli, ["devices", "--env", d.id, "--json"])
+    assert r.exit_code == 0 and json.loads(r.output) == want
+    r = runner.invoke(cli, ["devices", "--env", "99:0"])
+    assert r.exit_code == 1 and "unknown OpenCL device id '99:0'" in r.output
+    assert "Traceback" not in r.output
+    bash = shutil.which("bash")
+    if bash is None:
+        return
+    # the documented use: eval it in a shell, then run prcl there
+    script = (f'eval "$({shlex.quote(sys.executable)} -m cli.main devices --env {d.id})" && '
+              f'{shlex.quote(sys.executable)} -m cli.main devices')
+    p = subprocess.run([bash, "-c", script], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    listed = [ln for ln in p.stdout.splitlines() if ln.startswith("platform")]
+    assert d.name in p.stdout and 1 <= len(listed) <= len(_platform_versions())
+    if len(device.probe_drivers()) > 1:
+        assert len(listed) < len(_platform_versions())
+    assert "only some OpenCL drivers are offered" in p.stderr
