@@ -119,14 +119,25 @@ class OpenCLStepper:
     it with s in place; P and S swap on commit. Four M x N buffers (three without sums).
     """
 
-    def __init__(self, handle, S_hat, reducer, params: Params, shape=None):
+    def __init__(self, handle, S_hat, reducer, params: Params, shape=None, shat_norm=None):
         """S_hat: the normalised M x N matrix (uploaded here), or a device buffer of it made
-        by prcl.reduce.device_matrix (then ``shape`` is required; the stepper takes it over)."""
+        by prcl.reduce.device_matrix (then ``shape`` is required; the stepper takes it over).
+        shat_norm: (S, lo, scale) where the buffer S_hat is the caller's float32 M x N array S
+        itself (prcl.reduce.borrow_matrix: no slack after it): S_hat = (S - lo) * scale, in
+        float32, computed where it is read; reset() then fills P from S on the host."""
         cl = handle.cl
         self.h, self.params, self.reducer = handle, params, reducer
         self.P = self.S = self.den = self.delta_bits = self.shat = self.H = None
         own = isinstance(S_hat, np.ndarray)
         self.M, self.N = M, N = S_hat.shape if own else shape
+        if shat_norm is not None:
+            S, lo, scale = shat_norm
+            if own or not (isinstance(S, np.ndarray) and S.dtype == np.float32 and S.shape == (M, N)):
+                raise InputError("shat_norm needs a borrowed S_hat buffer and its float32 "
+                                 f"{M} x {N} array")
+            self.shat_norm = (S, np.float32(lo), np.float32(scale))
+        elif not own and S_hat.size < 4 * M * N:
+            raise InputError(f"the S_hat buffer holds {S_hat.size} bytes, less than {M} x {N} floats")
         try:
             self.shat = device_matrix(handle, S_hat) if own else None
             self.P = empty_matrix(handle, M, N)
@@ -161,7 +172,8 @@ class OpenCLStepper:
         return getattr(self.reducer, "description", type(self.reducer).__name__)
 
     #: (S, lo, scale) where self.shat is the caller's float32 S itself (prcl.reduce.borrow_matrix,
-    #: CPU devices): S_hat = (S - lo) * scale in float32, computed where it is read.
+    #: CPU devices): S_hat = (S - lo) * scale in float32, computed where it is read. Set only
+    #: by the constructor.
     shat_norm = None
 
     def reset(self):
@@ -174,7 +186,8 @@ class OpenCLStepper:
             finally:
                 unmap_matrix(self.h, view)
             return
-        nbytes = 4 * (self.M * self.N + SLACK_FLOATS)
+        # the slack too where S_hat has it (device_matrix); never past the buffer's end
+        nbytes = min(4 * (self.M * self.N + SLACK_FLOATS), self.shat.size)
         self.h.cl.enqueue_copy(self.h.queue, self.P, self.shat, byte_count=nbytes)
 
     def step(self, w_seq: float) -> float:
@@ -336,19 +349,19 @@ def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "Ope
     if params.enhance is not None:     # SPEC 7: norm(-DD) / norm(seqslam(S)), in device memory
         from .baselines import enhance_buffer
         shat = enhance_buffer(handle, shat, M, N, params.enhance, params.L, params.causal)
+    reducer = None
     try:
         with warnings.catch_warnings():        # optimize() has reported asymmetry once already
             warnings.simplefilter("ignore", AsymmetryWarning)
-            stepper = make_stepper(handle, shat,
-                                   lambda: DenseReducer(handle, M, N, S_db, S_q, params, path=path,
-                                                        shat_norm=norm),
-                                   params, shape=(M, N))
+            reducer = DenseReducer(handle, M, N, S_db, S_q, params, path=path, shat_norm=norm)
+        # a borrowed S_hat has no slack: the stepper knows it from the start (reset reads S)
+        return OpenCLStepper(handle, shat, reducer, params, shape=(M, N),
+                             shat_norm=None if norm is None else (S, norm[0], norm[1]))
     except BaseException:
+        if reducer is not None:
+            reducer.release()
         shat.release()
         raise
-    if norm is not None:
-        stepper.shat_norm = (S, np.float32(norm[0]), np.float32(norm[1]))
-    return stepper
 
 
 def check_backend(backend, progress, path=None):

@@ -69,19 +69,23 @@ class Plan:
 
 
 #: The per-device plan table: the first row whose device kind, platform-version substring,
-#: minimum native float vector width and method ("*" = any) match gives the Plan.
-#: Measured with benchmarks/tune_plan.py --size 2133x2253 --devices 0:0,1:0 (GFLOP per CPU-second
-#: of the pure-OpenCL reducer, 2-core AVX-512 Xeon, benchmarks/README.md): with the kernels of
-#: kernels/reduce.cl (unrolled rows, no built-in calls in the k loop) both PoCL builds peak at
-#: float16 x 8-10 rows, panels, for both methods (PoCL 3.1: mul 67-72, min 78-80; the wheel's
-#: 3.0-rc2: mul 76-79, min 84-85; float8 rows lose 15-30 %, row-major 85-97 %).
-#: CPUs with narrower native vectors (AVX2: 16 256-bit registers) keep the float16 x 3 plan
-#: measured on a Zen 1 with the previous kernels (not re-measured). GPUs: narrow vectors so
-#: neighbouring work-items read neighbouring memory (coalesced), many work-items per group.
+#: minimum native float vector width and method ("*" = any) match gives the Plan. A driver
+#: or method measured to want another plan gets its own row above the general one (e.g.
+#: ("CPU", "PoCL 3.1", 16, "min", Plan(...))); there is none today because none measured so:
+#:
+#: - CPUs with 512-bit vectors (native float width 16): float16 x 8 rows, panels. Measured with
+#:   benchmarks/tune_plan.py --size 2133x2253 --devices 0:0,1:0 (GFLOP per CPU-second of the
+#:   pure-OpenCL reducer, 2-core AVX-512 Xeon, benchmarks/README.md) on Debian's PoCL 3.1
+#:   (LLVM 15) and the PyPI wheel's PoCL 3.0-rc2 (LLVM 14): with the kernels of
+#:   kernels/reduce.cl (unrolled rows, no built-in calls in the k loop) both peak there for
+#:   both methods (3.1: mul 67-72, min 78-80; 3.0-rc2: mul 76-79, min 84-85; float8 rows lose
+#:   15-30 %, row-major 85-97 %). Other OpenCL CPU drivers with such vectors: not measured.
+#: - CPUs with narrower native vectors (AVX2: 16 256-bit registers): the float16 x 3 plan
+#:   measured on a Zen 1 with the previous kernels (not re-measured).
+#: - GPUs and the rest: narrow vectors so neighbouring work-items read neighbouring memory
+#:   (coalesced), many work-items per group (not measured on this project's machines).
 PLAN_TABLE = (
     # (kind, platform version contains, min native float width, method, plan)
-    ("CPU", "PoCL 3.1", 16, "*", Plan(vec=16, rows=8, local0=4, panel=True)),
-    ("CPU", "PoCL 3.0", 16, "*", Plan(vec=16, rows=8, local0=4, panel=True)),
     ("CPU", "*", 16, "*", Plan(vec=16, rows=8, local0=4, panel=True)),
     ("CPU", "*", 0, "*", Plan(vec=16, rows=3, local0=4, panel=True)),
     ("*", "*", 0, "*", Plan(vec=4, rows=4, local0=64, panel=False)),
@@ -107,9 +111,9 @@ def _native_float_width(handle) -> int:
         return 0
 
 
-def lookup_plan(kind: str, version: str, native_width: int, method: str) -> Plan:
-    """The first PLAN_TABLE row that matches (there is always one: the last row matches all)."""
-    for k, v, width, m, plan in PLAN_TABLE:
+def lookup_plan(kind: str, version: str, native_width: int, method: str, table=None) -> Plan:
+    """The first PLAN_TABLE (or ``table``) row that matches (the last row matches all)."""
+    for k, v, width, m, plan in PLAN_TABLE if table is None else table:
         if (k in ("*", kind) and (v == "*" or v in version) and native_width >= width
                 and m in ("*", method)):
             return plan
@@ -376,6 +380,9 @@ class DenseReducer:
         self.path = default_path(handle, params.method) if path is None else path
         if self.path not in PATHS:
             raise InputError(f"path must be one of {', '.join(PATHS)}, got {self.path!r}")
+        if half and S_db is None and S_q is None:
+            raise InputError("storage='half' holds S_db / S_q in half precision, and this run has "
+                             "neither: give S_db or S_q, or use storage='float'")
         if half and self.path != "opencl":
             raise InputError("storage='half' needs path='opencl': the host BLAS of path "
                              f"{self.path!r} reads float32")

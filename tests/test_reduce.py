@@ -163,6 +163,15 @@ def test_plan_table():
     assert lookup_plan("ACC", "", 0, "mul") == Plan(4, 4, 64, False)
     for *_key, plan in PLAN_TABLE:
         assert plan.check() is plan
+    # every row decides some lookup: none is shadowed by the rows above it, none repeats what
+    # a more general row below it gives (the dead per-version rows the table once had)
+    for i, (kind, version, width, method, plan) in enumerate(PLAN_TABLE):
+        key = ("ACC" if kind == "*" else kind, "an unlisted driver" if version == "*" else version,
+               width, "mul" if method == "*" else method)
+        without = PLAN_TABLE[:i] + PLAN_TABLE[i + 1:]
+        assert lookup_plan(*key) == plan
+        if i < len(PLAN_TABLE) - 1:
+            assert lookup_plan(*key, table=without) != plan, f"row {i} changes no lookup"
 
 
 def test_plan_for_device_is_the_table_row(cl_handle):
@@ -294,3 +303,146 @@ def test_reducer_normalises_a_borrowed_shat(cl_handle):
         want = _reference(Sraw.astype(np.float64), S_db, S_q, P, method)
         err = np.abs(num.astype(np.float64) / den - want).max()
         assert err < TOL_STEP, f"{method} {path}: max abs error {err:.3g}"
+
+
+def test_borrowed_shat_is_given_to_the_stepper_constructor(cl_handle):
+    """The borrowed S_hat has no slack: the stepper gets shat_norm when it is built (a reset
+    before anything else reads S on the host), and refuses a mismatched one."""
+    from prcl.optimize import OpenCLStepper
+    from prcl.reduce import borrow_matrix
+    if not cl_handle.is_cpu:
+        pytest.skip("borrowing S is for CPU devices")
+    M, N = 13, 19
+    S, S_db, S_q = random_problem(M, N, seed=3)
+    S32 = (2.0 * S + 1.0).astype(np.float32)
+    lo, scale = float(S32.min()), 1.0 / (float(S32.max()) - float(S32.min()))
+    params = make_params(method="mul")
+    red = DenseReducer(cl_handle, M, N, S_db, S_q, params, shat_norm=(lo, scale))
+    buf = borrow_matrix(cl_handle, S32)
+    assert buf is not None and buf.size == 4 * M * N          # no slack after the caller's data
+    st = OpenCLStepper(cl_handle, buf, red, params, shape=(M, N), shat_norm=(S32, lo, scale))
+    try:
+        st.reset()                                              # the very first call
+        assert np.array_equal(st.read("P"), (S32 - np.float32(lo)) * np.float32(scale))
+    finally:
+        st.close()
+    red = DenseReducer(cl_handle, M, N, S_db, S_q, params)
+    try:
+        for bad in ((S32[:, :-1], lo, scale), (S32.astype(np.float64), lo, scale)):
+            with pytest.raises(InputError, match="shat_norm needs a borrowed S_hat buffer"):
+                OpenCLStepper(cl_handle, borrow_matrix(cl_handle, S32), red, params, shape=(M, N),
+                              shat_norm=bad)
+        with pytest.raises(InputError, match="shat_norm needs a borrowed"):
+            OpenCLStepper(cl_handle, S32, red, params, shat_norm=(S32, lo, scale))
+        with pytest.raises(InputError, match="less than 13 x 20 floats"):
+            OpenCLStepper(cl_handle, borrow_matrix(cl_handle, S32), red, params, shape=(M, N + 1))
+    finally:
+        red.release()
+
+
+GUARD_CHILD = r"""
+import ctypes, mmap, sys
+import numpy as np
+import prcl
+from prcl.device import get_handle
+from prcl.optimize import opencl_stepper
+from prcl.params import make_params
+from prcl.reduce import map_matrix, unmap_matrix
+from prcl.validate import check_inputs
+
+def skip(why):
+    print("SKIP " + why)
+    sys.exit(0)
+
+try:
+    libc = ctypes.CDLL(None, use_errno=True)
+    mprotect = libc.mprotect
+except (OSError, AttributeError):
+    skip("no mprotect")
+PAGE = mmap.PAGESIZE
+keep = []
+
+def guarded(M, N):
+    # an M x N float32 array that ends exactly where a PROT_NONE page begins
+    nbytes = 4 * M * N
+    pages = -(-nbytes // PAGE) + 1
+    buf = mmap.mmap(-1, pages * PAGE)
+    base = ctypes.addressof(ctypes.c_char.from_buffer(buf))
+    if mprotect(ctypes.c_void_p(base + (pages - 1) * PAGE), PAGE, 0) != 0:
+        skip("mprotect failed")
+    keep.append(buf)
+    A = np.frombuffer(buf, dtype=np.float32, count=M * N, offset=(pages - 1) * PAGE - nbytes)
+    return A.reshape(M, N), base + (pages - 1) * PAGE
+
+if sys.argv[1] == "touch":            # the guard is live: reading one byte past the end faults
+    A, end = guarded(5, 7)
+    A[:] = 1.0
+    print("READ", ctypes.string_at(end, 1), flush=True)
+    sys.exit(0)
+
+h = get_handle(None)
+if not h.is_cpu:
+    skip("borrowing S is for CPU devices")
+rng = np.random.default_rng(0)
+for M, N in ((37, 53), (33, 16)):
+    S, end = guarded(M, N)
+    S[:] = 3.0 * rng.random((M, N), dtype=np.float32) - 1.0
+    Sdb, Sq = rng.random((M, M)), rng.random((N, N))
+    Sdb, Sq = Sdb + Sdb.T, Sq + Sq.T
+    params = make_params(method="mul")
+    S_, Sdb_, Sq_, _, _ = check_inputs(S, Sdb, Sq)
+    st = opencl_stepper(S_, Sdb_, Sq_, params)
+    try:
+        if st.shat_norm is None or st.shat_norm[0] is not S_:
+            skip("S was not borrowed")
+        v = map_matrix(h, st.shat, M, N, write=False)
+        aliased = v.__array_interface__["data"][0] == S.__array_interface__["data"][0]
+        unmap_matrix(h, v)
+        if not aliased:
+            skip("the driver copied S (the guard page is not behind the device buffer)")
+        st.reset()                                 # first: before any step
+        st.step(0.5)
+        st.reset()
+        P = st.read("P")
+    finally:
+        st.close()
+    lo, hi = float(S.min()), float(S.max())
+    assert np.array_equal(P, (S - np.float32(lo)) * np.float32(1.0 / (hi - lo)))
+    for method in ("mul", "min"):
+        for path in ("opencl", "blas"):
+            for a, b in ((Sdb, Sq), (Sdb, None), (None, Sq)):
+                r = prcl.optimize(S, a, b, method=method, path=path, max_iter=2, tol=0)
+                ref = prcl.optimize(np.array(S), a, b, method=method, max_iter=2, tol=0,
+                                    backend="numpy")
+                err = np.abs(r.S - ref.S)
+                bad = err.max() > 2e-4 if method == "mul" else np.mean(err > 2e-4) > 2e-3
+                if bad:
+                    print(f"MISMATCH {M}x{N} {method} {path} {a is not None} {b is not None} "
+                          f"{err.max():.3g}")
+                    sys.exit(1)
+print("GUARD-OK", flush=True)
+"""
+
+
+def test_borrowed_shat_is_never_read_past_its_end(cl_handle):
+    """The caller's S ends exactly at a PROT_NONE page (mmap + mprotect): every path, method
+    and side set, reset first, must run without touching it (a read past the end kills the
+    child with SIGSEGV). The child also checks that the guard is live and that the device
+    buffer really is S (PoCL's USE_HOST_PTR); skipped where mmap / mprotect is unavailable."""
+    import os
+    import subprocess
+    import sys
+    if not hasattr(os, "fork") or sys.platform == "win32":
+        pytest.skip("needs POSIX mmap / mprotect")
+    env = dict(os.environ)
+    env["PYTHONWARNINGS"] = "ignore"
+    for mode in ("touch", "run"):
+        p = subprocess.run([sys.executable, "-c", GUARD_CHILD, mode], capture_output=True,
+                           text=True, timeout=600, env=env)
+        if "SKIP " in p.stdout:
+            pytest.skip(p.stdout.split("SKIP ", 1)[1].strip())
+        if mode == "touch":
+            assert p.returncode < 0 and "READ" not in p.stdout, (p.returncode, p.stdout)
+        else:
+            assert p.returncode == 0 and "GUARD-OK" in p.stdout, (p.returncode, p.stdout,
+                                                                   p.stderr[-2000:])

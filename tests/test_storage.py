@@ -181,3 +181,48 @@ def test_cli_storage_half(cl_handle, tmp_path):
     assert abs(ap["half"] - ap["float"]) <= 0.005, ap
     r = runner.invoke(cli, ["optimize", str(src), "--storage", "double", "-o", str(tmp_path / "x.npz")])
     assert r.exit_code == 2 and "double" in r.output and not (tmp_path / "x.npz").exists()
+
+
+def test_half_needs_an_intra_set_matrix(cl_handle, tmp_path):
+    """storage='half' stores S_db / S_q: a dense run with neither is refused (not recorded as
+    half while nothing was stored in half); with one of them it is used and recorded."""
+    S, S_db, S_q = random_problem(11, 13, seed=4)
+    with pytest.raises(InputError, match="storage='half' holds S_db / S_q .* this run has neither"):
+        prcl.optimize(S, storage="half", max_iter=2)
+    with pytest.raises(InputError, match="this run has neither"):
+        prcl.optimize(S.astype(np.float32), storage="half", max_iter=2)   # the borrowed-S route
+    for a, b in ((S_db, None), (None, S_q)):
+        half = prcl.optimize(S, a, b, storage="half", max_iter=3, tol=0.0)
+        full = prcl.optimize(S, a, b, max_iter=3, tol=0.0)
+        assert half.params["storage"] == "half" and full.params["storage"] == "float"
+        assert not np.array_equal(half.S, full.S)           # the half rounding was applied
+    from click.testing import CliRunner
+    from cli.main import cli
+    np.save(tmp_path / "S.npy", S)
+    out = tmp_path / "o.npz"
+    r = CliRunner().invoke(cli, ["optimize", str(tmp_path / "S.npy"), "--storage", "half",
+                                 "-o", str(out)])
+    assert r.exit_code == 1 and "this run has neither" in r.output and "Traceback" not in r.output
+    assert not out.exists()
+
+
+def test_half_is_refused_in_descriptor_mode(cl_handle, tmp_path):
+    """Descriptor mode (low-rank) holds no S_db / S_q: storage='half' is an InputError, not a
+    setting recorded and ignored; mode='dense' builds them and does store them in half."""
+    rng = np.random.default_rng(7)
+    X, Y = rng.random((23, 9)), rng.random((29, 9))
+    with pytest.raises(InputError, match="storage='half' holds S_db / S_q .* descriptor mode"):
+        prcl.optimize_descriptors(X, Y, storage="half", max_iter=2)
+    dense = prcl.optimize_descriptors(X, Y, storage="half", mode="dense", max_iter=3, tol=0.0)
+    low = prcl.optimize_descriptors(X, Y, max_iter=3, tol=0.0)
+    assert dense.params["storage"] == "half" and low.params["storage"] == "float"
+    assert not np.array_equal(dense.S, low.S)
+    from click.testing import CliRunner
+    from cli.main import cli
+    np.save(tmp_path / "X.npy", X)
+    np.save(tmp_path / "Y.npy", Y)
+    out = tmp_path / "o.npz"
+    r = CliRunner().invoke(cli, ["optimize", "--db-desc", str(tmp_path / "X.npy"), "--q-desc",
+                                 str(tmp_path / "Y.npy"), "--storage", "half", "-o", str(out)])
+    assert r.exit_code == 1 and "descriptor mode" in r.output and "Traceback" not in r.output
+    assert not out.exists()
