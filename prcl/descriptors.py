@@ -781,6 +781,9 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
     check_backend(backend, progress)
     if mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if params.storage == "half" and mode == "lowrank" and backend == "opencl":
+        raise InputError("storage='half' holds S_db / S_q in half precision; descriptor mode "
+                         "holds neither (only X_db, X_q): use storage='float', or mode='dense'")
     A, B = _normalized_pair(X_db, X_q)
     M, N = _check_pair(A, B)
     kwargs = params.as_dict()
