@@ -35,8 +35,12 @@ def devices(as_json, env_for):
         if as_json:
             click.echo(json.dumps(env, indent=2))
             return
-        dev = next(d for d in prcl.devices() if d.id == env_for) if ":" in env_for else None
-        name = f"{env_for} ({dev.name}, {dev.platform})" if dev else repr(env_for)
+        dev = next((d for d in prcl.devices() if d.id == env_for), None)
+        if dev is not None:
+            plat = dev.platform.split("  ")[0] + (")" if "  " in dev.platform else "")
+            name = f"{env_for} ({dev.name}, {plat})"
+        else:                          # a name substring
+            name = repr(env_for)
         click.echo(f"# only the OpenCL driver of device {name}; there it is {env['PRCL_DEVICE']}")
         for k, v in env.items():
             click.echo(f"export {k}={shlex.quote(v)}")
