@@ -304,8 +304,9 @@ def w_profile(M, N, d, method, iters, variants, rounds, shapes=True):
     return out
 
 
-def w_full(M, N, d, method, accelerate, max_iter, tol, min_free_gib=17.0):
-    """The full-size case: refuses to start below min_free_gib of MemAvailable."""
+def w_full(M, N, d, method, accelerate, max_iter, tol, min_free_gib=17.0, save=None):
+    """The full-size case: refuses to start below min_free_gib of MemAvailable; ``save``: write
+    the result there (.npy) for the accelerated / plain comparison."""
     from prcl import descriptors as desc
     avail = mem_available() / 2 ** 30
     est = desc.estimate_bytes(M, N, d, method, accelerate)
@@ -315,6 +316,8 @@ def w_full(M, N, d, method, accelerate, max_iter, tol, min_free_gib=17.0):
     info = {"machine_before": machine(), "sgemm_before": sgemm_rate()}
     X_db, X_q, _ = make_descriptors(M, N, d, seed=2)
     r, res = _run_profiled(X_db, X_q, method, max_iter, tol, accelerate)
+    if save:
+        np.save(save, res.S)
     del res
     info.update(r)
     info["sgemm_after"] = sgemm_rate()
@@ -355,7 +358,9 @@ def main():
     ap.add_argument("--full-iters", type=int, default=200, help="max_iter of the full-size mul rows")
     ap.add_argument("--full-min-iters", type=int, default=3,
                     help="max_iter of the full-size min row (its iterations take minutes)")
-    ap.add_argument("--full-plain", action="store_true", help="also the plain mul run at full size")
+    ap.add_argument("--full-plain", action="store_true",
+                    help="also the plain mul run at full size, and the two results compared")
+    ap.add_argument("--save-dir", default="/tmp", help="where --full-plain keeps the two results")
     ap.add_argument("--profile-n", type=int, default=6000, help="M = N of the profile case")
     ap.add_argument("--methods", default="mul,min", help="methods of the profile and full cases")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the profile case")
@@ -518,10 +523,15 @@ def full(n, a):
         runs.append(("mul+seq, plain SPEC", "mul", False, a.full_iters))
     runs.append(("min+seq (plain SPEC; accelerate is mul-only)", "min", False, a.full_min_iters))
     runs = [r for r in runs if r[1] in a.methods.split(",")]
-    rows, profiles = [], []
+    rows, profiles, saved = [], [], {}
     for name, method, acc, iters in runs:
+        save = None
+        if a.full_plain and method == "mul":
+            save = str(Path(a.save_dir) / f"prcl_full_{n}_{'acc' if acc else 'plain'}.npy")
         r = spawn("full", M=n, N=n, d=d, method=method, accelerate=acc, max_iter=iters, tol=1e-4,
-                  min_free_gib=17.0 if n >= 20000 else 2.0)
+                  min_free_gib=17.0 if n >= 20000 else 2.0, save=save)
+        if save and "error" not in r:
+            saved[acc] = (save, r)
         if "error" in r:
             rows.append([name, r["error"]] + [""] * 10)
             continue
@@ -545,6 +555,18 @@ def full(n, a):
     for name, method, r in profiles:
         table(f"phases of '{name}' (s per iteration, mean over the run)", ["phase", "s", "rate"],
               phase_rows(r, n, n, d, method))
+    if len(saved) == 2:             # the accelerated result against SPEC's plain iteration
+        A, B = (np.load(saved[k][0], mmap_mode="r") for k in (True, False))
+        worst = max(float(np.abs(A[i:i + 1024] - B[i:i + 1024]).max()) for i in range(0, n, 1024))
+        dp = saved[False][1]["deltas"]
+        rho = (dp[-1] / dp[-11]) ** 0.1 if len(dp) > 11 else float("nan")
+        print(f"\naccelerated vs plain at {n} x {n}: max abs difference {worst:.2e} "
+              f"(tol 1e-4; plain run's final decay rate {rho:.3f}, tol / (1 - rate) = "
+              f"{1e-4 / (1 - rho):.1e}); iterations {saved[True][1]['iterations']} vs "
+              f"{saved[False][1]['iterations']}")
+        del A, B
+        for k in saved:
+            os.remove(saved[k][0])
 
 if __name__ == "__main__":
     main()

@@ -208,3 +208,18 @@ __kernel void prcl_square(const long n, __global const float *restrict P, __glob
         out[k] = p * p;
     }
 }
+
+/* accelerate=True, `mul`, panel layout: the next iterate h = omega * s + (1 - omega) * h in place
+ * (h: the iterate before p), and its square written over s (the update S = F(P) is not needed
+ * any more, and the num buffer is the compress GEMMs' P^2 scratch until the num GEMM). One pass
+ * instead of prcl_extrapolate and then prcl_square. */
+__kernel void prcl_extrapolate_square(const long n, const float omega, __global float *restrict s,
+                                      __global float *restrict h)
+{
+    const size_t k = get_global_id(0);
+    if (k < (size_t)n) {
+        const float x = omega * s[k] + (1.0f - omega) * h[k];
+        h[k] = x;
+        s[k] = x * x;
+    }
+}

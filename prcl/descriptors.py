@@ -316,10 +316,11 @@ class LowRankReducer:
             self.alpha2 = (db.c_excl * (1.0 - db.g)).astype(f32)
             self.beta2 = (q.c_excl * (1.0 - q.g)).astype(f32)
             if self.square == "opencl":
-                self.k_square = self.h.kernel([KERNEL_FILE], "prcl_square",
-                                              {"PRCL_DV": 1, "PRCL_TILE": 1, "PRCL_FIRST": 1,
-                                               "PRCL_OUT_T": 1})
+                base = {"PRCL_DV": 1, "PRCL_TILE": 1, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
+                self.k_square = self.h.kernel([KERNEL_FILE], "prcl_square", base)
                 self.l_square = self.h.local_size(self.k_square, 64 if self.h.is_cpu else 256)
+                if self.params.accelerate:
+                    self.k_extrap_square = self.h.kernel([KERNEL_FILE], "prcl_extrapolate_square", base)
 
     def vectors(self):
         """(alpha, beta, alpha2, beta2) of the update kernel (None for the unused `min` pair)."""
@@ -352,7 +353,14 @@ class LowRankReducer:
         else:
             np.multiply(Pm, Pm, out=Nm)
 
-    def _call_panel(self, P, num, den):
+    def extrapolate_square(self, omega, S, H):
+        """H = omega S + (1 - omega) H and S = H^2 in one pass (LowRankStepper.extrapolate)."""
+        n, ls = self.M * self.N, self.l_square
+        self.k_extrap_square(self.h.queue, (-(-n // ls) * ls,), (ls,), np.int64(n),
+                             np.float32(omega), S, H)
+        self.h.queue.finish()
+
+    def _call_panel(self, P, num, den, squared=False):
         h = self.h
         M, N = self.M, self.N
         db, q = self.db, self.q
@@ -360,7 +368,7 @@ class LowRankReducer:
         mul = self.method == "mul"
         t = time.perf_counter()
         on_device = mul and self.square == "opencl"
-        if on_device:                                  # P^2 into num, before anything is mapped
+        if on_device and not squared:                  # P^2 into num, before anything is mapped
             self._square(P, num)
             t = self._tick("square", t)
         views = []
@@ -515,10 +523,11 @@ class LowRankReducer:
             device = 4 * (M + N) * (dpad + 1) + 8 * nkeys + 4 * max(1, min(N, key_chunk // M)) * M
         return {"host": host, "device": device}
 
-    def __call__(self, P, shat, num, den):
+    def __call__(self, P, shat, num, den, squared=False):
+        """squared (panel layout, `mul`): num already holds P^2 (prcl_extrapolate_square)."""
         if self.fused:
             self.calls += 1
-            self._call_panel(P, num, den)
+            self._call_panel(P, num, den, squared)
             if self.method != "mul":
                 self._min_side(P, den, "db")
                 self._min_side(P, den, "q")
@@ -651,20 +660,35 @@ def _stepper_class():
                 raise
             self.shat = shat
             self._host_bits = np.zeros(1, dtype=np.int32)
+            # accelerate, mul: the extrapolation waits for the next step, fused with the square
+            self._fused_extrap = bool(params.accelerate and hasattr(reducer, "k_extrap_square"))
+            self._pending = None
 
         @staticmethod
         def nbytes(M, N, accelerate=False, stored_shat=False) -> int:
             return 4 * (M * N + SLACK_FLOATS) * (3 + bool(accelerate) + bool(stored_shat))
 
         def reset(self):
+            self._pending = None
             if self.shat is not None:
                 super().reset()
             else:
                 self.reducer.write_shat(self.P)
 
+        def _materialize(self):
+            """The pending extrapolated iterate into P's buffer (and its square into S)."""
+            if self._pending is not None:
+                t = time.perf_counter()
+                self.reducer.extrapolate_square(self._pending, self.S, self.P)
+                self._pending = None
+                self.reducer._tick("extrapolate", t)
+                return True
+            return False
+
         def step(self, w_seq: float) -> float:
             cl, q = self.h.cl, self.h.queue
-            self.reducer(self.P, self.shat, self.S, self.den)
+            squared = self._materialize()
+            self.reducer(self.P, self.shat, self.S, self.den, squared=squared)
             t = time.perf_counter()
             cl.enqueue_fill_buffer(q, self.delta_bits, np.int32(0), 0, 4)
             width = -(-self.N // self.cols)
@@ -679,10 +703,26 @@ def _stepper_class():
             return float(self._host_bits.view(np.float32)[0])
 
         def extrapolate(self, omega: float):
+            if self._fused_extrap:     # omega S + (1 - omega) H goes into H's buffer at the next step
+                self._pending = float(omega)
+                self.H, self.P = self.P, self.H
+                return
             t = time.perf_counter()
             super().extrapolate(omega)
             self.h.queue.finish()
             self.reducer._tick("extrapolate", t)
+
+        def commit(self):
+            self._materialize()
+            super().commit()
+
+        def load(self, P):
+            self._pending = None
+            super().load(P)
+
+        def read(self, which: str = "P") -> np.ndarray:
+            self._materialize()             # S is scratch after an extrapolation
+            return super().read(which)
 
         def _release_buffers(self):
             super()._release_buffers()

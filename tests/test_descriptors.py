@@ -448,3 +448,22 @@ def test_enhance_and_rank_reduced_inputs_keep_s_hat_stored():
     a = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, enhance="contrast")
     b = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, enhance="contrast", mode="dense")
     assert np.abs(a.S - b.S).max() < 2e-4
+
+
+def test_fused_extrapolation_equals_the_separate_passes():
+    """accelerate=True, mul: omega S + (1 - omega) H and its square in one kernel at the next
+    step (square="opencl") give the iterates of the separate extrapolate and square passes."""
+    Xd, Xq = descriptors(57, 49, 10, seed=26)
+    out = {}
+    try:
+        for square in ("opencl", "numpy"):
+            desc.SQUARE = square
+            trace = []
+            r = prcl.optimize_descriptors(Xd, Xq, accelerate=True, max_iter=12, tol=0.0,
+                                          progress=lambda it, d, w, t=trace: t.append(d))
+            out[square] = (r, trace)
+    finally:
+        desc.SQUARE = "opencl"
+    (a, ta), (b, tb) = out["opencl"], out["numpy"]
+    np.testing.assert_allclose(ta, tb, rtol=1e-5, atol=1e-7)
+    assert np.abs(a.S - b.S).max() < 1e-6 and len(ta) == 12
