@@ -12,6 +12,10 @@ The numpy column is how one would write each baseline in float32 numpy without p
 window sums by cumulative sums, line means by shifted views of a padded matrix, K S K^T as
 shifted adds along each axis (never a dense K), the norms from the band of S_db / S_q.
 "max |diff|" is the largest difference between the two outputs (float32 both).
+
+--precision also prints Delta's largest error against the float64 reference at that size for
+unit descriptors plus an offset (0, 1, 10): dot products far from 0 are large, nearly equal
+sums, which Delta's K cancels (prcl does the row pass and the norms in float64 on the host).
 """
 from __future__ import annotations
 
@@ -164,6 +168,8 @@ def main():
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--d", type=int, default=256, help="descriptor length for delta_descriptors")
     ap.add_argument("--device", default=None)
+    ap.add_argument("--precision", action="store_true",
+                    help="also Delta's error against the float64 reference for offset descriptors")
     args = ap.parse_args()
 
     from gen import make_inputs
@@ -200,7 +206,31 @@ def main():
             diff = float(np.abs(a.astype(np.float64) - b).max())
             print(f"| {name} | {wp:.3f} | {cp:.3f} | {wn:.3f} | {cn:.3f} | {wn / wp:.1f}x | {diff:.1e} |",
                   flush=True)
+        if args.precision:
+            precision(M, N, args.d, h)
     print(f"\nload average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+def precision(M, N, d, h):
+    """Delta's max abs error vs the float64 reference, unit descriptors + offset."""
+    from prcl import baselines, reference
+    print(f"\nDelta, {M} x {N}, d = {d}: max abs error against the float64 reference "
+          "(unit descriptors plus an offset)\n")
+    print("| offset | delta (S, S_db, S_q) | delta_descriptors | plain float32 numpy (dots) |")
+    print("|---|---|---|---|")
+    rng = np.random.default_rng(2)
+    walk = np.cumsum(rng.standard_normal((M + N, d)), axis=0)
+    for off in (0.0, 1.0, 10.0):
+        X = walk + 3.0 * rng.standard_normal(walk.shape)
+        X /= np.linalg.norm(X, axis=1, keepdims=True)
+        X_db, X_q = X[:M] + off, X[M:][::-1] + off
+        want = reference.delta_descriptors(X_db, X_q)
+        S, S_db, S_q = X_db @ X_q.T, X_db @ X_db.T, X_q @ X_q.T
+        errs = [np.abs(f().astype(np.float64) - want).max() for f in (
+            lambda: baselines.delta(S, S_db, S_q, device=h.device),
+            lambda: baselines.delta_descriptors(X_db, X_q, device=h.device),
+            lambda: numpy_delta(S, S_db, S_q))]
+        print(f"| {off:g} | " + " | ".join(f"{e:.1e}" for e in errs) + " |", flush=True)
 
 
 if __name__ == "__main__":

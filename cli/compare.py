@@ -2,7 +2,9 @@
 
 Rows are datasets, columns methods; one table of AP, then R@100P and R@1, the best of each
 row marked with '*', an average row. A method a dataset cannot feed (delta without S_db / S_q
-or descriptors) is skipped for it with a one-line note; a malformed file is a one-line error.
+or descriptors) is skipped for it with a one-line note, and so is a method that fails on it
+(out of device memory, a divergence): the other methods and datasets still run and print; a
+malformed file is a one-line error before any method runs.
 """
 from __future__ import annotations
 
@@ -22,11 +24,11 @@ import numpy as np
 
 import prcl
 from prcl import baselines, io
-from prcl.errors import InputError
+from prcl.errors import InputError, PrclError
 from prcl.validate import as_matrix, min_max_finite
 
 from . import options
-from .eval import evaluate
+from .eval import check_shapes, evaluate
 
 METRICS = ("AP", "R@100P", "R@1")
 METRIC_TITLES = {"AP": "average precision (multi-match, the authors' createPR)",
@@ -71,10 +73,11 @@ def _seqslam(d, dev, progress):
 
 
 def _delta(d, dev, progress):
-    if d.S_db is not None and d.S_q is not None:
-        return baselines.delta(d.S, d.S_db, d.S_q, device=dev), {"from": "S, S_db, S_q"}
+    """From the descriptors where the file has them (Delta's own input), else the dot products."""
     if d.D_db is not None and d.D_q is not None:
         return baselines.delta_descriptors(d.D_db, d.D_q, device=dev), {"from": "D_db, D_q"}
+    if d.S_db is not None and d.S_q is not None:
+        return baselines.delta(d.S, d.S_db, d.S_q, device=dev), {"from": "S, S_db, S_q"}
     raise Skip("needs S_db and S_q (dot products), or descriptors D_db and D_q")
 
 
@@ -147,9 +150,7 @@ def load_dataset(path, name=None) -> Dataset:
     S = _check_matrix(arrays["S"], io.label(path, "S"))
     GThard, GTsoft = io.load_ground_truth(path)
     M, N = S.shape
-    if GThard.shape != (M, N):
-        raise InputError(f"{io.label(path, 'GThard')}: is {GThard.shape[0]} x {GThard.shape[1]} but "
-                         f"S is {M} x {N}")
+    check_shapes(S, io.label(path, "S"), GThard, io.label(path, "GThard"))
     if not GThard.any():
         raise InputError(f"{io.label(path, 'GThard')}: has no true match (precision and recall "
                          "are undefined)")
@@ -375,6 +376,12 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
                     continue
                 except InputError as e:
                     notes.append(f"{m} skipped on {d.name}: {options.cli_words(str(e))}")
+                    continue
+                except (PrclError, MemoryError) as e:     # device memory, divergence, build...
+                    what = options.cli_words(" ".join(str(e).split()))      # one line
+                    if not isinstance(e, PrclError):
+                        what = "out of memory" + (f": {what}" if what else "")
+                    notes.append(f"{m} failed on {d.name}: {what or type(e).__name__}")
                     continue
                 seconds = time.perf_counter() - t0
                 row = evaluate(out, d.GThard, d.GTsoft, ks=(1,))

@@ -139,46 +139,21 @@ __kernel void prcl_affine(const long n, const float lo, const float scale, __glo
 
 /* Delta descriptors (SPEC 7): v_k = +w for k < L/2, -w for k >= L/2 (w = 2/L), c = (L-1)/2,
  * (K x)_t = sum_k v_k x_{t + c - k} over the in-range indices (np.convolve(x, v, "same")).
- * The + taps are the samples t + c - L/2 + 1 .. t + c, the - taps t + c - L + 1 .. t + c - L/2. */
-
-/* Along the rows (the sequence axis of a database-major matrix): T = K X, X is M x N.
- * Used for K_db S (S: M x N) and for K X of descriptors (X: M x d). Global (ceil(N / VEC), M). */
-__kernel void prcl_delta_rows(const int M, const int N, const int L, const float w,
-                              __global const float *restrict X, __global float *restrict T)
-{
-    const int j0 = (int)get_global_id(0) * PRCL_VEC;
-    const int t = (int)get_global_id(1);
-    if (t >= M || j0 >= N)
-        return;
-    const int c = (L - 1) / 2, h = L / 2;
-    const int p0 = max(0, t + c - h + 1), p1 = min(M - 1, t + c);
-    const int n0 = max(0, t + c - L + 1), n1 = min(M - 1, t + c - h);
-#if PRCL_VEC > 1
-    if (j0 + PRCL_VEC <= N) {
-        PRCL_BL_FV sp = (PRCL_BL_FV)(0.0f), sn = (PRCL_BL_FV)(0.0f);
-        for (int r = p0; r <= p1; ++r)
-            sp += PRCL_BL_LOAD(X + (size_t)r * N + j0);
-        for (int r = n0; r <= n1; ++r)
-            sn += PRCL_BL_LOAD(X + (size_t)r * N + j0);
-        PRCL_BL_STORE(w * (sp - sn), T + (size_t)t * N + j0);
-        return;
-    }
-#endif
-    for (int j = j0; j < j0 + PRCL_VEC && j < N; ++j) {
-        float sp = 0.0f, sn = 0.0f;
-        for (int r = p0; r <= p1; ++r)
-            sp += X[(size_t)r * N + j];
-        for (int r = n0; r <= n1; ++r)
-            sn += X[(size_t)r * N + j];
-        T[(size_t)t * N + j] = w * (sp - sn);
-    }
-}
-
-/* Along the columns (the query axis), fused with the cosine: out_iu = (T K_q^T)_iu * inv_db_i *
- * inv_q_u, where inv = 1 / |Delta| (0 for a zero norm, prcl_delta_norms). T is M x N.
+ * The + taps are the samples t + c - L/2 + 1 .. t + c, the - taps t + c - L + 1 .. t + c - L/2.
+ *
+ * The host does the row pass in float64 (prcl.baselines.delta_rows) and the norms
+ * (prcl.baselines.delta_sq_norms): dot products of descriptors far from 0 are large, nearly
+ * equal sums, which K cancels; in float32 that cancellation kept mostly rounding noise. What
+ * is left for the device is the column pass (the query axis), fused with the cosine:
+ * T = K_db S / w - r 1^T (row i minus its mean r_i, so T holds no common part of a row),
+ * out_iu = w ((T K_q^T)_iu / w + r_i n_u) inv_db_i inv_q_u, where n_u = (K_q 1)_u / w is the
+ * in-range + taps minus the in-range - taps of column u (0 inside for even L, so the large
+ * r_i only enters at the borders and for odd L, where |Delta_q,u| is large too), inv_db
+ * = w / |Delta_db| and inv_q = 1 / |Delta_q| (0 for a zero norm). T is M x N.
  * Global (ceil(N / VEC), M). */
 __kernel void prcl_delta_cols(const int M, const int N, const int L, const float w,
-                              __global const float *restrict T, __global const float *restrict inv_db,
+                              __global const float *restrict T, __global const float *restrict r,
+                              __global const float *restrict inv_db,
                               __global const float *restrict inv_q, __global float *restrict out)
 {
     const int u0 = (int)get_global_id(0) * PRCL_VEC;
@@ -187,7 +162,7 @@ __kernel void prcl_delta_cols(const int M, const int N, const int L, const float
         return;
     const int c = (L - 1) / 2, h = L / 2;
     __global const float *restrict row = T + (size_t)i * N;
-    const float a = w * inv_db[i];
+    const float a = w * inv_db[i], ri = r[i];
 #if PRCL_VEC > 1
     if (u0 + c - L + 1 >= 0 && u0 + PRCL_VEC - 1 + c < N) {    /* every window inside */
         PRCL_BL_FV sp = (PRCL_BL_FV)(0.0f), sn = (PRCL_BL_FV)(0.0f);
@@ -195,7 +170,8 @@ __kernel void prcl_delta_cols(const int M, const int N, const int L, const float
             sp += PRCL_BL_LOAD(row + u0 + c - k);
         for (int k = h; k < L; ++k)
             sn += PRCL_BL_LOAD(row + u0 + c - k);
-        PRCL_BL_STORE(a * (sp - sn) * PRCL_BL_LOAD(inv_q + u0), out + (size_t)i * N + u0);
+        const float rn = ri * (float)(2 * h - L);
+        PRCL_BL_STORE(a * ((sp - sn) + rn) * PRCL_BL_LOAD(inv_q + u0), out + (size_t)i * N + u0);
         return;
     }
 #endif
@@ -203,42 +179,13 @@ __kernel void prcl_delta_cols(const int M, const int N, const int L, const float
         const int p0 = max(0, u + c - h + 1), p1 = min(N - 1, u + c);
         const int n0 = max(0, u + c - L + 1), n1 = min(N - 1, u + c - h);
         float sp = 0.0f, sn = 0.0f;
-        for (int r = p0; r <= p1; ++r)
-            sp += row[r];
-        for (int r = n0; r <= n1; ++r)
-            sn += row[r];
-        out[(size_t)i * N + u] = a * (sp - sn) * inv_q[u];
+        for (int q = p0; q <= p1; ++q)
+            sp += row[q];
+        for (int q = n0; q <= n1; ++q)
+            sn += row[q];
+        const int taps = max(p1 - p0 + 1, 0) - max(n1 - n0 + 1, 0);
+        out[(size_t)i * N + u] = a * ((sp - sn) + ri * (float)taps) * inv_q[u];
     }
-}
-
-/* Inverse norms of the Delta descriptors from the raw dot products A = X X^T (n x n):
- * |Delta_i|^2 = (K A K^T)_ii = sum_{k, k'} v_k v_k' A[i + c - k, i + c - k'] over in-range rows,
- * read from the band B (n x (2L - 1)), B[m, e] = A[m, m + e - (L - 1)]: O(n L^2), never A itself.
- * inv_i = 1 / sqrt(|Delta_i|^2), 0 where it is <= 0 (a zero descriptor). Global size (n). */
-__kernel void prcl_delta_norms(const int n, const int L, const float w,
-                               __global const float *restrict B, __global float *restrict inv)
-{
-    const int i = (int)get_global_id(0);
-    if (i >= n)
-        return;
-    const int c = (L - 1) / 2, h = L / 2, width = 2 * L - 1;
-    float sq = 0.0f;
-    for (int k = 0; k < L; ++k) {
-        const int m = i + c - k;
-        if (m < 0 || m >= n)
-            continue;
-        float acc = 0.0f;
-        for (int k2 = 0; k2 < L; ++k2) {
-            const int m2 = i + c - k2;
-            if (m2 < 0 || m2 >= n)
-                continue;
-            const float a = B[(size_t)m * width + (m2 - m + L - 1)];
-            acc += (k2 < h) ? a : -a;
-        }
-        sq += (k < h) ? acc : -acc;
-    }
-    sq *= w * w;
-    inv[i] = sq > 0.0f ? 1.0f / sqrt(sq) : 0.0f;
 }
 
 #ifdef PRCL_SEQ_LEN

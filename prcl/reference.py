@@ -147,28 +147,36 @@ class ReferenceStepper:
 
 # --- SPEC 7: sequence baselines ---
 # Straight from SPEC.md section 7, in float64, written for clarity (explicit windows, the
-# explicit K matrix); prcl/baselines.py computes the same on the device.
+# explicit K matrix); prcl/baselines.py computes the same on the device (Delta partly on the
+# host in float64).
 
 
-def contrast_enhance(S, R: int = 10) -> np.ndarray:
-    """SPEC 7, SeqSLAM steps 1-2: D = 1 - norm(S); per column, DD_ij = (D_ij - mean) / std
-    over rows max(0, i - R//2) .. min(M - 1, i + R//2) (sample std, ddof = 1); DD_ij = 0 where
-    that std is 0 or the window has one row; then DD - min(DD). For odd R the half window is
+def window_zscore(D, R: int = 10) -> np.ndarray:
+    """SPEC 7, SeqSLAM step 2 before the global shift: per column j,
+    (D_ij - mean) / std over rows max(0, i - R//2) .. min(M - 1, i + R//2) (sample std,
+    ddof = 1); 0 where that std is 0 or the window has one row. For odd R the half window is
     R // 2 (R rows). "std is 0" is decided exactly (every value of the window equal): np.std
     of a constant float64 window is not always exactly 0 (its mean rounds)."""
-    D = 1.0 - normalize(S, "S")
+    D = np.asarray(D, dtype=np.float64)
     M, N = D.shape
     h = R // 2
-    DD = np.zeros((M, N))
+    Z = np.zeros((M, N))
     for i in range(M):
         lo, hi = max(0, i - h), min(M - 1, i + h)
         v = D[lo:hi + 1]                          # up to R + 1 rows, cut at the borders
         if v.shape[0] < 2:
-            continue                              # one row: DD = 0
+            continue                              # one row: 0
         constant = np.all(v == v[0], axis=0)      # std 0
         mean = v.mean(axis=0)
         std = np.where(constant, 1.0, v.std(axis=0, ddof=1))
-        DD[i] = np.where(constant, 0.0, (D[i] - mean) / std)
+        Z[i] = np.where(constant, 0.0, (D[i] - mean) / std)
+    return Z
+
+
+def contrast_enhance(S, R: int = 10) -> np.ndarray:
+    """SPEC 7, SeqSLAM steps 1-2: D = 1 - norm(S); DD = the local z-score of D along the
+    database axis (:func:`window_zscore`); then DD - min(DD)."""
+    DD = window_zscore(1.0 - normalize(S, "S"), R)
     return DD - DD.min()
 
 
@@ -274,15 +282,7 @@ def local_zscore(s, R: int = 10) -> np.ndarray:
     -DD_i = (s_i - mean) / std over rows max(0, i - R//2) .. min(M - 1, i + R//2) (ddof = 1;
     0 where the window is constant or has one row). -DD does not depend on how s was
     normalised (an affine map with positive slope), so it is column-local."""
-    s = np.asarray(s, dtype=np.float64)
-    M, h = s.shape[0], R // 2
-    out = np.zeros(M)
-    for i in range(M):
-        v = s[max(0, i - h):min(M - 1, i + h) + 1]
-        if v.shape[0] < 2 or np.all(v == v[0]):
-            continue
-        out[i] = (s[i] - v.mean()) / v.std(ddof=1)
-    return out
+    return window_zscore(np.asarray(s, dtype=np.float64)[:, None], R)[:, 0]
 
 
 class _RunningRange:

@@ -79,15 +79,16 @@ def min_max_finite(A: np.ndarray, name: str):
     return lo, hi
 
 
-def normalization(A: np.ndarray, name: str, normalize: bool):
+def normalization(A: np.ndarray, name: str, normalize: bool, purpose: str | None = None):
     """SPEC 1: (lo, scale) with norm(A) = (A - lo) * scale, or (0, None) without normalisation;
-    checks the values on the way (non-finite, constant)."""
+    checks the values on the way (non-finite, constant; purpose: what needs norm(A), for the
+    message)."""
     lo, hi = min_max_finite(A, name)
     if not normalize:
         return 0.0, None
     if hi == lo:
         raise InputError(f"{name} is constant (every value is {lo:g}): it cannot be "
-                         "min-max normalised")
+                         "min-max normalised" + (f" ({purpose} needs norm({name}))" if purpose else ""))
     return lo, 1.0 / (hi - lo)
 
 
@@ -112,6 +113,15 @@ def normalized_float32(A: np.ndarray, name: str, normalize: bool) -> np.ndarray:
     return out
 
 
+def check_square(A, name: str, n: int, side: str, shape) -> np.ndarray:
+    """A as a matrix (as_matrix), which must be n x n: side is "M x M" or "N x N", shape S's."""
+    A = as_matrix(A, name)
+    if A.shape != (n, n):
+        raise InputError(f"{name} must be {side} = {n} x {n} (S is {shape[0]} x {shape[1]}), got "
+                         f"{A.shape[0]} x {A.shape[1]}")
+    return A
+
+
 def check_inputs(S, S_db, S_q):
     """Shapes and dtypes of the three inputs; returns the arrays (unconverted) and M, N."""
     S = as_matrix(S, "S")
@@ -120,10 +130,7 @@ def check_inputs(S, S_db, S_q):
     for A, name, n, side, images, letter in ((S_db, "S_db", M, "M x M", "database", "M"),
                                               (S_q, "S_q", N, "N x N", "query", "N")):
         if A is not None:
-            A = as_matrix(A, name)
-            if A.shape != (n, n):
-                raise InputError(f"{name} must be {side} = {n} x {n} (S is {M} x {N}), got "
-                                 f"{A.shape[0]} x {A.shape[1]}")
+            A = check_square(A, name, n, side, S.shape)
             if n < 2:
                 raise InputError(f"{name} needs {letter} >= 2 {images} images (its factors divide by "
                                  f"{letter} - 1); S has {letter} = {n}: pass {name}=None")

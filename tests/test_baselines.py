@@ -63,8 +63,8 @@ def test_delta_matches_reference(cl_handle, M, N, L):
     X_db, X_q = descriptors(M, N, seed=M + N)
     S, S_db, S_q = dots(X_db, X_q)
     want = reference.delta(S, S_db, S_q, L)
-    close(baselines.delta(S, S_db, S_q, L=L), want, tol=1e-4)
-    close(baselines.delta_descriptors(X_db, X_q, L=L), want, tol=2e-5)
+    close(baselines.delta(S, S_db, S_q, L=L), want)
+    close(baselines.delta_descriptors(X_db, X_q, L=L), want)
 
 
 @pytest.mark.parametrize("M,N", [(37, 53), (7, 9), (129, 130)])
@@ -76,7 +76,7 @@ def test_ties_match_reference(cl_handle, M, N):
     X_db = np.random.default_rng(6).integers(-1, 2, (M, 4)).astype(np.float32)
     X_q = np.random.default_rng(7).integers(-1, 2, (N, 4)).astype(np.float32)
     close(baselines.delta_descriptors(X_db, X_q), reference.delta_descriptors(X_db, X_q))
-    close(baselines.delta(*dots(X_db, X_q)), reference.delta(*dots(X_db, X_q)), tol=1e-4)
+    close(baselines.delta(*dots(X_db, X_q)), reference.delta(*dots(X_db, X_q)))
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int32])
@@ -212,7 +212,7 @@ def test_delta_from_dot_products_equals_delta_from_descriptors(backend, M, N):
     X_db, X_q = descriptors(M, N, d=5, seed=3)      # not normalised: offset 2, varying norms
     a = baselines.delta(*dots(X_db, X_q), backend=backend)
     b = baselines.delta_descriptors(X_db, X_q, backend=backend)
-    np.testing.assert_allclose(a, b, atol=1e-4 if backend == "opencl" else 1e-6)
+    np.testing.assert_allclose(a, b, atol=TOL if backend == "opencl" else 1e-6)
 
 
 def test_delta_L1_is_the_cosine_of_the_descriptors(backend):
@@ -244,6 +244,73 @@ def test_delta_is_scale_free(backend):
     assert np.abs(a).max() <= 1.0 + 1e-5
 
 
+def offset_descriptors(kind, seed=0):
+    """Descriptors whose dot products are large, nearly equal sums (what broke Delta from dot
+    products in float32): Nordland's pixel descriptors L2-normalised plus an offset, frames
+    that barely change (x0 + 1e-3 noise), and the same with a slow drift."""
+    rng = np.random.default_rng(seed)
+    if kind.startswith("nordland"):
+        d = load_dataset("nordland357_spring__winter")
+        X_db, X_q = (np.asarray(d[k], dtype=np.float64) for k in ("D_db", "D_q"))
+        X_db, X_q = (X / np.linalg.norm(X, axis=1, keepdims=True) for X in (X_db, X_q))
+        off = float(kind.split("+")[1])
+        return X_db + off, X_q + off
+    x0 = rng.standard_normal(64)
+    x0 /= np.linalg.norm(x0)
+    M, N = 131, 97
+    if kind == "stationary":
+        return x0 + 1e-3 * rng.standard_normal((M, 64)), x0 + 1e-3 * rng.standard_normal((N, 64))
+    drift = np.linspace(0.0, 1e-2, M)[:, None] * rng.standard_normal(64)
+    return (x0 + drift + 1e-4 * rng.standard_normal((M, 64)),
+            x0 + drift[::-1][:N] + 1e-4 * rng.standard_normal((N, 64)))
+
+
+@pytest.mark.parametrize("kind", ["nordland+1", "nordland+10", "stationary", "stationary+drift"])
+@pytest.mark.parametrize("L", [16, 15, 40])
+def test_delta_keeps_its_precision_for_offset_and_stationary_descriptors(cl_handle, kind, L):
+    """Before the row pass and the norms moved to float64 on the host, K S K^T of the float32
+    S lost 1.3e-3 (offset 1), 0.14 (offset 10), 1.2e-2 (stationary) and everything
+    (stationary with drift: norms rounded to <= 0) against the reference; descriptors lost up
+    to 2e-4. Odd L and L > N exercise the exactly added-back row means (K_q 1 != 0)."""
+    X_db, X_q = offset_descriptors(kind)
+    S, S_db, S_q = dots(X_db, X_q)
+    want = reference.delta(S, S_db, S_q, L)
+    for got in (baselines.delta(S, S_db, S_q, L=L), baselines.delta_descriptors(X_db, X_q, L=L)):
+        close(got, want)
+        assert np.all((got != 0) == (want != 0))          # no norm rounded to 0
+    if kind == "stationary+drift":     # the GPU code path (copied upload, one column per item)
+        import unittest.mock
+
+        class NotCPU:
+            is_cpu = False
+
+            def __getattr__(self, name):
+                return getattr(cl_handle, name)
+
+        with unittest.mock.patch.object(baselines, "_handle", lambda device: NotCPU()):
+            close(baselines.delta(S, S_db, S_q, L=L), want)
+
+
+@pytest.mark.parametrize("n,m", [(1, 3), (7, 5), (16, 4), (17, 6), (40, 3), (101, 2)])
+@pytest.mark.parametrize("L", [1, 4, 15, 16, 40])
+@pytest.mark.parametrize("block_bytes", [1, 8 * 6 * 5, 1 << 20])     # 1 row, a few, all
+def test_delta_rows_and_norms_are_K_in_float64(n, m, L, block_bytes):
+    rng = np.random.default_rng(n * 100 + m + L)
+    X = 1e3 + rng.standard_normal((n, m))
+    K = reference.delta_matrix(n, L)
+    want = K @ X / (2.0 / L)
+    got, r = baselines.delta_rows(X, L, block_bytes=block_bytes)
+    assert r is None and got.dtype == np.float64
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    got, r = baselines.delta_rows(X.astype(np.float32), L, out=np.empty((n, m), np.float32),
+                                  centre=True, block_bytes=block_bytes)
+    want32 = K @ X.astype(np.float32).astype(np.float64) / (2.0 / L)
+    np.testing.assert_allclose(r, want32.mean(axis=1), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(got, want32 - r[:, None], rtol=1e-6, atol=1e-9)   # one rounding
+    A = X @ X.T
+    np.testing.assert_allclose(baselines.delta_sq_norms(A, L), np.diag(K @ A @ K.T), rtol=1e-9, atol=1e-6)
+
+
 # --- device building blocks ---------------------------------------------------------------------
 
 @pytest.mark.parametrize("n", [1, 7, 8, 9, 4095, 4097, 100003])
@@ -272,7 +339,7 @@ def test_scalar_kernel_forms_match_reference(cl_handle, monkeypatch, M, N):
     close(baselines.seqslam(S), reference.seqslam(S))
     close(baselines.diagonal(S), reference.diagonal(S), tol=2e-6)
     X_db, X_q = descriptors(M, N, seed=1)
-    close(baselines.delta(*dots(X_db, X_q)), reference.delta(*dots(X_db, X_q)), tol=1e-4)
+    close(baselines.delta(*dots(X_db, X_q)), reference.delta(*dots(X_db, X_q)))
     close(baselines.delta_descriptors(X_db, X_q), reference.delta_descriptors(X_db, X_q))
 
 
@@ -356,7 +423,10 @@ def test_enhance_of_a_one_row_matrix_is_a_clear_error(backend):
     (lambda: baselines.seqslam(np.random.rand(5, 6), L=4), r"L must be odd"),
     (lambda: baselines.seqslam(np.random.rand(5, 6), L=2.5), r"L must be an integer"),
     (lambda: baselines.seqslam(np.random.rand(5, 6), R=0), r"R must be >= 1, got 0"),
-    (lambda: baselines.seqslam(np.random.rand(5, 6), R=True), r"R must be an integer"),
+    (lambda: baselines.seqslam(np.random.rand(5, 6), R=True), r"R must be a number, got True"),
+    (lambda: baselines.seqslam(np.random.rand(5, 6), R=2.5), r"R must be an integer, got 2.5"),
+    (lambda: baselines.delta_descriptors(np.random.rand(5, 3), np.random.rand(6, 3), L="16"),
+     r"L must be a number, got '16'"),
     (lambda: baselines.diagonal(np.random.rand(5, 6), L=-1), r"L must be >= 1"),
     (lambda: baselines.delta(np.random.rand(5, 6), np.eye(5), np.eye(6), L=0), r"L must be >= 1"),
     (lambda: baselines.delta(np.random.rand(5, 6), np.eye(6), np.eye(6)),

@@ -128,11 +128,59 @@ def test_delta_from_descriptors_when_there_is_no_S_db(data):
     r = run("compare", paths["c"], "--methods", "delta,raw", "--json")
     res = json.loads(r.stdout)["datasets"][0]["results"]
     c = d["c"]
-    assert res["delta"]["AP"] == pytest.approx(ap(baselines.delta_descriptors(c["D_db"], c["D_q"]), c), abs=1e-12)
+    from_descriptors = baselines.delta_descriptors(c["D_db"], c["D_q"])
+    assert res["delta"]["AP"] == pytest.approx(ap(from_descriptors, c), abs=1e-12)
     assert res["delta"]["from"] == "D_db, D_q"
-    # and it is the same Delta as from the dot products
-    assert res["delta"]["AP"] == pytest.approx(
-        ap(baselines.delta(c["D_db"] @ c["D_q"].T, c["D_db"] @ c["D_db"].T, c["D_q"] @ c["D_q"].T), c), abs=0.01)
+    # and it is the same Delta as from the dot products, entry by entry
+    from_dots = baselines.delta(c["D_db"] @ c["D_q"].T, c["D_db"] @ c["D_db"].T, c["D_q"] @ c["D_q"].T)
+    np.testing.assert_allclose(from_descriptors, from_dots, rtol=0, atol=2e-6)
+
+
+def test_delta_prefers_the_descriptors(data, tmp_path):
+    """A file with both D_db / D_q and S_db / S_q: Delta runs on the descriptors (its own
+    input); the dot products S_db, S_q are then not used by it (here: deliberately wrong)."""
+    _, d = data
+    c = d["c"]
+    np.savez(tmp_path / "both.npz", S=c["S"], GThard=c["GThard"], GTsoft=c["GTsoft"], D_db=c["D_db"],
+             D_q=c["D_q"], S_db=np.eye(22), S_q=np.eye(22))
+    res = json.loads(run("compare", tmp_path / "both.npz", "--methods", "delta", "--json").stdout)
+    res = res["datasets"][0]["results"]["delta"]
+    assert res["from"] == "D_db, D_q"
+    assert res["AP"] == pytest.approx(ap(baselines.delta_descriptors(c["D_db"], c["D_q"]), c), abs=1e-12)
+    assert res["AP"] != pytest.approx(ap(baselines.delta(c["S"], np.eye(22), np.eye(22)), c), abs=1e-3)
+
+
+@pytest.mark.parametrize("error", [prcl.DeviceMemoryError("S needs 9.0 GiB of device memory;\n"
+                                                          "the device has 8.0 GiB"),
+                                   prcl.DivergenceError("ICM diverged at w_seq = 0"),
+                                   MemoryError()])
+def test_a_method_that_fails_on_one_dataset_is_a_note(data, tmp_path, monkeypatch, error):
+    """One method failing on one dataset (device memory, a divergence) does not abort the
+    run: every other number, the tables, the CSV and a one-line note still come out."""
+    paths, d = data
+    func, text = METHODS["seqslam"]
+
+    def failing(ds, dev, progress):
+        if ds.name == "a":
+            raise error
+        return func(ds, dev, progress)
+
+    monkeypatch.setitem(METHODS, "seqslam", (failing, text))
+    out = tmp_path / "t.csv"
+    r = run("compare", paths["a"], paths["b"], "--methods", "raw,seqslam", "--csv", out)
+    _, rows = table_rows(r.stdout, "AP")
+    assert rows["a"]["seqslam"] == "-"
+    assert rows["b"]["seqslam"].rstrip("*") == f"{ap(baselines.seqslam(d['b']['S']), d['b']):.3f}"
+    assert rows["a"]["raw"].rstrip("*") == f"{ap(d['a']['S'], d['a']):.3f}"
+    want = {prcl.DeviceMemoryError: "S needs 9.0 GiB of device memory; the device has 8.0 GiB",
+            prcl.DivergenceError: "ICM diverged at w_seq = 0", MemoryError: "out of memory"}[type(error)]
+    notes = [l for l in r.stdout.splitlines() if l.startswith("note: seqslam")]
+    assert notes == [f"note: seqslam failed on a: {want}"]
+    assert "note: the average of seqslam is over the datasets it ran on" in r.stdout
+    assert [l.split(",")[:2] for l in out.read_text().splitlines()[1:]] == \
+        [["a", "raw"], ["b", "raw"], ["b", "seqslam"]]
+    r = run("compare", paths["a"], "--methods", "seqslam,raw", "--json")
+    assert json.loads(r.stdout)["notes"] == [f"seqslam failed on a: {want}"]
 
 
 def test_json_carries_numbers_seconds_and_notes(data):
@@ -195,7 +243,11 @@ def test_bad_files_are_one_line_errors_naming_them(data, tmp_path):
     fails(1, r"nogt\.npz: no array named 'GThard' \(keys present: S\); a dataset needs S and GThard",
           "compare", tmp_path / "nogt.npz")
     np.savez(tmp_path / "shape.npz", S=a["S"], GThard=a["GThard"].T)
-    fails(1, r"shape\.npz\[GThard\]: is 30 x 24 but S is 24 x 30", "compare", tmp_path / "shape.npz")
+    fails(1, r"shape\.npz\[S\]: is 24 x 30 but the ground truth \S*shape\.npz\[GThard\] is 30 x 24 "
+          r"\(transposed\? rows must be database images\)", "compare", tmp_path / "shape.npz")
+    np.savez(tmp_path / "shape2.npz", S=a["S"], GThard=a["GThard"][:20])
+    r = fails(1, r"shape2\.npz\[S\]: is 24 x 30 but the ground truth \S*shape2\.npz\[GThard\] is 20 x 30$",
+              "compare", tmp_path / "shape2.npz")
     S = a["S"].copy()
     S[3, 4] = np.nan
     np.savez(tmp_path / "nan.npz", S=S, GThard=a["GThard"])
