@@ -318,6 +318,9 @@ def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_lo
                          seq_target=seq_target, causal=causal, L=L, enhance=enhance,
                          on_stall=on_stall, storage=storage, accelerate=accelerate)
     check_backend(backend, progress, path)
+    if backend == "numpy" and params.storage == "half":
+        raise InputError("storage='half' is how the OpenCL device holds S_db / S_q; the numpy "
+                         "backend (the float64 reference) has no half storage")
     S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
     t0 = time.perf_counter()
     for A, name in ((S_db, "S_db"), (S_q, "S_q")):

@@ -125,3 +125,10 @@ def test_any_real_dtype_in_float32_out(backend, dtype):
 def test_lists_are_accepted(backend):
     r = prcl.optimize([[0.1, 0.9], [0.8, 0.2]], [[1, 0.2], [0.2, 1]], max_iter=2, backend=backend)
     assert r.S.shape == (2, 2)
+
+
+def test_half_storage_is_a_device_option():
+    S, S_db, S_q = random_problem(6, 7, seed=1)
+    with pytest.raises(InputError, match=r"storage='half' is how the OpenCL device holds S_db / S_q; "
+                                         r"the numpy backend"):
+        prcl.optimize(S, S_db, S_q, storage="half", backend="numpy")
