@@ -147,11 +147,22 @@ def similarity_matrix(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarr
 
 
 def reduce_rank(X: np.ndarray) -> np.ndarray:
-    """An n x n factor R^T with R^T R = X X^T exactly (X^T = Q R, reduced QR in float64).
+    """An n x n factor F with F F^T = X X^T (float64: the Cholesky factor of the Gram matrix,
+    or, where that is not positive definite, R^T of the reduced QR X^T = Q R).
 
     Only the Gram matrix of a side enters the per-iteration sums, so a side with more
-    dimensions than images (d > n) can run on n dimensions: every product costs n / d less."""
-    _, R = np.linalg.qr(X.astype(np.float64).T, mode="reduced")
+    dimensions than images (d > n) can run on n dimensions: every product costs n / d less.
+    (Cholesky first: LAPACK's tall QR of X^T took 1-5 s for 2048 x 300 with two OpenBLAS threads
+    on the loaded 2-core machine, 0.1 s single-threaded; the Gram matrix and its Cholesky
+    factor take milliseconds.)"""
+    X64 = X.astype(np.float64)
+    try:
+        F = np.linalg.cholesky(X64 @ X64.T)
+        if np.isfinite(F).all():
+            return np.ascontiguousarray(F, dtype=np.float32)
+    except np.linalg.LinAlgError:
+        pass
+    _, R = np.linalg.qr(X64.T, mode="reduced")
     return np.ascontiguousarray(R.T, dtype=np.float32)
 
 

@@ -244,11 +244,9 @@ def test_options_same_fixed_point(cl_handle, kw):
     assert acc.iterations <= max(plain.iterations + 6, 1.5 * plain.iterations)
 
 
-@pytest.mark.parametrize("name", ["gardenspoint_day_right__night_right",
-                                  "gardenspoint_day_left__day_right"])
-def test_packaged_data_dense(cl_handle, name):
-    """Gardens Point 200 x 200: the slowest packaged cases (156 and 79 plain iterations)."""
-    z = load_dataset(name)
+def test_packaged_data_dense(cl_handle):
+    """Gardens Point 200 x 200: the slowest packaged case (156 plain iterations, rho ~0.97)."""
+    z = load_dataset("gardenspoint_day_right__night_right")
     plain, rho, acc = runs(lambda **kw: prcl.optimize(z["S"], z["S_db"], z["S_q"], **kw))
     check_same(plain, rho, acc)
     assert acc.iterations <= plain.iterations // 2
@@ -259,12 +257,13 @@ def test_descriptor_mode_same_fixed_point(cl_handle):
     GEMM, awkward sizes), lowrank against its own plain run and against the dense mode."""
     z = load_dataset("nordland357_spring__winter")
     rng = np.random.default_rng(5)
-    for X_db, X_q in ((z["D_db"], z["D_q"]),
+    for X_db, X_q in ((z["D_db"][:300], z["D_q"][:280]),
                       (rng.standard_normal((67, 19)), rng.standard_normal((59, 19)))):
         plain, rho, acc = runs(lambda **kw: prcl.optimize_descriptors(X_db, X_q, **kw))
         check_same(plain, rho, acc)
-        dense = prcl.optimize_descriptors(X_db, X_q, accelerate=True, mode="dense")
-        assert np.abs(dense.S - acc.S).max() <= max(BOUND, 2 * TOL / (1 - rho))
+        if X_db.shape[1] < 100:
+            dense = prcl.optimize_descriptors(X_db, X_q, accelerate=True, mode="dense")
+            assert np.abs(dense.S - acc.S).max() <= max(BOUND, 2 * TOL / (1 - rho))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -467,3 +467,13 @@ def test_fused_extrapolation_equals_the_separate_passes():
     (a, ta), (b, tb) = out["opencl"], out["numpy"]
     np.testing.assert_allclose(ta, tb, rtol=1e-5, atol=1e-7)
     assert np.abs(a.S - b.S).max() < 1e-6 and len(ta) == 12
+
+
+def test_reduce_rank_rank_deficient_falls_back_to_qr():
+    """Duplicated descriptors: the Gram matrix is singular (no Cholesky factor); the QR factor
+    still reproduces it."""
+    Xd, _ = descriptors(10, 2, 30, seed=27)
+    A = unit(np.vstack([Xd, Xd[:3]]))
+    R = desc.reduce_rank(A)
+    assert R.shape == (13, 13)
+    np.testing.assert_allclose(R @ R.T, A @ A.T, atol=1e-6)
