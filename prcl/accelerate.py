@@ -28,6 +28,11 @@ S = F(P) of the current iterate and delta = max |S - P|; the run stops, as in SP
 first delta < tol and returns that S. Only the iterate the next update starts from differs.
 prcl.optimize.run_icm owns the loop (and redoes an attempt plainly if it diverges while
 accelerated, so SPEC's backoff decisions are taken on SPEC's own iterates).
+
+"The same result" holds where the plain run converges within max_iter: both results are then
+within tol / (1 - rho) of the fixed point (tests/test_accelerate.py). Where the plain run runs
+out of budget, the accelerated one may converge instead (and, with on_stall="backoff", keep a
+w_seq that the plain run would have backed off).
 """
 from __future__ import annotations
 
