@@ -35,8 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -44,42 +42,10 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from common import cpu_isa, cpu_model, cpu_seconds as _cpu, peak_rss_mb as _rss_mb  # noqa: E402
 ROOT = HERE.parent
 DEFAULT_SIZES = "500,1000,2133x2253"
-
-
-def _rss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def _cpu():
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-def cpu_model():
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "?"
-
-
-def cpu_isa():
-    """The widest x86 vector extension the kernel reports (the model name is often generic
-    under a hypervisor)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((ln.split(":", 1)[1].split() for ln in f if ln.startswith("flags")), [])
-    except OSError:
-        return "?"
-    for isa in ("avx512f", "avx2", "avx", "sse4_2"):
-        if isa in flags:
-            return isa.upper()
-    return "?"
 
 
 def _inputs(M, N, seed, folder=None):

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import resource
 import sys
 import time
 from pathlib import Path
@@ -32,6 +30,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
+from common import cpu_model, cpu_seconds  # noqa: E402
 
 from prcl.seqlines import line_offsets  # noqa: E402
 
@@ -135,11 +134,6 @@ def numpy_delta_descriptors(X_db, X_q, L=16):
 
 # ------------------------------------------------------------------------------ timing
 
-def cpu_seconds():
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
 def timed(f, repeat):
     out = f()                                    # warm: builds, caches, first-touch
     best = (float("inf"), 0.0)
@@ -150,16 +144,6 @@ def timed(f, repeat):
         if w < best[0]:
             best = (w, cpu_seconds() - c)
     return best, out
-
-
-def cpu_model():
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "?"
 
 
 def main():

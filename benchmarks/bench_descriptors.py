@@ -32,6 +32,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+from common import cpu_isa, cpu_model, cpu_seconds  # noqa: E402
 
 
 def make_descriptors(M, N, d, seed=0):
@@ -81,27 +82,11 @@ def timed_run(fn):
     return res, max(setup, 0.0), per, t1 - t0
 
 
-def cpu_seconds():
-    ru = resource.getrusage(resource.RUSAGE_SELF)
-    return ru.ru_utime + ru.ru_stime
-
-
-def cpu_model():
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "?"
-
-
 def machine():
     """CPU model, core count, OpenCL platform + device, load average, MemAvailable."""
     from prcl.device import get_handle
     h = get_handle()
-    return (f"{cpu_model()}, {os.cpu_count()} cores; {h.description} "
+    return (f"{cpu_model()} ({cpu_isa()}), {os.cpu_count()} cores; {h.description} "
             f"({h.device.platform.version}); load {', '.join(f'{x:.2f}' for x in os.getloadavg())}; "
             f"MemAvailable {mem_available() / 2 ** 30:.1f} GiB")
 
@@ -166,7 +151,7 @@ def shape_rates(M, N, d, reps=2):
     r = {"compress Xa^T P": 2 * M * N * K / best(lambda: np.matmul(Xa.T, P, out=Z)) / 1e9,
          "compress P Xq": 2 * M * N * K / best(lambda: np.matmul(P, Xq, out=Y)) / 1e9,
          "expand L R": 4 * M * N * K / best(lambda: np.matmul(L, R, out=out)) / 1e9}
-    del out
+    out = None                                  # frees the M x N array before PP
     PP = np.empty((2 * M, N), dtype=np.float32)
     PP[:M] = P
     np.multiply(P, P, out=PP[M:])
@@ -371,8 +356,6 @@ def main():
         print(json.dumps(WORKERS[a.worker](**json.loads(a.args))))
         return
     cases = a.cases.split(",")
-    import prcl
-    from prcl.device import get_handle
     print(f"machine: {machine()}")
     eq_n, big_n, full_n = (300, 1500, 3000) if a.quick else (2000, 10000, 27600)
 

@@ -17,9 +17,6 @@ line prints the load average; the machine is shared, so compare rows of one run 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-import resource
 import sys
 import time
 from pathlib import Path
@@ -29,40 +26,16 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
+from common import cpu_seconds, load, machine_line, rss_mb  # noqa: E402
 
 import prcl                                    # noqa: E402
 from prcl import metrics                       # noqa: E402
 from prcl.io import packaged_datasets, packaged_path   # noqa: E402
 
 
-def cpu_seconds() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-def rss_mb() -> float:
-    """Current resident set (VmRSS), MB."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
 def machine() -> str:
-    cpu = platform.processor() or "?"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
     from prcl.device import get_handle
-    h = get_handle(None)
-    return f"CPU {cpu} x {os.cpu_count()}; device {h.description}"
-
-
-def load() -> str:
-    return "load %.2f %.2f %.2f" % os.getloadavg()
+    return f"CPU {machine_line()}; device {get_handle(None).description}"
 
 
 def table(header, rows):
@@ -127,6 +100,7 @@ CHOICES = [
     ("q_count=200", {"q_count": 200}),
     ("q_count=1000", {"q_count": 1000}),
     ("s_range, q_range = batch's (oracle)", {"oracle": True}),
+    ("running S range (s_adapt='running')", {"s_adapt": "running"}),
     ("warm-up budget max_iter=200", {"max_iter": 200}),
     ("no S_q", {"no_q": True}),
 ]
@@ -142,7 +116,7 @@ def choices(methods=("mul", "min"), only=None):
             if only and label not in only:
                 continue
             aps = []
-            t0, c0 = time.perf_counter(), cpu_seconds()
+            t0 = time.perf_counter()
             for n in names:
                 d = data[n]
                 k = dict(kw)
@@ -170,35 +144,36 @@ def synthetic(M, N, seed=0):
     return S, S_db, S_q
 
 
-def latency(M=2133, N=600, methods=("mul", "min"), paths=None, repeats=1):
+def latency(M=2133, N=600, methods=("mul", "min"), repeats=1):
+    """Per-query latency after the warm-up; the constructor (every kernel is built there, the
+    database uploaded) and the warm-up queries are reported in their own columns."""
     print(f"## Latency per query at M = {M} (synthetic, benchmarks/gen.py), lag 5, N = {N}\n")
     print(machine(), "|", load(), "\n")
     S, S_db, S_q = synthetic(M, N)
     rows = []
     for m in methods:
-        for path in [p for p in (paths or ["opencl", "blas"]) if m == "mul" or p != "blas"]:
-            for rep in range(repeats):
-                on = prcl.Online(S_db, method=m, lag=5, path=path)
-                W, warm = on.plan.window, on.plan.warmup
-                c0 = cpu_seconds()
-                t0 = time.perf_counter()
-                for t in range(N):
-                    on.add(S[:, t], S_q[t, max(0, t - W + 1):t])
-                wall = time.perf_counter() - t0
-                cpu = cpu_seconds() - c0
-                skip = max(warm, 1)                 # the first query builds nothing, but warms caches
-                lat = np.asarray(on.latency[skip:]) * 1e3
-                ws = np.asarray(on.latency[:skip]) * 1e3
-                rows.append([m, path, f"{np.median(lat):.2f}", f"{np.percentile(lat, 95):.2f}",
-                             f"{np.percentile(lat, 99):.2f}", f"{lat.max():.2f}",
-                             f"{np.percentile(lat, 99) / np.median(lat):.2f}",
-                             f"{cpu / N * 1e3:.2f}", f"{np.mean(on.sweeps_done[skip:]):.2f}",
-                             f"{warm}", f"{ws.max():.0f}", load()])
-                print("  ", " ".join(rows[-1]), flush=True)
-                on.close()
+        for rep in range(repeats):
+            t0 = time.perf_counter()
+            on = prcl.Online(S_db, method=m, lag=5)
+            setup = time.perf_counter() - t0
+            W, warm = on.plan.window, on.plan.warmup
+            c0 = cpu_seconds()
+            for t in range(N):
+                on.add(S[:, t], S_q[t, max(0, t - W + 1):t])
+            cpu = cpu_seconds() - c0
+            skip = max(warm, 1)                 # the first query builds nothing, but warms caches
+            lat = np.asarray(on.latency[skip:]) * 1e3
+            ws = np.asarray(on.latency[:skip]) * 1e3
+            rows.append([m, f"{setup:.2f}", f"{ws[0]:.1f}", f"{np.median(lat):.2f}",
+                         f"{np.percentile(lat, 95):.2f}", f"{np.percentile(lat, 99):.2f}",
+                         f"{lat.max():.2f}", f"{np.percentile(lat, 99) / np.median(lat):.2f}",
+                         f"{cpu / N * 1e3:.2f}", f"{np.mean(on.sweeps_done[skip:]):.2f}",
+                         f"{warm}", f"{ws.max():.0f}", load()])
+            print("  ", " ".join(rows[-1]), flush=True)
+            on.close()
     print()
-    table(["method", "path", "median ms", "p95", "p99", "max", "p99/median", "CPU ms/query",
-           "sweeps", "warm-up queries", "warm-up max ms", "load"], rows)
+    table(["method", "constructor s", "first query ms", "median ms", "p95", "p99", "max",
+           "p99/median", "CPU ms/query", "sweeps", "warm-up queries", "warm-up max ms", "load"], rows)
 
 
 # ------------------------------------------------------------------------------ memory
@@ -279,7 +254,6 @@ def main(argv=None):
     ap_.add_argument("--M", type=int, default=2133)
     ap_.add_argument("--N", type=int, default=600)
     ap_.add_argument("--repeats", type=int, default=1)
-    ap_.add_argument("--paths", default=None, help="latency: comma-separated paths (blas, opencl)")
     ap_.add_argument("--only", default=None, help="choices: comma-separated row labels")
     ap_.add_argument("--enhance", default=None, choices=["contrast"],
                      help="quality: batch and online ICM on the contrast-enhanced S (SPEC 7)")
@@ -292,8 +266,7 @@ def main(argv=None):
     if a.choices or every:
         choices(methods=methods, only=a.only.split(",") if a.only else None)
     if a.latency or every:
-        latency(M=a.M, N=a.N, methods=methods, paths=a.paths.split(",") if a.paths else None,
-                repeats=a.repeats)
+        latency(M=a.M, N=a.N, methods=methods, repeats=a.repeats)
     if a.memory or every:
         memory(M=a.M, methods=methods)
     if a.descriptors:

@@ -12,7 +12,6 @@ iterates are read back from the OpenCL stepper, so the loop is exactly prcl.opti
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -66,7 +65,7 @@ def main():
           f"{'max|S_t-P_t-1|':>15} {'cmp flips':>10} {'AP':>6}")
     w = params.w_seq
     st.reset()
-    prev = prevprev = None
+    prev = None
     prev_step = None
     budget = it = 0
     try:

@@ -13,8 +13,6 @@ import io as _io
 import json
 import math
 import re
-import shutil
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -183,20 +181,15 @@ def unique_names(paths) -> list:
 
 # ------------------------------------------------------------------------------ progress
 
-class StatusLine:
+class StatusLine(options.TerminalLine):
     """One line on stderr, rewritten in place: what runs now (terminal only, never with -q)."""
 
     def __init__(self, stream=None, enabled=None, clock=time.monotonic, rate=10.0, width=None):
-        self.stream = stream if stream is not None else sys.stderr
-        # a line longer than the terminal would wrap, and "\r" would not return over it
-        self.width = width or shutil.get_terminal_size((100, 24)).columns
-        if enabled is None:
-            enabled = bool(getattr(self.stream, "isatty", lambda: False)()) and not options.get_ctx().quiet
-        self.enabled = enabled
+        super().__init__(stream, enabled, width)
+        self.width = self.columns
         self.clock, self.min_gap = clock, 1.0 / rate
         self.last = -math.inf
         self.text = ""
-        self.shown = False
 
     def show(self, text: str, force=True):
         self.text = text
@@ -206,21 +199,13 @@ class StatusLine:
         if not force and now - self.last < self.min_gap:
             return
         self.last = now
-        self.stream.write("\r" + text[:max(self.width - 1, 10)] + "\x1b[K")
-        self.stream.flush()
-        self.shown = True
+        self._write(text)
 
     def icm_progress(self, prefix):
         """A progress= callback for prcl.optimize: the prefix plus iteration, delta, w_seq."""
         def progress(iteration, delta, w_seq):
             self.show(f"{prefix}  iter {iteration}  delta {delta:.3g}  w_seq {w_seq:g}", force=False)
         return progress
-
-    def close(self):
-        if self.shown:
-            self.stream.write("\r\x1b[K")
-            self.stream.flush()
-            self.shown = False
 
 
 # ------------------------------------------------------------------------------ tables
@@ -281,27 +266,6 @@ def csv_text(datasets, methods, results) -> str:
     return buf.getvalue()
 
 
-def _plot_dir(plot_dir):
-    """Check (and create) --plot DIR before any work; usage errors name it."""
-    from prcl.plots import require_matplotlib
-    require_matplotlib()
-    p = Path(plot_dir)
-    if not p.exists():
-        if not p.parent.is_dir():
-            raise click.BadParameter(f"{plot_dir}: its parent folder {str(p.parent)!r} does not exist",
-                                     param_hint="'--plot'")
-        try:
-            p.mkdir()
-        except OSError as e:
-            raise click.BadParameter(f"{plot_dir}: cannot create the folder ({e.strerror})",
-                                     param_hint="'--plot'") from None
-    try:
-        io.check_output(p / "pr.png", (".png",))
-    except prcl.PrclError as e:
-        raise click.BadParameter(str(e), param_hint="'--plot'") from None
-    return p
-
-
 # ------------------------------------------------------------------------------ the command
 
 @click.command(short_help="ICM beside SeqSLAM, Delta, Diagonal, SeqConv: the paper's table.")
@@ -344,7 +308,7 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
     """
     if not data and not packaged:
         raise click.UsageError("give dataset files (DATA...) or --packaged")
-    plot_path = _plot_dir(plot_dir) if plot_dir is not None else None
+    plot_path = options.plot_dir(plot_dir) if plot_dir is not None else None
     handle = options.resolve_device(device)
     paths = [str(p) for p in data]
     names = unique_names(paths)

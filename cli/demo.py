@@ -76,22 +76,7 @@ def demo(dataset, plot_dir, as_json, device):
     database vs. night-right queries) and compare raw, SeqConv, ICM mul+seq and ICM min+seq
     by average precision, recall at 100 % precision, recall@1 and time."""
     if plot_dir is not None:
-        from prcl.plots import require_matplotlib
-        require_matplotlib()
-        p = Path(plot_dir)
-        if not p.exists():
-            if not p.parent.is_dir():
-                raise click.BadParameter(f"{plot_dir}: its parent folder {str(p.parent)!r} does "
-                                         "not exist", param_hint="'--plot'")
-            try:
-                p.mkdir()
-            except OSError as e:
-                raise click.BadParameter(f"{plot_dir}: cannot create the folder ({e.strerror})",
-                                         param_hint="'--plot'") from None
-        try:
-            io.check_output(p / "pr.png", (".png",))          # writable, before any work
-        except prcl.PrclError as e:
-            raise click.BadParameter(str(e), param_hint="'--plot'") from None
+        options.plot_dir(plot_dir)
     handle = options.resolve_device(device)
     path = io.packaged_path(dataset)
     with np.load(path) as z:

@@ -214,7 +214,37 @@ def resolve_device(device):
 # ------------------------------------------------------------------------------ progress
 
 
-class Progress:
+class TerminalLine:
+    """One line on stderr (or ``stream``), rewritten in place: enabled only on a terminal and
+    not with -q; ``_write`` redraws it, ``close`` clears it. Subclasses decide when and what."""
+
+    def __init__(self, stream=None, enabled=None, width=None):
+        self.stream = stream if stream is not None else sys.stderr
+        if enabled is None:
+            enabled = bool(getattr(self.stream, "isatty", lambda: False)()) and not get_ctx().quiet
+        self.enabled = enabled
+        # a line longer than the terminal would wrap, and "\r" would not return over it
+        self.columns = width or _terminal_columns()
+        self.shown = False
+
+    def _write(self, text: str):
+        self.stream.write("\r" + text[:max(self.columns - 1, 10)] + "\x1b[K")
+        self.stream.flush()
+        self.shown = True
+
+    def close(self):
+        if self.shown:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+            self.shown = False
+
+
+def _terminal_columns() -> int:
+    import shutil
+    return shutil.get_terminal_size((100, 24)).columns
+
+
+class Progress(TerminalLine):
     """A progress line on stderr for the ``progress=`` callback of prcl.optimize.
 
     Shown only when stderr is a terminal, not with -q, and only once a run has lasted
@@ -224,17 +254,13 @@ class Progress:
 
     def __init__(self, max_iter: int, tol: float, stream=None, enabled=None, delay=1.0,
                  rate=10.0, clock=time.monotonic, width=24):
-        self.stream = stream if stream is not None else sys.stderr
-        if enabled is None:
-            enabled = bool(getattr(self.stream, "isatty", lambda: False)()) and not get_ctx().quiet
-        self.enabled = enabled
+        super().__init__(stream, enabled)
         self.max_iter, self.tol = max_iter, tol
         self.delay, self.min_gap, self.clock, self.width = delay, 1.0 / rate, clock, width
         self.t0 = clock()
         self.last_draw = -math.inf
         self.budget_start = 0
         self.last_w = None
-        self.shown = False
         self.backoffs = 0
 
     def __call__(self, iteration: int, delta: float, w_seq: float):
@@ -260,15 +286,35 @@ class Progress:
                 f"  w_seq {w_seq:g}{back}")
 
     def _draw(self, iteration, delta, w_seq):
-        self.stream.write("\r" + self.line(iteration, delta, w_seq) + "\x1b[K")
-        self.stream.flush()
-        self.shown = True
+        self._write(self.line(iteration, delta, w_seq))
 
-    def close(self):
-        if self.shown:
-            self.stream.write("\r\x1b[K")
-            self.stream.flush()
-            self.shown = False
+
+# ------------------------------------------------------------------------------ --plot DIR
+
+
+def plot_dir(path):
+    """Check (and create) a --plot DIR before any work (matplotlib present, the folder
+    writable); usage errors name the option. Returns it as a Path."""
+    from pathlib import Path
+
+    from prcl.io import check_output
+    from prcl.plots import require_matplotlib
+    require_matplotlib()
+    p = Path(path)
+    if not p.exists():
+        if not p.parent.is_dir():
+            raise click.BadParameter(f"{path}: its parent folder {str(p.parent)!r} does not exist",
+                                     param_hint="'--plot'")
+        try:
+            p.mkdir()
+        except OSError as e:
+            raise click.BadParameter(f"{path}: cannot create the folder ({e.strerror})",
+                                     param_hint="'--plot'") from None
+    try:
+        check_output(p / "pr.png", (".png",))                 # writable, before any work
+    except PrclError as e:
+        raise click.BadParameter(str(e), param_hint="'--plot'") from None
+    return p
 
 
 # ------------------------------------------------------------------------------ tables
@@ -284,3 +330,158 @@ def format_table(header, rows, aligns=None) -> str:
     lines = [fmt(cells[0]), "  ".join("-" * w for w in widths)]
     lines += [fmt(r) for r in cells[1:]]
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ the problem
+# INPUT (+ --db / --q) or --db-desc / --q-desc, and the ICM factors: the options and the
+# loading shared by `optimize` and `online`.
+
+
+def problem_opts(q_desc_help="Query descriptors (N x d) instead of INPUT; needs --db-desc."):
+    """INPUT, -o and the options naming S, S_db, S_q or the descriptors (load_problem)."""
+    def deco(f):
+        for opt in reversed([
+            input_path("input", required=False),
+            output_opt(),
+            click.option("--db", "db", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                         help="Intra-database similarities S_db (M x M). Default: S_db of an "
+                              ".npz/.mat INPUT."),
+            click.option("--q", "q", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                         help="Intra-query similarities S_q (N x N). Default: S_q of an .npz/.mat INPUT."),
+            key_opt,
+            click.option("--db-key", metavar="NAME", default=None,
+                         help="Array in an .npz/.mat --db or --db-desc (default: S_db, resp. D_db / X_db)."),
+            click.option("--q-key", metavar="NAME", default=None,
+                         help="Array in an .npz/.mat --q or --q-desc (default: S_q, resp. D_q / X_q)."),
+            click.option("--no-db", is_flag=True, help="Ignore an S_db carried by INPUT (no database factors)."),
+            click.option("--no-q", is_flag=True, help="Ignore an S_q carried by INPUT (no query factors)."),
+            click.option("--db-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                         help="Database descriptors (M x d) instead of INPUT; needs --q-desc."),
+            click.option("--q-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                         help=q_desc_help),
+        ]):
+            f = opt(f)
+        return f
+    return deco
+
+
+def factor_opts(f):
+    """--method, --no-seq, the five weights, --L, --seq-target, --no-normalize."""
+    for opt in reversed([
+        click.option("--method", type=click.Choice(["mul", "min"]), default="mul", show_default=True,
+                     help="Exclusion factor: product (mul) or the paper's min form."),
+        click.option("--no-seq", is_flag=True, help="Leave out the sequence factor."),
+        nonneg("--w-seq", "Sequence weight (default 0.5 for mul, 0.2 for min)."),
+        nonneg("--w-loop-db", "Database loop-closure weight.", 1.0),
+        nonneg("--w-excl-db", "Database exclusion weight.", 20.0),
+        nonneg("--w-loop-q", "Query loop-closure weight.", 1.0),
+        nonneg("--w-excl-q", "Query exclusion weight.", 20.0),
+        L_opt,
+        click.option("--seq-target", type=click.Choice(["sum", "mean"]), default="sum",
+                     show_default=True, help="Sequence target of the seq factor: line sum (SPEC) or mean."),
+        click.option("--no-normalize", is_flag=True,
+                     help="Use the inputs as given (they must already be in [0, 1])."),
+    ]):
+        f = opt(f)
+    return f
+
+
+def factor_params(method, no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q, w_excl_q, L, seq_target,
+                  no_normalize) -> dict:
+    """The keyword arguments of prcl.optimize / prcl.Online from factor_opts' values."""
+    return dict(method=method, seq=not no_seq, w_seq=w_seq, w_loop_db=w_loop_db,
+                w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q, L=L,
+                seq_target=seq_target, normalize=not no_normalize)
+
+
+class Problem:
+    """What load_problem read: ``inputs`` (S, S_db, S_q or X_db, X_q: the keyword arguments
+    of the library call), ``files`` (array name -> label, for error messages), ``sources``
+    (the facts' source_* entries), ``shape`` (M, N as far as known) and ``has_gt`` (the
+    INPUT bundle carries GThard)."""
+
+    def __init__(self, inputs, files, sources, shape, has_gt=False):
+        self.inputs, self.files, self.sources, self.shape, self.has_gt = inputs, files, sources, shape, has_gt
+
+    @property
+    def descriptors(self) -> bool:
+        return "X_db" in self.inputs
+
+
+def _side(path, key, name, hint, bundle, input_file, disabled):
+    """S_db / S_q: the given file, else the array of that name in INPUT's bundle."""
+    from prcl import io
+    if path is not None:
+        return io.load_array(path, key, (name,), hint)
+    if key is not None:
+        if disabled or bundle is None:
+            raise click.UsageError(f"{hint} needs {hint[:-4]} FILE or an .npz/.mat INPUT that carries it")
+        return io.pick_array(bundle, input_file, key, (name,), hint)
+    if disabled or bundle is None or name not in bundle:
+        return None, None
+    return bundle[name], io.label(input_file, name)
+
+
+def _rows(A) -> int | None:
+    import numpy as np
+    return int(np.shape(A)[0]) if np.ndim(A) == 2 else None
+
+
+def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc) -> Problem:
+    """Check problem_opts' combination and read the arrays (an .npz / .mat INPUT opened once)."""
+    from prcl import io
+    desc_mode = db_desc is not None or q_desc is not None
+    if desc_mode:
+        if db_desc is None or q_desc is None:
+            raise click.UsageError("--db-desc and --q-desc go together: give both")
+        if input is not None or db is not None or q is not None or key is not None:
+            raise click.UsageError("give either INPUT (with --db/--q) or --db-desc/--q-desc, not both")
+    elif input is None:
+        raise click.UsageError("missing INPUT (or --db-desc and --q-desc)")
+    if no_db and db is not None:
+        raise click.UsageError("--db and --no-db contradict each other")
+    if no_q and q is not None:
+        raise click.UsageError("--q and --no-q contradict each other")
+    if desc_mode:
+        X_db, lab_db = io.load_array(db_desc, db_key, ("D_db", "X_db"), "--db-key")
+        X_q, lab_q = io.load_array(q_desc, q_key, ("D_q", "X_q"), "--q-key")
+        return Problem(dict(X_db=X_db, X_q=X_q), {"X_db": lab_db, "X_q": lab_q, "S": f"{lab_db} x {lab_q}"},
+                       {"db_desc": lab_db, "q_desc": lab_q}, (_rows(X_db), _rows(X_q)))
+    bundle = io.open_bundle(input)              # .npz / .mat: opened once, arrays read once
+    if bundle is not None:
+        S, lab_s = io.pick_array(bundle, input, key, ("S",), "--key")
+    else:
+        S, lab_s = io.load_array(input, key, ("S",), "--key")
+    try:
+        S_db, lab_db = _side(db, db_key, "S_db", "--db-key", bundle, input, no_db)
+        S_q, lab_q = _side(q, q_key, "S_q", "--q-key", bundle, input, no_q)
+        has_gt = bundle is not None and ("GThard" in bundle or "GT" in bundle)
+    finally:
+        if bundle is not None:
+            bundle.close()                      # every array it holds has been read
+    import numpy as np
+    shape = tuple(int(x) for x in np.shape(S)) if np.ndim(S) == 2 else (None, None)
+    info(f"S: {lab_s}" + (f", S_db: {lab_db}" if lab_db else ", no S_db")
+         + (f", S_q: {lab_q}" if lab_q else ", no S_q"), level=1)
+    return Problem(dict(S=S, S_db=S_db, S_q=S_q), {"S": lab_s, "S_db": lab_db, "S_q": lab_q},
+                   {"input": lab_s, "db": lab_db or "", "q": lab_q or ""}, shape, has_gt)
+
+
+def result_facts(result, sources: dict) -> dict:
+    """The facts written beside S in an .npz output."""
+    facts = {
+        "iterations": int(result.iterations),
+        "converged": bool(result.converged),
+        "w_seq": float(result.w_seq),
+        "backoffs": int(result.backoffs),
+        "delta": float(result.delta),
+        "seconds": float(result.seconds),
+        "device": str(result.device),
+        "backend": str(result.backend),
+        "prcl_version": prcl.__version__,
+    }
+    for k, v in (result.params or {}).items():
+        facts[f"param_{k}"] = v
+    for k, v in sources.items():
+        facts[f"source_{k}"] = v
+    return facts

@@ -14,8 +14,10 @@
  *   ring_p    2W rows: the frozen window columns, each stored twice (rows u and u + W for
  *             the column t with t mod W = u), so any W consecutive columns are W contiguous
  *             rows (the window starts at row wbase = its first column mod W)
- *   ring_raw  2W rows, the same slots: every window column before normalisation (S, or its
- *             contrast enhancement -DD); S_hat = (raw - lo) * scale
+ *   ring_raw  2W rows, the same slots: every window column before normalisation (S minus a
+ *             fixed offset chosen by the host in float64, or the contrast enhancement -DD);
+ *             S_hat = (raw - lo) * scale (clamped to [PRCL_CLIP_LO, PRCL_CLIP_HI] when
+ *             the range does not follow every value)
  *   pa / pn   ping-pong: the iterate of the na active columns (rows 0..na-1, oldest first)
  *             and its squares (rows na..2na-1), so [P; P^2] is one contiguous block
  *   dbv       the database-side sums of the active columns (see PRCL_DB_MODE), rows 0..na-1
@@ -27,12 +29,13 @@
  *                 capacity capA of pa in active columns are kernel arguments)
  *   PRCL_MIN      0: `mul` exclusion, 1: `min`
  *   PRCL_DB_MODE  0: no database factors; 1: dbv = loop sums sum_k D_ik p_k and exclusion
- *                 sums (prcl_online_db); 2: dbv = D~ P and D~ P^2 with D~ = D0 + diag(g) from
- *                 a GEMM (host BLAS: dense, g = 0, or the descriptor form), `mul` exclusion
+ *                 sums (prcl_online_db); 2: dbv = D~ P and D~ P^2 with D~ = D0 + diag(g) in
+ *                 the descriptor form (the prcl_online_lr_* kernels), `mul` exclusion
  *                 from colsum(P^2) (aux[aux0 + a]); 3: dbv rows 0..na-1 = D~ P, the `min`
  *                 den of the database side from the descriptor scan (kernels/lowrank.cl
  *                 prcl_min_scan) in scan (rows of M floats)
  *   PRCL_SEQ_*    the line geometry: exact integer offsets (prcl.online.line_defines)
+ *   PRCL_CLIP_LO, PRCL_CLIP_HI  the bounds of a clipped S_hat (float literals)
  *   PRCL_DB_ROWS, PRCL_DB_COLS  register blocking of prcl_online_db (rows x active columns)
  */
 
@@ -97,41 +100,51 @@ inline float prcl_hsum(const PRCL_FV v)
 #endif
 }
 
-/* Max-reduce two floats over the work-group and fold them into flags[0], flags[1] (the bits
- * of non-negative floats: atomic_max on them is the float maximum, independent of order). */
-inline void prcl_reduce2(float a, float b, __local float *scratch, __global int *flags)
+/* S_hat of a raw value: (raw - lo) * scale, clamped to [PRCL_CLIP_LO, PRCL_CLIP_HI] with
+ * clip (a range that does not follow every value: an outlier outside it is bounded). */
+inline float prcl_shat(const float raw, const float lo, const float scale, const int clip)
+{
+    const float x = (raw - lo) * scale;
+    return clip ? clamp(x, PRCL_CLIP_LO, PRCL_CLIP_HI) : x;
+}
+
+inline PRCL_FV prcl_shat_v(const PRCL_FV raw, const float lo, const float scale, const int clip)
+{
+    const PRCL_FV x = (raw - lo) * scale;
+    return clip ? clamp(x, (PRCL_FV)(PRCL_CLIP_LO), (PRCL_FV)(PRCL_CLIP_HI)) : x;
+}
+
+/* Max-reduce a float over the work-group and fold it into flags[0] (the bits of a
+ * non-negative float: atomic_max on them is the float maximum, independent of order). */
+inline void prcl_reduce_max(float a, __local float *scratch, __global int *flags)
 {
     const int lid = (int)(get_local_id(1) * get_local_size(0) + get_local_id(0));
     const int lsize = (int)(get_local_size(0) * get_local_size(1));
     scratch[lid] = a;
-    scratch[lsize + lid] = b;
     barrier(CLK_LOCAL_MEM_FENCE);
     for (int step = lsize / 2; step > 0; step /= 2) {      /* lsize is a power of two */
-        if (lid < step) {
+        if (lid < step)
             scratch[lid] = fmax(scratch[lid], scratch[lid + step]);
-            scratch[lsize + lid] = fmax(scratch[lsize + lid], scratch[lsize + lid + step]);
-        }
         barrier(CLK_LOCAL_MEM_FENCE);
     }
-    if (lid == 0) {
+    if (lid == 0)
         atomic_max(flags, as_int(scratch[0]));
-        atomic_max(flags + 1, as_int(scratch[lsize]));
-    }
 }
 
 /* ---------------------------------------------------------------------------------------
  * One synchronous sweep over the na active columns: s = -b / 2a of SPEC 2 for every node
  * from the current iterate (frozen window columns in ring_p, active ones in pa), written to
  * pn (iterate rows 0..na-1, squares rows na..2na-1); flags[slot] = max |s - p| (as float
- * bits; +inf for a non-finite s), flags[slot + 1] = max |s - s_hat| (slot 0 or 2: the sweeps
- * alternate, each zeroes the other pair for the next, so the host only reads).
+ * bits; +inf for a non-finite s; slot 0 or 1: the sweeps alternate, each zeroes the other
+ * slot for the next, so the host only reads).
  *
  * Window column l (0 = the oldest, nf + na - 1 = the newest query) is ring_p row wbase + l
  * for l < nf, else pa row l - nf; its raw values are ring_raw row wbase + l (S_hat =
- * (raw - lo) * scale). Query-side weights (made by the host per arrival, scaled by the
+ * prcl_shat(raw)). Query-side weights (made by the host per arrival, scaled by the
  * factors' coefficients): qw[a W + l] = c_loop_q Q_al and qw[A W + a W + l] = c_excl_q
  * (1 - Q_al), both 0 for the column itself, qw[2 A W + a] = c_loop_q sum_l Q_al. The
- * queries that left the window: num += far0 acc1_i, den += far1 + far2 acc2_i.
+ * queries that left the window (use_far: some have): num += far0 acc1_i,
+ * den += far1 + far2 acc2_i (each term may be 0 on its own: w_loop_q = 0, or qbar = 0).
  * Global size (ceil(M / PRCL_V) rounded to the group, na); lanes past M are computed on the
  * zero padding and never stored.
  * --------------------------------------------------------------------------------------- */
@@ -141,7 +154,7 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
                                 __global const float *restrict ring_raw,
                                 __global const float *restrict pa,
                                 __global float *restrict pn,
-                                const float lo, const float scale,
+                                const float lo, const float scale, const int clip,
                                 __global const float *restrict dbv,
                                 __global const float *restrict aux,    /* aux[aux0 + a]: colsum(P^2) */
                                 const int aux0,
@@ -150,7 +163,7 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
                                 __global const float *restrict scan,   /* mode 3: den rows, stride M */
                                 const float c_loop_db, const float c_excl_db,
                                 __global const float *restrict qw, const int use_q,
-                                __global const float *restrict acc,
+                                __global const float *restrict acc, const int use_far,
                                 const float far0, const float far1, const float far2,
                                 const float w_seq,
                                 __global int *restrict flags, const int slot,
@@ -159,14 +172,13 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
     const int a = (int)get_global_id(1);
     const int i0 = (int)get_global_id(0) * PRCL_V;
     if (a == 0 && i0 == 0) {             /* the next sweep's slot starts from 0 */
-        flags[2 - slot] = 0;
-        flags[3 - slot] = 0;
+        flags[1 - slot] = 0;
     }
-    float dmax = 0.0f, fmx = 0.0f;
+    float dmax = 0.0f;
     if (a < na && i0 < M) {
         const int nw = nf + na, col = nf + a;
         const PRCL_FV p = PRCL_LOAD(PRCL_ROW(pa, a) + i0);
-        const PRCL_FV shat = (PRCL_LOAD(PRCL_ROW(ring_raw, wbase + col) + i0) - lo) * scale;
+        const PRCL_FV shat = prcl_shat_v(PRCL_LOAD(PRCL_ROW(ring_raw, wbase + col) + i0), lo, scale, clip);
         PRCL_FV num = shat, den = (PRCL_FV)(1.0f);
 #if PRCL_DB_MODE > 0
         den = PRCL_LOAD(adb + i0);
@@ -199,7 +211,7 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
                 den += qe[l] * (v * v);
 #endif
             }
-            if (far1 > 0.0f) {
+            if (use_far) {
                 num += far0 * PRCL_LOAD(PRCL_ROW(acc, 0) + i0);
                 den += far1 + far2 * PRCL_LOAD(PRCL_ROW(acc, 1) + i0);
             }
@@ -260,18 +272,16 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
             den += w_seq;
         }
         const PRCL_FV s = num / den;
-        const PRCL_FV dv = fabs(s - p), fv = fabs(s - shat);
+        const PRCL_FV dv = fabs(s - p);
         __global float *out = PRCL_ROW(pn, a) + i0, *out2 = PRCL_ROW(pn, na + a) + i0;
 #if PRCL_V == 1
         *out = s;
         *out2 = s * s;
         dmax = isfinite(s) ? dv : INFINITY;
-        fmx = isfinite(s) ? fv : INFINITY;
 #else
-        float sv[PRCL_V], dd[PRCL_V], ff[PRCL_V];
+        float sv[PRCL_V], dd[PRCL_V];
         PRCL_STORE(s, sv);
         PRCL_STORE(dv, dd);
-        PRCL_STORE(fv, ff);
         const int full = i0 + PRCL_V <= M;
         if (full) {
             PRCL_STORE(s, out);
@@ -284,11 +294,10 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
             }
             const int fin = isfinite(sv[k]);
             dmax = fmax(dmax, fin ? dd[k] : INFINITY);
-            fmx = fmax(fmx, fin ? ff[k] : INFINITY);
         }
 #endif
     }
-    prcl_reduce2(dmax, fmx, scratch, flags + slot);
+    prcl_reduce_max(dmax, scratch, flags + slot);
 }
 
 /* ---------------------------------------------------------------------------------------
@@ -300,7 +309,7 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
  *   - retire_ring >= 0: the frozen column in that ring slot leaves the window (into acc);
  *   - the others move up into pn rows 0..na_new-2 (squares at na_new + r), and the new
  *     column's raw value x = snew[i] goes to ring_raw slots new_slot, new_slot + W, with
- *     S_hat = (x - lo) * scale as its iterate in pn row na_new - 1.
+ *     S_hat = prcl_shat(x) as its iterate in pn row na_new - 1.
  * --------------------------------------------------------------------------------------- */
 __kernel void prcl_online_arrive(const int M, const int ms, const int W,
                                  const int n_leave, const int slot0,
@@ -309,7 +318,7 @@ __kernel void prcl_online_arrive(const int M, const int ms, const int W,
                                  __global float *restrict ring_p, __global float *restrict ring_raw,
                                  __global const float *restrict pa, __global float *restrict pn,
                                  __global float *restrict acc, __global const float *restrict snew,
-                                 const float lo, const float scale)
+                                 const float lo, const float scale, const int clip)
 {
     const int i = (int)get_global_id(0);
     if (i >= M)
@@ -340,7 +349,7 @@ __kernel void prcl_online_arrive(const int M, const int ms, const int W,
         PRCL_ROW(pn, na_new + r)[i] = PRCL_ROW(pa, na_old + r + n_leave)[i];
     }
     const float x = snew[i];
-    const float sh = (x - lo) * scale;
+    const float sh = prcl_shat(x, lo, scale, clip);
     PRCL_ROW(ring_raw, new_slot)[i] = x;
     PRCL_ROW(ring_raw, new_slot + W)[i] = x;
     PRCL_ROW(pn, na_new - 1)[i] = sh;
@@ -353,13 +362,14 @@ __kernel void prcl_online_reset(const int M, const int ms, const int W, const in
                                 const int nf, const int na,
                                 __global float *restrict ring_p,
                                 __global const float *restrict ring_raw,
-                                __global float *restrict pa, const float lo, const float scale)
+                                __global float *restrict pa, const float lo, const float scale,
+                                const int clip)
 {
     const int i = (int)get_global_id(0);
     if (i >= M)
         return;
     for (int l = 0; l < nf + na; ++l) {
-        const float sh = (PRCL_ROW(ring_raw, wbase + l)[i] - lo) * scale;
+        const float sh = prcl_shat(PRCL_ROW(ring_raw, wbase + l)[i], lo, scale, clip);
         if (l < nf) {
             const int u = (wbase + l) % W;
             PRCL_ROW(ring_p, u)[i] = sh;

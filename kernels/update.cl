@@ -17,6 +17,23 @@
  * combined with atomic_max: the maximum does not depend on the order, so runs are bit-identical.
  */
 
+/* Max-reduce a non-negative float over the work-group and fold it into *bits (atomic_max on
+ * the bits of non-negative floats is the float maximum, independent of the order). */
+inline void prcl_group_max(const float a, __local float *scratch, __global int *bits)
+{
+    const int lid = (int)(get_local_id(1) * get_local_size(0) + get_local_id(0));
+    const int lsize = (int)(get_local_size(0) * get_local_size(1));
+    scratch[lid] = a;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int step = lsize / 2; step > 0; step /= 2) {   /* lsize is a power of two */
+        if (lid < step)
+            scratch[lid] = fmax(scratch[lid], scratch[lid + step]);
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0)
+        atomic_max(bits, as_int(scratch[0]));
+}
+
 /* One node, with border checks; returns its |s - p| (inf for a non-finite s). */
 inline float prcl_update_node(const int M, const int N, const int i, const int j,
                               __global const float *restrict P, __global const float *restrict shat,
@@ -50,8 +67,6 @@ __kernel void prcl_update(const int M, const int N,
 {
     const int i = (int)get_global_id(1);
     const int j0 = (int)get_global_id(0) * PRCL_UPDATE_VEC;
-    const int lid = (int)(get_local_id(1) * get_local_size(0) + get_local_id(0));
-    const int lsize = (int)(get_local_size(0) * get_local_size(1));
 
     float diff = 0.0f;
     if (i < M && j0 < N) {
@@ -83,15 +98,7 @@ __kernel void prcl_update(const int M, const int N,
                 diff = fmax(diff, prcl_update_node(M, N, i, j0 + t, P, shat, num, den, w_seq, out));
         }
     }
-    scratch[lid] = diff;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int step = lsize / 2; step > 0; step /= 2) {   /* lsize is a power of two */
-        if (lid < step)
-            scratch[lid] = fmax(scratch[lid], scratch[lid + step]);
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
-    if (lid == 0)
-        atomic_max(delta_bits, as_int(scratch[0]));
+    prcl_group_max(diff, scratch, delta_bits);
 }
 
 #ifdef PRCL_LOWRANK
@@ -145,8 +152,6 @@ __kernel void prcl_update_lowrank(const int M, const int N,
 {
     const int i = (int)get_global_id(1);
     const int j0 = (int)get_global_id(0) * PRCL_UPDATE_VEC;
-    const int lid = (int)(get_local_id(1) * get_local_size(0) + get_local_id(0));
-    const int lsize = (int)(get_local_size(0) * get_local_size(1));
 
     float diff = 0.0f;
     if (i < M && j0 < N) {
@@ -181,15 +186,7 @@ __kernel void prcl_update_lowrank(const int M, const int N,
                                                     alpha2, beta2, w_seq));
         }
     }
-    scratch[lid] = diff;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int step = lsize / 2; step > 0; step /= 2) {
-        if (lid < step)
-            scratch[lid] = fmax(scratch[lid], scratch[lid + step]);
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
-    if (lid == 0)
-        atomic_max(delta_bits, as_int(scratch[0]));
+    prcl_group_max(diff, scratch, delta_bits);
 }
 #endif
 

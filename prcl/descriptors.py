@@ -39,7 +39,7 @@ import numpy as np
 
 from .errors import DeviceMemoryError, InputError
 from .reduce import SLACK_FLOATS, empty_matrix, map_matrix, unmap_matrix
-from .validate import as_matrix, min_max_finite
+from .validate import as_matrix, fill_normalized, min_max_finite, normalization
 
 KERNEL_FILE = "lowrank.cl"
 #: Seconds per phase of the last LowRankReducer run (the GEMMs, square, update, pack, sort,
@@ -131,18 +131,12 @@ def shat_scale(A: np.ndarray, B: np.ndarray, normalize: bool):
 
 
 def similarity_matrix(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarray:
-    """S_hat = norm(A B^T) as one float32 M x N array, normalised in place block by block."""
+    """S_hat = norm(A B^T) as one float32 M x N array, normalised in place block by block
+    (SPEC 1 as validate.normalization / fill_normalized do it for a given S)."""
     S = A @ B.T
-    lo, hi = float(S.min()), float(S.max())
-    if normalize:
-        if hi == lo:
-            raise InputError(f"S = X_db X_q^T is constant (every value is {lo:g}): it cannot be "
-                             "min-max normalised")
-        scale = 1.0 / (hi - lo)
-        rows = max(1, BLOCK_FLOATS // S.shape[1])
-        for r0 in range(0, S.shape[0], rows):
-            blk = S[r0:r0 + rows]
-            blk[...] = (blk.astype(np.float64) - lo) * scale
+    lo, scale = normalization(S, "S = X_db X_q^T", normalize)
+    if scale is not None:
+        fill_normalized(S, S, lo, scale)
     return S
 
 
@@ -271,11 +265,20 @@ class LowRankReducer:
         self.Lnum[:, :K] = db.c_loop * db.Lb
         self.Rnum = np.empty((KK, N), dtype=f32)
         self.Rnum[K:] = (q.c_loop * q.Lb).T
+        self._elementwise_and_den_factors(K, KK)
+        R = self.rows
+        self.t1 = np.empty((R, N), dtype=f32)
+        self.t2 = np.empty((R, N), dtype=f32)
+        self.zt = np.empty((K, N), dtype=f32)
+
+    def _elementwise_and_den_factors(self, K, KK):
+        """Both layouts: the elementwise coefficients of the update kernel, and for `mul`
+            den = [-c_edb Le_db | -Y2 | 1 + a_db | 1] @ [Z2 ; c_eq Le_q^T ; 1 ; a_q]
+                  - P^2 o (c_edb (1 - g_db_i) + c_eq (1 - g_q_j))."""
+        db, q, M, N, f32 = self.db, self.q, self.M, self.N, np.float32
         self.alpha = (db.c_loop * db.g).astype(f32)
         self.beta = (q.c_loop * q.g).astype(f32)
         if self.method == "mul":
-            # den = [-c_edb Le_db | -Y2 | 1 + a_db | 1] @ [Z2 ; c_eq Le_q^T ; 1 ; a_q]
-            #       - P^2 o (c_edb (1 - g_db_i) + c_eq (1 - g_q_j))
             self.Lden = np.empty((M, KK + 2), dtype=f32)
             self.Lden[:, :K] = -db.c_excl * db.Le
             self.Lden[:, KK] = 1.0 + db.a
@@ -286,10 +289,6 @@ class LowRankReducer:
             self.Rden[KK + 1] = q.a
             self.alpha2 = (db.c_excl * (1.0 - db.g)).astype(f32)
             self.beta2 = (q.c_excl * (1.0 - q.g)).astype(f32)
-        R = self.rows
-        self.t1 = np.empty((R, N), dtype=f32)
-        self.t2 = np.empty((R, N), dtype=f32)
-        self.zt = np.empty((K, N), dtype=f32)
 
     def _build_panel(self):
         """Factors of the panel layout (whole-matrix GEMMs on the mapped buffers):
@@ -310,22 +309,11 @@ class LowRankReducer:
         zs = np.full(K, db.c_loop / db.s)
         zs[-1] = -db.c_loop * db.lo / db.s
         self.Xs_db = np.ascontiguousarray(db.Xa * zs[None, :], dtype=f32)
-        self.alpha = (db.c_loop * db.g).astype(f32)
-        self.beta = (q.c_loop * q.g).astype(f32)
         if self.shat_factor is not None:
             assert self.shat_factor.shape == (K, N)
+        self._elementwise_and_den_factors(K, KK)
         if self.method == "mul":
-            self.Lden = np.empty((M, KK + 2), dtype=f32)
-            self.Lden[:, :K] = -db.c_excl * db.Le
-            self.Lden[:, KK] = 1.0 + db.a
-            self.Lden[:, KK + 1] = 1.0
-            self.Rden = np.empty((KK + 2, N), dtype=f32)
-            self.Rden[K:KK] = (q.c_excl * q.Le).T
-            self.Rden[KK] = 1.0
-            self.Rden[KK + 1] = q.a
             self.neg_Xa_q = np.ascontiguousarray(-q.Xa)
-            self.alpha2 = (db.c_excl * (1.0 - db.g)).astype(f32)
-            self.beta2 = (q.c_excl * (1.0 - q.g)).astype(f32)
             if self.square == "opencl":
                 base = {"PRCL_DV": 1, "PRCL_TILE": 1, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
                 self.k_square = self.h.kernel([KERNEL_FILE], "prcl_square", base)
@@ -543,7 +531,7 @@ class LowRankReducer:
                 self._min_side(P, den, "db")
                 self._min_side(P, den, "q")
             return
-        h, cl = self.h, self.h.cl
+        h = self.h
         M, N, R = self.M, self.N, self.rows
         db, q = self.db, self.q
         K, KK = db.d + 1, db.d + q.d + 2
@@ -621,8 +609,8 @@ class LowRankReducer:
 
 @functools.lru_cache(maxsize=None)
 def _stepper_class():
-    from .optimize import UPDATE_FILE, UPDATE_VEC, OpenCLStepper
-    from .seqconv import KERNEL_FILE as SEQ_FILE, seq_defines
+    from .optimize import UPDATE_FILE, OpenCLStepper, update_defines
+    from .seqconv import KERNEL_FILE as SEQ_FILE
 
     class LowRankStepper(OpenCLStepper):
         """The device state of a descriptor-mode run (panel layout): P, S (num's GEMM part, then
@@ -656,12 +644,9 @@ def _stepper_class():
                     padded[:v.size] = v
                     self.vecs.append(cl.Buffer(handle.context, ro, hostbuf=padded))
                 self.cols = self.vec if handle.is_cpu else 1
-                defines = {"PRCL_HAS_SUMS": 1, "PRCL_UPDATE_VEC": self.cols,
-                           "PRCL_LOWRANK": 2 if params.method == "mul" else 1,
-                           "PRCL_LOWRANK_SHAT": int(shat is not None)}
-                if self.cols > 1:
-                    defines["PRCL_SEQ_VEC"] = self.cols
-                defines.update(seq_defines(params.L, params.seq_target == "mean", params.causal))
+                defines = update_defines(params, self.cols, PRCL_HAS_SUMS=1,
+                                         PRCL_LOWRANK=2 if params.method == "mul" else 1,
+                                         PRCL_LOWRANK_SHAT=int(shat is not None))
                 self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update_lowrank", defines)
                 self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256,
                                             local_bytes_per_item=4)

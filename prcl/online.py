@@ -11,16 +11,24 @@ query j is a copy of its column at the arrival of query j + lag; it never change
 
 The protocol, exactly (the float64 reference is ``prcl.reference.OnlineReference``):
 
-- normalisation: S_hat = (s - lo) / (hi - lo) with the running min / max of every s seen so far
-  (or a fixed ``s_range``); when the range widens, the stored iterates are mapped to the new
-  units. S_q likewise (``q_range``). D = norm(S_db) as in SPEC 1.
+- normalisation: S_hat = (s - lo) / (hi - lo). ``s_adapt`` says how lo, hi follow the stream:
+  "freeze" (default): the min / max of every s of the first ``window`` queries, then fixed,
+  and later values outside that range are clipped (S_hat in [0, 1]): one outlier entry
+  after the first window changes nothing but its own node; "running": the min / max of every
+  s seen so far (one outlier entry then compresses every later S_hat for good). A fixed
+  ``s_range`` (clipped likewise) overrides both. When the range widens, the stored iterates
+  are mapped to the new units. S_q: the running min / max of every s_q value (or a fixed,
+  clipped ``q_range``). D = norm(S_db) as in SPEC 1. With ``normalize=False`` the inputs are
+  used as given (S_hat = s, Q = S_q; s_range / q_range are then an error).
 - database factors: SPEC 2 (they are column-local: sums over k of D_ik p_kj).
-- query factors: over the window columns, with coefficients w / (n_q - 1), n_q =
-  max(queries seen, q_count); with ``q_far`` the queries that left the window still count
-  through their per-row sums with the mean similarity (`mul` needs their exclusion term to stay
-  stable, as batch `mul` without S_q backs off to w_seq 0.1 on every packaged dataset).
-  Defaults, measured on the packaged data: `mul` q_count 1 (all seen queries) with q_far;
-  `min` q_count 200 without (its comparison sums of the window alone, weakly weighted).
+- query factors: over the window columns, with coefficients w / (n_q - 1). With ``q_far``
+  (default for `mul`) n_q = max(queries seen, q_count) and the queries that left the window
+  still count through their per-row sums with the mean similarity (`mul` needs their
+  exclusion term to stay stable, as batch `mul` without S_q backs off to w_seq 0.1 on every
+  packaged dataset); without it (default for `min`) n_q = q_count, fixed: the window alone,
+  with weights that do not fade as the stream grows. Defaults, measured on the packaged data:
+  `mul` q_count 1 with q_far; `min` q_count 200 without (its comparison sums of the window
+  alone, weakly weighted).
 - sequence: SPEC 3's lines, trailing (``causal=True``, the default online) or centred once
   L // 2 later queries are in (``causal=False``: offsets -(L-1-g)..g, g = min(lag, L // 2));
   samples outside the window or the matrix are dropped.
@@ -31,20 +39,23 @@ The protocol, exactly (the float64 reference is ``prcl.reference.OnlineReference
   given (with frozen columns it grows along the query axis instead, and delta > 2 comes late).
   10 sweeps suffice for that (the same AP as 200 on the packaged data). Default warmup: 0 for
   `mul` (a warm-up measured worse there), the window for `min`.
-- divergence: delta > 2 backs off w_seq (SPEC 4) and resets the window to S_hat.
+- divergence: delta > 2 backs off w_seq (SPEC 4) and resets the window to S_hat. Non-finite
+  with nothing left to back off is a DivergenceError, after which the object refuses work.
+- ``flush()`` ends the stream: it returns the pending answers, and add() / flush() after it
+  are errors (a column, once answered, never changes).
 
 Everything runs in OpenCL kernels (kernels/online.cl): the database sums of the active
 columns (one pass over D per sweep, all active columns at once), the query side, the sequence
 lines and the update (one kernel), the bookkeeping of an arrival (one kernel); per sweep one
-pair of floats is read back, per arrival the answer column. ``path="blas"`` computes the `mul`
-database sums as a host-BLAS GEMM on the mapped buffers instead (as batch mode does on CPUs):
-for these skinny products (2A rows) it measured slower on PoCL (map / unmap per sweep, BLAS
-threads beside PoCL's; benchmarks/bench_online.py --latency). With ``X_db`` the database side
-uses the low-rank identities of prcl/descriptors.py (O(M d) per column) in kernels, `min`'s
-comparison sums by a per-column sort (host, on the mapped keys) and kernels/lowrank.cl's scan;
-s and s_q of a new descriptor are dot products on the device (X_db and a ring of the window's
-query descriptors). ``enhance="contrast"`` (SPEC 7, column-local) runs kernels/baselines.cl's
-z-score kernel on each new column, normalised with the fixed range of the z-score bound.
+float is read back, per arrival the answer column. Every kernel is built in the constructor.
+The raw similarities are stored in float32 minus a float64 offset fixed by the host (the
+minimum of query 0), so large offsets keep their digits; values beyond float32's range are an
+InputError. With ``X_db`` the database side uses the low-rank identities of
+prcl/descriptors.py (O(M d) per column) in kernels, `min`'s comparison sums by a per-column
+sort (host, on the mapped keys) and a scan (kernels/online.cl); s and s_q of a new descriptor
+are dot products on the device (X_db and a ring of the window's query descriptors).
+``enhance="contrast"`` (SPEC 7, column-local) runs kernels/baselines.cl's z-score kernel on
+each new column, normalised with the fixed range of the z-score bound.
 """
 from __future__ import annotations
 
@@ -55,34 +66,32 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .baselines import SEQSLAM_R
 from .errors import DivergenceError, InputError
 from .optimize import Result
-from .params import DIVERGENCE_THRESHOLD, backoff, make_params
+from .params import DIVERGENCE_THRESHOLD, _number, backoff, make_params
 
 KERNEL_FILE = "online.cl"
 BACKENDS = ("opencl", "numpy")
-PATHS = ("opencl", "blas")
+#: How the normalisation range of S follows the stream (see the module docstring).
+S_ADAPT = ("freeze", "running")
+#: A column widens the range by its ROBUST_K-th smallest / largest value (not by an isolated
+#: extreme entry; that one is clipped).
+ROBUST_K = 2
+#: The bounds of a clipped S_hat (s_clip): one range width beyond [0, 1], so values a little
+#: outside a frozen range keep their order and an outlier weighs at most that much. (A
+#: clipped Q, q_clip, is clamped to [0, 1]: Q and 1 - Q are factor weights.)
+CLIP = (-1.0, 2.0)
 #: Leading zero floats of every row (>= the largest |row offset| of a sequence line, 12 for L = 11).
 PAD_LEFT = 16
 #: Method-dependent defaults of the query factors and the warm-up (see the module docstring).
 METHOD_DEFAULTS = {"mul": {"q_count": 1, "q_far": True, "warmup": 0, "sweeps": 2},
                    "min": {"q_count": 200, "q_far": False, "warmup": None, "sweeps": 3}}
 #                                                         (warmup None: the window)
-#: SPEC 7's contrast-enhancement window (rows i - R//2 .. i + R//2).
-CONTRAST_R = 10
 #: Float vector width of the row kernels: CPU devices (PoCL, AVX-512), other devices.
 CPU_VEC, OTHER_VEC = 16, 4
-
-
-def _integer(name, value, minimum):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        if isinstance(value, float) and value == int(value):
-            value = int(value)
-        else:
-            raise InputError(f"{name} must be an integer, got {value!r}")
-    if value < minimum:
-        raise InputError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
+#: The largest magnitude a raw value may have on the device.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def _range(name, value):
@@ -111,9 +120,18 @@ def _vector(v, name, n=None):
     return a
 
 
+def contrast_bound(R: int = SEQSLAM_R) -> float:
+    """|z| <= (n - 1) / sqrt(n) for a z-score (ddof 1) over n = R + 1 rows (3.015 for R = 10)."""
+    n = R + 1
+    return (n - 1) / math.sqrt(n)
+
+
 @dataclass(frozen=True)
 class Plan:
-    """The resolved protocol parameters of an online run (what the reference needs too)."""
+    """The resolved protocol parameters of an online run (what the reference needs too).
+    s_range / q_range are the ranges in use: the caller's, the contrast bound, (0, 1) without
+    normalisation, or None (adapted to the stream, ``s_adapt``); s_clip / q_clip: S_hat / Q
+    clipped to [0, 1] (a range that does not follow every value)."""
     lag: int
     window: int
     active: int
@@ -125,6 +143,9 @@ class Plan:
     s_range: tuple | None
     q_range: tuple | None
     enhance: str | None
+    s_adapt: str = "freeze"
+    s_clip: bool = False
+    q_clip: bool = False
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -132,12 +153,14 @@ class Plan:
 
 def make_plan(params, *, lag=5, window=None, active=None, sweeps=None, warmup="auto",
               q_count=None, q_far=None, causal=True, s_range=None, q_range=None,
-              enhance=None) -> Plan:
+              enhance=None, s_adapt="freeze") -> Plan:
     """Check the online parameters and fill in the defaults (see the module docstring)."""
-    lag = _integer("lag", lag, 0)
+    lag = _number("lag", lag, integer=True, minimum=0)
     # default: the answered column and every column within half a line of the newest stay
     # active (lag 0 with 1 active column measured far worse: mul AP 0.44 vs 0.74 on gp dl/dr)
-    active = max(lag + 1, params.L // 2 + 1) if active is None else _integer("active", active, 1)
+    if active is None:
+        active = max(lag + 1, params.L // 2 + 1)
+    active = _number("active", active, integer=True, minimum=1)
     if active < lag + 1:
         raise InputError(f"active must be >= lag + 1 = {lag + 1} (the answered column must still "
                          f"be optimised when it is answered), got {active}")
@@ -147,16 +170,16 @@ def make_plan(params, *, lag=5, window=None, active=None, sweeps=None, warmup="a
     need = active + (L - 1 - g)            # every active column sees its whole past line
     if window is None:
         window = max(need, 2 * L)
-    window = _integer("window", window, 2)
+    window = _number("window", window, integer=True, minimum=2)
     if window < need:
         raise InputError(f"window must be >= active + (L - 1 - {g}) = {need} so that every active "
                          f"column's sequence lines see their past, got {window}")
     d = METHOD_DEFAULTS[params.method]
-    sweeps = d["sweeps"] if sweeps is None else _integer("sweeps", sweeps, 1)
+    sweeps = d["sweeps"] if sweeps is None else _number("sweeps", sweeps, integer=True, minimum=1)
     if isinstance(warmup, str) and warmup == "auto":
         warmup = d["warmup"]
-    warmup = window if warmup is None else _integer("warmup", warmup, 0)
-    q_count = d["q_count"] if q_count is None else _integer("q_count", q_count, 1)
+    warmup = window if warmup is None else _number("warmup", warmup, integer=True, minimum=0)
+    q_count = d["q_count"] if q_count is None else _number("q_count", q_count, integer=True, minimum=1)
     q_far = d["q_far"] if q_far is None else bool(q_far)
     if enhance not in (None, "contrast"):
         if enhance == "seqslam":
@@ -164,17 +187,30 @@ def make_plan(params, *, lag=5, window=None, active=None, sweeps=None, warmup="a
                              "search over S_hat would need the later queries); use "
                              "enhance='contrast' or None")
         raise InputError(f"enhance must be None or 'contrast' online, got {enhance!r}")
-    s_range = _range("s_range", s_range)
-    if enhance == "contrast" and s_range is None and params.normalize:
+    if s_adapt not in S_ADAPT:
+        raise InputError(f"s_adapt must be one of {', '.join(S_ADAPT)}, got {s_adapt!r}")
+    s_range, q_range = _range("s_range", s_range), _range("q_range", q_range)
+    s_clip, q_clip = s_range is not None, q_range is not None
+    if not params.normalize:
+        for name, r in (("s_range", s_range), ("q_range", q_range)):
+            if r is not None:
+                raise InputError(f"{name} needs normalize=True: with normalize=False the inputs "
+                                 "are used as given (already in [0, 1])")
+        q_range = (0.0, 1.0)
+        if enhance is None:
+            s_range = (0.0, 1.0)
+    if enhance == "contrast" and s_range is None:
         # -DD is a z-score over at most n = R + 1 rows: |z| <= (n - 1) / sqrt(n) (3.015 for
         # R = 10; the packaged data reach 2.76..3.00). A fixed range from the bound instead of
-        # a running one: measured far better (the running range of z-scores keeps widening)
-        n = CONTRAST_R + 1
-        b = (n - 1) / math.sqrt(n)
+        # a running one: measured far better (the running range of z-scores keeps widening).
+        # Batch ICM normalises -DD whatever normalize says (SPEC 7), so this range does too.
+        b = contrast_bound()
         s_range = (-b, b)
+    if s_range is None:
+        s_clip = True
     return Plan(lag=lag, window=window, active=active, sweeps=sweeps, warmup=warmup,
                 q_count=q_count, q_far=q_far, causal=causal, s_range=s_range,
-                q_range=_range("q_range", q_range), enhance=enhance)
+                q_range=q_range, enhance=enhance, s_adapt=s_adapt, s_clip=s_clip, q_clip=q_clip)
 
 
 def line_defines(L: int, causal: bool, lag: int, mean: bool) -> dict:
@@ -188,15 +224,26 @@ def line_defines(L: int, causal: bool, lag: int, mean: bool) -> dict:
 
 
 class _Range:
-    """Running (or fixed) min-max normalisation; scale 1 while the range is one value."""
+    """Min-max normalisation of the raw values: fixed, or the min / max of the values of the
+    first ``until`` updates (None: of every update), each update counting with its k-th
+    smallest and k-th largest value. scale 1 while the range is one value."""
 
-    def __init__(self, fixed=None):
-        self.fixed = fixed
+    def __init__(self, fixed=None, until=None, k=1):
+        self.fixed, self.until, self.k, self.n = fixed, until, k, 0
         self.lo, self.hi = (None, None) if fixed is None else fixed
 
-    def update(self, vmin: float, vmax: float) -> bool:
-        if self.fixed is not None:
+    def update(self, values) -> bool:
+        if self.fixed is not None or len(values) == 0:
             return False
+        self.n += 1
+        if self.until is not None and self.n > self.until:
+            return False
+        k = min(self.k, len(values))
+        if k == 1:
+            vmin, vmax = float(np.min(values)), float(np.max(values))
+        else:
+            part = np.partition(values, (k - 1, len(values) - k))
+            vmin, vmax = float(part[k - 1]), float(part[len(values) - k])
         lo = vmin if self.lo is None else min(self.lo, vmin)
         hi = vmax if self.hi is None else max(self.hi, vmax)
         changed = (lo, hi) != (self.lo, self.hi)
@@ -220,28 +267,29 @@ class Online:
     no query factors); or ``add(x=descriptor)`` when built with ``X_db`` (database descriptors,
     M x d; s and s_q are then computed on the device from X_db and the stored recent query
     descriptors, all rows L2-normalised). Returns the float32 M scores of query t - lag (a new
-    array, never changed later), or None while t < lag. ``flush()`` returns the pending answers.
-    ``latency`` holds the seconds each add() took. Use as a context manager or call close().
+    array, never changed later), or None while t < lag. ``flush()`` returns the pending answers
+    and ends the stream. ``latency`` holds the seconds each add() took (every query, the
+    warm-up included). Use as a context manager or call close().
     """
 
     def __init__(self, S_db=None, *, X_db=None, method="mul", lag=5, window=None, active=None,
                  sweeps=None, warmup="auto", q_count=None, q_far=None, s_range=None, q_range=None,
-                 enhance=None, device=None, backend="opencl", path=None, seq=True, w_seq=None,
-                 w_loop_db=1.0, w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=10,
-                 tol=1e-4, normalize=True, seq_target="sum", causal=True, L=11):
+                 s_adapt="freeze", enhance=None, device=None, backend="opencl", seq=True,
+                 w_seq=None, w_loop_db=1.0, w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0,
+                 max_iter=10, tol=1e-4, normalize=True, seq_target="sum", causal=True, L=11):
         self._dev = None
         self.closed = False
+        self.ended = False          # flush() was called: the stream is over
+        self.failed = None          # the message of a DivergenceError: the object refuses work
         self.params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
                                   w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
                                   max_iter=max_iter, tol=tol, normalize=normalize,
                                   seq_target=seq_target, causal=causal, L=L)
         self.plan = make_plan(self.params, lag=lag, window=window, active=active, sweeps=sweeps,
                               warmup=warmup, q_count=q_count, q_far=q_far, causal=causal,
-                              s_range=s_range, q_range=q_range, enhance=enhance)
+                              s_range=s_range, q_range=q_range, enhance=enhance, s_adapt=s_adapt)
         if backend not in BACKENDS:
             raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-        if path is not None and path not in PATHS:
-            raise InputError(f"path must be one of {', '.join(PATHS)} or None, got {path!r}")
         if S_db is not None and X_db is not None:
             raise InputError("give S_db or X_db, not both")
         self.backend = backend
@@ -250,6 +298,7 @@ class Online:
         self.use_q = None
         self.descriptors = X_db is not None
         self.M = None
+        self._off = None                    # the float64 offset of the raw values (query 0's min)
         D = None
         if S_db is not None:
             from .validate import as_matrix, warn_if_asymmetric, normalization
@@ -269,7 +318,6 @@ class Online:
             if X.shape[0] < 2:
                 raise InputError("X_db needs M >= 2 descriptors (the database factors divide by M - 1)")
             self.M = X.shape[0]
-        self.has_db = D is not None or X is not None
         if backend == "numpy":
             self._ref = None
             self._ref_D = None
@@ -291,34 +339,24 @@ class Online:
         from .device import get_handle
         self.handle = get_handle(device)
         self.device = self.handle.description
-        if X is not None:
-            if path is not None:
-                raise InputError(f"path={path!r} does not apply with X_db: the descriptor mode has "
-                                 "one path (the low-rank kernels); leave path=None")
-            path = "lowrank"
-        elif path == "blas" and self.params.method == "min":
-            raise InputError("path='blas' is for method 'mul': the `min` comparison sums have no "
-                             "GEMM form (path='opencl' or None)")
-        elif path is None:
-            path = "opencl"
-        self.path = path
-        self._pending_D, self._pending_X = D, X
-        if self.M is not None:
-            self._build()
-
-    # -- construction of the device state ---------------------------------------------------
-    def _build(self):
-        D, X = self._pending_D, self._pending_X
-        self._pending_D = self._pending_X = None
-        self._dev = _DeviceState(self.handle, self.M, D, X, self.params, self.plan, self.path)
+        # every kernel is built here (the device buffers too once M is known), never in add()
+        self._dev = _DeviceState(self.handle, self.params, self.plan, D, X, self.M)
 
     # -- the public interface ---------------------------------------------------------------
+    def _check_open(self):
+        if self.closed:
+            raise InputError("this Online object is closed")
+        if self.failed is not None:
+            raise InputError(f"this Online object failed ({self.failed}); start a new one")
+        if self.ended:
+            raise InputError("the stream has ended: flush() was called (a column, once "
+                             "answered, never changes); start a new Online object")
+
     def add(self, s=None, s_q=None, *, x=None):
         """Query t: its M similarities s to the database (and s_q, see the class docstring),
         or its descriptor x with X_db. Returns the answer for query t - lag (float32, M) or None."""
         t0 = time.perf_counter()
-        if self.closed:
-            raise InputError("this Online object is closed")
+        self._check_open()
         if self.descriptors:
             if s is not None or s_q is not None:
                 raise InputError("this Online was built with X_db: pass the query descriptor "
@@ -333,12 +371,10 @@ class Online:
                 raise InputError("s (the query's similarities to the database) is required")
         t = self.t + 1
         prev = min(t, self.plan.window - 1)
+        sv = xn = None
         if self.descriptors:
             xv = _vector(x, "x")
-            if self.backend == "numpy":
-                d = self._X.shape[1]
-            else:
-                d = self._dev.d_in
+            d = self._X.shape[1] if self.backend == "numpy" else self._dev.d_in
             if xv.shape[0] != d:
                 raise InputError(f"x must have the descriptor length d = {d} of X_db, got {xv.shape[0]}")
             nrm = float(np.linalg.norm(xv.astype(np.float64)))
@@ -346,11 +382,18 @@ class Online:
                 raise InputError("x is an all-zero descriptor: it cannot be L2-normalised")
             xn = (xv / nrm).astype(np.float32)
         else:
-            sv = _vector(s, "s", self.M)
-            if self.M is None:
-                self.M = sv.shape[0]
-                if self.backend == "opencl":
-                    self._build()
+            sv = np.asarray(_vector(s, "s", self.M), dtype=np.float64)
+            big = np.abs(sv) > FLOAT32_MAX
+            if big.any():
+                k = int(np.flatnonzero(big)[0])
+                raise InputError(f"s of query {t} has values beyond float32's range (the device "
+                                 f"stores float32); the first is {sv[k]:g} at [{k}]")
+            off = float(sv.min()) if self._off is None else self._off
+            far = np.abs(sv - off) > FLOAT32_MAX
+            if far.any():
+                k = int(np.flatnonzero(far)[0])
+                raise InputError(f"s of query {t}: {sv[k]:g} at [{k}] is too far from query 0's "
+                                 f"minimum {off:g} for float32 (stored relative to it)")
             if s_q is not None:
                 s_q = _vector(s_q, "s_q")
                 if s_q.shape[0] > t:
@@ -367,15 +410,22 @@ class Online:
                     raise InputError(f"s_q {'given' if given else 'missing'} at query {t} but "
                                      f"{'not ' if given else ''}at query 1: the query factors are "
                                      "on or off for the whole run")
+            if self.M is None:
+                self.M = sv.shape[0]
+                if self.backend == "opencl":
+                    self._dev.allocate(self.M)
+            self._off = off
         if self.descriptors and t > 0:
             self.use_q = True
         self.t = t
-        if self.backend == "numpy":
-            out = self._add_numpy(sv if not self.descriptors else None, s_q,
-                                  xn if self.descriptors else None)
-        else:
-            out = self._dev.add(sv if not self.descriptors else None, s_q,
-                                xn if self.descriptors else None, bool(self.use_q))
+        try:
+            if self.backend == "numpy":
+                out = self._add_numpy(sv, s_q, xn)
+            else:
+                out = self._dev.add(sv, s_q, xn, bool(self.use_q), self._off)
+        except DivergenceError as e:
+            self.failed = f"DivergenceError at query {t}"
+            raise e from None
         self.latency.append(time.perf_counter() - t0)
         return out
 
@@ -387,6 +437,7 @@ class Online:
                                         active=p.active, sweeps=p.sweeps, warmup=p.warmup,
                                         q_count=p.q_count, q_far=p.q_far, causal=p.causal,
                                         s_range=p.s_range, q_range=p.q_range, enhance=p.enhance,
+                                        s_adapt=p.s_adapt, s_clip=p.s_clip, q_clip=p.q_clip,
                                         M=self.M)
         if x is not None:
             x64 = x.astype(np.float64)
@@ -399,34 +450,43 @@ class Online:
         return self._ref.add(s, s_q if self.use_q else None)
 
     def flush(self) -> list:
-        """The answers still pending at the end of a run (queries t - lag + 1 .. t), oldest first."""
-        if self.closed:
-            raise InputError("this Online object is closed")
+        """The answers still pending at the end of a run (queries t - lag + 1 .. t), oldest
+        first. It ends the stream: add() or flush() after it is an InputError."""
+        self._check_open()
+        self.ended = True
         if self.t < 0:
             return []
         if self.backend == "numpy":
             return self._ref.flush()
         return self._dev.flush(min(self.plan.lag, self.t + 1))
 
+    def _state(self, name, default):
+        src = self._ref if self.backend == "numpy" else self._dev
+        return getattr(src, name) if src is not None else default
+
     @property
     def w_seq(self) -> float:
         """The current sequence weight (after backoffs)."""
-        if self.backend == "numpy":
-            return self._ref.w if self._ref is not None else (self.params.w_seq if self.params.seq else 0.0)
-        return self._dev.w if self._dev is not None else (self.params.w_seq if self.params.seq else 0.0)
+        return self._state("w", self.params.w_seq if self.params.seq else 0.0)
 
     @property
     def backoffs(self) -> int:
-        if self.backend == "numpy":
-            return self._ref.backoffs if self._ref is not None else 0
-        return self._dev.backoffs if self._dev is not None else 0
+        return self._state("backoffs", 0)
 
     @property
     def sweeps_done(self) -> list:
-        """Sweeps run at each arrival (after the last backoff of that arrival)."""
-        if self.backend == "numpy":
-            return list(self._ref.sweeps_done) if self._ref is not None else []
-        return list(self._dev.sweeps_done) if self._dev is not None else []
+        """Sweeps run at each arrival after its last backoff (those the answer rests on)."""
+        return list(self._state("sweeps_done", []))
+
+    @property
+    def sweeps_total(self) -> list:
+        """Sweeps run at each arrival, those before a backoff included."""
+        return list(self._state("sweeps_total", []))
+
+    @property
+    def stopped(self) -> list:
+        """Per arrival: its last sweep moved no node by tol or more (SPEC 4's convergence)."""
+        return list(self._state("stopped", []))
 
     def close(self):
         if self._dev is not None:
@@ -452,18 +512,74 @@ class Online:
 
 
 class _DeviceState:
-    """Buffers, kernels and the per-arrival protocol of the OpenCL backend (one Online)."""
+    """Buffers, kernels and the per-arrival protocol of the OpenCL backend (one Online).
+    The kernels are built at construction; the buffers once M is known (at construction
+    with S_db or X_db, else at the first arrival: allocate())."""
 
-    def __init__(self, h, M, D, X, params, plan: Plan, path: str):
-        self.h, self.M, self.params, self.plan, self.path = h, M, params, plan, path
+    def __init__(self, h, params, plan: Plan, D=None, X=None, M=None):
+        self.h, self.params, self.plan = h, params, plan
         self.bufs = []
+        self.M = None
         try:
-            self._setup(D, X)
+            side = None
+            if X is not None:
+                from .descriptors import Side
+                side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+            self._build_kernels(D is not None, side)
+            if M is not None:
+                self.allocate(M, D, X, side)
         except BaseException:
             self.release()
             raise
 
     # ---------------------------------------------------------------- setup
+    def _build_kernels(self, dense_db: bool, side):
+        h, p, plan = self.h, self.params, self.plan
+        self.V = V = CPU_VEC if h.is_cpu else OTHER_VEC
+        self.W = plan.window
+        # pa / pn rows: the active columns (all of the window during the warm-up) and squares
+        self.Acap = Acap = max(plan.active, min(plan.warmup, plan.window))
+        self.lowrank = side is not None
+        self.db_mode = 1 if dense_db else (0 if side is None else (2 if p.method == "mul" else 3))
+        defines = {"PRCL_V": V, "PRCL_PADL": PAD_LEFT, "PRCL_MIN": int(p.method == "min"),
+                   "PRCL_DB_MODE": self.db_mode, "PRCL_CLIP_LO": f"{CLIP[0]!r}f",
+                   "PRCL_CLIP_HI": f"{CLIP[1]!r}f"}
+        defines.update(line_defines(p.L, plan.causal, plan.lag, p.seq_target == "mean"))
+        if dense_db:
+            rows = 2 if h.is_cpu else 1
+            cols = min(6, Acap) if h.is_cpu and V > 1 else 1
+            self.db_rows, self.db_cols = rows, cols
+            dd = dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=cols)
+            self.k_db = h.kernel([KERNEL_FILE], "prcl_online_db", dd)
+            self.l_db = h.local_size(self.k_db, 8 if h.is_cpu else 64)
+        if self.lowrank:
+            # one group holds the rows of a steady-state sweep: [P; P^2] (mul), P (min)
+            self.lr_rows = min(12, 2 * plan.active if self.db_mode == 2 else plan.active)
+            lr = dict(defines, PRCL_LR_ROWS=self.lr_rows)
+            self.k_comp = h.kernel([KERNEL_FILE], "prcl_online_lr_compress", lr)
+            self.k_red = h.kernel([KERNEL_FILE], "prcl_online_lr_reduce", lr)
+            self.k_exp = h.kernel([KERNEL_FILE], "prcl_online_lr_expand", lr)
+            self.k_dots = h.kernel([KERNEL_FILE], "prcl_online_dots", defines)
+            self.l_1d = h.local_size(self.k_red, 64)
+            self.l_exp = h.local_size(self.k_exp, 16 if h.is_cpu else 64)
+            if self.db_mode == 3:
+                self.scan_dv = -(-side.d // 8)
+                base = {"PRCL_DV": self.scan_dv, "PRCL_TILE": 1, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
+                self.k_scan = h.kernel(["lowrank.cl"], "prcl_min_scan", base)
+                self.l_scan = h.local_size(self.k_scan, 1 if h.is_cpu else 64)
+                self.k_pack = h.kernel([KERNEL_FILE], "prcl_online_pack", defines)
+        self.k_sweep = h.kernel([KERNEL_FILE], "prcl_online_sweep", defines)
+        self.k_arrive = h.kernel([KERNEL_FILE], "prcl_online_arrive", defines)
+        self.k_affine = h.kernel([KERNEL_FILE], "prcl_online_affine", defines)
+        self.k_reset = h.kernel([KERNEL_FILE], "prcl_online_reset", defines)
+        self.k_acc = h.kernel([KERNEL_FILE], "prcl_online_acc_affine", defines)
+        self.l_sweep = h.local_size(self.k_sweep, 16 if h.is_cpu else 64, local_bytes_per_item=4)
+        self.l_row = h.local_size(self.k_arrive, 64)
+        if plan.enhance == "contrast":
+            from .baselines import _kernel as bl_kernel
+            self.k_z = bl_kernel(h, "prcl_zscore")
+            self.l_z = h.local_size(self.k_z, 64)
+
     def _buf(self, nfloats, host=False, dtype=np.float32):
         from .reduce import _alloc
         cl = self.h.cl
@@ -476,53 +592,47 @@ class _DeviceState:
         self.bufs.append(b)
         return b
 
-    def _setup(self, D, X):
-        h, M, p, plan = self.h, self.M, self.params, self.plan
+    def allocate(self, M, D=None, X=None, side=None):
+        """The device buffers for M database images (and the uploads of D or the descriptors)."""
+        h, p, plan, V, W, Acap = self.h, self.params, self.plan, self.V, self.W, self.Acap
         cl = h.cl
-        V = CPU_VEC if h.is_cpu else OTHER_VEC
-        self.V = V
+        self.M = M
         Ms = PAD_LEFT + -(-(M + 2 * V) // 32) * 32                # row stride (128-byte rows)
         if Ms % 256 == 0:               # rows a multiple of 1 KB apart share L1 sets (4K aliasing)
             Ms += 32
         self.Ms = Ms
-        W = plan.window
-        # pa / pn rows: the active columns (all of the window during the warm-up) and squares
-        self.Acap = Acap = max(plan.active, min(plan.warmup, W))
-        self.W = W
-        self.has_db = D is not None or X is not None
-        self.lowrank = X is not None
         self.w = p.w_seq if p.seq else 0.0
         self.backoffs = 0
         self.sweeps_done = array("i")
+        self.sweeps_total = array("i")
+        self.stopped = array("b")
         self.t = -1
         self.na = 0                 # active columns now
         self.nw = 0                 # window columns now
-        self.s_rng = _Range(plan.s_range if p.normalize else (0.0, 1.0))
-        self.q_rng = _Range(plan.q_range if p.normalize else (0.0, 1.0))
+        self.s_rng = _Range(plan.s_range, until=None if plan.s_adapt == "running" else W,
+                            k=ROBUST_K)
+        self.q_rng = _Range(plan.q_range)
         self.q_sum, self.q_n = 0.0, 0
         self.n_out = 0
+        self.raw_off = 0.0          # the offset of the stored raw values (set per arrival)
         self.qraw = np.zeros((W, W), dtype=np.float64)    # raw S_q among the window slots
         # device buffers
         self.ring_p = self._buf(2 * W * Ms)
         self.ring_raw = self._buf(2 * W * Ms)
         self.pa = [self._buf(2 * Acap * Ms), self._buf(2 * Acap * Ms)]
         self.cur = 0
-        self.dbv = self._buf((2 * Acap + 1) * Ms)                  # + one row: colsum(P^2)
+        self.dbv = self._buf(2 * Acap * Ms)
         self.snew = self._buf(max(Ms, M + W + 16))    # + the similarities to the query ring
         self.qw = self._buf(2 * Acap * W + Acap + 16)
         self.acc = self._buf(2 * Ms)
         self.flags = cl.Buffer(h.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
-                               hostbuf=np.zeros(4, dtype=np.int32))
+                               hostbuf=np.zeros(2, dtype=np.int32))
         self.bufs.append(self.flags)
         self.slot = 0
-        self._flags_host = np.zeros(2, dtype=np.int32)
+        self._flags_host = np.zeros(1, dtype=np.int32)
         adb = np.ones(Ms, dtype=np.float32)
         gdb = np.zeros(Ms, dtype=np.float32)
-        self.db_mode = 0
         self.scan = None
-        mean = p.seq_target == "mean"
-        defines = {"PRCL_V": V, "PRCL_PADL": PAD_LEFT, "PRCL_MIN": int(p.method == "min")}
-        defines.update(line_defines(p.L, plan.causal, plan.lag, mean))
         self.c_ldb = self.c_edb = 0.0
         if D is not None:
             from .validate import fill_normalized
@@ -530,62 +640,22 @@ class _DeviceState:
             self.c_ldb = p.w_loop_db / (M - 1)
             self.c_edb = p.w_excl_db / (M - 1)
             idx = np.arange(M)
-            if self.path == "blas":
-                self.db_mode = 2
-                # Y (2A x Ms) = [P; P^2] (2A x Ms) @ DT (Ms x Ms): DT[k, i] = D0[i, k] on the
-                # padded index range, zero on the padding (one float32 copy, filled in blocks)
-                DT = np.zeros((Ms, Ms), dtype=np.float32)
-                view = DT[PAD_LEFT:PAD_LEFT + M, PAD_LEFT:PAD_LEFT + M]
-                fill_normalized(view, S_db, lo, scale, transpose=True)
-                view[idx, idx] = 0.0
-                rowsum = view.sum(axis=0, dtype=np.float64)       # sum_k D0_ik (column i of DT)
-                self.DT = DT
-            else:
-                self.db_mode = 1
-                Dp = np.ones((M, Ms), dtype=np.float32)             # padding 1: adds nothing
-                view = Dp[:, PAD_LEFT:PAD_LEFT + M]
-                fill_normalized(view, S_db, lo, scale)
-                view[idx, idx] = 0.0
-                rowsum = view.sum(axis=1, dtype=np.float64)
-                self.Dbuf = cl.Buffer(h.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                                      hostbuf=Dp)
-                self.bufs.append(self.Dbuf)
-                del Dp, view
-                rows = 2 if h.is_cpu else 1
-                cols = min(6, Acap) if h.is_cpu and V > 1 else 1
-                self.db_rows, self.db_cols = rows, cols
-                dd = dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=cols)
-                self.k_db = h.kernel([KERNEL_FILE], "prcl_online_db", dd)
-                self.l_db = h.local_size(self.k_db, 8 if h.is_cpu else 64)
+            Dp = np.ones((M, Ms), dtype=np.float32)             # padding 1: adds nothing
+            view = Dp[:, PAD_LEFT:PAD_LEFT + M]
+            fill_normalized(view, S_db, lo, scale)
+            view[idx, idx] = 0.0
+            rowsum = view.sum(axis=1, dtype=np.float64)
+            self.Dbuf = cl.Buffer(h.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                  hostbuf=Dp)
+            self.bufs.append(self.Dbuf)
+            del Dp, view
             adb[:M] = 1.0 + self.c_ldb * rowsum
         elif X is not None:
-            self._setup_lowrank(X, adb, gdb)
-        defines["PRCL_DB_MODE"] = self.db_mode
-        self.defines = defines
+            self._setup_lowrank(X, side, adb, gdb)
         self.adb = self._upload(adb)
         self.gdb = self._upload(gdb)
-        if self.lowrank:
-            # one group holds the rows of a steady-state sweep: [P; P^2] (mul), P (min)
-            self.lr_rows = min(12, 2 * self.plan.active if self.db_mode == 2 else self.plan.active)
-            lr = dict(defines, PRCL_LR_ROWS=self.lr_rows)
-            self.k_comp = h.kernel([KERNEL_FILE], "prcl_online_lr_compress", lr)
-            self.k_red = h.kernel([KERNEL_FILE], "prcl_online_lr_reduce", lr)
-            self.k_exp = h.kernel([KERNEL_FILE], "prcl_online_lr_expand", lr)
-            self.k_dots = h.kernel([KERNEL_FILE], "prcl_online_dots", defines)
-            self.l_1d = h.local_size(self.k_red, 64)
-            self.l_exp = h.local_size(self.k_exp, 16 if h.is_cpu else 64)
-        self.k_sweep = h.kernel([KERNEL_FILE], "prcl_online_sweep", defines)
-        self.k_arrive = h.kernel([KERNEL_FILE], "prcl_online_arrive", defines)
-        self.k_affine = h.kernel([KERNEL_FILE], "prcl_online_affine", defines)
-        self.k_reset = h.kernel([KERNEL_FILE], "prcl_online_reset", defines)
-        self.k_acc = h.kernel([KERNEL_FILE], "prcl_online_acc_affine", defines)
-        self.l_sweep = h.local_size(self.k_sweep, 16 if h.is_cpu else 64, local_bytes_per_item=8)
-        self.l_row = h.local_size(self.k_arrive, 64)
-        if self.plan.enhance == "contrast":
-            from .baselines import _kernel as bl_kernel
-            self.k_z = bl_kernel(h, "prcl_zscore")
-            self.l_z = h.local_size(self.k_z, 64)
-            self.zin = self._buf(M + self.W + 16)
+        if plan.enhance == "contrast":
+            self.zin = self._buf(M + W + 16)
         h.queue.finish()
 
     def _upload(self, host):
@@ -595,12 +665,9 @@ class _DeviceState:
         self.bufs.append(b)
         return b
 
-    def _setup_lowrank(self, X, adb, gdb):
-        from .descriptors import Side
-        p, M, Ms = self.params, self.M, self.Ms
+    def _setup_lowrank(self, X, side, adb, gdb):
+        M = self.M
         self.d_in = X.shape[1]                          # X: L2-normalised M x d (float32)
-        side = Side(X, "X_db", p.w_loop_db, p.w_excl_db, p.normalize)
-        self.side = side
         self.c_ldb, self.c_edb = side.c_loop, side.c_excl
         K = side.d + 1
         adb[:M] = 1.0 + side.a
@@ -622,7 +689,6 @@ class _DeviceState:
         self.Lb = self._upload(np.ascontiguousarray(LbP.reshape(nb, V, K).transpose(0, 2, 1)))
         self.part = self._buf(self.chunks * 2 * self.Acap * kp)
         self.Zb = self._buf(2 * self.Acap * kp)
-        self.db_mode = 2 if p.method == "mul" else 3
         # the similarities of a new query: dots with X_db and with the window's query
         # descriptors (a device ring of W rows), zero-padded to dp
         dp = -(-X.shape[1] // V) * V
@@ -632,14 +698,13 @@ class _DeviceState:
         self.Xn = self._upload(Xn)
         self.xq = self._buf(self.W * dp)
         self.xbuf = self._buf(dp)
-        if p.method == "min":
+        if self.db_mode == 3:
             self._setup_scan(side)
 
     def _setup_scan(self, side):
         """`min` with descriptors: sort each active column, scan it (lowrank.cl prcl_min_scan)."""
         h, cl, M = self.h, self.h.cl, self.M
-        dv = -(-side.d // 8)
-        Xp = np.zeros((M, 8 * dv), dtype=np.float32)
+        Xp = np.zeros((M, 8 * self.scan_dv), dtype=np.float32)
         Xp[:, :side.d] = side.X
         self.scan_X = self._upload(Xp)
         self.scan_a = self._upload(side.a.astype(np.float32))
@@ -648,37 +713,13 @@ class _DeviceState:
                               8 * self.Acap * M)
         self.bufs.append(self.keys)
         self.scan = self._buf(self.Acap * M + 16)
-        base = {"PRCL_DV": dv, "PRCL_TILE": 1, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
-        self.k_scan = h.kernel(["lowrank.cl"], "prcl_min_scan", base)
-        self.l_scan = h.local_size(self.k_scan, 1 if h.is_cpu else 64)
-        self.k_pack = h.kernel([KERNEL_FILE], "prcl_online_pack", self.defines_base())
         self.scan_c_cnt = np.float32(side.c_excl * (1.0 + side.lo / side.s))
         self.scan_c_dot = np.float32(side.c_excl / side.s)
-
-    def defines_base(self):
-        p, plan = self.params, self.plan
-        d = {"PRCL_V": self.V, "PRCL_PADL": PAD_LEFT, "PRCL_MIN": int(p.method == "min"),
-             "PRCL_DB_MODE": self.db_mode}
-        d.update(line_defines(p.L, plan.causal, plan.lag, p.seq_target == "mean"))
-        return d
 
     # ---------------------------------------------------------------- helpers
     def _grid_rows(self):
         l0 = self.l_row
         return (-(-self.M // l0) * l0,), (l0,)
-
-    def _map(self, buf, nrows, dtype=np.float32, ncols=None, read=True, write=True):
-        cl = self.h.cl
-        flags = 0
-        if read:
-            flags |= cl.map_flags.READ
-        if write:
-            flags |= cl.map_flags.WRITE if read else cl.map_flags.WRITE_INVALIDATE_REGION
-        arr, _ = cl.enqueue_map_buffer(self.h.queue, buf, flags, 0, (nrows, ncols or self.Ms), dtype)
-        return arr
-
-    def _unmap(self, arr):
-        arr.base.release(self.h.queue)
 
     def _read_row(self, buf, row) -> np.ndarray:
         out = np.empty(self.M, dtype=np.float32)
@@ -688,26 +729,35 @@ class _DeviceState:
     def _slot(self, col) -> int:
         return col % self.W
 
+    def _norm_args(self):
+        """lo, scale, clip of S_hat for the kernels (lo in the units of the stored raw values:
+        minus their offset)."""
+        return (np.float32(self.s_rng.lo - self.raw_off), np.float32(self.s_rng.scale),
+                np.int32(int(self.plan.s_clip)))
+
     # ---------------------------------------------------------------- one arrival
-    def add(self, s, s_q, x, use_q):
-        h, cl, M, W, plan = self.h, self.h.cl, self.M, self.W, self.plan
-        i32, f32 = np.int32, np.float32
+    def add(self, s, s_q, x, use_q, off):
+        """Query t: s (float64, M) with s_q, or the descriptor x (X_db mode); off: the run's
+        offset of the raw similarities (float64), subtracted before they are stored in float32."""
+        h, M, W, plan = self.h, self.M, self.W, self.plan
+        i32 = np.int32
         self.t += 1
         t = self.t
         # 1. the new column's raw values (similarities, or their contrast enhancement)
         on_device = x is not None                   # X_db: s was computed in device memory
         if on_device:
             s, s_q = self._similarities(x)
-        raw, on_device = self._raw(s, on_device)
+            off = 0.0
+        raw, values, on_device = self._raw(s, off, on_device)
         old_lo, old_scale = self.s_rng.lo, self.s_rng.scale
-        changed = self.s_rng.update(float(raw.min()), float(raw.max()))
+        changed = self.s_rng.update(values)
         if changed and old_lo is not None:
             self._rescale(old_lo, old_scale)
         # 2. S_q of the new column
         prev = min(t, W - 1)
         if use_q and t > 0:
             sq = np.asarray(s_q, dtype=np.float64)[len(s_q) - prev:]
-            self.q_rng.update(float(sq.min()), float(sq.max()))
+            self.q_rng.update(sq)
             self.q_sum += float(sq.sum())
             self.q_n += sq.size
             u = self._slot(t)
@@ -731,10 +781,11 @@ class _DeviceState:
         if not on_device:
             self._write_snew(raw)
         g, l = self._grid_rows()
-        self.k_arrive(h.queue, g, l, i32(M), i32(self.Ms), i32(W), i32(max(n_leave, 0)), i32(self._slot(max(first_old_active, 0))),
+        self.k_arrive(h.queue, g, l, i32(M), i32(self.Ms), i32(W), i32(max(n_leave, 0)),
+                      i32(self._slot(max(first_old_active, 0))),
                       i32(retire_first), i32(retire_ring), i32(use_acc), i32(na_old), i32(na),
                       i32(self._slot(t)), self.ring_p, self.ring_raw, pa, pn, self.acc,
-                      self.snew, f32(self.s_rng.lo), f32(self.s_rng.scale))
+                      self.snew, *self._norm_args())
         if retire_first or retire_ring >= 0:
             self.n_out += 1
         self.cur = 1 - self.cur
@@ -744,10 +795,12 @@ class _DeviceState:
         self._q_weights(use_q)
         # 5. sweeps
         budget = self.params.max_iter if t < plan.warmup else plan.sweeps
-        done = 0
+        done = total = 0
+        delta = math.inf
         while done < budget:
             delta = self._sweep()
             done += 1
+            total += 1
             if not delta <= DIVERGENCE_THRESHOLD and self.w > 0:
                 self.w = backoff(self.w)
                 self.backoffs += 1
@@ -762,6 +815,8 @@ class _DeviceState:
             if delta < self.params.tol:
                 break
         self.sweeps_done.append(done)
+        self.sweeps_total.append(total)
+        self.stopped.append(int(delta < self.params.tol))
         if t >= plan.lag:
             return self._column(t - plan.lag)
         return None
@@ -772,23 +827,27 @@ class _DeviceState:
         self._snew_host = np.ascontiguousarray(raw, dtype=np.float32)
         self.h.cl.enqueue_copy(self.h.queue, self.snew, self._snew_host, is_blocking=False)
 
-    def _raw(self, s, on_device):
-        """The pre-normalisation values of the new column (float64 on the host) and whether
-        they are in snew already: s, or its contrast enhancement -DD (SPEC 7, computed by
-        kernels/baselines.cl's prcl_zscore on the M x 1 column in zin: with X_db the dots
-        wrote s there)."""
+    def _raw(self, s, off, on_device):
+        """The new column's raw values as stored (float64 on the host), the values in the
+        units of the range, and whether they are in snew already: s - off, or the contrast
+        enhancement -DD of s (SPEC 7, computed by kernels/baselines.cl's prcl_zscore from
+        s - off on the M x 1 column in zin: with X_db the dots wrote s there; -DD does not
+        depend on the offset). Sets raw_off, the offset of the stored values."""
         if self.plan.enhance != "contrast":
-            return np.asarray(s, dtype=np.float64), on_device
+            self.raw_off = off
+            return s - off, s, on_device
+        self.raw_off = 0.0
         h, cl, M = self.h, self.h.cl, self.M
         if not on_device:
-            self._z_host = np.ascontiguousarray(s, dtype=np.float32)
+            self._z_host = np.ascontiguousarray(s - off, dtype=np.float32)
             cl.enqueue_copy(h.queue, self.zin, self._z_host, is_blocking=False)
         l0 = self.l_z
-        self.k_z(h.queue, (l0, M), (l0, 1), np.int32(M), np.int32(1), np.int32(CONTRAST_R // 2),
+        self.k_z(h.queue, (l0, M), (l0, 1), np.int32(M), np.int32(1), np.int32(SEQSLAM_R // 2),
                  self.zin, self.snew)
         z = np.empty(M, dtype=np.float32)
         cl.enqueue_copy(h.queue, z, self.snew)
-        return z.astype(np.float64), True
+        z = z.astype(np.float64)
+        return z, z, True
 
     def _rescale(self, old_lo, old_scale):
         """The range widened: map every stored iterate x to the new units."""
@@ -810,14 +869,18 @@ class _DeviceState:
         A, W, na, nw = self.Acap, self.W, self.na, self.nw
         w = np.zeros(2 * A * W + A + 16, dtype=np.float32)
         self.use_q_now = bool(use_q and nw > 1 and self.q_rng.lo is not None)
+        self.use_far = False
         self.far = (0.0, 0.0, 0.0)
         if self.use_q_now:
-            p = self.params
-            nq = max(self.t + 1, self.plan.q_count, 2)
+            p, plan = self.params, self.plan
+            # with the far field every seen query counts; without it the window's weight is fixed
+            nq = max(self.t + 1, plan.q_count, 2) if plan.q_far else max(plan.q_count, 2)
             c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
             lo, sc = self.q_rng.lo, self.q_rng.scale
             slots = (np.arange(nw) + (self.t + 1 - nw)) % W
             q = (self.qraw[np.ix_(slots[nw - na:], slots)] - lo) * sc     # na x nw
+            if plan.q_clip:                 # weights: Q and 1 - Q in [0, 1]
+                np.clip(q, 0.0, 1.0, out=q)
             e = 1.0 - q
             own = (np.arange(na), np.arange(nw - na, nw))                 # each column itself
             q[own] = 0.0
@@ -827,8 +890,11 @@ class _DeviceState:
             ql[:na, :nw] = c_lq * q
             qe[:na, :nw] = c_eq * e
             w[2 * A * W:2 * A * W + na] = c_lq * q.sum(axis=1)
-            if self.plan.q_far and self.n_out:
+            if plan.q_far and self.n_out:
                 qbar = (self.q_sum / self.q_n - lo) * sc if self.q_n else 0.0
+                if plan.q_clip:
+                    qbar = min(max(qbar, 0.0), 1.0)
+                self.use_far = True
                 self.far = (c_lq * qbar, c_lq * qbar * self.n_out,
                             c_eq * (1.0 - qbar) if p.method == "mul" else 0.0)
         self._qw_host = w                   # kept alive: the copy is not blocking
@@ -836,30 +902,15 @@ class _DeviceState:
 
     def _db_sums(self, pa):
         """The database-side sums of the active columns of iterate pa into dbv."""
-        h, M, na, Acap = self.h, self.M, self.na, self.Acap
+        h, M, na = self.h, self.M, self.na
         if self.db_mode == 1:
             l0 = self.l_db
             g0 = -(-(-(-M // self.db_rows)) // l0) * l0
             g1 = -(-na // self.db_cols)
             self.k_db(h.queue, (g0, g1), (l0, 1), np.int32(M), np.int32(self.Ms), np.int32(na),
                       self.Dbuf, pa, self.dbv)
-            return
-        if self.lowrank:
+        else:
             self._lowrank_sums(pa)
-            return
-        if self.db_mode in (2, 3):
-            rows = 2 * na if self.db_mode == 2 else na
-            P = self._map(pa, 2 * Acap, write=False)
-            Y = self._map(self.dbv, 2 * Acap + 1, read=False)
-            try:
-                X2 = P[:rows]
-                with np.errstate(all="ignore"):     # overflow shows up as a divergence (delta)
-                    np.matmul(X2, self.DT, out=Y[:rows])
-                    if self.db_mode == 2:
-                        Y[2 * Acap, :na] = P[na:2 * na].sum(axis=1)
-            finally:
-                self._unmap(P)
-                self._unmap(Y)
 
     def _lowrank_sums(self, pa):
         """dbv = D~ [P; P^2] (`mul`) or D~ P (`min`, then its scan) from the descriptors."""
@@ -880,12 +931,12 @@ class _DeviceState:
             self._min_scan(pa)
 
     def _aux(self):
-        """(buffer, offset) of colsum(P^2) of the active columns for the `mul` exclusion: the
-        extra row of dbv (dense GEMM path), or the ones column of Xa in Z: Z[r][d] = sum_i
-        Y_r[i] (descriptor mode, rows na.. of [P; P^2])."""
-        if self.lowrank and self.db_mode == 2:
+        """(buffer, offset) of colsum(P^2) of the active columns for the descriptor-mode `mul`
+        exclusion: the ones column of Xa in Z, Z[r][d] = sum_i Y_r[i] (rows na.. of [P; P^2]);
+        unused (a placeholder) in the other modes."""
+        if self.db_mode == 2:
             return self.Zb, np.int32((self.K - 1) * 2 * self.na + self.na)
-        return self.dbv, np.int32(2 * self.Acap * self.Ms)
+        return self.dbv, np.int32(0)
 
     def _min_scan(self, pa):
         h, cl, M, na = self.h, self.h.cl, self.M, self.na
@@ -915,24 +966,23 @@ class _DeviceState:
         self.k_sweep(h.queue, (g0, self.na), (l0, 1), i32(M), i32(self.Ms), i32(self.W),
                      i32(self.Acap), i32(nf), i32(self.na),
                      i32(self.wbase), self.ring_p, self.ring_raw, pa, pn,
-                     f32(self.s_rng.lo), f32(self.s_rng.scale), self.dbv, *self._aux(),
+                     *self._norm_args(), self.dbv, *self._aux(),
                      self.adb, self.gdb,
                      self.scan if self.scan is not None else self.gdb,
                      f32(self.c_ldb), f32(self.c_edb), self.qw, i32(int(self.use_q_now)),
-                     self.acc, f32(far[0]), f32(far[1]), f32(far[2]),
-                     f32(self.w), self.flags, i32(self.slot), cl.LocalMemory(8 * l0))
+                     self.acc, i32(int(self.use_far)), f32(far[0]), f32(far[1]), f32(far[2]),
+                     f32(self.w), self.flags, i32(self.slot), cl.LocalMemory(4 * l0))
         cl.enqueue_copy(h.queue, self._flags_host, self.flags, src_offset=4 * self.slot)
-        self.slot = 2 - self.slot
+        self.slot = 1 - self.slot
         return float(self._flags_host.view(np.float32)[0])
 
     def _reset(self):
         """Divergence: every window column back to its S_hat (frozen ones in the ring too)."""
-        h, i32, f32 = self.h, np.int32, np.float32
+        h, i32 = self.h, np.int32
         g, l = self._grid_rows()
         self.k_reset(h.queue, g, l, i32(self.M), i32(self.Ms), i32(self.W), i32(self.wbase),
-                     i32(self.nw - self.na),
-                     i32(self.na), self.ring_p, self.ring_raw, self.pa[self.cur],
-                     f32(self.s_rng.lo), f32(self.s_rng.scale))
+                     i32(self.nw - self.na), i32(self.na), self.ring_p, self.ring_raw,
+                     self.pa[self.cur], *self._norm_args())
 
     def _column(self, col) -> np.ndarray:
         """A copy of the current iterate of window column col."""
@@ -983,10 +1033,17 @@ class _DeviceState:
 class OnlineResult(Result):
     """What online_replay returns: a Result whose S is the online matrix (SPEC 8: column j is
     the answer given at the arrival of query j + lag, the last ones from flush()), with the
-    seconds each query took (latency) and the sweeps each arrival ran. ``iterations`` is the
-    total number of sweeps; ``converged`` is True when every arrival stopped below tol."""
+    seconds each query took (``latency``, every query: the warm-up included) and per arrival
+    the sweeps its answer rests on (``sweeps``: after its last backoff).
+
+    ``iterations`` is every sweep run (those before a backoff included, SPEC 4's total);
+    ``converged`` is True when every arrival stopped on SPEC 4's rule (its last sweep moved
+    no node by tol or more) rather than on its sweep budget (rare with the default 2 or 3
+    sweeps: the online mode bounds the work, it does not iterate to convergence);
+    ``converged_queries`` counts the arrivals that did; ``delta`` is not tracked (NaN)."""
     latency: np.ndarray = field(default_factory=lambda: np.zeros(0))
     sweeps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    converged_queries: int = 0
 
     def __repr__(self):
         lat = self.latency
@@ -996,13 +1053,18 @@ class OnlineResult(Result):
                 f"device={self.device!r})")
 
 
-def latency_stats(latency) -> dict:
-    """median, p95, p99 and max of per-query seconds (NaN for an empty run)."""
+def latency_stats(latency, warmup: int = 0) -> dict:
+    """median, p95, p99 and max of per-query seconds over every query (NaN for an empty run),
+    and the max of the first ``warmup`` queries (NaN without)."""
     lat = np.asarray(latency, dtype=np.float64)
     if lat.size == 0:
-        return {k: math.nan for k in ("median", "p95", "p99", "max")}
-    return {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
-            "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+        out = {k: math.nan for k in ("median", "p95", "p99", "max")}
+    else:
+        out = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
+               "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+    w = lat[:max(0, int(warmup))]
+    out["warmup_max"] = float(w.max()) if w.size else math.nan
+    return out
 
 
 def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None, progress=None,
@@ -1047,13 +1109,14 @@ def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None, progress=
                 progress(t, t - lag if a is not None else None, a, on.latency[-1])
         for k, col in enumerate(on.flush()):
             out[:, N - min(lag, N) + k] = col
-        sweeps = np.asarray(on.sweeps_done, dtype=np.int64)
-        budget = np.array([on.params.max_iter if t < on.plan.warmup else on.plan.sweeps
-                           for t in range(N)])
+        stopped = np.asarray(on.stopped, dtype=bool)
         params = dict(on.params.as_dict(), **on.plan.as_dict())
-        return OnlineResult(S=out, iterations=int(sweeps.sum()), converged=bool(np.all(sweeps < budget)),
+        return OnlineResult(S=out, iterations=int(np.sum(on.sweeps_total)),
+                            converged=bool(stopped.size and stopped.all()),
                             w_seq=on.w_seq, backoffs=on.backoffs, backend=on.backend,
                             device=on.device, seconds=time.perf_counter() - t0, params=params,
-                            latency=np.asarray(on.latency, dtype=np.float64), sweeps=sweeps)
+                            latency=np.asarray(on.latency, dtype=np.float64),
+                            sweeps=np.asarray(on.sweeps_done, dtype=np.int64),
+                            converged_queries=int(stopped.sum()))
     finally:
         on.close()

@@ -112,6 +112,16 @@ def run_icm(stepper, params: Params, progress=None):
         acc = fresh()
 
 
+def update_defines(params, cols: int, **switches) -> dict:
+    """The -D switches of kernels/update.cl (with kernels/seqconv.cl): cols nodes per
+    work-item, the sequence geometry of params, and the kernel's own switches."""
+    defines = {"PRCL_UPDATE_VEC": cols, **switches}
+    if cols > 1:
+        defines["PRCL_SEQ_VEC"] = cols
+    defines.update(seq_defines(params.L, params.seq_target == "mean", params.causal))
+    return defines
+
+
 class OpenCLStepper:
     """Device state of one run: S_hat, the iterate P, S and den (and the reducer).
 
@@ -146,10 +156,7 @@ class OpenCLStepper:
             self.H = empty_matrix(handle, M, N) if params.accelerate else None   # x_{t-1}
             self.delta_bits = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4)
             self.cols = UPDATE_VEC if handle.is_cpu else 1
-            defines = {"PRCL_HAS_SUMS": int(reducer.has_sums), "PRCL_UPDATE_VEC": self.cols}
-            if self.cols > 1:
-                defines["PRCL_SEQ_VEC"] = self.cols
-            defines.update(seq_defines(params.L, params.seq_target == "mean", params.causal))
+            defines = update_defines(params, self.cols, PRCL_HAS_SUMS=int(reducer.has_sums))
             self.update = handle.kernel([SEQ_FILE, UPDATE_FILE], "prcl_update", defines)
             self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256,
                                         local_bytes_per_item=4)

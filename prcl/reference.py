@@ -286,11 +286,13 @@ def local_zscore(s, R: int = 10) -> np.ndarray:
 
 
 class _RunningRange:
-    """A min-max normalisation whose range is fixed (lo, hi) or the running min / max of every
-    value seen so far. scale = 1 / (hi - lo), or 1 while the range is a single value."""
+    """A min-max normalisation whose range is fixed (lo, hi), or the running min / max of the
+    values of the first ``until`` updates (None: of every update; then it stays), each update
+    counting with its k-th smallest and k-th largest value. scale = 1 / (hi - lo), or 1 while
+    the range is a single value. With clip = (a, b) the normalised values are clamped to it."""
 
-    def __init__(self, fixed=None):
-        self.fixed = fixed
+    def __init__(self, fixed=None, until=None, clip=None, k=1):
+        self.fixed, self.until, self.clip, self.k, self.n = fixed, until, clip, k, 0
         self.lo, self.hi = (None, None) if fixed is None else (float(fixed[0]), float(fixed[1]))
 
     def update(self, values) -> bool:
@@ -298,7 +300,12 @@ class _RunningRange:
         v = np.asarray(values, dtype=np.float64)
         if self.fixed is not None or v.size == 0:
             return False
-        lo, hi = float(v.min()), float(v.max())
+        self.n += 1
+        if self.until is not None and self.n > self.until:
+            return False
+        srt = np.sort(v)                            # the k-th smallest and k-th largest
+        k = min(self.k, v.size)
+        lo, hi = float(srt[k - 1]), float(srt[v.size - k])
         if self.lo is not None:
             lo, hi = min(lo, self.lo), max(hi, self.hi)
         changed = (lo, hi) != (self.lo, self.hi)
@@ -310,7 +317,8 @@ class _RunningRange:
         return 1.0 / (self.hi - self.lo) if self.lo is not None and self.hi > self.lo else 1.0
 
     def __call__(self, x):
-        return (np.asarray(x, dtype=np.float64) - self.lo) * self.scale
+        y = (np.asarray(x, dtype=np.float64) - self.lo) * self.scale
+        return np.clip(y, *self.clip) if self.clip else y
 
 
 class OnlineReference:
@@ -320,11 +328,14 @@ class OnlineReference:
     them, running normalisation ranges, the current sequence weight. At the arrival of
     query t (:meth:`add`):
 
-    1. normalisation: S_hat_t = (s_t - lo) / (hi - lo) with the running min / max of every
-       s seen (or ``s_range``); when the range widens, every stored iterate x (and the
-       far-field sums) is mapped to the new units, x -> (x (hi' - lo') + lo' - lo) / (hi - lo).
-       With ``enhance="contrast"`` s_t is replaced by its local z-score first (SPEC 7).
-       Q = norm(S_q) likewise over every s_q value seen (or ``q_range``).
+    1. normalisation: S_hat_t = (s_t - lo) / (hi - lo) with the min / max of every s of the
+       first W queries, then fixed, S_hat clipped to [0, 1] (``s_adapt="freeze"``), or of
+       every s seen so far (``s_adapt="running"``), or a fixed ``s_range`` (clipped: s_clip);
+       when the range widens, every stored iterate x (and the far-field sums) is mapped to
+       the new units, x -> (x (hi' - lo') + lo' - lo) / (hi - lo). With
+       ``enhance="contrast"`` s_t is replaced by its local z-score first (SPEC 7). Q =
+       norm(S_q) with the running min / max of every s_q value seen (or ``q_range``, clipped:
+       q_clip).
     2. column t joins the window with P = S_hat_t; past W columns the oldest one leaves
        (its final iterate is added to the far-field sums acc1 = sum p, acc2 = sum p^2).
     3. the active columns are the newest A (all columns of the window while t < warmup);
@@ -339,16 +350,21 @@ class OnlineReference:
     The factors of an active node (i, j), SPEC 2 with these sets:
     - database side: exactly SPEC 2 (sums over k of column j only);
     - query side: the other window columns l, weights Q_jl and 1 - Q_jl, coefficients
-      w / (n_q - 1) with n_q = max(t + 1, q_count) (at least 2); with ``q_far`` the queries
-      that left the window count as well, with the assumed similarity qbar = norm(mean of
-      every s_q seen): loop + qbar acc1_i (num) and qbar n_out (den), `mul` exclusion
-      + (1 - qbar) acc2_i; `min` has no far-field exclusion (it needs the old values);
+      w / (n_q - 1); with ``q_far`` n_q = max(t + 1, q_count) and the queries that left the
+      window count as well, with the assumed similarity qbar = norm(mean of every s_q seen):
+      loop + qbar acc1_i (num) and qbar n_out (den), `mul` exclusion + (1 - qbar) acc2_i
+      (`min` has no far-field exclusion: it needs the old values); without q_far n_q =
+      q_count (fixed: the window alone); n_q at least 2;
     - sequence: SPEC 3's lines with query offsets :func:`online_line_offsets`, samples outside
       the window (older than its first or newer than query t) or outside 0..M-1 dropped.
     """
 
     def __init__(self, D, params, *, lag, window, active, sweeps, warmup, q_count, q_far,
-                 causal, s_range=None, q_range=None, enhance=None, R: int = 10, M=None):
+                 causal, s_range=None, q_range=None, enhance=None, s_adapt="running",
+                 s_clip=False, q_clip=False, R: int = 10, M=None):
+        """s_range / q_range: the ranges in use (None: adapted to the stream as s_adapt says;
+        prcl.online.make_plan resolves them: (0, 1) without normalisation, the z-score bound
+        with contrast)."""
         self.params = params
         self.D = None if D is None else np.asarray(D, dtype=np.float64)
         self.M = self.D.shape[0] if self.D is not None else M
@@ -360,8 +376,10 @@ class OnlineReference:
         self.warmup, self.q_count, self.q_far = int(warmup), int(q_count), bool(q_far)
         self.enhance, self.R = enhance, R
         self.dcol, self.drow = online_line_offsets(params.L, causal, lag)
-        self.s_norm = _RunningRange(s_range if params.normalize else (0.0, 1.0))
-        self.q_norm = _RunningRange(q_range if params.normalize else (0.0, 1.0))
+        from .online import CLIP, ROBUST_K
+        self.s_norm = _RunningRange(s_range, until=None if s_adapt == "running" else self.W,
+                                    clip=CLIP if s_clip or s_range is None else None, k=ROBUST_K)
+        self.q_norm = _RunningRange(q_range, clip=(0.0, 1.0) if q_clip else None)
         self.q_sum, self.q_n = 0.0, 0
         self.w = params.w_seq if params.seq else 0.0
         self.backoffs = 0
@@ -369,7 +387,7 @@ class OnlineReference:
         self.raw, self.P, self.sq = [], [], []     # window columns, oldest first
         self.acc1 = self.acc2 = None
         self.n_out = 0
-        self.sweeps_done = []
+        self.sweeps_done, self.sweeps_total, self.stopped = [], [], []
         self.use_q = None
 
     # -- one arrival -----------------------------------------------------------------------
@@ -444,11 +462,13 @@ class OnlineReference:
         S_hat = [self.s_norm(r) for r in self.raw]
         Q = self._Q()
         budget = p.max_iter if warm else self.K
-        done = 0
+        done = total = 0
+        delta = np.inf
         while done < budget:
             S = self._sweep(np.array(self.P), Q, act, self.w, S_hat)
             delta = float(np.max(np.abs(S - np.array([self.P[c] for c in act]))))
             done += 1
+            total += 1
             if not delta <= DIVERGENCE_THRESHOLD and self.w > 0:
                 self.w = backoff(self.w)
                 self.backoffs += 1
@@ -463,6 +483,8 @@ class OnlineReference:
             if delta < p.tol:
                 break
         self.sweeps_done.append(done)
+        self.sweeps_total.append(total)
+        self.stopped.append(bool(delta < p.tol))
 
     def _sweep(self, Pw, Q, act, w, S_hat):
         """One synchronous update of the active columns act (window indices) from Pw (n x M)."""
@@ -470,9 +492,9 @@ class OnlineReference:
         n, M = Pw.shape
         out = np.empty((len(act), M))
         if Q is not None and n > 1:
-            nq = max(self.t + 1, self.q_count, 2)
+            nq = max(self.t + 1, self.q_count, 2) if self.q_far else max(self.q_count, 2)
             c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
-            qbar = self.q_norm(self.q_sum / self.q_n) if self.q_n else 0.0
+            qbar = float(self.q_norm(self.q_sum / self.q_n)) if self.q_n else 0.0
         for k, j in enumerate(act):
             pj = Pw[j]
             a = np.ones(M)

@@ -81,3 +81,27 @@ def random_problem(M, N, seed=0, db=True, q=True):
 def load_dataset(name="gardenspoint_day_right__night_right"):
     z = np.load(DATA / f"{name}.npz")
     return {k: z[k] for k in z.files}
+
+
+# ------------------------------------------------------------------------------ the CLI
+
+
+def run_cli(*args, ok=True):
+    """The prcl command through click's CliRunner (arguments str()-ed); ok: expect exit 0."""
+    from click.testing import CliRunner
+    from prcl.cli.main import cli
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    if ok:
+        assert result.exit_code == 0, (result.output, result.exception)
+    return result
+
+
+def cli_fails(code, message, *args):
+    """Run, expect exit code `code` and the regex `message` on stderr, and no traceback."""
+    import re
+    result = run_cli(*args, ok=False)
+    assert result.exit_code == code, (result.output, result.exception)
+    assert isinstance(result.exception, SystemExit), f"an exception escaped: {result.exception!r}"
+    assert "Traceback" not in result.output
+    assert re.search(message, result.stderr), result.stderr
+    return result

@@ -277,7 +277,9 @@ def test_delta_keeps_its_precision_for_offset_and_stationary_descriptors(cl_hand
     want = reference.delta(S, S_db, S_q, L)
     for got in (baselines.delta(S, S_db, S_q, L=L), baselines.delta_descriptors(X_db, X_q, L=L)):
         close(got, want)
-        assert np.all((got != 0) == (want != 0))          # no norm rounded to 0
+        # no norm rounded to 0 (that zeroes whole rows / columns); a single cosine near 0 may
+        # round to exactly 0 in float32 (seen: -1.8e-8 on an AVX2 CPU)
+        assert np.all(got[want == 0] == 0) and np.all(got[np.abs(want) > 1e-6] != 0)
     if kind == "stationary+drift":     # the GPU code path (copied upload, one column per item)
         import unittest.mock
 

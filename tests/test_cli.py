@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 import prcl
 from prcl import io, metrics
-from prcl.cli.main import cli
 from prcl.cli.options import Context, Progress, attribute
+
+from conftest import cli_fails, run_cli
 
 
 def png_size(path):
@@ -41,33 +41,11 @@ M, N = 23, 31
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _device():
+def _device(cl_handle):
     """These tests run prcl on the default OpenCL device (a missing one fails on CI)."""
-    from prcl.device import get_handle
-    from prcl.errors import DeviceError
-    try:
-        get_handle(None)
-    except DeviceError as e:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(f"CI=true but no OpenCL device: {e}")
-        pytest.skip(f"no OpenCL device: {e}")
 
 
-def run(*args, ok=True):
-    result = CliRunner().invoke(cli, [str(a) for a in args])
-    if ok:
-        assert result.exit_code == 0, (result.output, result.exception)
-    return result
-
-
-def fails(code, message, *args):
-    """Run, expect exit code `code` and the regex `message` on stderr, and no traceback."""
-    result = run(*args, ok=False)
-    assert result.exit_code == code, (result.output, result.exception)
-    assert isinstance(result.exception, SystemExit), f"an exception escaped: {result.exception!r}"
-    assert "Traceback" not in result.output
-    assert re.search(message, result.stderr), result.stderr
-    return result
+run, fails = run_cli, cli_fails
 
 
 @pytest.fixture

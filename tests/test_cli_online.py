@@ -4,35 +4,24 @@ import os
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 import prcl
 from prcl import io
-from prcl.cli.main import cli
 from prcl.cli.online import LiveLine
 
-from conftest import random_problem
+from conftest import random_problem, run_cli
 
 M, N = 19, 27
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _device():
-    from prcl.device import get_handle
-    from prcl.errors import DeviceError
-    try:
-        get_handle(None)
-    except DeviceError as e:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(f"CI=true but no OpenCL device: {e}")
-        pytest.skip(f"no OpenCL device: {e}")
+def _device(cl_handle):
+    """These tests run prcl on the default OpenCL device (a missing one fails on CI)."""
 
 
 def run(*args, ok=True):
-    result = CliRunner().invoke(cli, [str(a) for a in args])
-    if ok:
-        assert result.exit_code == 0, (result.output, result.exception)
-    else:
+    result = run_cli(*args, ok=ok)
+    if not ok:
         assert result.exit_code != 0
         assert "Traceback" not in result.output
     return result
@@ -91,6 +80,37 @@ def test_eval_prints_online_beside_batch(bundle, tmp_path):
     batch = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q).S, G["GThard"], G["GTsoft"])
     line = next(l for l in r.output.splitlines() if l.startswith("batch ICM (centred)"))
     assert line.split()[3] == f"{batch:.3f}"
+
+
+def test_eval_batch_rows_use_the_same_enhancement(bundle, tmp_path):
+    """--eval --enhance contrast: the batch rows are ICM on the contrast-enhanced S as well."""
+    p, S, S_db, S_q = bundle
+    r = run("online", p, "--eval", "--enhance", "contrast", "--method", "min", "-o", tmp_path / "on.npz")
+    G = np.load(p)
+    for causal, name in ((False, "centred"), (True, "causal")):
+        want = prcl.metrics.average_precision(
+            prcl.optimize(S, S_db, S_q, method="min", enhance="contrast", causal=causal).S,
+            G["GThard"], G["GTsoft"])
+        line = next(l for l in r.output.splitlines() if l.startswith(f"batch ICM ({name})"))
+        assert line.split()[3] == f"{want:.3f}"
+    plain = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q, method="min").S,
+                                           G["GThard"], G["GTsoft"])
+    enhanced = prcl.metrics.average_precision(
+        prcl.optimize(S, S_db, S_q, method="min", enhance="contrast").S, G["GThard"], G["GTsoft"])
+    assert f"{plain:.3f}" != f"{enhanced:.3f}"       # the test can tell the two apart
+
+
+@pytest.mark.parametrize("shape,hint", [((M, N - 1), False), ((N, M), True)])
+def test_eval_ground_truth_shape_is_checked_before_the_replay(bundle, tmp_path, shape, hint):
+    p, *_ = bundle
+    gt = tmp_path / "gt.npy"
+    np.save(gt, np.zeros(shape, dtype=bool))
+    out = tmp_path / "on.npz"
+    r = run("online", p, "--eval", "--gt", gt, "-o", out, ok=False)
+    assert r.exit_code == 1
+    assert f"is {shape[0]} x {shape[1]} but the run is {M} x {N} (database x queries)" in r.output
+    assert ("transposed?" in r.output) == hint
+    assert not out.exists()
 
 
 def test_descriptor_input(tmp_path):

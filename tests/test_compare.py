@@ -6,19 +6,18 @@ with the cheap methods. Every number in a table is checked against the library.
 import io as _io
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 import prcl
 from prcl import baselines, io, metrics
 from prcl.cli.compare import METHODS, StatusLine
-from prcl.cli.main import cli
 from prcl.cli.options import Context
 
 from test_cli import FakeTTY, need_matplotlib, png_size
+
+from conftest import cli_fails, run_cli
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -26,20 +25,7 @@ def _device(cl_handle):
     """These tests run prcl on the default OpenCL device (a missing one fails on CI)."""
 
 
-def run(*args, ok=True):
-    result = CliRunner().invoke(cli, [str(a) for a in args])
-    if ok:
-        assert result.exit_code == 0, (result.output, result.exception)
-    return result
-
-
-def fails(code, message, *args):
-    result = run(*args, ok=False)
-    assert result.exit_code == code, (result.output, result.exception)
-    assert isinstance(result.exception, SystemExit), f"an exception escaped: {result.exception!r}"
-    assert "Traceback" not in result.output
-    assert re.search(message, result.stderr), result.stderr
-    return result
+run, fails = run_cli, cli_fails
 
 
 def route(M, N, seed):

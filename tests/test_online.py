@@ -1,12 +1,15 @@
 """prcl.Online / online_replay (SPEC 8): the OpenCL path against the float64 reference of the
-same protocol (prcl.reference.OnlineReference), causality, immutability, the window, the
-descriptor mode, the backoff, and the input checks.
+same protocol (prcl.reference.OnlineReference), causality, immutability, the end of a stream,
+the window, the normalisation range (outliers, offsets, float32 limits), the descriptor mode,
+the backoff and the failed state, memory, and the input checks.
 
 Tolerance as in test_opencl_vs_reference.py: `mul` within 2e-4 everywhere; `min` may decide a
 strict comparison of nearly equal float32 / float64 values differently, so at most
 MIN_FLIP_FRACTION of the answered nodes may differ by more than 2e-4 (and the run's backoffs
 and final w_seq must agree).
 """
+import tracemalloc
+
 import numpy as np
 import pytest
 
@@ -16,7 +19,7 @@ from prcl.errors import DivergenceError, InputError
 from prcl.online import Online, make_plan, online_replay
 from prcl.params import make_params
 
-from conftest import random_problem
+from conftest import load_dataset, random_problem
 
 TOL = 2e-4
 MIN_FLIP_FRACTION = 2e-3
@@ -50,7 +53,14 @@ CASES = [(37, 41, "mul", {}), (37, 41, "min", {}), (17, 30, "mul", {"lag": 0}),
          (29, 37, "mul", {"enhance": "contrast"}), (29, 37, "min", {"enhance": "contrast"}),
          (31, 44, "mul", {"q_far": False, "q_count": 50}), (31, 44, "min", {"warmup": 0, "sweeps": 5}),
          (19, 35, "mul", {"window": 16, "active": 6}), (19, 35, "mul", {"normalize": False}),
-         (19, 35, "min", {"s_range": (0.0, 1.0), "q_range": (0.0, 1.0)})]
+         (19, 35, "min", {"s_range": (0.0, 1.0), "q_range": (0.0, 1.0)}),
+         (19, 35, "mul", {"s_range": (0.2, 0.8), "q_range": (0.1, 0.9)}),   # clipped
+         (23, 40, "mul", {"w_loop_q": 0.0}), (23, 40, "min", {"w_loop_q": 0.0}),
+         (23, 40, "mul", {"w_excl_q": 0.0}),
+         (29, 37, "mul", {"enhance": "contrast", "normalize": False}),
+         (29, 37, "min", {"enhance": "contrast", "normalize": False}),
+         (19, 35, "mul", {"s_adapt": "running"}), (19, 35, "min", {"s_adapt": "running"}),
+         (31, 44, "min", {"q_count": 10}), (31, 44, "mul", {"q_far": False, "q_count": 10})]
 
 
 @pytest.mark.parametrize("M,N,method,kw", CASES,
@@ -74,11 +84,64 @@ def test_factor_subsets_match_reference(cl_handle, sides, method):
     _compare(dev.S, ref.S, method)
 
 
-@pytest.mark.parametrize("path", ["opencl", "blas"])
-def test_mul_paths_match_reference(cl_handle, path):
-    S, S_db, S_q = random_problem(37, 35, seed=9)
-    dev, ref = _both(S, S_db, S_q, method="mul", path=path)
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_constant_s_q_prefix_matches_reference(cl_handle, method):
+    """While every s_q so far is one value, the normalised mean similarity of the far field is
+    0: its loop terms vanish but the `mul` exclusion (1 - qbar) acc2 stays (the device dropped
+    it: far-field terms were gated on the loop term)."""
+    S, S_db, S_q = random_problem(23, 45, seed=9)
+    S_q[:30, :30] = 0.5
+    for kw in ({}, {"w_loop_q": 0.0}):
+        dev, ref = _both(S, S_db, S_q, method=method, q_far=True, **kw)
+        _compare(dev.S, ref.S, method)
+
+
+def test_far_field_exclusion_without_query_loop_on_packaged_data(cl_handle):
+    """The reviewer's case, cut down: gp day_right/night_right, w_loop_q = 0."""
+    d = load_dataset()
+    S, S_db, S_q = d["S"][:60, :50], d["S_db"][:60, :60], d["S_q"][:50, :50]
+    dev, ref = _both(S, S_db, S_q, method="mul", w_loop_q=0.0)
     _compare(dev.S, ref.S, "mul")
+
+
+def test_large_offset_keeps_its_digits(cl_handle):
+    """S + 1e5: float32 has ~0.008 steps there; the raw values are stored minus query 0's
+    minimum (a float64 offset), so the device still agrees with the float64 reference."""
+    S, S_db, S_q = random_problem(23, 30, seed=1)
+    for off in (1e5, -3e6):
+        for method in ("mul", "min"):
+            dev, ref = _both(S + off, S_db, S_q, method=method)
+            _compare(dev.S, ref.S, method)
+        dev, ref = _both(S + off, S_db, S_q, method="mul", enhance="contrast")
+        _compare(dev.S, ref.S, "mul")
+        # a fixed range in the input's units goes through the same offset
+        dev, ref = _both(S + off, S_db, S_q, method="mul", s_range=(off + 0.1, off + 0.9))
+        _compare(dev.S, ref.S, "mul")
+
+
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_values_beyond_float32_are_an_input_error(request, backend):
+    if backend == "opencl":
+        request.getfixturevalue("cl_handle")
+    S, S_db, S_q = random_problem(13, 8, seed=2)
+    with Online(S_db, lag=2, backend=backend) as on:
+        on.add(S[:, 0])
+        on.add(S[:, 1], S_q[1, :1])
+        bad = S[:, 2].copy()
+        bad[4] = 1e39                                    # finite in float64, inf in float32
+        with pytest.raises(InputError, match=r"s of query 2 has values beyond float32's range.*\[4\]"):
+            on.add(bad, S_q[2, :2])
+        bad[4] = -3e38
+        on2 = Online(S_db, lag=2, backend=backend)
+        first = S[:, 0] + 3e38                           # query 0's minimum about 3e38
+        on2.add(first)
+        with pytest.raises(InputError, match="too far from query 0's minimum"):
+            on2.add(bad, S_q[1, :1])
+        on2.close()
+        assert on.t == 1                                 # the rejected query is not counted
+        on.add(S[:, 2], S_q[2, :2])                      # and the stream goes on
+    r = online_replay(S * 1e38, S_db, S_q, lag=2, backend=backend)   # large but in range
+    assert np.all(np.isfinite(r.S))
 
 
 @pytest.mark.parametrize("vec", [1, 4, 8])
@@ -97,17 +160,18 @@ def test_other_vector_widths_match_reference(cl_handle, monkeypatch, vec):
         _compare(dev.S, ref.S, method)
 
 
-def test_reference_is_batch_icm_when_everything_is_active():
+@pytest.mark.parametrize("causal", [False, True])
+def test_reference_is_batch_icm_when_everything_is_active(causal):
     """With the window, the active set and the query normaliser spanning the whole run, fixed
-    ranges and the seq lines centred, the last arrival's sweeps are SPEC 2 steps of the batch
-    problem: one sweep from P equals reference.icm_step on the full matrix."""
+    ranges and the seq lines centred (causal: trailing), the last arrival's sweeps are SPEC 2
+    steps of the batch problem: one sweep from P equals reference.icm_step on the full matrix."""
     from prcl import reference
     S, S_db, S_q = random_problem(13, 17, seed=2)
     for method in ("mul", "min"):
         params = make_params(method=method, tol=0)
         D, Q = reference.normalize(S_db), reference.normalize(S_q)
         on = reference.OnlineReference(D, params, lag=8, window=17, active=17, sweeps=1,
-                                       warmup=0, q_count=17, q_far=False, causal=False,
+                                       warmup=0, q_count=17, q_far=False, causal=causal,
                                        s_range=(S.min(), S.max()), q_range=(S_q.min(), S_q.max()))
         for t in range(17):
             on.add(S[:, t], S_q[t, :t])
@@ -117,33 +181,81 @@ def test_reference_is_batch_icm_when_everything_is_active():
         S_hat = [on.s_norm(r) for r in on.raw]
         got = on._sweep(np.array(on.P), on._Q(), list(range(17)), params.w_seq, S_hat).T
         want = reference.icm_step(P, reference.normalize(S), D, Q, method=method,
-                                  w_seq=params.w_seq, L=11)
+                                  w_seq=params.w_seq, L=11, causal=causal)
         assert np.abs(got - want).max() < 1e-12
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_query_weights_without_far_field_do_not_fade(method):
+    """Without the far field the window's query factors keep the coefficient w / (q_count - 1)
+    however long the stream: one sweep over the same window state gives the same result at
+    t = 30 and at t = 3000 (with n_q = t + 1 it fell as 1 / t)."""
+    from prcl import reference
+    S, S_db, S_q = random_problem(13, 30, seed=3)
+    params = make_params(method=method)
+    on = reference.OnlineReference(reference.normalize(S_db), params, lag=5, window=22,
+                                   active=6, sweeps=2, warmup=0, q_count=200, q_far=False,
+                                   causal=True, s_range=(0.0, 1.0), q_range=(0.0, 1.0))
+    for t in range(30):
+        on.add(S[:, t], S_q[t, max(0, t - 21):t])
+    Pw, Q = np.array(on.P), on._Q()
+    S_hat = [on.s_norm(r) for r in on.raw]
+    act = list(range(16, 22))
+    first = on._sweep(Pw, Q, act, on.w, S_hat)
+    on.t = 3000
+    assert np.array_equal(on._sweep(Pw, Q, act, on.w, S_hat), first)
+    on.q_far = True                                        # with the far field n_q does grow
+    on.q_count = 1
+    assert not np.array_equal(on._sweep(Pw, Q, act, on.w, S_hat), first)
 
 
 # ------------------------------------------------------------------------------ SPEC 8 rules
 
 
-@pytest.mark.parametrize("method", ["mul", "min"])
+CAUSAL_CASES = [("mul", {"lag": 4}), ("min", {"lag": 4}),
+                ("mul", {"causal": False, "lag": 2}), ("min", {"causal": False, "lag": 3}),
+                ("mul", {"causal": False, "lag": 0}), ("mul", {"enhance": "contrast", "lag": 4}),
+                ("min", {"enhance": "contrast", "lag": 1}), ("mul", {"s_adapt": "running", "lag": 4})]
+
+
+@pytest.mark.parametrize("method,kw", CAUSAL_CASES,
+                         ids=[f"{m}-{'-'.join(f'{k}={v}' for k, v in kw.items())}" for m, kw in CAUSAL_CASES])
 @pytest.mark.parametrize("backend", ["opencl", "numpy"])
-def test_answers_never_depend_on_later_queries(request, method, backend):
+def test_answers_never_depend_on_later_queries(request, method, kw, backend):
     """Replay twice with every query after t replaced: each answer given at or before the
-    arrival of query t is bit-identical."""
+    arrival of query t is bit-identical (centred lines with lag < L // 2 included: the line
+    then reaches only lag queries ahead)."""
     if backend == "opencl":
         request.getfixturevalue("cl_handle")
     S, S_db, S_q = random_problem(29, 40, seed=3)
-    lag = 4
-    a = online_replay(S, S_db, S_q, method=method, lag=lag, backend=backend)
+    lag = kw["lag"]
+    a = online_replay(S, S_db, S_q, method=method, backend=backend, **kw)
     for t in (4, 17, 31):
         S2, S_q2 = S.copy(), S_q.copy()
         rng = np.random.default_rng(t)
         S2[:, t + 1:] = rng.random((S.shape[0], S.shape[1] - t - 1)) * 3.0 - 1.0
         S_q2[t + 1:, :] = rng.random((S.shape[1] - t - 1, S.shape[1]))
         S_q2[:, t + 1:] = S_q2[t + 1:, :].T
-        b = online_replay(S2, S_db, S_q2, method=method, lag=lag, backend=backend)
+        b = online_replay(S2, S_db, S_q2, method=method, backend=backend, **kw)
         given = t - lag + 1                       # answers for queries 0 .. t - lag
         assert np.array_equal(a.S[:, :given], b.S[:, :given])
         assert not np.array_equal(a.S[:, given:], b.S[:, given:])   # the later ones did change
+
+
+@pytest.mark.parametrize("method,kw", [("mul", {}), ("min", {}), ("mul", {"causal": False, "lag": 3}),
+                                       ("mul", {"enhance": "contrast"})])
+def test_descriptor_answers_never_depend_on_later_queries(cl_handle, method, kw):
+    rng = np.random.default_rng(1)
+    X_db, X_q = rng.standard_normal((23, 6)), rng.standard_normal((40, 6))
+    lag = kw.get("lag", 5)
+    a = online_replay(X_db=X_db, X_q=X_q, method=method, **kw)
+    for t in (6, 20, 33):
+        X2 = X_q.copy()
+        X2[t + 1:] = rng.standard_normal((40 - t - 1, 6)) * 10
+        b = online_replay(X_db=X_db, X_q=X2, method=method, **kw)
+        given = t - lag + 1
+        assert np.array_equal(a.S[:, :given], b.S[:, :given])
+        assert not np.array_equal(a.S[:, given:], b.S[:, given:])
 
 
 @pytest.mark.parametrize("method", ["mul", "min"])
@@ -167,6 +279,24 @@ def test_returned_answers_are_never_modified(cl_handle, method):
     r = online_replay(S, S_db, S_q, method=method, lag=3)
     assert np.array_equal(r.S[:, :len(got)], np.stack(got, axis=1))
     assert np.array_equal(r.S[:, len(got):], np.stack(rest, axis=1))
+
+
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_flush_ends_the_stream(request, backend):
+    """A column, once answered, never changes: after flush() (which answered the pending
+    columns) neither add() nor flush() is accepted."""
+    if backend == "opencl":
+        request.getfixturevalue("cl_handle")
+    S, S_db, S_q = random_problem(19, 12, seed=3)
+    with Online(S_db, lag=5, backend=backend) as on:
+        for t in range(10):
+            on.add(S[:, t], S_q[t, :t])
+        assert len(on.flush()) == 5
+        with pytest.raises(InputError, match="the stream has ended: flush"):
+            on.add(S[:, 10], S_q[10, :10])
+        with pytest.raises(InputError, match="the stream has ended"):
+            on.flush()
+        assert on.t == 9
 
 
 def test_lag_zero_answers_at_once(cl_handle):
@@ -211,15 +341,31 @@ def test_only_the_window_of_s_q_is_used(cl_handle):
     assert np.array_equal(outs[0], outs[1])
 
 
-def test_device_memory_does_not_grow_with_the_stream(cl_handle):
-    S, S_db, S_q = random_problem(17, 90, seed=10)
-    with Online(S_db, lag=5) as on:
-        sizes = []
-        for t in range(90):
-            on.add(S[:, t], S_q[t, max(0, t - 30):t])
-            if t in (30, 89):
-                sizes.append(sum(b.size for b in on._dev.bufs))
-        assert sizes[0] == sizes[1]
+@pytest.mark.parametrize("method", ["mul", "min"])
+def test_memory_does_not_grow_with_the_stream(cl_handle, method):
+    """Host allocations (tracemalloc: numpy arrays, Python objects) after the first windows
+    stay flat over a long stream, apart from the 8-byte latency and the per-arrival counters;
+    the device buffers are the ones allocated at the start."""
+    M, N = 17, 600
+    S, S_db, S_q = random_problem(M, 60, seed=10)
+    with Online(S_db, lag=5, method=method) as on:
+        W = on.plan.window
+        feed = lambda t: (S[:, t % 60], S_q[t % 60, :][np.arange(t - min(t, W - 1), t) % 60])  # noqa: E731
+        for t in range(3 * W):
+            on.add(*feed(t))
+        bufs = list(on._dev.bufs)
+        tracemalloc.start()
+        try:
+            before = tracemalloc.get_traced_memory()[0]
+            for t in range(3 * W, N):
+                on.add(*feed(t))
+            grown = tracemalloc.get_traced_memory()[0] - before
+        finally:
+            tracemalloc.stop()
+        n = N - 3 * W
+        per_query = 8 + 3 * 4 + 2          # latency (double), sweeps_done / total (int), stopped
+        assert grown < n * per_query + 64 * 1024, f"{grown} bytes over {n} queries"
+        assert on._dev.bufs == bufs
 
 
 def test_window_default_and_bounds():
@@ -288,6 +434,29 @@ def test_nothing_left_to_back_off_is_an_error(cl_handle):
         online_replay(S * 3e38, S_db, S_q, normalize=False, seq=False)
 
 
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_a_failed_object_refuses_work(request, monkeypatch, backend):
+    """After a DivergenceError the window is half-advanced: the object is marked failed. (The
+    float64 reference cannot overflow on inputs within float32's range, so its sweep is made
+    non-finite by hand; the device overflows float32 on S * 3e38.)"""
+    S, S_db, S_q = random_problem(9, 12, seed=14)
+    on = Online(S_db, normalize=False, seq=False, backend=backend)
+    if backend == "opencl":
+        request.getfixturevalue("cl_handle")
+        scale = 3e38
+    else:
+        scale = 1.0
+        on.add(S[:, 0], S_q[0, :0])
+        monkeypatch.setattr(on._ref, "_sweep", lambda *a, **k: np.full((1, 9), np.inf))
+    with pytest.raises(DivergenceError, match="non-finite"):
+        for t in range(on.t + 1, 12):
+            on.add(S[:, t] * scale, S_q[t, :t])
+    for call in (lambda: on.add(S[:, 0] * 0.5, np.zeros(on.t + 1)), on.flush):
+        with pytest.raises(InputError, match=r"failed \(DivergenceError at query \d+\); start a new one"):
+            call()
+    on.close()
+
+
 # ------------------------------------------------------------------------------ errors
 
 
@@ -335,8 +504,6 @@ def test_descriptor_mode_errors(cl_handle):
             o.add(x=np.zeros(5))
         with pytest.raises(InputError, match="all-zero descriptor"):
             o.add(x=np.zeros(4))
-    with pytest.raises(InputError, match="path='opencl' does not apply with X_db"):
-        Online(X_db=rng.standard_normal((10, 4)), path="opencl")
 
 
 @pytest.mark.parametrize("kw,match", [
@@ -349,10 +516,12 @@ def test_descriptor_mode_errors(cl_handle):
     ({"enhance": "sharpen"}, "enhance must be None or 'contrast'"),
     ({"method": "max"}, "method must be one of"),
     ({"backend": "cuda"}, "backend must be one of"),
-    ({"path": "gpu"}, "path must be one of"),
-    ({"method": "min", "path": "blas"}, "path='blas' is for method 'mul'"),
     ({"s_range": (1.0, 1.0)}, "s_range must be finite with lo < hi"),
     ({"q_range": "ab"}, "q_range must be a pair"),
+    ({"s_adapt": "always"}, "s_adapt must be one of freeze, running"),
+    ({"normalize": False, "s_range": (0, 2)}, "s_range needs normalize=True"),
+    ({"normalize": False, "q_range": (0, 2)}, "q_range needs normalize=True"),
+    ({"backend": "numpy", "normalize": False, "s_range": (0, 2)}, "s_range needs normalize=True"),
     ({"L": 4}, "L must be odd"),
 ])
 def test_constructor_errors(cl_handle, kw, match):
@@ -368,6 +537,26 @@ def test_s_db_checks(cl_handle):
         Online(np.ones((4, 4)))
     with pytest.raises(InputError, match="give S_db or X_db, not both"):
         Online(np.eye(3), X_db=np.eye(3))
+
+
+def test_every_kernel_is_built_in_the_constructor(cl_handle, monkeypatch):
+    """No program build (and no kernel object) inside add(), also without S_db (M unknown
+    until the first query) and in descriptor mode."""
+    rng = np.random.default_rng(3)
+    S, S_db, S_q = random_problem(13, 30, seed=3)
+    X_db, X_q = rng.standard_normal((13, 4)), rng.standard_normal((30, 4))
+    for method in ("mul", "min"):
+        for kind in ("none", "db", "x"):
+            kw = {"X_db": X_db} if kind == "x" else {}
+            on = Online(S_db if kind == "db" else None, method=method, enhance="contrast", **kw)
+            calls = []
+            monkeypatch.setattr(cl_handle, "kernel", lambda *a, **k: calls.append(a))
+            monkeypatch.setattr(cl_handle, "program", lambda *a, **k: calls.append(a))
+            for t in range(30):
+                on.add(x=X_q[t]) if kind == "x" else on.add(S[:, t], S_q[t, max(0, t - 21):t])
+            on.close()
+            monkeypatch.undo()
+            assert calls == [], (method, kind)
 
 
 def test_closed_object_refuses_work(cl_handle):
@@ -390,4 +579,20 @@ def test_replay_checks(cl_handle):
         online_replay(S, X_db=np.eye(13), X_q=np.eye(8))
     r = online_replay(S, S_db, S_q, lag=2)
     assert isinstance(r, prcl.Result) and r.params["lag"] == 2 and r.S.shape == (13, 8)
-    assert r.iterations == int(r.sweeps.sum())
+    assert r.iterations == int(r.sweeps.sum())          # no backoff: every sweep counts once
+    assert r.converged == (r.converged_queries == 8)
+
+
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_iterations_and_convergence_semantics(request, backend):
+    """iterations: every sweep run, those before a backoff included; sweeps: per arrival,
+    after its last backoff; converged: every arrival stopped on SPEC 4's tol rule."""
+    if backend == "opencl":
+        request.getfixturevalue("cl_handle")
+    S, S_db, S_q = random_problem(27, 40, seed=13)
+    r = online_replay(S, S_db, S_q, w_seq=3.0, backend=backend)      # backs off
+    assert r.backoffs >= 1 and r.iterations > int(r.sweeps.sum())
+    assert not r.converged and r.converged_queries < 40             # 2 sweeps: rarely below tol
+    easy = online_replay(S, S_db, S_q, sweeps=200, tol=1e-2, backend=backend)
+    assert easy.converged and easy.converged_queries == 40
+    assert easy.iterations == int(easy.sweeps.sum()) and np.all(easy.sweeps < 200)

@@ -4,7 +4,6 @@ mul: 3 whole iterations within 2e-4. min: every step within 2e-4 with the refere
 strict comparisons on the device's own float32 iterate (so ties and near-ties cannot flip).
 """
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import prcl

@@ -1,5 +1,4 @@
 """Device limits, build failures, determinism, interrupts."""
-import os
 import subprocess
 import sys
 from pathlib import Path
