@@ -20,6 +20,8 @@
  *   PRCL_OUT_T  1: into a segment-major scratch (database side, moved into den by
  *                  prcl_store_transposed), 0: straight into den (query side: rows of den)
  *   PRCL_TILE   side of the square local-memory tiles of the two transposing kernels
+ *   PRCL_PREFETCH  (optional) prefetch the descriptor row that many elements ahead in the scan
+ *               (clang's __builtin_prefetch: set by the host for PoCL CPU devices only)
  */
 
 /* float -> uint with the same order (-0.0 and +0.0 both map to the key of +0.0). */
@@ -108,6 +110,15 @@ __kernel void prcl_min_scan(const int n, const int nseg, const int seg0,
     uint key = (uint)(k[r] >> 32);
     while (r >= 0) {
         const int cnt = n - 1 - r;
+#if PRCL_PREFETCH
+        /* the rows are gathered in sorted order, known ahead: ask for the row PRCL_PREFETCH
+         * elements on (the loop is latency-bound on the random 1 KB gathers otherwise) */
+        if (r >= PRCL_PREFETCH) {
+            __global const char *pf = (__global const char *)(X + (size_t)(uint)k[r - PRCL_PREFETCH] * (8 * PRCL_DV));
+            for (int c = 0; c < 32 * PRCL_DV; c += 64)
+                __builtin_prefetch(pf + c);
+        }
+#endif
         const uint key_next = r > 0 ? (uint)(k[r - 1] >> 32) : ~key;
         if (key_next != key) {                     /* no tie: score and add in one pass */
             const uint e = (uint)k[r];

@@ -130,6 +130,21 @@ def shat_scale(A: np.ndarray, B: np.ndarray, normalize: bool):
     return lo, 1.0 / (hi - lo)
 
 
+#: prcl_min_scan on CPU devices: prefetch the descriptor row this many elements ahead in the
+#: sorted order (measured at M = 27,600, d = 256, 8 columns: 18 -> 9-12 ms with PoCL 3.1,
+#: 30-34 -> 19-20 ms with PoCL 3.0-rc2; 6 and 12 no better). Only on PoCL CPU devices (clang's
+#: builtin; other compilers need not have it).
+SCAN_PREFETCH = 8
+
+
+def scan_defines(handle, dv: int) -> dict:
+    """-D switches of prcl_min_scan for descriptors of dv float8 vectors on this device."""
+    d = {"PRCL_DV": dv}
+    if handle.is_cpu and handle.is_pocl:
+        d["PRCL_PREFETCH"] = SCAN_PREFETCH
+    return d
+
+
 def similarity_matrix(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarray:
     """S_hat = norm(A B^T) as one float32 M x N array, normalised in place block by block
     (SPEC 1 as validate.normalization / fill_normalized do it for a given S)."""
@@ -436,9 +451,10 @@ class LowRankReducer:
             tile //= 2
         self.tile = tile
         self.k_pack_rows = h.kernel([KERNEL_FILE], "prcl_pack_rows", base)
-        self.k_scan_db = h.kernel([KERNEL_FILE], "prcl_min_scan", {**base, "PRCL_DV": dv_db})
+        self.k_scan_db = h.kernel([KERNEL_FILE], "prcl_min_scan",
+                                  {**base, **scan_defines(h, dv_db)})
         self.k_scan_q = h.kernel([KERNEL_FILE], "prcl_min_scan",
-                                 {**base, "PRCL_DV": dv_q, "PRCL_FIRST": 0, "PRCL_OUT_T": 0})
+                                 {**base, **scan_defines(h, dv_q), "PRCL_FIRST": 0, "PRCL_OUT_T": 0})
         self.l_scan = h.local_size(self.k_scan_db, 1 if h.is_cpu else 64)
         self.l_scan_q = h.local_size(self.k_scan_q, 1 if h.is_cpu else 64)
 

@@ -176,6 +176,8 @@ class Handle:
         self.context = cl.Context([dev])
         self.queue = cl.CommandQueue(self.context)
         self.is_cpu = bool(dev.type & cl.device_type.CPU)
+        #: PoCL compiles with clang: its builtins (e.g. __builtin_prefetch) are available
+        self.is_pocl = "portable computing language" in (dev.platform.name or "").lower()
         self._programs = {}
 
     @property

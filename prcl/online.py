@@ -564,7 +564,9 @@ class _DeviceState:
             self.l_exp = h.local_size(self.k_exp, 16 if h.is_cpu else 64)
             if self.db_mode == 3:
                 self.scan_dv = -(-side.d // 8)
-                base = {"PRCL_DV": self.scan_dv, "PRCL_TILE": 1, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
+                from .descriptors import scan_defines
+                base = {**scan_defines(h, self.scan_dv), "PRCL_TILE": 1, "PRCL_FIRST": 1,
+                        "PRCL_OUT_T": 1}
                 self.k_scan = h.kernel(["lowrank.cl"], "prcl_min_scan", base)
                 self.l_scan = h.local_size(self.k_scan, 1 if h.is_cpu else 64)
                 self.k_pack = h.kernel([KERNEL_FILE], "prcl_online_pack", defines)

@@ -123,6 +123,23 @@ def test_ties_in_p_are_strict(cl_handle):
     check_step(cl_handle, P, A, B, make_params(method="mul"))
 
 
+@pytest.mark.parametrize("prefetch", [0, 1, 8])
+def test_min_scan_with_and_without_prefetch(cl_handle, monkeypatch, prefetch):
+    """The scan's row prefetch (PoCL CPU devices) changes no arithmetic: with it off (as on
+    other devices), at 1 (every row) and at the default, the step matches the dense sums, ties
+    included (also a segment shorter than the prefetch distance: 7 x 5)."""
+    from prcl import descriptors as desc
+    monkeypatch.setattr(desc, "SCAN_PREFETCH", prefetch)
+    if prefetch == 0:
+        monkeypatch.setattr(desc, "scan_defines", lambda h, dv: {"PRCL_DV": dv})
+    for M, N, d in ((53, 41, 12), (7, 5, 3)):
+        Xd, Xq = descriptors(M, N, d, seed=M)
+        A, B = unit(Xd), unit(Xq)
+        rng = np.random.default_rng(5)
+        P = (rng.integers(0, 9, size=(M, N)) / 8.0).astype(np.float32)
+        check_step(cl_handle, P, A, B, make_params(method="min"), key_chunk=M * 3)
+
+
 def test_duplicated_descriptors(cl_handle):
     """Duplicated database and query descriptors: ties in S_hat (whole equal rows / columns)."""
     Xd, Xq = descriptors(30, 26, 7, seed=6)
