@@ -147,6 +147,16 @@ def _platform_versions():
     return [p.version for p in device._platforms()]
 
 
+def _unrestricted():
+    """Skip where this test process's own ICD loader is restricted (OCL_ICD_VENDORS /
+    OCL_ICD_FILENAMES set, e.g. to test with one driver): its device list is then not the
+    list of every installed driver that the clean child processes see."""
+    import os
+    set_ = [k for k in ("OCL_ICD_VENDORS", "OCL_ICD_FILENAMES") if os.environ.get(k)]
+    if set_:
+        pytest.skip(f"this process's OpenCL loader is restricted by {', '.join(set_)}")
+
+
 def test_one_driver_env_restricts_a_new_process(cl_handle, monkeypatch):
     import os
     for k in _CLEAN:
@@ -183,6 +193,7 @@ def test_one_driver_env_restricts_a_new_process(cl_handle, monkeypatch):
 
 
 def test_without_the_environment_every_driver_is_loaded(cl_handle):
+    _unrestricted()
     r = _run(CHILD, [d.id for d in prcl.devices()])
     assert r["platforms"] == _platform_versions()
     assert all(v == "ok" for v in r["others"].values())
@@ -196,7 +207,8 @@ def test_one_driver_env_follows_the_driver_environment(cl_handle):
     assert isinstance(got, dict), got
     assert got["PRCL_DEVICE"].endswith(":1")
     r = _run(CHILD, [], **env, **got)
-    assert r["device"][1] == _platform_versions()[0] and r["device"][2] == got["PRCL_DEVICE"]
+    first = _run(CHILD, [])["platforms"][0]               # platform 0 of a clean process
+    assert r["device"][1] == first and r["device"][2] == got["PRCL_DEVICE"]
     # the same id without that driver environment does not exist: an error, not a stale answer
     assert "unknown OpenCL device id '0:1'" in _run(ENV_CODE, ["0:1"])["0:1"]
 
@@ -280,6 +292,7 @@ def test_cli_devices_env(cl_handle, monkeypatch):
     import sys
     from click.testing import CliRunner
     from cli.main import cli
+    _unrestricted()
     for k in _CLEAN:
         monkeypatch.delenv(k, raising=False)
     d = prcl.devices()[-1]
