@@ -80,14 +80,19 @@ class Plan:
 #:   kernels/reduce.cl (unrolled rows, no built-in calls in the k loop) both peak there for
 #:   both methods (3.1: mul 67-72, min 78-80; 3.0-rc2: mul 76-79, min 84-85; float8 rows lose
 #:   15-30 %, row-major 85-97 %). Other OpenCL CPU drivers with such vectors: not measured.
-#: - CPUs with narrower native vectors (AVX2: 16 256-bit registers): the float16 x 3 plan
-#:   measured on a Zen 1 with the previous kernels (not re-measured).
+#: - CPUs with narrower native vectors (AVX2: 16 256-bit registers): float8 x 3 rows, 8
+#:   work-items per group, panels. Measured 2026-12-17 on a 2-core AMD EPYC (AVX2, KVM),
+#:   tune_plan.py --size 2133x2253 --devices 0:0,1:0, wall s of one pure-OpenCL reducer call,
+#:   PoCL 3.1 / 3.0-rc2: min 16x3 (the plan before, from a Zen 1 with older kernels) 1.08 /
+#:   1.07, 8x3 0.62 / 0.64, 8x4 0.59 / 1.07, 8x4 with 16 per group 0.57 / 1.06, 8x8 0.97 /
+#:   0.97, 8x2 0.90 / 0.91; mul 16x3 1.05 / 1.02, 8x3 0.78 / 0.74, 8x4 0.79 / 0.70. 8x3 is
+#:   within 10 % of the best on both builds for both methods (8x4 loses 40 % on the wheel).
 #: - GPUs and the rest: narrow vectors so neighbouring work-items read neighbouring memory
 #:   (coalesced), many work-items per group (not measured on this project's machines).
 PLAN_TABLE = (
     # (kind, platform version contains, min native float width, method, plan)
     ("CPU", "*", 16, "*", Plan(vec=16, rows=8, local0=4, panel=True)),
-    ("CPU", "*", 0, "*", Plan(vec=16, rows=3, local0=4, panel=True)),
+    ("CPU", "*", 0, "*", Plan(vec=8, rows=3, local0=8, panel=True)),
     ("*", "*", 0, "*", Plan(vec=4, rows=4, local0=64, panel=False)),
 )
 

@@ -157,7 +157,7 @@ def test_plan_table():
     from prcl.reduce import PLAN_TABLE, lookup_plan
     assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.1+debian  Linux", 16, "min") == Plan(16, 8, 4, True)
     assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.0-rc2  Linux", 16, "mul") == Plan(16, 8, 4, True)
-    assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.0-rc2  Linux", 8, "mul") == Plan(16, 3, 4, True)
+    assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.0-rc2  Linux", 8, "mul") == Plan(8, 3, 8, True)
     assert lookup_plan("CPU", "Intel(R) OpenCL", 16, "mul") == Plan(16, 8, 4, True)
     assert lookup_plan("GPU", "OpenCL 3.0 CUDA 12.4", 4, "min") == Plan(4, 4, 64, False)
     assert lookup_plan("ACC", "", 0, "mul") == Plan(4, 4, 64, False)
