@@ -119,10 +119,7 @@ def test_large_offset_keeps_its_digits(cl_handle):
         _compare(dev.S, ref.S, "mul")
 
 
-@pytest.mark.parametrize("backend", ["opencl", "numpy"])
-def test_values_beyond_float32_are_an_input_error(request, backend):
-    if backend == "opencl":
-        request.getfixturevalue("cl_handle")
+def test_values_beyond_float32_are_an_input_error(backend):
     S, S_db, S_q = random_problem(13, 8, seed=2)
     with Online(S_db, lag=2, backend=backend) as on:
         on.add(S[:, 0])
@@ -220,13 +217,10 @@ CAUSAL_CASES = [("mul", {"lag": 4}), ("min", {"lag": 4}),
 
 @pytest.mark.parametrize("method,kw", CAUSAL_CASES,
                          ids=[f"{m}-{'-'.join(f'{k}={v}' for k, v in kw.items())}" for m, kw in CAUSAL_CASES])
-@pytest.mark.parametrize("backend", ["opencl", "numpy"])
-def test_answers_never_depend_on_later_queries(request, method, kw, backend):
+def test_answers_never_depend_on_later_queries(method, kw, backend):
     """Replay twice with every query after t replaced: each answer given at or before the
     arrival of query t is bit-identical (centred lines with lag < L // 2 included: the line
     then reaches only lag queries ahead)."""
-    if backend == "opencl":
-        request.getfixturevalue("cl_handle")
     S, S_db, S_q = random_problem(29, 40, seed=3)
     lag = kw["lag"]
     a = online_replay(S, S_db, S_q, method=method, backend=backend, **kw)
@@ -281,12 +275,9 @@ def test_returned_answers_are_never_modified(cl_handle, method):
     assert np.array_equal(r.S[:, len(got):], np.stack(rest, axis=1))
 
 
-@pytest.mark.parametrize("backend", ["opencl", "numpy"])
-def test_flush_ends_the_stream(request, backend):
+def test_flush_ends_the_stream(backend):
     """A column, once answered, never changes: after flush() (which answered the pending
     columns) neither add() nor flush() is accepted."""
-    if backend == "opencl":
-        request.getfixturevalue("cl_handle")
     S, S_db, S_q = random_problem(19, 12, seed=3)
     with Online(S_db, lag=5, backend=backend) as on:
         for t in range(10):
@@ -308,10 +299,7 @@ def test_lag_zero_answers_at_once(cl_handle):
         assert len(on.latency) == 25
 
 
-@pytest.mark.parametrize("backend", ["opencl", "numpy"])
-def test_flush_with_fewer_queries_than_the_lag(request, backend):
-    if backend == "opencl":
-        request.getfixturevalue("cl_handle")
+def test_flush_with_fewer_queries_than_the_lag(backend):
     S, S_db, S_q = random_problem(11, 3, seed=7)
     with Online(S_db, lag=5, backend=backend) as on:
         for t in range(3):
@@ -434,15 +422,13 @@ def test_nothing_left_to_back_off_is_an_error(cl_handle):
         online_replay(S * 3e38, S_db, S_q, normalize=False, seq=False)
 
 
-@pytest.mark.parametrize("backend", ["opencl", "numpy"])
-def test_a_failed_object_refuses_work(request, monkeypatch, backend):
+def test_a_failed_object_refuses_work(monkeypatch, backend):
     """After a DivergenceError the window is half-advanced: the object is marked failed. (The
     float64 reference cannot overflow on inputs within float32's range, so its sweep is made
     non-finite by hand; the device overflows float32 on S * 3e38.)"""
     S, S_db, S_q = random_problem(9, 12, seed=14)
     on = Online(S_db, normalize=False, seq=False, backend=backend)
     if backend == "opencl":
-        request.getfixturevalue("cl_handle")
         scale = 3e38
     else:
         scale = 1.0
@@ -583,12 +569,9 @@ def test_replay_checks(cl_handle):
     assert r.converged == (r.converged_queries == 8)
 
 
-@pytest.mark.parametrize("backend", ["opencl", "numpy"])
-def test_iterations_and_convergence_semantics(request, backend):
+def test_iterations_and_convergence_semantics(backend):
     """iterations: every sweep run, those before a backoff included; sweeps: per arrival,
     after its last backoff; converged: every arrival stopped on SPEC 4's tol rule."""
-    if backend == "opencl":
-        request.getfixturevalue("cl_handle")
     S, S_db, S_q = random_problem(27, 40, seed=13)
     r = online_replay(S, S_db, S_q, w_seq=3.0, backend=backend)      # backs off
     assert r.backoffs >= 1 and r.iterations > int(r.sweeps.sum())
