@@ -186,7 +186,6 @@ class StatusLine(options.TerminalLine):
 
     def __init__(self, stream=None, enabled=None, clock=time.monotonic, rate=10.0, width=None):
         super().__init__(stream, enabled, width)
-        self.width = self.columns
         self.clock, self.min_gap = clock, 1.0 / rate
         self.last = -math.inf
         self.text = ""

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 
 import click
 import numpy as np
@@ -75,8 +74,7 @@ def demo(dataset, plot_dir, as_json, device):
     """Optimise a packaged real similarity matrix (default: Gardens Point Walking, day-right
     database vs. night-right queries) and compare raw, SeqConv, ICM mul+seq and ICM min+seq
     by average precision, recall at 100 % precision, recall@1 and time."""
-    if plot_dir is not None:
-        options.plot_dir(plot_dir)
+    plot_path = options.plot_dir(plot_dir) if plot_dir is not None else None
     handle = options.resolve_device(device)
     path = io.packaged_path(dataset)
     with np.load(path) as z:
@@ -125,12 +123,12 @@ def demo(dataset, plot_dir, as_json, device):
         click.echo("AP: average precision (multi-match, the authors' createPR); R@100P: recall at "
                    "100 % precision;\nR@1: single-best-match recall. Time: wall clock, including "
                    "the OpenCL program builds (cached on disk by PoCL).")
-    if plot_dir is not None:
+    if plot_path is not None:
         from prcl import metrics
         from prcl.plots import plot_matrices, plot_pr_curves
         curves = {f"{r['method']} (AP {r['AP']:.3f})": metrics.pr_curve(runs[r["method"]][0], GThard, GTsoft)
                   for r in results}
-        pr = plot_pr_curves(curves, Path(plot_dir) / "pr.png", title=f"{dataset}")
+        pr = plot_pr_curves(curves, plot_path / "pr.png", title=f"{dataset}")
         mats = plot_matrices({name: A for name, (A, _, _) in runs.items()},
-                             Path(plot_dir) / "matrices.png", gt=GThard, title=dataset)
+                             plot_path / "matrices.png", gt=GThard, title=dataset)
         options.info(f"wrote {pr} and {mats}")

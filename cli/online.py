@@ -1,6 +1,7 @@
 """prcl online: replay a recorded run query by query through prcl.Online (SPEC 8)."""
 from __future__ import annotations
 
+import math
 import time
 
 import click
@@ -90,8 +91,10 @@ def online(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_des
       prcl online --db-desc D_db.npy --q-desc D_q.npy -o online.npz
     """
     import prcl
+    options.check_problem(input, db, q, key, no_db, no_q, db_desc, q_desc)
     if evaluate and gt is None and (db_desc is not None or q_desc is not None):
         raise click.UsageError("--eval needs ground truth: --gt FILE (with --db-desc / --q-desc)")
+    handle = options.resolve_device(device)
     problem = options.load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc)
     if evaluate and gt is None and not problem.has_gt:
         raise click.UsageError(f"--eval needs ground truth: {input} has no GThard (give --gt FILE)")
@@ -107,7 +110,6 @@ def online(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_des
             raise InputError(f"the ground truth {gt_file} is {GThard.shape[0]} x {GThard.shape[1]} "
                              f"but the run is {M} x {N} (database x queries){hint}")
 
-    handle = options.resolve_device(device)
     params = dict(options.factor_params(method, no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q,
                                         w_excl_q, L, seq_target, no_normalize),
                   max_iter=max_iter, tol=tol, enhance=enhance)
@@ -124,7 +126,7 @@ def online(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_des
     finally:
         live.close()
 
-    stats = prcl.online.latency_stats(result.latency)
+    stats = prcl.online.latency_stats(result.latency, warmup=result.params["warmup"])
     facts = options.result_facts(result, problem.sources)
     facts.update({f"latency_{k}": v for k, v in stats.items()})
     facts["queries"] = int(result.S.shape[1])
@@ -132,7 +134,9 @@ def online(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_des
     M, N = result.S.shape
     options.info(f"{output}: {M} x {N} online matrix (lag {result.params['lag']}), "
                  f"latency median {stats['median'] * 1e3:.2f} ms, p95 {stats['p95'] * 1e3:.2f}, "
-                 f"p99 {stats['p99'] * 1e3:.2f}, max {stats['max'] * 1e3:.2f} ms; "
+                 f"p99 {stats['p99'] * 1e3:.2f}, max {stats['max'] * 1e3:.2f} ms"
+                 + ("" if math.isnan(stats["warmup_max"]) else
+                    f" (warm-up queries up to {stats['warmup_max'] * 1e3:.2f} ms)") + "; "
                  f"w_seq {result.w_seq:g}, {result.backoffs} backoff"
                  f"{'s' if result.backoffs != 1 else ''}, on {result.device}")
     if evaluate:

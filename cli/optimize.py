@@ -47,8 +47,9 @@ def optimize(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_d
       prcl optimize data.npz --method min -o result.npz
       prcl optimize --db-desc D_db.npy --q-desc D_q.npy -o S_opt.npz
     """
-    problem = options.load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc)
+    options.check_problem(input, db, q, key, no_db, no_q, db_desc, q_desc)
     handle = options.resolve_device(device)
+    problem = options.load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc)
     params = dict(options.factor_params(method, no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q,
                                         w_excl_q, L, seq_target, no_normalize),
                   max_iter=max_iter, tol=tol, causal=causal, enhance=enhance, on_stall=on_stall,

@@ -427,9 +427,8 @@ def _rows(A) -> int | None:
     return int(np.shape(A)[0]) if np.ndim(A) == 2 else None
 
 
-def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc) -> Problem:
-    """Check problem_opts' combination and read the arrays (an .npz / .mat INPUT opened once)."""
-    from prcl import io
+def check_problem(input, db, q, key, no_db, no_q, db_desc, q_desc):
+    """Usage errors of problem_opts' combination, before any work (device, files)."""
     desc_mode = db_desc is not None or q_desc is not None
     if desc_mode:
         if db_desc is None or q_desc is None:
@@ -442,7 +441,13 @@ def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc)
         raise click.UsageError("--db and --no-db contradict each other")
     if no_q and q is not None:
         raise click.UsageError("--q and --no-q contradict each other")
-    if desc_mode:
+
+
+def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc) -> Problem:
+    """Read the arrays that problem_opts name (checked by check_problem; an .npz / .mat INPUT
+    opened once)."""
+    from prcl import io
+    if db_desc is not None:
         X_db, lab_db = io.load_array(db_desc, db_key, ("D_db", "X_db"), "--db-key")
         X_q, lab_q = io.load_array(q_desc, q_key, ("D_q", "X_q"), "--q-key")
         return Problem(dict(X_db=X_db, X_q=X_q), {"X_db": lab_db, "X_q": lab_q, "S": f"{lab_db} x {lab_q}"},

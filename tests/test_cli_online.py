@@ -49,6 +49,9 @@ def test_output_is_the_online_matrix_with_facts(bundle, tmp_path):
     for k in ("latency_median", "latency_p95", "latency_p99", "latency_max"):
         assert facts[k] > 0
     assert facts["latency_median"] <= facts["latency_p95"] <= facts["latency_p99"] <= facts["latency_max"]
+    # min warms up over its first window queries: their maximum is reported on its own
+    assert facts["param_warmup"] == facts["param_window"]
+    assert 0 < facts["latency_warmup_max"] <= facts["latency_max"]
     assert facts["param_lag"] == 3 and facts["param_method"] == "min"
     assert facts["param_window"] >= 4 + 10 and facts["queries"] == N
     assert facts["backoffs"] == want.backoffs and facts["w_seq"] == want.w_seq
