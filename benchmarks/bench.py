@@ -113,7 +113,7 @@ def child(cfg):
             out["max_err_vs_reference"] = float(np.abs(state["S"] - ref).max())
     elif kind in ("path", "default"):
         import warnings
-        from prcl.optimize import opencl_stepper
+        from prcl.icm.dense import opencl_stepper
         from prcl.params import make_params
         from prcl.validate import check_inputs
         S, S_db, S_q = _inputs(M, N, cfg["seed"], cfg.get("inputs"))

@@ -40,7 +40,7 @@ r = prcl.optimize(S, S_db, S_q, method=sys.argv[3], max_iter=int(sys.argv[4]), t
                   progress=progress)
 wall = [b[0] - a[0] for a, b in zip(marks, marks[1:])]
 cpu = [b[1] - a[1] for a, b in zip(marks, marks[1:])]
-from prcl.blas import _scipy_sgemm
+from prcl.icm.blas import _scipy_sgemm
 print(json.dumps({"wall": wall, "cpu": cpu, "device": r.device, "scipy": _scipy_sgemm() is not None,
                   "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """

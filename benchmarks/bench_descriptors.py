@@ -199,7 +199,7 @@ def w_nordland(method):
 
 def w_big(M, N, d, iters, method, tol):
     import prcl
-    from prcl import descriptors as desc
+    from prcl.icm import descriptors as desc
     est = desc.estimate_bytes(M, N, d, method)
     need = est["device"] + est["host"] + 4 * M * N          # + the host S_hat during the upload
     avail = mem_available()
@@ -235,7 +235,7 @@ def w_dense_peer(M, N, d, iters, method):
 def _run_profiled(X_db, X_q, method, max_iter, tol, accelerate, variant=None):
     """One optimize_descriptors run with per-iteration wall / CPU stamps and the phase timings."""
     import prcl
-    from prcl import descriptors as desc
+    from prcl.icm import descriptors as desc
     variant = variant or {}
     desc.LAYOUT = variant.get("layout", "panel")
     desc.SQUARE = variant.get("square", "opencl")
@@ -292,7 +292,7 @@ def w_profile(M, N, d, method, iters, variants, rounds, shapes=True):
 def w_full(M, N, d, method, accelerate, max_iter, tol, min_free_gib=17.0, save=None):
     """The full-size case: refuses to start below min_free_gib of MemAvailable; ``save``: write
     the result there (.npy) for the accelerated / plain comparison."""
-    from prcl import descriptors as desc
+    from prcl.icm import descriptors as desc
     avail = mem_available() / 2 ** 30
     est = desc.estimate_bytes(M, N, d, method, accelerate)
     if avail < min_free_gib:

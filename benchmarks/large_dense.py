@@ -44,7 +44,8 @@ def main():
     a = ap.parse_args()
     import prcl
     from prcl.device import get_handle
-    from prcl.optimize import DenseReducer, check_memory
+    from prcl.icm.reduce import DenseReducer
+    from prcl.memory import check_memory
     with tempfile.TemporaryDirectory(dir=a.dir) as d:
         t0 = time.perf_counter()
         paths = make_inputs(a.size, d)

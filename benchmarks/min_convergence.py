@@ -41,7 +41,7 @@ def main():
     ap.add_argument("--every", type=int, default=5, help="print every k-th iteration")
     args = ap.parse_args()
     import prcl
-    from prcl.optimize import opencl_stepper
+    from prcl.icm.dense import opencl_stepper
     from prcl.params import DIVERGENCE_THRESHOLD, backoff, make_params
     from prcl.validate import check_inputs
     if args.dataset:

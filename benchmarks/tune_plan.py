@@ -30,7 +30,8 @@ def main(argv=None):
     from gen import make_inputs
     from prcl.device import get_handle
     from prcl.params import make_params
-    from prcl.reduce import DenseReducer, Plan, empty_matrix, device_matrix
+    from prcl.icm.reduce import DenseReducer, Plan
+    from prcl.memory import device_matrix, empty_matrix
     from prcl.validate import normalized_float32
 
     ap = argparse.ArgumentParser()

@@ -383,7 +383,7 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
         io.write_atomic(csv_path, lambda f: f.write(text.encode()))
         options.info(f"wrote {csv_path}")
     if plot_path is not None:
-        from prcl.plots import plot_pr_curves
+        from prcl.eval.plots import plot_pr_curves
         for d in datasets:
             target = plot_path / (re.sub(r"[^\w.-]+", "_", d.name) + ".png")
             plot_pr_curves(curves[d.name], target, title=d.name)

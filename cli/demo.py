@@ -125,7 +125,7 @@ def demo(dataset, plot_dir, as_json, device):
                    "the OpenCL program builds (cached on disk by PoCL).")
     if plot_path is not None:
         from prcl import metrics
-        from prcl.plots import plot_matrices, plot_pr_curves
+        from prcl.eval.plots import plot_matrices, plot_pr_curves
         curves = {f"{r['method']} (AP {r['AP']:.3f})": metrics.pr_curve(runs[r["method"]][0], GThard, GTsoft)
                   for r in results}
         pr = plot_pr_curves(curves, plot_path / "pr.png", title=f"{dataset}")

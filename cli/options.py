@@ -298,7 +298,7 @@ def plot_dir(path):
     from pathlib import Path
 
     from prcl.io import check_output
-    from prcl.plots import require_matplotlib
+    from prcl.eval.plots import require_matplotlib
     require_matplotlib()
     p = Path(path)
     if not p.exists():

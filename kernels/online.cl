@@ -114,22 +114,7 @@ inline PRCL_FV prcl_shat_v(const PRCL_FV raw, const float lo, const float scale,
     return clip ? clamp(x, (PRCL_FV)(PRCL_CLIP_LO), (PRCL_FV)(PRCL_CLIP_HI)) : x;
 }
 
-/* Max-reduce a float over the work-group and fold it into flags[0] (the bits of a
- * non-negative float: atomic_max on them is the float maximum, independent of order). */
-inline void prcl_reduce_max(float a, __local float *scratch, __global int *flags)
-{
-    const int lid = (int)(get_local_id(1) * get_local_size(0) + get_local_id(0));
-    const int lsize = (int)(get_local_size(0) * get_local_size(1));
-    scratch[lid] = a;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int step = lsize / 2; step > 0; step /= 2) {      /* lsize is a power of two */
-        if (lid < step)
-            scratch[lid] = fmax(scratch[lid], scratch[lid + step]);
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
-    if (lid == 0)
-        atomic_max(flags, as_int(scratch[0]));
-}
+#include "groupmax.h"
 
 /* ---------------------------------------------------------------------------------------
  * One synchronous sweep over the na active columns: s = -b / 2a of SPEC 2 for every node
@@ -297,7 +282,7 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
         }
 #endif
     }
-    prcl_reduce_max(dmax, scratch, flags + slot);
+    prcl_group_max(dmax, scratch, flags + slot);
 }
 
 /* ---------------------------------------------------------------------------------------

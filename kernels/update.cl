@@ -1,6 +1,7 @@
 /* prcl: the synchronous ICM update s_ij = -b / (2a) (SPEC.md section 2), fused with the
  * reduction of delta = max |S - P| to one scalar. OpenCL C 1.2, float32.
- * Built after seqconv.cl (prcl_seq_value, prcl_seq_value_v) in the same program.
+ * Launched by prcl/icm/update.py; SeqConv's lines from seqlines.h, the delta reduction from
+ * groupmax.h.
  *
  * Compile-time constants (-D):
  *   PRCL_HAS_SUMS    1: num/den were written by the reducer; the result overwrites num in place
@@ -9,7 +10,7 @@
  *   PRCL_UPDATE_VEC  1: one node per work-item (GPUs: neighbouring work-items, neighbouring
  *                    memory); 8 or 16: a work-item updates that many consecutive nodes of a row
  *                    with vector loads where the whole SeqConv window is inside (CPUs)
- *   PRCL_SEQ_*       see seqconv.cl
+ *   PRCL_SEQ_*       see seqlines.h
  *
  * num = -b/2 and den = a of the prior and intra-set factors; the seq factor adds
  * w_seq * seq_value to num and w_seq to den. A non-finite result makes delta +inf, so the
@@ -17,22 +18,8 @@
  * combined with atomic_max: the maximum does not depend on the order, so runs are bit-identical.
  */
 
-/* Max-reduce a non-negative float over the work-group and fold it into *bits (atomic_max on
- * the bits of non-negative floats is the float maximum, independent of the order). */
-inline void prcl_group_max(const float a, __local float *scratch, __global int *bits)
-{
-    const int lid = (int)(get_local_id(1) * get_local_size(0) + get_local_id(0));
-    const int lsize = (int)(get_local_size(0) * get_local_size(1));
-    scratch[lid] = a;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int step = lsize / 2; step > 0; step /= 2) {   /* lsize is a power of two */
-        if (lid < step)
-            scratch[lid] = fmax(scratch[lid], scratch[lid + step]);
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
-    if (lid == 0)
-        atomic_max(bits, as_int(scratch[0]));
-}
+#include "seqlines.h"
+#include "groupmax.h"
 
 /* One node, with border checks; returns its |s - p| (inf for a non-finite s). */
 inline float prcl_update_node(const int M, const int N, const int i, const int j,

@@ -6,11 +6,10 @@ Place Recognition", RSS 2021. SPEC.md (shipped with the sources) fixes every num
 from .errors import (BuildError, DeviceError, DeviceMemoryError, DivergenceError, InputError,
                      PrclError)
 from .device import devices
-from .optimize import Result, optimize
-from .descriptors import optimize_descriptors
-from .seqconv import seqconv
+from .icm import Result, optimize, optimize_descriptors, seqconv
 from .online import Online, OnlineResult, online_replay
-from . import baselines, metrics
+from . import baselines
+from .eval import metrics
 
 __version__ = "0.1.0"
 

@@ -1,4 +1,10 @@
-"""OpenCL devices, contexts and the program cache.
+"""OpenCL devices, contexts, the program cache and the typed kernel launcher (base layer).
+
+Kernel sources live in kernels/, one .cl file per module that launches it; shared device code
+is in headers (seqlines.h, groupmax.h, vector.h) that a .cl file pulls in with
+``#include "name.h"``, resolved here once per program (:func:`kernel_source`). A
+:class:`Kernel` is a built kernel with its scalar argument types declared once (pyopencl's
+``set_scalar_arg_dtypes``) and its work-group size taken from the device; it rounds the grid.
 
 A device is named by an id "P:D" (platform index : device index, the PYOPENCL_CTX form), by
 substrings "platform[:device]" of the platform and device names (e.g. "portable:cpu",
@@ -43,6 +49,66 @@ def kernel_dir() -> Path:
         if (cand / "update.cl").is_file():
             return cand
     raise DeviceError(f"the OpenCL kernel sources (update.cl, ...) were not found beside {here}")
+
+
+_INCLUDE = re.compile(r'^[ \t]*#[ \t]*include[ \t]+"([A-Za-z0-9_.]+)"[ \t]*$', re.M)
+
+
+def kernel_source(name: str, _seen=None) -> str:
+    """The text of kernels/<name> with each ``#include "x.h"`` replaced by that header's text
+    (recursively; a header already included in this program becomes an empty line)."""
+    seen = set() if _seen is None else _seen
+    path = kernel_dir() / name
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise DeviceError(f"kernel source {name} cannot be read ({e})") from None
+
+    def include(m):
+        header = m.group(1)
+        if header in seen:
+            return ""
+        seen.add(header)
+        return kernel_source(header, seen)
+    return _INCLUDE.sub(include, text)
+
+
+#: Kernel argument types, as Kernel(args=...) names them: b = a buffer (or __local memory),
+#: i = int, l = long, f = float.
+ARG_TYPES = {"b": None, "i": "int32", "l": "int64", "f": "float32"}
+
+
+class Kernel:
+    """One kernel of a kernels/ file built for a handle, its argument types declared once
+    (``args``: one letter of ARG_TYPES per argument, e.g. "iibbf") and its work-group size the
+    largest power of two <= ``want`` that the device allows (with ``local_bytes_per_item`` of
+    __local memory per work-item). Calling it launches over ``items`` work-items ((n0,) or
+    (n0, n1)): n0 is rounded up to a whole number of work-groups here, nowhere else."""
+
+    def __init__(self, handle, file: str, name: str, defines: dict, args: str, want: int = 64,
+                 local_bytes_per_item: int = 0):
+        import numpy as np
+        self.h = handle
+        self.name = name
+        self.kernel = handle.kernel(file, name, defines)
+        try:
+            types = [None if ARG_TYPES[c] is None else np.dtype(ARG_TYPES[c]) for c in args]
+        except KeyError as e:
+            raise ValueError(f"{name}: unknown argument type {e} in {args!r}") from None
+        if len(types) != self.kernel.num_args:
+            raise ValueError(f"{name} takes {self.kernel.num_args} arguments, args names {len(types)}")
+        self.kernel.set_scalar_arg_dtypes(types)
+        self.local = handle.local_size(self.kernel, want, local_bytes_per_item)
+
+    def grid(self, items, local=None):
+        """(global, local) for ``items`` work-items: the first dimension rounded up."""
+        l0 = self.local if local is None else local
+        items = tuple(int(n) for n in items)
+        return ((-(-items[0] // l0) * l0,) + items[1:], (l0,) + (1,) * (len(items) - 1))
+
+    def __call__(self, items, *args, local=None, wait_for=None):
+        g, l = self.grid(items, local)
+        return self.kernel(self.h.queue, g, l, *args, wait_for=wait_for)
 
 
 def _platforms():
@@ -187,15 +253,18 @@ class Handle:
         return f"{self.device.name} [{plat.name}, {version}]"
 
     def program(self, files, defines: dict):
-        """Build (once per context and options) the concatenation of the given kernel files."""
+        """Build (once per context and options) a kernel file (or the concatenation of several),
+        its #include headers resolved (kernel_source)."""
+        if isinstance(files, str):
+            files = (files,)
         # -w: PoCL prints "N warnings generated." on stderr for the (harmless) float16 ABI notes
         opts = tuple(f"-D{k}={v}" for k, v in sorted(defines.items())) + ("-cl-std=CL1.2", "-w")
         key = (tuple(files), opts)
         with _lock:
             prg = self._programs.get(key)
             if prg is None:
-                kdir = kernel_dir()
-                src = "\n".join((kdir / f).read_text() for f in files)
+                seen = set()
+                src = "\n".join(kernel_source(f, seen) for f in files)
                 try:
                     prg = self.cl.Program(self.context, src).build(options=list(opts))
                 except self.cl.Error as e:
@@ -210,8 +279,14 @@ class Handle:
             return prg
 
     def kernel(self, files, name, defines: dict):
-        # A fresh Kernel object per call site keeps argument state private to its user.
+        """A fresh pyopencl Kernel (its argument state private to its user); see Kernel for
+        the typed launcher the engines use."""
         return self.cl.Kernel(self.program(files, defines), name)
+
+    def launcher(self, file: str, name: str, defines: dict, args: str, want: int = 64,
+                 local_bytes_per_item: int = 0) -> "Kernel":
+        """Kernel(self, ...): the typed launcher of one kernel."""
+        return Kernel(self, file, name, defines, args, want, local_bytes_per_item)
 
     def local_size(self, kernel, want: int, local_bytes_per_item: int = 0) -> int:
         """The largest power of two <= want that the device and the built kernel allow,

@@ -108,3 +108,31 @@ def make_params(*, method="mul", seq=True, w_seq=None, w_loop_db=1.0, w_excl_db=
 def backoff(w: float) -> float:
     """SPEC section 4: w - 0.1, floored at 0, rounded to 1e-9 so five steps from 0.5 give 0.0."""
     return round(max(w - BACKOFF_STEP, 0.0), 9)
+
+
+def _count(name, value) -> int:
+    """An integer >= 1 (prcl.params' check)."""
+    return _number(name, value, integer=True, minimum=1)
+
+
+def _seq_length(L, causal) -> int:
+    L = _count("L", L)
+    if not causal and L % 2 == 0:
+        raise InputError(f"L must be odd for a centred window (L // 2 samples each side), got {L}; "
+                         "causal=True takes any L >= 1")
+    return L
+
+
+#: OpenSeqSLAM's contrast-enhancement window (R_window): rows i - R//2 .. i + R//2.
+SEQSLAM_R = 10
+
+
+#: A column widens the range by its ROBUST_K-th smallest / largest value (not by an isolated
+#: extreme entry; that one is clipped).
+ROBUST_K = 2
+
+
+#: The bounds of a clipped S_hat (s_clip): one range width beyond [0, 1], so values a little
+#: outside a frozen range keep their order and an outlier weighs at most that much. (A
+#: clipped Q, q_clip, is clamped to [0, 1]: Q and 1 - Q are factor weights.)
+CLIP = (-1.0, 2.0)

@@ -32,3 +32,14 @@ def line_offsets(L: int = 11, causal: bool = False, slopes_tenths=SLOPES_TENTHS)
     drow = np.array([[round_half_away(p * int(dd), 10) for dd in d] for p in slopes_tenths],
                     dtype=np.int32)
     return d.astype(np.int32), drow
+
+
+def seq_defines(L: int, mean: bool, causal: bool, slopes=SLOPES_TENTHS) -> dict:
+    """-D constants of kernels/seqconv.cl: the exact offset table of prcl.seqlines, baked in
+    (slopes as integer tenths; the Diagonal baseline uses (10,))."""
+    dcol, drow = line_offsets(L, causal, tuple(slopes))
+    table = lambda a: "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"
+    return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(slopes), "PRCL_SEQ_MEAN": int(mean),
+            "PRCL_SEQ_DROW": table(drow), "PRCL_SEQ_DCOL": table(dcol),
+            "PRCL_SEQ_RMIN": int(drow.min()), "PRCL_SEQ_RMAX": int(drow.max()),
+            "PRCL_SEQ_CMIN": int(dcol.min()), "PRCL_SEQ_CMAX": int(dcol.max())}

@@ -153,3 +153,15 @@ def warn_if_asymmetric(A: np.ndarray, name: str, stacklevel: int = 4) -> bool:
                       AsymmetryWarning, stacklevel=stacklevel)
         return True
     return False
+
+
+#: Every entry point runs on the device ("opencl") or as the float64 reference ("numpy").
+BACKENDS = ("opencl", "numpy")
+
+
+def check_backend(backend, progress=None):
+    """backend is one of BACKENDS; progress is None or a callable."""
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if progress is not None and not callable(progress):
+        raise InputError("progress must be a callable (iteration, delta, w_seq) or None")

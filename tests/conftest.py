@@ -35,7 +35,7 @@ def backend(request):
 
 def call_reducer(handle, reducer, P, S_hat):
     """num / den of one reducer call on iterate P (float32), read back to the host."""
-    from prcl.reduce import device_matrix, empty_matrix
+    from prcl.memory import device_matrix, empty_matrix
     M, N = P.shape
     bufs = [device_matrix(handle, np.asarray(P, dtype=np.float32)),
             device_matrix(handle, np.asarray(S_hat, dtype=np.float32)),

@@ -24,9 +24,9 @@ import numpy as np
 import pytest
 
 import prcl
-from prcl.accelerate import RHO_BIAS, WARMUP, Chebyshev, omega_limit
+from prcl.icm.accelerate import RHO_BIAS, WARMUP, Chebyshev, omega_limit
 from prcl.errors import InputError
-from prcl.optimize import run_icm
+from prcl.icm.loop import run_icm
 from prcl.params import make_params
 
 from conftest import load_dataset, random_problem

@@ -9,11 +9,14 @@
 - ICM with enhance="contrast" / "seqslam": OpenCL vs numpy backend, enhance=None unchanged;
 - every bad input is an InputError naming the argument.
 """
+import importlib
+
 import numpy as np
 import pytest
 
 import prcl
 from prcl import baselines, metrics, reference
+from prcl.baselines import contrast
 from prcl.errors import InputError
 
 from conftest import load_dataset, random_problem
@@ -129,12 +132,12 @@ def test_constant_window_gives_exactly_zero_on_the_device(cl_handle):
     S = np.random.default_rng(3).random((30, 12)).astype(np.float32)
     S[:, 4] = np.float32(0.1)
     S[10:25, 7] = np.float32(0.3)                  # constant over some windows only
-    from prcl.reduce import device_matrix
+    from prcl.memory import device_matrix
     h = cl_handle
     X = device_matrix(h, S, read_only=False)
-    Z = baselines.zscore(h, X, 30, 12)
+    Z = contrast.zscore(h, X, 30, 12)
     try:
-        z = baselines.read_matrix(h, Z, 30, 12)
+        z = contrast.read_matrix(h, Z, 30, 12)
     finally:
         X.release()
         Z.release()
@@ -289,7 +292,7 @@ def test_delta_keeps_its_precision_for_offset_and_stationary_descriptors(cl_hand
             def __getattr__(self, name):
                 return getattr(cl_handle, name)
 
-        with unittest.mock.patch.object(baselines, "_handle", lambda device: NotCPU()):
+        with unittest.mock.patch.object(importlib.import_module("prcl.baselines.delta"), "_handle", lambda device: NotCPU()):
             close(baselines.delta(S, S_db, S_q, L=L), want)
 
 
@@ -319,15 +322,15 @@ def test_delta_rows_and_norms_are_K_in_float64(n, m, L, block_bytes):
 @pytest.mark.parametrize("vec", [None, 1])
 def test_minmax_and_affine_on_the_device(cl_handle, monkeypatch, n, vec):
     if vec is not None:                              # the GPU form (strided, one float per item)
-        monkeypatch.setattr(baselines, "_vec", lambda h: vec)
-    from prcl.reduce import device_matrix
+        monkeypatch.setattr(contrast, "_vec", lambda h: vec)
+    from prcl.memory import device_matrix
     x = np.random.default_rng(n).standard_normal((1, n)).astype(np.float32)
     x[0, n // 2] = -7.5
     buf = device_matrix(cl_handle, x, read_only=False)
     try:
-        assert baselines.minmax(cl_handle, buf, n) == (float(x.min()), float(x.max()))
-        baselines.affine(cl_handle, buf, n, -7.5, 0.25)
-        got = baselines.read_matrix(cl_handle, buf, 1, n)
+        assert contrast.minmax(cl_handle, buf, n) == (float(x.min()), float(x.max()))
+        contrast.affine(cl_handle, buf, n, -7.5, 0.25)
+        got = contrast.read_matrix(cl_handle, buf, 1, n)
     finally:
         buf.release()
     np.testing.assert_allclose(got, (x.astype(np.float64) + 7.5) * 0.25, rtol=1e-6, atol=1e-6)
@@ -336,7 +339,7 @@ def test_minmax_and_affine_on_the_device(cl_handle, monkeypatch, n, vec):
 @pytest.mark.parametrize("M,N", [(37, 53), (7, 9), (23, 1), (3, 30)])
 def test_scalar_kernel_forms_match_reference(cl_handle, monkeypatch, M, N):
     """PRCL_VEC = 1 (the GPU build: one column per work-item) on PoCL."""
-    monkeypatch.setattr(baselines, "_vec", lambda h: 1)
+    monkeypatch.setattr(contrast, "_vec", lambda h: 1)
     S = np.random.default_rng(M + N).random((M, N))
     close(baselines.seqslam(S), reference.seqslam(S))
     close(baselines.diagonal(S), reference.diagonal(S), tol=2e-6)
@@ -348,12 +351,12 @@ def test_scalar_kernel_forms_match_reference(cl_handle, monkeypatch, M, N):
 @pytest.mark.parametrize("enhance", ["contrast", "seqslam"])
 @pytest.mark.parametrize("M,N,causal", [(37, 53, False), (7, 9, True), (129, 130, False), (23, 1, False)])
 def test_enhanced_s_hat_matches_reference(cl_handle, enhance, M, N, causal):
-    from prcl.reduce import device_matrix
+    from prcl.memory import device_matrix
     S = np.random.default_rng(M).random((M, N))
     X = device_matrix(cl_handle, S)
-    buf = baselines.enhance_buffer(cl_handle, X, M, N, enhance, 11, causal)
+    buf = contrast.enhance_buffer(cl_handle, X, M, N, enhance, 11, causal)
     try:
-        got = baselines.read_matrix(cl_handle, buf, M, N)
+        got = contrast.read_matrix(cl_handle, buf, M, N)
     finally:
         buf.release()
     close(got, reference.enhanced(S, enhance, 11, causal), tol=2e-6)

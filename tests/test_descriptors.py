@@ -11,7 +11,11 @@ import numpy as np
 import pytest
 
 import prcl
-from prcl import descriptors as desc
+from prcl.device import get_handle
+from prcl.icm import descriptors as desc
+from prcl.icm.loop import run_stepper
+from prcl.icm.lowrank import LowRankReducer, scan_defines
+from prcl.icm.update import LowRankStepper
 from prcl.errors import InputError
 from prcl.params import make_params
 
@@ -69,7 +73,7 @@ def reducer_sums(handle, P, S_hat, A, B, params, **kw):
     M, N = P.shape
     db = desc.Side(A, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
     q = desc.Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
-    red = desc.LowRankReducer(handle, db, q, params, **kw)
+    red = LowRankReducer(handle, db, q, params, **kw)
     return [x.astype(np.float64) for x in call_reducer(handle, red, P, S_hat)]
 
 
@@ -128,16 +132,17 @@ def test_min_scan_with_and_without_prefetch(cl_handle, monkeypatch, prefetch):
     """The scan's row prefetch (PoCL CPU devices) changes no arithmetic: with it off (as on
     other devices), at 1 (every row) and at the default, the step matches the dense sums, ties
     included (also a segment shorter than the prefetch distance: 7 x 5)."""
-    from prcl import descriptors as desc
-    monkeypatch.setattr(desc, "SCAN_PREFETCH", prefetch)
-    if prefetch == 0:
-        monkeypatch.setattr(desc, "scan_defines", lambda h, dv: {"PRCL_DV": dv})
+    if prefetch:
+        assert scan_defines(cl_handle, 4, prefetch).get("PRCL_PREFETCH") == (
+            prefetch if cl_handle.is_pocl and cl_handle.is_cpu else None)
+    assert "PRCL_PREFETCH" not in scan_defines(cl_handle, 4, 0)
     for M, N, d in ((53, 41, 12), (7, 5, 3)):
         Xd, Xq = descriptors(M, N, d, seed=M)
         A, B = unit(Xd), unit(Xq)
         rng = np.random.default_rng(5)
         P = (rng.integers(0, 9, size=(M, N)) / 8.0).astype(np.float32)
-        check_step(cl_handle, P, A, B, make_params(method="min"), key_chunk=M * 3)
+        check_step(cl_handle, P, A, B, make_params(method="min"), key_chunk=M * 3,
+                   prefetch=prefetch)
 
 
 def test_duplicated_descriptors(cl_handle):
@@ -347,15 +352,25 @@ def test_nordland_ap_equals_dense(nordland, method, max_iter):
 # the panel layout (LowRankStepper): whole-matrix GEMMs, S_hat in the num GEMM, the elementwise
 # terms in the update kernel (kernels/update.cl, PRCL_LOWRANK)
 
+def run_layout(Xd, Xq, layout="panel", square="opencl", progress=None, **kw):
+    """A whole descriptor-mode run (as optimize_descriptors) with the stepper's layout / square
+    options, which only benchmarks and tests choose."""
+    params = make_params(**kw)
+    h = get_handle(None)
+    A, B = desc._normalized_pair(Xd, Xq)
+    st = desc.descriptor_stepper(h, A, B, params, layout=layout, square=square)
+    return run_stepper(st, params, progress, "opencl", h.description, 0.0)
+
+
 def panel_stepper(handle, A, B, params, stored=False, **kw):
     """A LowRankStepper as optimize_descriptors builds it (stored=True: S_hat in a buffer)."""
-    from prcl.reduce import device_matrix
+    from prcl.memory import device_matrix
     db = desc.Side(A, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
     q = desc.Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
     shat = device_matrix(handle, desc.similarity_matrix(A, B, params.normalize)) if stored else None
     factor = None if stored else desc.shat_factor(A, B, params.normalize)
-    red = desc.LowRankReducer(handle, db, q, params, fused=True, shat_factor=factor, **kw)
-    return desc.LowRankStepper(handle, red, params, shat=shat)
+    red = LowRankReducer(handle, db, q, params, fused=True, shat_factor=factor, **kw)
+    return LowRankStepper(handle, red, params, shat=shat)
 
 
 def dense_oracle_step(P, A, B, params, w_seq):
@@ -422,13 +437,8 @@ def test_panel_square_paths_agree(cl_handle, square):
 def test_layouts_agree_on_whole_runs(method):
     Xd, Xq = descriptors(61, 43, 11, seed=22)
     kw = dict(method=method, max_iter=4, tol=0.0)
-    runs = {}
-    try:
-        for layout in desc.LAYOUTS:
-            desc.LAYOUT = layout
-            runs[layout] = prcl.optimize_descriptors(Xd, Xq, **kw)
-    finally:
-        desc.LAYOUT = "panel"
+    runs = {layout: run_layout(Xd, Xq, layout=layout, **kw) for layout in desc.LAYOUTS}
+    np.testing.assert_array_equal(runs["panel"].S, prcl.optimize_descriptors(Xd, Xq, **kw).S)
     diff = np.abs(runs["panel"].S - runs["blocks"].S)
     if method == "mul":
         assert diff.max() < 2e-5
@@ -472,15 +482,11 @@ def test_fused_extrapolation_equals_the_separate_passes():
     step (square="opencl") give the iterates of the separate extrapolate and square passes."""
     Xd, Xq = descriptors(57, 49, 10, seed=26)
     out = {}
-    try:
-        for square in ("opencl", "numpy"):
-            desc.SQUARE = square
-            trace = []
-            r = prcl.optimize_descriptors(Xd, Xq, accelerate=True, max_iter=12, tol=0.0,
-                                          progress=lambda it, d, w, t=trace: t.append(d))
-            out[square] = (r, trace)
-    finally:
-        desc.SQUARE = "opencl"
+    for square in ("opencl", "numpy"):
+        trace = []
+        r = run_layout(Xd, Xq, square=square, accelerate=True, max_iter=12, tol=0.0,
+                       progress=lambda it, d, w, t=trace: t.append(d))
+        out[square] = (r, trace)
     (a, ta), (b, tb) = out["opencl"], out["numpy"]
     np.testing.assert_allclose(ta, tb, rtol=1e-5, atol=1e-7)
     assert np.abs(a.S - b.S).max() < 1e-6 and len(ta) == 12

@@ -77,7 +77,7 @@ def test_missing_driver_names_the_fix(monkeypatch):
 
 def test_local_size_respects_the_built_kernel(cl_handle):
     cl = cl_handle.cl
-    from prcl.seqconv import seq_defines
+    from prcl.seqlines import seq_defines
     k = cl_handle.kernel(["seqconv.cl"], "prcl_seqconv", seq_defines(11, mean=True, causal=False))
     limit = k.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, cl_handle.device)
     for want in (1, 3, 64, 10 ** 6):

@@ -287,7 +287,8 @@ def test_packaged_data():
 
 def test_pr_curve_png(tmp_path):
     need_matplotlib()
-    from prcl import metrics, plots
+    from prcl import metrics
+    from prcl.eval import plots
     rng = np.random.default_rng(0)
     S = rng.random((20, 20)) + 2 * np.eye(20)
     gt = np.eye(20, dtype=bool)
@@ -301,7 +302,7 @@ def test_pr_curve_png(tmp_path):
 
 def test_matrices_png(tmp_path):
     need_matplotlib()
-    from prcl import plots
+    from prcl.eval import plots
     rng = np.random.default_rng(0)
     p = plots.plot_matrices({"raw": rng.random((20, 30)), "opt": rng.random((20, 30))},
                             tmp_path / "m.png", gt=np.eye(20, 30, dtype=bool))
@@ -310,7 +311,7 @@ def test_matrices_png(tmp_path):
 
 
 def test_missing_matplotlib_message(monkeypatch, tmp_path):
-    from prcl import plots
+    from prcl.eval import plots
     monkeypatch.setitem(sys.modules, "matplotlib.figure", None)
     with pytest.raises(plots.MissingDependency, match=r"drawing pictures needs matplotlib.*pip install 'prcl\[plot\]'") as e:
         plots.plot_pr_curves({}, tmp_path / "x.png")

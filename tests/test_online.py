@@ -144,7 +144,7 @@ def test_values_beyond_float32_are_an_input_error(backend):
 @pytest.mark.parametrize("vec", [1, 4, 8])
 def test_other_vector_widths_match_reference(cl_handle, monkeypatch, vec):
     """The kernels at the widths of other devices (GPUs get 4), on PoCL."""
-    import prcl.online as online
+    import prcl.online.stream as online
     monkeypatch.setattr(online, "CPU_VEC", vec)
     rng = np.random.default_rng(vec)
     X_db, X_q = rng.standard_normal((23, 5)), rng.standard_normal((27, 5))
@@ -380,7 +380,7 @@ def test_descriptor_mode_matches_similarity_mode(cl_handle, method):
     rng = np.random.default_rng(11)
     X_db, X_q = rng.standard_normal((41, 9)), rng.standard_normal((38, 9))
     a = online_replay(X_db=X_db, X_q=X_q, method=method)
-    S, S_db, S_q = prcl.descriptors.similarities(X_db, X_q)
+    S, S_db, S_q = prcl.icm.descriptors.similarities(X_db, X_q)
     b = online_replay(S, S_db, S_q, method=method)
     ref = online_replay(X_db=X_db, X_q=X_q, method=method, backend="numpy")
     _compare(a.S, b.S, method)

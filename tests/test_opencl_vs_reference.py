@@ -15,7 +15,7 @@ import pytest
 
 import prcl
 from prcl import reference
-from prcl.optimize import opencl_stepper
+from prcl.icm.dense import opencl_stepper
 from prcl.params import make_params
 from prcl.validate import check_inputs
 
@@ -127,7 +127,7 @@ def test_every_reduce_path_matches_reference(cl_handle, path, method, M, N):
 def test_update_kernel_widths_match_reference(cl_handle, monkeypatch, vec, causal):
     """The update's node-per-work-item form (GPUs) and other vector widths, tested on PoCL."""
     import importlib
-    monkeypatch.setattr(importlib.import_module("prcl.optimize"), "UPDATE_VEC", vec)
+    monkeypatch.setattr(importlib.import_module("prcl.icm.update"), "UPDATE_VEC", vec)
     for M, N in ((64, 65), (23, 40), (5, 3)):
         S, S_db, S_q = random_problem(M, N, seed=M + N)
         kw = dict(method="mul", max_iter=3, tol=0, causal=causal)

@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import prcl
 from prcl import reference
-from prcl.optimize import opencl_stepper
+from prcl.icm.dense import opencl_stepper
 from prcl.params import make_params
 from prcl.validate import check_inputs
 

@@ -13,9 +13,10 @@ import pytest
 import prcl
 from prcl import reference
 from prcl.errors import InputError
-from prcl.optimize import run_opencl
+from prcl.icm.update import run_opencl
 from prcl.params import make_params
-from prcl.reduce import DenseReducer, Plan, device_matrix, empty_matrix, map_matrix, SLACK_FLOATS
+from prcl.icm.reduce import DenseReducer, Plan
+from prcl.memory import SLACK_FLOATS, device_matrix, empty_matrix, map_matrix
 from prcl.validate import normalized_float32
 
 from conftest import call_reducer, random_problem
@@ -148,13 +149,13 @@ def test_path_env_and_errors(cl_handle, monkeypatch):
 
 
 def test_default_path_is_blas_only_for_mul_on_cpu(cl_handle):
-    from prcl.reduce import default_path
+    from prcl.icm.reduce import default_path
     assert default_path(cl_handle, "mul") == ("blas" if cl_handle.is_cpu else "opencl")
     assert default_path(cl_handle, "min") == "opencl"
 
 
 def test_plan_table():
-    from prcl.reduce import PLAN_TABLE, lookup_plan
+    from prcl.icm.reduce import PLAN_TABLE, lookup_plan
     assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.1+debian  Linux", 16, "min") == Plan(16, 8, 4, True)
     assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.0-rc2  Linux", 16, "mul") == Plan(16, 8, 4, True)
     assert lookup_plan("CPU", "OpenCL 3.0 PoCL 3.0-rc2  Linux", 8, "mul") == Plan(8, 3, 8, True)
@@ -175,7 +176,7 @@ def test_plan_table():
 
 
 def test_plan_for_device_is_the_table_row(cl_handle):
-    from prcl.reduce import device_kind, lookup_plan
+    from prcl.icm.reduce import device_kind, lookup_plan
     for method in ("mul", "min"):
         want = lookup_plan(device_kind(cl_handle), cl_handle.device.platform.version,
                            cl_handle.device.native_vector_width_float, method)
@@ -187,7 +188,7 @@ def test_plan_for_device_is_the_table_row(cl_handle):
 @pytest.mark.parametrize("M,N", [(33, 47), (9, 17)])
 def test_unaligned_panel_loads(cl_handle, monkeypatch, M, N, method, path):
     """The vloadN fallback of the panel loads (devices whose buffers are not float16-aligned)."""
-    import prcl.reduce as reduce_mod
+    import prcl.icm.reduce as reduce_mod
     monkeypatch.setattr(reduce_mod, "panels_aligned", lambda handle, vec: False)
     S, S_db, S_q = random_problem(M, N, seed=M + 3 * N)
     P = np.random.default_rng(N).random((M, N)).astype(np.float32)
@@ -253,7 +254,7 @@ def test_float32_input_is_borrowed_not_copied(cl_handle, method, path):
     """CPU devices, float32 S: the stepper's S_hat buffer is the caller's array itself and the
     kernels normalise it on the fly; results match the reference, the input is untouched, and a
     reset (as after a backoff) puts P = (S - lo) * scale back exactly."""
-    from prcl.optimize import opencl_stepper
+    from prcl.icm.dense import opencl_stepper
     if not cl_handle.is_cpu:
         pytest.skip("borrowing S is for CPU devices")
     M, N = 37, 41
@@ -308,8 +309,8 @@ def test_reducer_normalises_a_borrowed_shat(cl_handle):
 def test_borrowed_shat_is_given_to_the_stepper_constructor(cl_handle):
     """The borrowed S_hat has no slack: the stepper gets shat_norm when it is built (a reset
     before anything else reads S on the host), and refuses a mismatched one."""
-    from prcl.optimize import OpenCLStepper
-    from prcl.reduce import borrow_matrix
+    from prcl.icm.update import OpenCLStepper
+    from prcl.memory import borrow_matrix
     if not cl_handle.is_cpu:
         pytest.skip("borrowing S is for CPU devices")
     M, N = 13, 19
@@ -345,9 +346,9 @@ import ctypes, mmap, sys
 import numpy as np
 import prcl
 from prcl.device import get_handle
-from prcl.optimize import opencl_stepper
+from prcl.icm.dense import opencl_stepper
 from prcl.params import make_params
-from prcl.reduce import map_matrix, unmap_matrix
+from prcl.memory import map_matrix, unmap_matrix
 from prcl.validate import check_inputs
 
 def skip(why):

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import prcl
-import importlib
-opt = importlib.import_module("prcl.optimize")   # the module (prcl.optimize is the function)
 from prcl.errors import BuildError, DeviceMemoryError
+from prcl.icm.reduce import DenseReducer
+from prcl.memory import check_memory
 
 from conftest import random_problem
 
@@ -24,28 +24,28 @@ def fake_handle(global_mem, max_alloc, is_cpu=False):
 
 def test_memory_estimate_fails_up_front_with_sizes():
     M = N = 10000
-    need = opt.DenseReducer.nbytes(M, N, True, True)
+    need = DenseReducer.nbytes(M, N, True, True)
     h = fake_handle(global_mem=2 * 2 ** 30, max_alloc=2 ** 30)
     with pytest.raises(DeviceMemoryError, match=r"10000 x 10000 run needs .* GiB of device memory but FakeDev has 2.00 GiB"):
-        opt.check_memory(h, M, N, need, largest_side=M * M, host_available=64 * 2 ** 30)
+        check_memory(h, M, N, need, largest_side=M * M, host_available=64 * 2 ** 30)
     h = fake_handle(global_mem=64 * 2 ** 30, max_alloc=2 ** 28)
     with pytest.raises(DeviceMemoryError, match=r"single buffers of 0.37 GiB but FakeDev allows at most 0.25 GiB"):
-        opt.check_memory(h, M, N, need, largest_side=M * M, host_available=64 * 2 ** 30)
+        check_memory(h, M, N, need, largest_side=M * M, host_available=64 * 2 ** 30)
 
 
 def test_cpu_device_buffers_count_against_host_memory():
     M = N = 10000
-    need = opt.DenseReducer.nbytes(M, N, True, True)
+    need = DenseReducer.nbytes(M, N, True, True)
     h = fake_handle(global_mem=64 * 2 ** 30, max_alloc=16 * 2 ** 30, is_cpu=True)
     with pytest.raises(DeviceMemoryError, match=r"needs .* GiB of host memory .* but only 1.00 GiB is available"):
-        opt.check_memory(h, M, N, need, largest_side=M * M, host_available=2 ** 30)
-    total = opt.check_memory(h, M, N, need, largest_side=M * M, host_available=64 * 2 ** 30)
+        check_memory(h, M, N, need, largest_side=M * M, host_available=2 ** 30)
+    total = check_memory(h, M, N, need, largest_side=M * M, host_available=64 * 2 ** 30)
     # 5 M x N iterate buffers + S_db + S_q, float32
     assert total >= 4 * (5 * M * N + M * M + N * N)
 
 
 def test_memory_error_reaches_the_caller(cl_handle, monkeypatch):
-    monkeypatch.setattr(opt, "available_host_memory", lambda: 1024)
+    monkeypatch.setattr(prcl.memory, "available_host_memory", lambda: 1024)
     S, D, Q = random_problem(50, 60)
     if cl_handle.is_cpu:
         with pytest.raises(DeviceMemoryError, match="host memory"):
@@ -53,18 +53,18 @@ def test_memory_error_reaches_the_caller(cl_handle, monkeypatch):
 
 
 def test_build_failure_reports_log_options_and_source(cl_handle):
-    # update.cl without seqconv.cl does not compile (prcl_seq_value is missing)
+    # update.cl without the line geometry (-DPRCL_SEQ_*, seqlines.h) does not compile
     with pytest.raises(BuildError) as info:
         cl_handle.program(["update.cl"], {"PRCL_HAS_SUMS": 1, "PRCL_TEST_MARK": 42})
     msg = str(info.value)
     assert "options: " in msg and "-DPRCL_TEST_MARK=42" in msg
-    assert "prcl_seq_value" in msg                                 # the compiler's log
+    assert "PRCL_SEQ_SLOPES" in msg                                # the compiler's log
     saved = Path(msg.split("source saved to: ")[1].splitlines()[0])
     assert saved.is_file() and "prcl_update" in saved.read_text()
 
 
 def test_programs_are_built_once_per_context(cl_handle):
-    from prcl.seqconv import seq_defines
+    from prcl.seqlines import seq_defines
     defines = seq_defines(11, mean=True, causal=False)
     assert cl_handle.program(["seqconv.cl"], defines) is cl_handle.program(["seqconv.cl"], dict(defines))
 
@@ -142,7 +142,7 @@ def test_memory_mapped_input_is_converted_once_into_the_device_buffer(cl_handle,
     """The upload normalises a memmap block by block straight into the device buffer: no
     M x N float32 (or float64) host copy is ever made (numpy allocations, via tracemalloc)."""
     import tracemalloc
-    from prcl.optimize import opencl_stepper
+    from prcl.icm.dense import opencl_stepper
     from prcl.params import make_params
     from prcl.validate import check_inputs
     if not cl_handle.is_cpu:

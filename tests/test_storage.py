@@ -13,7 +13,7 @@ import prcl
 from prcl import metrics, reference
 from prcl.errors import InputError
 from prcl.params import make_params
-from prcl.reduce import DenseReducer, HALF_MAX, Plan
+from prcl.icm.reduce import DenseReducer, HALF_MAX, Plan
 from prcl.validate import normalized_float32
 
 from conftest import call_reducer, load_dataset, random_problem

@@ -25,13 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
-from .validate import fill_normalized, normalization, warn_if_asymmetric
+from ..errors import InputError
+from ..memory import SLACK_FLOATS, _alloc, _fill, map_matrix, unmap_matrix
+from ..validate import fill_normalized, normalization, warn_if_asymmetric
+from .blas import HostSums
+
 
 KERNEL_FILE = "reduce.cl"
-#: Every matrix buffer gets this many zeroed floats past its end: the last column block of
-#: a kernel may load a full vector across a row end (never storing those lanes).
-SLACK_FLOATS = 16
 PATHS = ("opencl", "blas")
 PATH_ENV = "PRCL_REDUCE_PATH"
 
@@ -141,91 +141,6 @@ def panels_aligned(handle, vec: int) -> bool:
     """Whether every buffer starts aligned for float``vec`` (the kernels then read panels by an
     aligned vector dereference instead of the vloadN built-in)."""
     return int(handle.device.mem_base_addr_align) >= 32 * vec
-
-
-def _alloc(handle, nfloats, read_only=False):
-    cl = handle.cl
-    flags = cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE
-    if handle.is_cpu:
-        flags |= cl.mem_flags.ALLOC_HOST_PTR        # host memory: maps are zero-copy
-    return cl.Buffer(handle.context, flags, 4 * nfloats)
-
-
-def map_matrix(handle, buf, M, N, write=True, read=True):
-    """Map the M x N head of a matrix buffer (blocking); release with ``arr.base.release()``."""
-    cl = handle.cl
-    flags = 0
-    if read:
-        flags |= cl.map_flags.READ
-    if write:
-        flags |= cl.map_flags.WRITE if read else cl.map_flags.WRITE_INVALIDATE_REGION
-    arr, _ = cl.enqueue_map_buffer(handle.queue, buf, flags, 0, (M, N), np.float32)
-    return arr
-
-
-def unmap_matrix(handle, arr):
-    """Release a map made by map_matrix."""
-    arr.base.release(handle.queue)
-
-
-def _fill(dst, A, lo, scale, transpose=False):
-    """fill_normalized in row blocks of ~2 MB of float64 (its temporaries would otherwise stay
-    in the heap, counted in the peak RSS, for the rest of the run)."""
-    rows = max(1, (1 << 18) // max(dst.shape[1], 1))
-    for r0 in range(0, dst.shape[0], rows):
-        r1 = min(dst.shape[0], r0 + rows)
-        fill_normalized(dst[r0:r1], A[:, r0:r1] if transpose else A[r0:r1], lo, scale, transpose)
-
-
-def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
-    """Upload a matrix as float32, (A - lo) * scale if scale is given, with SLACK_FLOATS zeroed
-    floats after it. On CPU devices the buffer is mapped and filled in row blocks: the device
-    buffer is the only float32 copy (a memory-mapped input is read block by block)."""
-    cl = handle.cl
-    M, N = A.shape
-    if handle.is_cpu:
-        buf = _alloc(handle, M * N + SLACK_FLOATS, read_only=False)
-        flat, _ = cl.enqueue_map_buffer(handle.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION,
-                                        0, (M * N + SLACK_FLOATS,), np.float32)
-        _fill(flat[:M * N].reshape(M, N), A, lo, scale)
-        flat[M * N:] = 0.0
-        flat.base.release(handle.queue)
-        return buf
-    A32 = np.empty((M, N), dtype=np.float32)
-    fill_normalized(A32, A, lo, scale)
-    buf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE,
-                    4 * (M * N + SLACK_FLOATS))
-    cl.enqueue_copy(handle.queue, buf, A32)
-    cl.enqueue_fill_buffer(handle.queue, buf, np.float32(0), 4 * M * N, 4 * SLACK_FLOATS)
-    return buf
-
-
-def borrowable(handle, A) -> bool:
-    """Whether A can back a device buffer as it is: a CPU device (host memory, zero-copy
-    USE_HOST_PTR) and a C-contiguous, aligned float32 array."""
-    return (handle.is_cpu and isinstance(A, np.ndarray) and A.dtype == np.float32
-            and A.ndim == 2 and A.flags.c_contiguous and A.flags.aligned and A.size > 0)
-
-
-def borrow_matrix(handle, A):
-    """A read-only device buffer on the caller's float32 array itself (CPU devices: PoCL uses
-    the host memory, no copy), or None where the driver refuses it. Kernels must not read
-    past its end (no slack): only the prior term of the reducer and the reset read it."""
-    cl = handle.cl
-    try:
-        return cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.USE_HOST_PTR,
-                         hostbuf=A)
-    except (cl.Error, TypeError, ValueError):
-        return None
-
-
-def empty_matrix(handle, M: int, N: int):
-    """A zero-filled M x N float32 device matrix with slack (host memory on CPU devices)."""
-    cl = handle.cl
-    nbytes = 4 * (M * N + SLACK_FLOATS)
-    buf = _alloc(handle, M * N + SLACK_FLOATS)
-    cl.enqueue_fill_buffer(handle.queue, buf, np.float32(0), 0, nbytes)
-    return buf
 
 
 class _Side:
@@ -434,7 +349,6 @@ class DenseReducer:
         db = next((s for s in self.sides if s[0] == "db"), None)
         q = None if is_min else next((s for s in self.sides if s[0] == "q"), None)
         if blas and (db is not None or q is not None):
-            from .blas import HostSums
             self._host = HostSums(
                 M, N,
                 None if db is None else db[1].host, None if db is None else db[5],

@@ -66,22 +66,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .baselines import SEQSLAM_R
-from .errors import DivergenceError, InputError
-from .optimize import Result
-from .params import DIVERGENCE_THRESHOLD, _number, backoff, make_params
+from ..baselines.contrast import _kernel as bl_kernel
+from ..device import get_handle
+from ..errors import DivergenceError, InputError
+from ..icm.descriptors import Side, l2_normalize_rows
+from ..icm.loop import Result
+from ..icm.lowrank import scan_defines
+from ..memory import _alloc
+from ..params import (CLIP, DIVERGENCE_THRESHOLD, ROBUST_K, SEQSLAM_R, SLOPES_TENTHS, _number,
+                      backoff, make_params)
+from ..reference.icm import normalize as ref_norm
+from ..reference.online import OnlineReference, online_line_offsets
+from ..validate import (as_matrix, check_inputs, fill_normalized, normalization,
+                        warn_if_asymmetric)
 
 KERNEL_FILE = "online.cl"
 BACKENDS = ("opencl", "numpy")
 #: How the normalisation range of S follows the stream (see the module docstring).
 S_ADAPT = ("freeze", "running")
-#: A column widens the range by its ROBUST_K-th smallest / largest value (not by an isolated
-#: extreme entry; that one is clipped).
-ROBUST_K = 2
-#: The bounds of a clipped S_hat (s_clip): one range width beyond [0, 1], so values a little
-#: outside a frozen range keep their order and an outlier weighs at most that much. (A
-#: clipped Q, q_clip, is clamped to [0, 1]: Q and 1 - Q are factor weights.)
-CLIP = (-1.0, 2.0)
 #: Leading zero floats of every row (>= the largest |row offset| of a sequence line, 12 for L = 11).
 PAD_LEFT = 16
 #: Method-dependent defaults of the query factors and the warm-up (see the module docstring).
@@ -215,8 +217,6 @@ def make_plan(params, *, lag=5, window=None, active=None, sweeps=None, warmup="a
 
 def line_defines(L: int, causal: bool, lag: int, mean: bool) -> dict:
     """-D constants of the sequence lines in kernels/online.cl (exact integer offsets)."""
-    from .reference import online_line_offsets
-    from .params import SLOPES_TENTHS
     dcol, drow = online_line_offsets(L, causal, lag)
     table = lambda a: "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"   # noqa: E731
     return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(SLOPES_TENTHS), "PRCL_SEQ_MEAN": int(mean),
@@ -301,7 +301,6 @@ class Online:
         self._off = None                    # the float64 offset of the raw values (query 0's min)
         D = None
         if S_db is not None:
-            from .validate import as_matrix, warn_if_asymmetric, normalization
             S_db = as_matrix(S_db, "S_db")
             if S_db.shape[0] != S_db.shape[1]:
                 raise InputError(f"S_db must be M x M, got {S_db.shape[0]} x {S_db.shape[1]}")
@@ -313,7 +312,6 @@ class Online:
             self.M = S_db.shape[0]
         X = None
         if X_db is not None:
-            from .descriptors import l2_normalize_rows
             X = l2_normalize_rows(X_db, "X_db")
             if X.shape[0] < 2:
                 raise InputError("X_db needs M >= 2 descriptors (the database factors divide by M - 1)")
@@ -330,13 +328,11 @@ class Online:
                 Xd = X.astype(np.float64)
                 self._ref_D = Xd @ Xd.T
                 if self.params.normalize:
-                    from .reference import normalize as ref_norm
                     self._ref_D = ref_norm(self._ref_D, "X_db X_db^T")
                 self._X = X
                 self._xq = []
             self.device = "numpy (float64 reference)"
             return
-        from .device import get_handle
         self.handle = get_handle(device)
         self.device = self.handle.description
         # every kernel is built here (the device buffers too once M is known), never in add()
@@ -430,7 +426,6 @@ class Online:
         return out
 
     def _add_numpy(self, s, s_q, x):
-        from .reference import OnlineReference
         if self._ref is None:
             p = self.plan
             self._ref = OnlineReference(self._ref_D, self.params, lag=p.lag, window=p.window,
@@ -523,7 +518,6 @@ class _DeviceState:
         try:
             side = None
             if X is not None:
-                from .descriptors import Side
                 side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
             self._build_kernels(D is not None, side)
             if M is not None:
@@ -564,7 +558,6 @@ class _DeviceState:
             self.l_exp = h.local_size(self.k_exp, 16 if h.is_cpu else 64)
             if self.db_mode == 3:
                 self.scan_dv = -(-side.d // 8)
-                from .descriptors import scan_defines
                 base = {**scan_defines(h, self.scan_dv), "PRCL_TILE": 1, "PRCL_FIRST": 1,
                         "PRCL_OUT_T": 1}
                 self.k_scan = h.kernel(["lowrank.cl"], "prcl_min_scan", base)
@@ -578,12 +571,10 @@ class _DeviceState:
         self.l_sweep = h.local_size(self.k_sweep, 16 if h.is_cpu else 64, local_bytes_per_item=4)
         self.l_row = h.local_size(self.k_arrive, 64)
         if plan.enhance == "contrast":
-            from .baselines import _kernel as bl_kernel
             self.k_z = bl_kernel(h, "prcl_zscore")
             self.l_z = h.local_size(self.k_z, 64)
 
     def _buf(self, nfloats, host=False, dtype=np.float32):
-        from .reduce import _alloc
         cl = self.h.cl
         nbytes = int(nfloats) * np.dtype(dtype).itemsize
         if host or self.h.is_cpu:
@@ -637,7 +628,6 @@ class _DeviceState:
         self.scan = None
         self.c_ldb = self.c_edb = 0.0
         if D is not None:
-            from .validate import fill_normalized
             S_db, lo, scale = D
             self.c_ldb = p.w_loop_db / (M - 1)
             self.c_edb = p.w_excl_db / (M - 1)
@@ -1077,7 +1067,6 @@ def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None, progress=
     X_db (M x d) and X_q (N x d). ``progress(t, answer_column_index, answer, seconds)`` is
     called after each query (answer None while t < lag). Returns an :class:`OnlineResult`.
     """
-    from .validate import as_matrix
     if progress is not None and not callable(progress):
         raise InputError("progress must be a callable (t, j, answer, seconds) or None")
     t0 = time.perf_counter()
@@ -1094,7 +1083,6 @@ def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None, progress=
     else:
         if S is None:
             raise InputError("S (M x N similarities) is required, or X_db and X_q")
-        from .validate import check_inputs
         S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
         on = Online(S_db, **kwargs)
         W = on.plan.window

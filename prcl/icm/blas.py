@@ -18,7 +18,8 @@ import os
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
+
 
 #: ``scipy`` / ``numpy``: which host GEMM the blas path uses (default: scipy where installed).
 HOST_BLAS_ENV = "PRCL_HOST_BLAS"

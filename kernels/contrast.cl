@@ -1,27 +1,13 @@
-/* prcl: the sequence baselines of SPEC.md section 7 (SeqSLAM, Delta descriptors, Diagonal) and
- * the contrast enhancement of ICM's enhance= option. OpenCL C 1.2, float32.
+/* prcl: SeqSLAM's contrast enhancement (SPEC 7; also ICM's enhance= option) and the device
+ * steps the baselines share (min / max, affine maps, SeqConv's lines through an affine map),
+ * launched by prcl/baselines/contrast.py. OpenCL C 1.2, float32.
  *
  * Sizes, window lengths and weights are kernel arguments (one build serves every size; the
- * only option is the vector width PRCL_VEC below); prcl_seq_affine also needs SeqConv's
- * compile-time table: it is built after seqconv.cl (prcl_seq_value, prcl_seq_value_v and their
- * PRCL_SEQ_* constants) and exists only when PRCL_SEQ_LEN is defined.
+ * options are the vector width PRCL_VEC of vector.h and, for prcl_seq_affine only, SeqConv's
+ * compile-time table of seqlines.h: that kernel exists only when PRCL_SEQ_LEN is defined).
  * Matrices are row-major M x N (rows = database images, columns = queries).
  */
-
-/* PRCL_VEC (-D, default 1): consecutive columns per work-item. CPUs: 8 (explicit vectors: PoCL's
- * work-item-loop vectorizer leaves kernels with runtime-length inner loops scalar); GPUs: 1
- * (neighbouring work-items read neighbouring memory). Blocks that reach past the last column take
- * the scalar path, one column at a time. */
-#ifndef PRCL_VEC
-#define PRCL_VEC 1
-#endif
-#define PRCL_BL_CAT_(a, b) a##b
-#define PRCL_BL_CAT(a, b) PRCL_BL_CAT_(a, b)
-#if PRCL_VEC > 1
-#define PRCL_BL_FV PRCL_BL_CAT(float, PRCL_VEC)
-#define PRCL_BL_LOAD(p) PRCL_BL_CAT(vload, PRCL_VEC)(0, (p))
-#define PRCL_BL_STORE(v, p) PRCL_BL_CAT(vstore, PRCL_VEC)((v), 0, (p))
-#endif
+#include "vector.h"
 
 /* SeqSLAM's local contrast enhancement (SPEC 7 step 2), before the global shift.
  *
@@ -137,58 +123,8 @@ __kernel void prcl_affine(const long n, const float lo, const float scale, __glo
         X[k] = (X[k] - lo) * scale;
 }
 
-/* Delta descriptors (SPEC 7): v_k = +w for k < L/2, -w for k >= L/2 (w = 2/L), c = (L-1)/2,
- * (K x)_t = sum_k v_k x_{t + c - k} over the in-range indices (np.convolve(x, v, "same")).
- * The + taps are the samples t + c - L/2 + 1 .. t + c, the - taps t + c - L + 1 .. t + c - L/2.
- *
- * The host does the row pass in float64 (prcl.baselines.delta_rows) and the norms
- * (prcl.baselines.delta_sq_norms): dot products of descriptors far from 0 are large, nearly
- * equal sums, which K cancels; in float32 that cancellation kept mostly rounding noise. What
- * is left for the device is the column pass (the query axis), fused with the cosine:
- * T = K_db S / w - r 1^T (row i minus its mean r_i, so T holds no common part of a row),
- * out_iu = w ((T K_q^T)_iu / w + r_i n_u) inv_db_i inv_q_u, where n_u = (K_q 1)_u / w is the
- * in-range + taps minus the in-range - taps of column u (0 inside for even L, so the large
- * r_i only enters at the borders and for odd L, where |Delta_q,u| is large too), inv_db
- * = w / |Delta_db| and inv_q = 1 / |Delta_q| (0 for a zero norm). T is M x N.
- * Global (ceil(N / VEC), M). */
-__kernel void prcl_delta_cols(const int M, const int N, const int L, const float w,
-                              __global const float *restrict T, __global const float *restrict r,
-                              __global const float *restrict inv_db,
-                              __global const float *restrict inv_q, __global float *restrict out)
-{
-    const int u0 = (int)get_global_id(0) * PRCL_VEC;
-    const int i = (int)get_global_id(1);
-    if (i >= M || u0 >= N)
-        return;
-    const int c = (L - 1) / 2, h = L / 2;
-    __global const float *restrict row = T + (size_t)i * N;
-    const float a = w * inv_db[i], ri = r[i];
-#if PRCL_VEC > 1
-    if (u0 + c - L + 1 >= 0 && u0 + PRCL_VEC - 1 + c < N) {    /* every window inside */
-        PRCL_BL_FV sp = (PRCL_BL_FV)(0.0f), sn = (PRCL_BL_FV)(0.0f);
-        for (int k = 0; k < h; ++k)
-            sp += PRCL_BL_LOAD(row + u0 + c - k);
-        for (int k = h; k < L; ++k)
-            sn += PRCL_BL_LOAD(row + u0 + c - k);
-        const float rn = ri * (float)(2 * h - L);
-        PRCL_BL_STORE(a * ((sp - sn) + rn) * PRCL_BL_LOAD(inv_q + u0), out + (size_t)i * N + u0);
-        return;
-    }
-#endif
-    for (int u = u0; u < u0 + PRCL_VEC && u < N; ++u) {
-        const int p0 = max(0, u + c - h + 1), p1 = min(N - 1, u + c);
-        const int n0 = max(0, u + c - L + 1), n1 = min(N - 1, u + c - h);
-        float sp = 0.0f, sn = 0.0f;
-        for (int q = p0; q <= p1; ++q)
-            sp += row[q];
-        for (int q = n0; q <= n1; ++q)
-            sn += row[q];
-        const int taps = max(p1 - p0 + 1, 0) - max(n1 - n0 + 1, 0);
-        out[(size_t)i * N + u] = a * ((sp - sn) + ri * (float)taps) * inv_q[u];
-    }
-}
-
 #ifdef PRCL_SEQ_LEN
+#include "seqlines.h"
 #ifdef PRCL_SEQ_VEC
 #define PRCL_SEQA_W PRCL_SEQ_VEC
 #else

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
-from .validate import as_ground_truth, as_matrix, min_max_finite
+from ..errors import InputError
+from ..validate import as_ground_truth, as_matrix, min_max_finite
+
 
 N_THRESHOLDS = 100
 

@@ -4,21 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from .params import SLOPES_TENTHS
-from .seqlines import line_offsets
+from ..device import get_handle
+from ..errors import InputError
+from ..memory import device_matrix, empty_matrix
+from ..params import make_params
+from ..reference import icm as reference
+from ..seqlines import seq_defines
+from ..validate import as_matrix, min_max_finite
+
 
 KERNEL_FILE = "seqconv.cl"
-
-
-def seq_defines(L: int, mean: bool, causal: bool, slopes=SLOPES_TENTHS) -> dict:
-    """-D constants of kernels/seqconv.cl: the exact offset table of prcl.seqlines, baked in
-    (slopes as integer tenths; the Diagonal baseline uses (10,))."""
-    dcol, drow = line_offsets(L, causal, tuple(slopes))
-    table = lambda a: "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"
-    return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(slopes), "PRCL_SEQ_MEAN": int(mean),
-            "PRCL_SEQ_DROW": table(drow), "PRCL_SEQ_DCOL": table(dcol),
-            "PRCL_SEQ_RMIN": int(drow.min()), "PRCL_SEQ_RMAX": int(drow.max()),
-            "PRCL_SEQ_CMIN": int(dcol.min()), "PRCL_SEQ_CMAX": int(dcol.max())}
 
 
 def seqconv(S, L: int = 11, causal: bool = False, backend: str = "opencl", device=None,
@@ -28,10 +23,6 @@ def seqconv(S, L: int = 11, causal: bool = False, backend: str = "opencl", devic
     ``target="sum"`` gives SeqSum, the ICM target. S is used as given (no normalisation).
     Returns an M x N float32 matrix.
     """
-    from . import reference
-    from .errors import InputError
-    from .params import make_params
-    from .validate import as_matrix, min_max_finite
 
     S = as_matrix(S, "S")
     make_params(L=L)                          # checks L
@@ -43,8 +34,6 @@ def seqconv(S, L: int = 11, causal: bool = False, backend: str = "opencl", devic
         return f(S, L, causal).astype(np.float32)
     if backend != "opencl":
         raise InputError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
-    from .device import get_handle
-    from .reduce import device_matrix, empty_matrix
 
     h = get_handle(device)
     cl = h.cl

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import PrclError
-from .io import write_atomic
+from ..errors import PrclError
+from ..io import write_atomic
+
 
 INSTALL_HINT = "pip install 'prcl[plot]'  (or: pip install matplotlib)"
 

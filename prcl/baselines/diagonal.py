@@ -1,0 +1,38 @@
+"""The Diagonal (SPEC 7; ABLE's sequence matching, SPEC 10): the mean of norm(S) along the
+slope-1 diagonal over the trailing L frames."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..params import _count
+from ..reference import baselines as reference
+from ..validate import as_matrix, check_backend, normalization
+from .contrast import _check_memory, _handle, new_matrix, read_matrix, seq_affine, upload_normalized
+
+
+#: The Diagonal baseline's single slope, in tenths (v = 1.0).
+DIAGONAL_SLOPES = (10,)
+
+
+def diagonal(S, L: int = 11, device=None, backend: str = "opencl") -> np.ndarray:
+    """Diagonal (SPEC 7): the mean of norm(S) along the slope-1 diagonal over the trailing L
+    frames (SeqConv with the single slope 1.0, causal; any L >= 1). float32 M x N."""
+    check_backend(backend, None)
+    S = as_matrix(S, "S")
+    L = _count("L", L)
+    lo, scale = normalization(S, "S", True, purpose="Diagonal")
+    if backend == "numpy":
+        return reference.diagonal(S, L).astype(np.float32)
+    h = _handle(device)
+    M, N = S.shape
+    _check_memory(h, M, N)
+    X = upload_normalized(h, S, lo, scale)
+    out = None
+    try:
+        out = new_matrix(h, M, N)
+        seq_affine(h, X, out, M, N, L, True, DIAGONAL_SLOPES)
+        return read_matrix(h, out, M, N)
+    finally:
+        for b in (X, out):
+            if b is not None:
+                b.release()

@@ -1,0 +1,108 @@
+"""prcl.optimize: dense ICM on an M x N similarity matrix (SPEC.md sections 1-5), on the
+device (the update of prcl.icm.update after the sums of prcl.icm.reduce) or as the float64
+reference (backend="numpy")."""
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+
+from ..baselines.contrast import enhance_buffer
+from ..device import get_handle
+from ..errors import InputError
+from ..memory import SLACK_FLOATS, borrow_matrix, borrowable, check_memory, device_matrix
+from ..params import Params, make_params
+from ..reference import icm as reference
+from ..reference.baselines import enhanced
+from ..validate import (AsymmetryWarning, check_backend, check_inputs, min_max_finite,
+                        normalization, warn_if_asymmetric)
+from .loop import Result, run_stepper
+from .reduce import PATHS, DenseReducer
+from .update import OpenCLStepper
+
+
+def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
+             w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
+             normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
+             device=None, progress=None, path=None, enhance=None, on_stall="stop",
+             storage="float", accelerate=False) -> Result:
+    """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
+
+    S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
+    See SPEC.md for every rule; returns a :class:`Result`. ``path`` picks how the OpenCL
+    backend computes the intra-set sums: ``"opencl"`` (kernels only), ``"blas"`` (host BLAS on
+    mapped buffers for the GEMM-shaped sums; CPU devices) or None (``PRCL_REDUCE_PATH``, else
+    blas for `mul` on CPU devices, opencl otherwise: what measured faster).
+    ``accelerate=True``: Chebyshev-accelerated iterates (prcl/accelerate.py), SPEC 4's stopping
+    rule and fixed point, fewer iterations (one more M x N buffer on the device).
+    """
+    params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
+                         w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
+                         max_iter=max_iter, tol=tol, normalize=normalize,
+                         seq_target=seq_target, causal=causal, L=L, enhance=enhance,
+                         on_stall=on_stall, storage=storage, accelerate=accelerate)
+    check_backend(backend, progress)
+    if path is not None and path not in PATHS:
+        raise InputError(f"path must be one of {', '.join(PATHS)} or None, got {path!r}")
+    if backend == "numpy" and params.storage == "half":
+        raise InputError("storage='half' is how the OpenCL device holds S_db / S_q; the numpy "
+                         "backend (the float64 reference) has no half storage")
+    S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
+    t0 = time.perf_counter()
+    for A, name in ((S_db, "S_db"), (S_q, "S_q")):
+        if A is not None:
+            warn_if_asymmetric(A, name, stacklevel=3)
+    if backend == "numpy":
+        stepper = _numpy_stepper(S, S_db, S_q, params)
+        return run_stepper(stepper, params, progress, backend, "numpy", t0)
+    stepper = opencl_stepper(S, S_db, S_q, params, device, path=path)
+    return run_stepper(stepper, params, progress, backend,
+                       f"{stepper.h.description}; {stepper.reducer_description}", t0)
+
+
+def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "OpenCLStepper":
+    """The device state of a dense run on checked inputs (see check_inputs), iterate = S_hat."""
+    handle = get_handle(device)
+    M, N = S.shape
+    history = 4 * (M * N + SLACK_FLOATS) if params.accelerate else 0     # accelerate's H buffer
+    check_memory(handle, M, N, DenseReducer.nbytes(M, N, S_db is not None, S_q is not None,
+                                                   params.storage) + history,
+                 largest_side=max(M * M if S_db is not None else 0, N * N if S_q is not None else 0))
+    lo, scale = normalization(S, "S", params.normalize)
+    # CPU devices, float32 S, intra-set sums: no S_hat copy; the kernels normalise S on the fly
+    borrowed = (borrow_matrix(handle, S) if params.enhance is None and borrowable(handle, S)
+                and (S_db is not None or S_q is not None) else None)
+    norm = None if borrowed is None else (lo, 1.0 if scale is None else scale)
+    shat = borrowed if borrowed is not None else device_matrix(handle, S, lo=lo, scale=scale)
+    if params.enhance is not None:     # SPEC 7: norm(-DD) / norm(seqslam(S)), in device memory
+        shat = enhance_buffer(handle, shat, M, N, params.enhance, params.L, params.causal)
+    reducer = None
+    try:
+        with warnings.catch_warnings():        # optimize() has reported asymmetry once already
+            warnings.simplefilter("ignore", AsymmetryWarning)
+            reducer = DenseReducer(handle, M, N, S_db, S_q, params, path=path, shat_norm=norm)
+        # a borrowed S_hat has no slack: the stepper knows it from the start (reset reads S)
+        return OpenCLStepper(handle, shat, reducer, params, shape=(M, N),
+                             shat_norm=None if norm is None else (S, norm[0], norm[1]))
+    except BaseException:
+        if reducer is not None:
+            reducer.release()
+        shat.release()
+        raise
+
+
+def _numpy_stepper(S, S_db, S_q, params):
+
+    def prep(A, name):
+        if A is None:
+            return None
+        min_max_finite(A, name)
+        return reference.normalize(A, name) if params.normalize else np.asarray(A, dtype=np.float64)
+
+    if params.enhance is not None:      # SPEC 7: the enhanced S_hat (normalised by definition)
+        min_max_finite(S, "S")
+        S_hat = enhanced(S, params.enhance, params.L, params.causal)
+    else:
+        S_hat = prep(S, "S")
+    return reference.ReferenceStepper(S_hat, prep(S_db, "S_db"), prep(S_q, "S_q"), params)

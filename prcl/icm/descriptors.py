@@ -1,0 +1,336 @@
+"""Descriptor-space mode: exact ICM from database / query descriptors in O(M N d) per iteration.
+
+Rows are L2-normalised; S = X_db X_q^T, S_db = X_db X_db^T, S_q = X_q X_q^T; then exactly
+SPEC.md, i.e. the result equals ``prcl.optimize(S, S_db, S_q, ...)`` within float32 tolerance,
+but no M x M or N x N matrix is ever formed (memory grows with M N and (M + N) d only).
+
+The algebra, for one side with descriptors X (n x d), G = X X^T, lo = min G, hi = max G (global,
+diagonal included: one blocked pass, never stored), s = hi - lo (lo = 0, s = 1 with
+``normalize=False``), g_i = (x_i . x_i - lo) / s, D0 = (G - lo) / s with zero diagonal:
+
+- D0 Y = (X (X^T Y) - lo 1 (1^T Y)) / s - g o Y     (two skinny GEMMs; Y = 1 gives the row sums)
+- loop sum = D0 P
+- `mul` exclusion: sum_{k!=i} (1 - D_ik) p_kj^2 = (colsum(P^2)_j - p_ij^2) - (D0 P^2)_ij
+- `min` exclusion: sum_{k: p_kj > p_ij} (1 - D_ik) = c_ij (1 + lo/s) - (x_i . C_j(c_ij)) / s with
+  c_ij = #{k: p_kj > p_ij} and C_j(c) the sum of the descriptors of the c largest entries of
+  column j (kernels/lowrank.cl: sort each column, scan it from the top keeping the running sum).
+The query side is the same along the rows of P with X_q.
+
+Every rank-one term (the lo corrections, colsum(P^2), 1 + a_db_i + a_q_j) is folded into the
+GEMM factors, and so is S_hat itself (norm(X_db X_q^T) has rank d + 1: no S_hat buffer), so each
+iteration is (LowRankStepper, the default "panel" layout): two "compress" GEMMs on the whole
+mapped P, (X_db^T P, P X_q; `mul`: the same on P^2, written into the num buffer as scratch),
+one (mul: two) "expand" GEMM straight into the mapped num / den buffers, and the update kernel
+(kernels/update.cl, PRCL_LOWRANK), which adds the elementwise terms -P o (alpha_i + beta_j)
+(and -P^2 o (alpha2_i + beta2_j)) in the same pass as the update. Flops per iteration:
+16 M N d (mul), 8 M N d + the `min` scans (2 M N d) and sorts (M N log M + M N log N) for `min`.
+The earlier "blocks" layout (row blocks of <= 16 MB, elementwise terms in numpy, S_hat in a
+buffer, the dense path's update kernel) is kept for comparison: descriptor_stepper(layout=).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..baselines.contrast import enhance_buffer
+from ..device import get_handle
+from ..errors import DeviceMemoryError, InputError
+from ..memory import SLACK_FLOATS, available_host_memory, check_memory, device_matrix
+from ..params import make_params
+from ..validate import as_matrix, check_backend, fill_normalized, min_max_finite, normalization
+from .dense import optimize
+from .loop import run_stepper
+from .lowrank import LowRankReducer
+from .update import LowRankStepper, OpenCLStepper, make_stepper
+
+
+MODES = ("lowrank", "dense")
+#: Rows per block of the lo/hi pass over the Gram matrix (at most, and at most 16 MB a block).
+GRAM_BLOCK = 1024
+GRAM_FLOATS = 1 << 22
+#: descriptor_stepper(layout=): "panel" (LowRankStepper: whole-matrix GEMMs, S_hat folded in,
+#: elementwise terms fused into the update kernel; what optimize_descriptors runs) or "blocks"
+#: (the earlier layout, kept for the benchmarks' and tests' comparison).
+LAYOUTS = ("panel", "blocks")
+
+
+def l2_normalize_rows(X, name: str) -> np.ndarray:
+    X = as_matrix(X, name)
+    min_max_finite(X, name)
+    X = np.asarray(X, dtype=np.float32)
+    norms = np.linalg.norm(X.astype(np.float64), axis=1)
+    zero = np.flatnonzero(norms == 0)
+    if zero.size:
+        raise InputError(f"{name} has {zero.size} all-zero descriptor row(s) (first: row {zero[0]}); "
+                         "they cannot be L2-normalised")
+    return (X / norms[:, None]).astype(np.float32)
+
+
+def _normalized_pair(X_db, X_q):
+    A = l2_normalize_rows(X_db, "X_db")
+    B = l2_normalize_rows(X_q, "X_q")
+    if A.shape[1] != B.shape[1]:
+        raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
+                         f"and {B.shape[1]}")
+    return A, B
+
+
+def similarities(X_db, X_q):
+    """(S, S_db, S_q) of L2-normalised descriptors, float32 (dense, O(M N d + M^2 d + N^2 d))."""
+    A, B = _normalized_pair(X_db, X_q)
+    return A @ B.T, A @ A.T, B @ B.T
+
+
+def gram_range(X: np.ndarray, block: int | None = None):
+    """(min, max) of X X^T over all pairs, diagonal included, in one blocked pass (float32
+    products, like the dense S_db = X X^T); only the upper block triangle is computed."""
+    lo, hi = math.inf, -math.inf
+    n = X.shape[0]
+    if block is None:
+        block = max(1, min(GRAM_BLOCK, GRAM_FLOATS // n))
+    for r0 in range(0, n, block):
+        G = X[r0:r0 + block] @ X[r0:].T
+        lo = min(lo, float(G.min()))
+        hi = max(hi, float(G.max()))
+        del G                                   # one block alive at a time
+    return lo, hi
+
+
+def similarity_range(A: np.ndarray, B: np.ndarray, block: int | None = None):
+    """(min, max) of A B^T in one blocked pass (float32 products, as similarity_matrix)."""
+    lo, hi = math.inf, -math.inf
+    if block is None:
+        block = max(1, min(GRAM_BLOCK, GRAM_FLOATS // B.shape[0]))
+    for r0 in range(0, A.shape[0], block):
+        S = A[r0:r0 + block] @ B.T
+        lo = min(lo, float(S.min()))
+        hi = max(hi, float(S.max()))
+        del S
+    return lo, hi
+
+
+def shat_scale(A: np.ndarray, B: np.ndarray, normalize: bool):
+    """(lo, 1 / (hi - lo)) of S = A B^T for SPEC 1 (0, 1 with normalize=False); a constant S
+    is an InputError."""
+    if not normalize:
+        return 0.0, 1.0
+    lo, hi = similarity_range(A, B)
+    if hi == lo:
+        raise InputError(f"S = X_db X_q^T is constant (every value is {lo:g}): it cannot be "
+                         "min-max normalised")
+    return lo, 1.0 / (hi - lo)
+
+
+def similarity_matrix(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarray:
+    """S_hat = norm(A B^T) as one float32 M x N array, normalised in place block by block
+    (SPEC 1 as validate.normalization / fill_normalized do it for a given S)."""
+    S = A @ B.T
+    lo, scale = normalization(S, "S = X_db X_q^T", normalize)
+    if scale is not None:
+        fill_normalized(S, S, lo, scale)
+    return S
+
+
+def reduce_rank(X: np.ndarray) -> np.ndarray:
+    """An n x n factor F with F F^T = X X^T (float64: the Cholesky factor of the Gram matrix,
+    or, where that is not positive definite, R^T of the reduced QR X^T = Q R).
+
+    Only the Gram matrix of a side enters the per-iteration sums, so a side with more
+    dimensions than images (d > n) can run on n dimensions: every product costs n / d less.
+    (Cholesky first: LAPACK's tall QR of X^T took 1-5 s for 2048 x 300 with two OpenBLAS threads
+    on the loaded 2-core machine, 0.1 s single-threaded; the Gram matrix and its Cholesky
+    factor take milliseconds.)"""
+    X64 = X.astype(np.float64)
+    try:
+        F = np.linalg.cholesky(X64 @ X64.T)
+        if np.isfinite(F).all():
+            return np.ascontiguousarray(F, dtype=np.float32)
+    except np.linalg.LinAlgError:
+        pass
+    _, R = np.linalg.qr(X64.T, mode="reduced")
+    return np.ascontiguousarray(R.T, dtype=np.float32)
+
+
+class Side:
+    """One intra-set side (database or query) in descriptor form.
+
+    With D = (X X^T - lo) / s, g = diag(D), D0 = D - diag(g):
+      loop  = D0 Y  = Lb (Xa^T Y) - g o Y          (Xa = [X, 1],  Lb = [X / s, -lo / s])
+      mul   = colsum(Y^2) - Y^2 - D0 Y^2 = -(Le (Xa^T Y^2)) - (1 - g) o Y^2   (Le = [X / s, -lo / s - 1])
+    """
+
+    def __init__(self, X: np.ndarray, name: str, w_loop: float, w_excl: float, normalize: bool):
+        n, d = X.shape
+        if n < 2:
+            raise InputError(f"{name} needs at least 2 descriptors (its factors divide by n - 1), got {n}")
+        self.reduced = d > n
+        if self.reduced:
+            X = reduce_rank(X)
+            d = n
+        self.name, self.n, self.d = name, n, d
+        self.X = X
+        if normalize:
+            lo, hi = gram_range(X)
+            if hi == lo:
+                raise InputError(f"{name} {name}^T is constant (every value is {lo:g}): it cannot "
+                                 "be min-max normalised (are all descriptors identical?)")
+            s = hi - lo
+        else:
+            lo, s = 0.0, 1.0
+        self.lo, self.s = lo, s
+        X64 = X.astype(np.float64)
+        diag = np.einsum("ij,ij->i", X64, X64)
+        self.g = (diag - lo) / s                                  # normalised diagonal, float64
+        self.rowsum = (X64 @ X64.sum(axis=0) - lo * n) / s - self.g   # sum_{k != i} D_ik
+        self.c_loop = w_loop / (n - 1)
+        self.c_excl = w_excl / (n - 1)
+        self.a = self.c_loop * self.rowsum                        # a_loop per image, float64
+        ones = np.ones((n, 1), dtype=np.float32)
+        self.Xa = np.ascontiguousarray(np.hstack([X, ones]))      # n x (d + 1)
+        self.Lb = np.hstack([X / s, np.full((n, 1), -lo / s)])    # float64, scaled below
+        self.Le = np.hstack([X / s, np.full((n, 1), -lo / s - 1.0)])
+
+
+def _check_pair(A, B):
+    M, N = A.shape[0], B.shape[0]
+    if M < 2:
+        raise InputError(f"X_db needs M >= 2 descriptors (the database factors divide by M - 1), got {M}")
+    if N < 2:
+        raise InputError(f"X_q needs N >= 2 descriptors (the query factors divide by N - 1), got {N}")
+    return M, N
+
+
+
+
+def shat_factor(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarray:
+    """R (d + 1) x N with [A, 1] @ R = norm(A B^T) (SPEC 1; A B^T itself with normalize=False)."""
+    lo, scale = shat_scale(A, B, normalize)
+    R = np.empty((A.shape[1] + 1, B.shape[0]), dtype=np.float32)
+    R[:-1] = B.T * np.float32(scale)
+    R[-1] = -lo * scale
+    return R
+
+
+def estimate_bytes(M, N, d, method="mul", accelerate=False, stored_shat=False,
+                   layout="panel") -> dict:
+    """Memory of one descriptor-mode run: device (the stepper's M x N float32 buffers + the
+    `min` key chunk and descriptors) and host (factors and block temporaries), in bytes.
+    Panel layout: 3 M x N buffers (+1 with accelerate, +1 for a stored S_hat); blocks: 4."""
+    red = LowRankReducer.nbytes(M, N, d, method)
+    if layout == "blocks":
+        stepper = OpenCLStepper.nbytes(M, N, True)
+    else:
+        stepper = 4 * (M * N + SLACK_FLOATS) * (3 + bool(accelerate) + bool(stored_shat))
+        stepper += 4 * 4 * (max(M, N) + SLACK_FLOATS)
+    return {"device": stepper + red["device"],
+            "host": red["host"] + 4 * (M + N) * d + 4 * (d + 1) * N,
+            "flops_per_iteration": (16 if method == "mul" else 10) * M * N * d}
+
+
+def _check_memory(handle, M, N, d, method, accelerate=False, stored_shat=False, layout="panel"):
+    """Fail up front, naming the bytes, when a descriptor-mode run cannot fit the device (or,
+    on CPU devices, whose buffers live in host memory, the host); never quadratic in M or N."""
+    est = estimate_bytes(M, N, d, method, accelerate, stored_shat, layout)
+    if layout == "blocks":
+        check_memory(handle, M, N, LowRankReducer.nbytes(M, N, d, method)["device"],
+                     host_extra=est["host"])
+        return est
+    dev, gib = handle.device, 2.0 ** 30
+    biggest = 4 * (M * N + SLACK_FLOATS)
+    if biggest > dev.max_mem_alloc_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
+            f"allows at most {dev.max_mem_alloc_size / gib:.2f} GiB per buffer")
+    if est["device"] > dev.global_mem_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs {est['device'] / gib:.2f} GiB of device memory but {dev.name} "
+            f"has {dev.global_mem_size / gib:.2f} GiB")
+    # host: the factors (+ the device buffers on a CPU device; + the host S_hat while a stored
+    # one is uploaded)
+    host = est["host"] + (est["device"] if handle.is_cpu else 0) + (biggest if stored_shat else 0)
+    avail = available_host_memory()
+    if avail is not None and host > avail:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs {host / gib:.2f} GiB of host memory "
+            f"({'device buffers in host memory on ' + dev.name + ' plus ' if handle.is_cpu else ''}"
+            f"factors) but only {avail / gib:.2f} GiB is available")
+    return est
+
+
+def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
+                         w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
+                         normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
+                         device=None, progress=None, mode="lowrank", enhance=None,
+                         on_stall="stop", storage="float", accelerate=False):
+    """ICM on the descriptors X_db (M x d, database) and X_q (N x d, queries).
+
+    Rows are L2-normalised; the result equals ``prcl.optimize(S, S_db, S_q)`` on their cosine
+    similarities (SPEC.md) within float32 tolerance. ``mode="lowrank"`` (default) never forms
+    S_db or S_q: O(M N d) work and O(M N + (M + N) d) memory per iteration. ``mode="dense"``
+    builds the three similarity matrices and calls prcl.optimize (also what backend="numpy"
+    does: the float64 reference). ``accelerate=True``: as in prcl.optimize (prcl/accelerate.py).
+    """
+
+    params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
+                         w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
+                         max_iter=max_iter, tol=tol, normalize=normalize,
+                         seq_target=seq_target, causal=causal, L=L, enhance=enhance,
+                         on_stall=on_stall, storage=storage, accelerate=accelerate)
+    check_backend(backend, progress)
+    if mode not in MODES:
+        raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if params.storage == "half" and mode == "lowrank" and backend == "opencl":
+        raise InputError("storage='half' holds S_db / S_q in half precision; descriptor mode "
+                         "holds neither (only X_db, X_q): use storage='float', or mode='dense'")
+    A, B = _normalized_pair(X_db, X_q)
+    M, N = _check_pair(A, B)
+    kwargs = params.as_dict()
+    if mode == "dense" or backend == "numpy":
+        S, S_db, S_q = A @ B.T, A @ A.T, B @ B.T
+        del A, B
+        return optimize(S, S_db, S_q, backend=backend, device=device, progress=progress, **kwargs)
+    t0 = time.perf_counter()
+    handle = get_handle(device)
+    stepper = descriptor_stepper(handle, A, B, params)
+    del A, B
+    return run_stepper(stepper, params, progress, "opencl", handle.description, t0)
+
+
+def descriptor_stepper(handle, A, B, params, layout: str = "panel", square: str = "opencl"):
+    """The device state of a descriptor-mode run on row-normalised descriptors A (M x d), B
+    (N x d): LowRankStepper ("panel", optimize_descriptors) or the dense path's stepper on a
+    LowRankReducer ("blocks", kept for comparison); square: LowRankReducer's option."""
+    if layout not in LAYOUTS:
+        raise InputError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    M, N = A.shape[0], B.shape[0]
+    # S_hat is a term of the num GEMM unless it is not low-rank on [X_db, 1]: enhanced, or
+    # the database side runs on its rank-reduced factor (d > M)
+    stored = layout == "blocks" or params.enhance is not None or A.shape[1] > M
+    _check_memory(handle, M, N, A.shape[1], params.method, params.accelerate, stored, layout)
+    db = Side(A, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+    q = Side(B, "X_q", params.w_loop_q, params.w_excl_q, params.normalize)
+    shat = factor = None
+    if stored:     # upload S_hat first: its host copy is gone before the other buffers exist
+        shat = device_matrix(handle, similarity_matrix(A, B, params.normalize))
+        if params.enhance is not None:   # SPEC 7: norm(-DD) / norm(seqslam(S)), in device memory
+            shat = enhance_buffer(handle, shat, M, N, params.enhance, params.L, params.causal)
+    else:
+        factor = shat_factor(A, B, params.normalize)
+    try:
+        if layout == "blocks":
+            return make_stepper(handle, shat, lambda: LowRankReducer(handle, db, q, params,
+                                                                     square=square),
+                                params, shape=(M, N))
+        reducer = LowRankReducer(handle, db, q, params, fused=True, shat_factor=factor,
+                                 square=square)
+        try:
+            return LowRankStepper(handle, reducer, params, shat=shat)
+        except BaseException:
+            reducer.release()
+            raise
+    except BaseException:
+        if shat is not None:
+            shat.release()
+        raise

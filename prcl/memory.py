@@ -1,0 +1,138 @@
+"""Device buffers and memory checks of the base layer: every engine allocates, uploads, maps
+and sizes its matrices through these helpers (float32, SLACK_FLOATS zeroed floats after each
+matrix), and fails up front, naming the bytes, when a run cannot fit."""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import DeviceMemoryError
+from .validate import fill_normalized
+
+
+#: Every matrix buffer gets this many zeroed floats past its end: the last column block of
+#: a kernel may load a full vector across a row end (never storing those lanes).
+SLACK_FLOATS = 16
+
+
+def _alloc(handle, nfloats, read_only=False):
+    cl = handle.cl
+    flags = cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE
+    if handle.is_cpu:
+        flags |= cl.mem_flags.ALLOC_HOST_PTR        # host memory: maps are zero-copy
+    return cl.Buffer(handle.context, flags, 4 * nfloats)
+
+
+def map_matrix(handle, buf, M, N, write=True, read=True):
+    """Map the M x N head of a matrix buffer (blocking); release with ``arr.base.release()``."""
+    cl = handle.cl
+    flags = 0
+    if read:
+        flags |= cl.map_flags.READ
+    if write:
+        flags |= cl.map_flags.WRITE if read else cl.map_flags.WRITE_INVALIDATE_REGION
+    arr, _ = cl.enqueue_map_buffer(handle.queue, buf, flags, 0, (M, N), np.float32)
+    return arr
+
+
+def unmap_matrix(handle, arr):
+    """Release a map made by map_matrix."""
+    arr.base.release(handle.queue)
+
+
+def _fill(dst, A, lo, scale, transpose=False):
+    """fill_normalized in row blocks of ~2 MB of float64 (its temporaries would otherwise stay
+    in the heap, counted in the peak RSS, for the rest of the run)."""
+    rows = max(1, (1 << 18) // max(dst.shape[1], 1))
+    for r0 in range(0, dst.shape[0], rows):
+        r1 = min(dst.shape[0], r0 + rows)
+        fill_normalized(dst[r0:r1], A[:, r0:r1] if transpose else A[r0:r1], lo, scale, transpose)
+
+
+def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
+    """Upload a matrix as float32, (A - lo) * scale if scale is given, with SLACK_FLOATS zeroed
+    floats after it. On CPU devices the buffer is mapped and filled in row blocks: the device
+    buffer is the only float32 copy (a memory-mapped input is read block by block)."""
+    cl = handle.cl
+    M, N = A.shape
+    if handle.is_cpu:
+        buf = _alloc(handle, M * N + SLACK_FLOATS, read_only=False)
+        flat, _ = cl.enqueue_map_buffer(handle.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION,
+                                        0, (M * N + SLACK_FLOATS,), np.float32)
+        _fill(flat[:M * N].reshape(M, N), A, lo, scale)
+        flat[M * N:] = 0.0
+        flat.base.release(handle.queue)
+        return buf
+    A32 = np.empty((M, N), dtype=np.float32)
+    fill_normalized(A32, A, lo, scale)
+    buf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE,
+                    4 * (M * N + SLACK_FLOATS))
+    cl.enqueue_copy(handle.queue, buf, A32)
+    cl.enqueue_fill_buffer(handle.queue, buf, np.float32(0), 4 * M * N, 4 * SLACK_FLOATS)
+    return buf
+
+
+def borrowable(handle, A) -> bool:
+    """Whether A can back a device buffer as it is: a CPU device (host memory, zero-copy
+    USE_HOST_PTR) and a C-contiguous, aligned float32 array."""
+    return (handle.is_cpu and isinstance(A, np.ndarray) and A.dtype == np.float32
+            and A.ndim == 2 and A.flags.c_contiguous and A.flags.aligned and A.size > 0)
+
+
+def borrow_matrix(handle, A):
+    """A read-only device buffer on the caller's float32 array itself (CPU devices: PoCL uses
+    the host memory, no copy), or None where the driver refuses it. Kernels must not read
+    past its end (no slack): only the prior term of the reducer and the reset read it."""
+    cl = handle.cl
+    try:
+        return cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.USE_HOST_PTR,
+                         hostbuf=A)
+    except (cl.Error, TypeError, ValueError):
+        return None
+
+
+def empty_matrix(handle, M: int, N: int):
+    """A zero-filled M x N float32 device matrix with slack (host memory on CPU devices)."""
+    cl = handle.cl
+    nbytes = 4 * (M * N + SLACK_FLOATS)
+    buf = _alloc(handle, M * N + SLACK_FLOATS)
+    cl.enqueue_fill_buffer(handle.queue, buf, np.float32(0), 0, nbytes)
+    return buf
+
+
+def available_host_memory():
+    """Bytes of host memory available now (MemAvailable), or None where it cannot be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(handle, M, N, reducer_bytes, largest_side=0, host_available=None, host_extra=0):
+    """Fail up front, naming the bytes, when a run cannot fit the device (or, for CPU devices,
+    whose buffers live in host memory, the host). Returns the device bytes needed."""
+    dev = handle.device
+    gib = 2.0 ** 30
+    # the dense stepper's buffers: S_hat, P, S (+ den with intra-set sums), prcl.icm.update
+    total = 4 * (M * N + SLACK_FLOATS) * (3 + bool(reducer_bytes > 0)) + reducer_bytes
+    biggest = 4 * (max(M * N, largest_side) + SLACK_FLOATS)
+    if biggest > dev.max_mem_alloc_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
+            f"allows at most {dev.max_mem_alloc_size / gib:.2f} GiB per buffer")
+    if total > dev.global_mem_size:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs {total / gib:.2f} GiB of device memory but {dev.name} has "
+            f"{dev.global_mem_size / gib:.2f} GiB")
+    # host side: the float32 conversions made while uploading (+ the buffers on a CPU device)
+    host = 4 * M * N + biggest + host_extra + (total if handle.is_cpu else 0)
+    avail = available_host_memory() if host_available is None else host_available
+    if avail is not None and host > avail:
+        raise DeviceMemoryError(
+            f"a {M} x {N} run needs {host / gib:.2f} GiB of host memory "
+            f"({'device buffers in host memory on ' + dev.name + ' plus ' if handle.is_cpu else ''}"
+            f"upload conversions) but only {avail / gib:.2f} GiB is available")
+    return total
