@@ -6,6 +6,7 @@ Place Recognition", RSS 2021. SPEC.md (shipped with the sources) fixes every num
 from .errors import (BuildError, DeviceError, DeviceMemoryError, DivergenceError, InputError,
                      PrclError)
 from .device import devices
+from .params import Params
 from .icm import Result, optimize, optimize_descriptors, seqconv
 from .online import Online, OnlineResult, online_replay
 from . import baselines
@@ -13,5 +14,5 @@ from .eval import metrics
 
 __version__ = "0.1.0"
 
-__all__ = ["optimize", "optimize_descriptors", "seqconv", "Online", "OnlineResult", "online_replay", "devices", "metrics", "Result", "PrclError", "InputError",
+__all__ = ["Params", "optimize", "optimize_descriptors", "seqconv", "Online", "OnlineResult", "online_replay", "devices", "metrics", "Result", "PrclError", "InputError",
            "DeviceError", "BuildError", "DeviceMemoryError", "DivergenceError", "__version__"]

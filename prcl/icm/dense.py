@@ -12,7 +12,7 @@ from ..baselines.contrast import enhance_buffer
 from ..device import get_handle
 from ..errors import InputError
 from ..memory import SLACK_FLOATS, borrow_matrix, borrowable, check_memory, device_matrix
-from ..params import Params, make_params
+from ..params import Params, resolve
 from ..reference import icm as reference
 from ..reference.baselines import enhanced
 from ..validate import (AsymmetryWarning, check_backend, check_inputs, min_max_finite,
@@ -22,26 +22,23 @@ from .reduce import PATHS, DenseReducer
 from .update import OpenCLStepper
 
 
-def optimize(S, S_db=None, S_q=None, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
-             w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
-             normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
-             device=None, progress=None, path=None, enhance=None, on_stall="stop",
-             storage="float", accelerate=False) -> Result:
+def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="opencl",
+             device=None, progress=None, path=None, **overrides) -> Result:
     """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
 
     S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
-    See SPEC.md for every rule; returns a :class:`Result`. ``path`` picks how the OpenCL
-    backend computes the intra-set sums: ``"opencl"`` (kernels only), ``"blas"`` (host BLAS on
-    mapped buffers for the GEMM-shaped sums; CPU devices) or None (``PRCL_REDUCE_PATH``, else
-    blas for `mul` on CPU devices, opencl otherwise: what measured faster).
-    ``accelerate=True``: Chebyshev-accelerated iterates (prcl/accelerate.py), SPEC 4's stopping
-    rule and fixed point, fewer iterations (one more M x N buffer on the device).
+    ``params`` (a :class:`prcl.Params`, or None for SPEC 5's defaults) with keyword
+    ``overrides`` of its fields (method, seq, w_seq, w_loop_db, w_excl_db, w_loop_q, w_excl_q,
+    max_iter, tol, normalize, seq_target, causal, L, enhance, on_stall, storage, accelerate)
+    sets the run; see SPEC.md for every rule. Returns a :class:`Result`.
+    ``backend``: "opencl" (the device) or "numpy" (the float64 reference). ``path`` picks how
+    the OpenCL backend computes the intra-set sums: ``"opencl"`` (kernels only), ``"blas"``
+    (host BLAS on mapped buffers for the GEMM-shaped sums; CPU devices) or None
+    (``PRCL_REDUCE_PATH``, else blas for `mul` on CPU devices, opencl otherwise: what measured
+    faster). ``accelerate=True``: Chebyshev-accelerated iterates (prcl/icm/accelerate.py), SPEC
+    4's stopping rule and fixed point, fewer iterations (one more M x N buffer on the device).
     """
-    params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
-                         w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
-                         max_iter=max_iter, tol=tol, normalize=normalize,
-                         seq_target=seq_target, causal=causal, L=L, enhance=enhance,
-                         on_stall=on_stall, storage=storage, accelerate=accelerate)
+    params = resolve(params, overrides)
     check_backend(backend, progress)
     if path is not None and path not in PATHS:
         raise InputError(f"path must be one of {', '.join(PATHS)} or None, got {path!r}")

@@ -38,7 +38,7 @@ from ..baselines.contrast import enhance_buffer
 from ..device import get_handle
 from ..errors import DeviceMemoryError, InputError
 from ..memory import SLACK_FLOATS, available_host_memory, check_memory, device_matrix
-from ..params import make_params
+from ..params import Params, resolve
 from ..validate import as_matrix, check_backend, fill_normalized, min_max_finite, normalization
 from .dense import optimize
 from .loop import run_stepper
@@ -259,25 +259,17 @@ def _check_memory(handle, M, N, d, method, accelerate=False, stored_shat=False, 
     return est
 
 
-def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loop_db=1.0,
-                         w_excl_db=20.0, w_loop_q=1.0, w_excl_q=20.0, max_iter=200, tol=1e-4,
-                         normalize=True, seq_target="sum", causal=False, L=11, backend="opencl",
-                         device=None, progress=None, mode="lowrank", enhance=None,
-                         on_stall="stop", storage="float", accelerate=False):
+def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="opencl",
+                         device=None, progress=None, mode="lowrank", **overrides):
     """ICM on the descriptors X_db (M x d, database) and X_q (N x d, queries).
 
     Rows are L2-normalised; the result equals ``prcl.optimize(S, S_db, S_q)`` on their cosine
     similarities (SPEC.md) within float32 tolerance. ``mode="lowrank"`` (default) never forms
     S_db or S_q: O(M N d) work and O(M N + (M + N) d) memory per iteration. ``mode="dense"``
     builds the three similarity matrices and calls prcl.optimize (also what backend="numpy"
-    does: the float64 reference). ``accelerate=True``: as in prcl.optimize (prcl/accelerate.py).
+    does: the float64 reference). ``params`` / ``overrides``: as in prcl.optimize.
     """
-
-    params = make_params(method=method, seq=seq, w_seq=w_seq, w_loop_db=w_loop_db,
-                         w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q,
-                         max_iter=max_iter, tol=tol, normalize=normalize,
-                         seq_target=seq_target, causal=causal, L=L, enhance=enhance,
-                         on_stall=on_stall, storage=storage, accelerate=accelerate)
+    params = resolve(params, overrides)
     check_backend(backend, progress)
     if mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -286,11 +278,10 @@ def optimize_descriptors(X_db, X_q, *, method="mul", seq=True, w_seq=None, w_loo
                          "holds neither (only X_db, X_q): use storage='float', or mode='dense'")
     A, B = _normalized_pair(X_db, X_q)
     M, N = _check_pair(A, B)
-    kwargs = params.as_dict()
     if mode == "dense" or backend == "numpy":
         S, S_db, S_q = A @ B.T, A @ A.T, B @ B.T
         del A, B
-        return optimize(S, S_db, S_q, backend=backend, device=device, progress=progress, **kwargs)
+        return optimize(S, S_db, S_q, params, backend=backend, device=device, progress=progress)
     t0 = time.perf_counter()
     handle = get_handle(device)
     stepper = descriptor_stepper(handle, A, B, params)

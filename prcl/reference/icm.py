@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import DivergenceError, InputError
-from ..params import DIVERGENCE_THRESHOLD, Params, backoff
+from ..params import DIVERGENCE_THRESHOLD, Params, backoff, resolve
 from ..seqlines import line_offsets
 
 
@@ -53,14 +53,20 @@ def seqconv(P, L: int = 11, causal: bool = False) -> np.ndarray:
     return (sums / counts).max(axis=0)
 
 
-def icm_step(P, S_hat, D=None, Q=None, *, method="mul", w_loop_db=1.0, w_excl_db=20.0,
-             w_loop_q=1.0, w_excl_q=20.0, w_seq=0.0, seq=True, seq_target="sum",
-             causal=False, L=11) -> np.ndarray:
+def icm_step(P, S_hat, D=None, Q=None, params: Params | None = None, *, w_seq=None,
+             **overrides) -> np.ndarray:
     """SPEC 2: one synchronous ICM update s_ij = -b / (2a) computed from the previous iterate P.
 
-    D, Q are the normalised intra-set matrices (or None). The `min` branch is decided by P
-    itself, so feeding the float32 iterate of another backend reproduces its decisions exactly.
+    D, Q are the normalised intra-set matrices (or None); ``params`` / ``overrides`` as in
+    prcl.optimize; ``w_seq`` is the sequence weight of this step (default params.w_seq; the
+    host loop passes its backed-off weight): the seq factor is used where params.seq and
+    w_seq > 0. The `min` branch is decided by P itself, so feeding the float32 iterate of
+    another backend reproduces its decisions exactly.
     """
+    p = resolve(params, overrides)
+    w_seq = p.w_seq if w_seq is None else w_seq
+    method, L, causal = p.method, p.L, p.causal
+    w_loop_db, w_excl_db, w_loop_q, w_excl_q = p.w_loop_db, p.w_excl_db, p.w_loop_q, p.w_excl_q
     P = np.asarray(P, dtype=np.float64)
     S_hat = np.asarray(S_hat, dtype=np.float64)
     M, N = P.shape
@@ -98,8 +104,8 @@ def icm_step(P, S_hat, D=None, Q=None, *, method="mul", w_loop_db=1.0, w_excl_db
                 # greater[j, l] = p_ij < p_il
                 greater = P[i, :][:, None] < P[i, :][None, :]
                 a[i, :] += e * (W * greater).sum(axis=1)
-    if seq:
-        target = seq_sum(P, L, causal) if seq_target == "sum" else seqconv(P, L, causal)
+    if p.seq and w_seq > 0:
+        target = seq_sum(P, L, causal) if p.seq_target == "sum" else seqconv(P, L, causal)
         a += w_seq
         b += -2.0 * w_seq * target
     return -b / (2.0 * a)
@@ -121,11 +127,7 @@ class ReferenceStepper:
         self.H = None
 
     def step(self, w_seq: float) -> float:
-        p = self.params
-        self.S = icm_step(self.P, self.S_hat, self.D, self.Q, method=p.method,
-                          w_loop_db=p.w_loop_db, w_excl_db=p.w_excl_db, w_loop_q=p.w_loop_q,
-                          w_excl_q=p.w_excl_q, w_seq=w_seq, seq=p.seq and w_seq > 0,
-                          seq_target=p.seq_target, causal=p.causal, L=p.L)
+        self.S = icm_step(self.P, self.S_hat, self.D, self.Q, self.params, w_seq=w_seq)
         with np.errstate(invalid="ignore"):
             return float(np.max(np.abs(self.S - self.P)))
 
