@@ -69,13 +69,22 @@ def recall_at_100_precision(S, GThard, GTsoft=None) -> float:
     return float(R[ok].max()) if ok.any() else 0.0
 
 
-def recall_at_k(S, GThard, k: int = 1, GTsoft=None) -> float:
+#: What recall@K divides by: "matched" = the queries with a true match (SPEC 6, the authors'
+#: convention), "all" = every query (gmberton/VPR-methods-evaluation: unmatched ones are misses).
+RECALL_OVER = ("matched", "all")
+
+
+def recall_at_k(S, GThard, k: int = 1, GTsoft=None, over: str = "matched") -> float:
     """Single-best-match recall@K: the fraction of queries (columns) with a true match among
-    their K most similar database images; queries without any true match are left out.
+    their K most similar database images; queries without any true match are left out
+    (over="matched", SPEC 6) or count as misses (over="all": divided by all N queries, as
+    gmberton/VPR-methods-evaluation).
     GTsoft entries that are not hard are set to min(S) first, as in the PR curve.
     Ties between equal similarities are broken towards the lower database index."""
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise InputError(f"k must be a positive integer, got {k!r}")
+    if over not in RECALL_OVER:
+        raise InputError(f"over must be one of {', '.join(RECALL_OVER)}, got {over!r}")
     S, GT, GTsoft = _check(S, GThard, GTsoft)
     S = _masked(S, GT, GTsoft)
     cols = GT.any(axis=0)
@@ -83,4 +92,6 @@ def recall_at_k(S, GThard, k: int = 1, GTsoft=None) -> float:
     k = min(int(k), S.shape[0])
     order = np.argsort(-S, axis=0, kind="stable")[:k]          # K best rows of every column
     hits = np.take_along_axis(GT, order, axis=0).any(axis=0)
+    if over == "all":
+        return float(np.count_nonzero(hits) / cols.size)
     return float(hits.mean())
