@@ -23,6 +23,8 @@ import numpy as np
 import prcl
 from prcl import baselines, io
 from prcl.errors import InputError, PrclError
+from prcl.eval import metrics
+from prcl.eval.plots import plot_pr_curves
 from prcl.validate import as_matrix, min_max_finite
 
 from . import options
@@ -351,7 +353,6 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
                 row.update(seconds=seconds, **extra)
                 results[d.name][m] = row
                 if plot_path is not None:
-                    from prcl import metrics
                     curves[d.name][f"{m} (AP {row['AP']:.3f})"] = metrics.pr_curve(out, d.GThard, d.GTsoft)
                 options.info(f"{d.name}: {m}: AP {row['AP']:.3f} in {seconds:.2f} s", level=1)
     finally:
@@ -383,7 +384,6 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
         io.write_atomic(csv_path, lambda f: f.write(text.encode()))
         options.info(f"wrote {csv_path}")
     if plot_path is not None:
-        from prcl.eval.plots import plot_pr_curves
         for d in datasets:
             target = plot_path / (re.sub(r"[^\w.-]+", "_", d.name) + ".png")
             plot_pr_curves(curves[d.name], target, title=d.name)

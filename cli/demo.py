@@ -10,6 +10,8 @@ import numpy as np
 import prcl
 from prcl import io
 from prcl.errors import InputError
+from prcl.eval import metrics
+from prcl.eval.plots import plot_matrices, plot_pr_curves
 
 from . import options
 from .eval import evaluate, table
@@ -124,8 +126,6 @@ def demo(dataset, plot_dir, as_json, device):
                    "100 % precision;\nR@1: single-best-match recall. Time: wall clock, including "
                    "the OpenCL program builds (cached on disk by PoCL).")
     if plot_path is not None:
-        from prcl import metrics
-        from prcl.eval.plots import plot_matrices, plot_pr_curves
         curves = {f"{r['method']} (AP {r['AP']:.3f})": metrics.pr_curve(runs[r["method"]][0], GThard, GTsoft)
                   for r in results}
         pr = plot_pr_curves(curves, plot_path / "pr.png", title=f"{dataset}")

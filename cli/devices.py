@@ -8,6 +8,7 @@ import shlex
 import click
 
 import prcl
+from prcl.device import loader_restriction, one_driver_env
 
 from . import options
 
@@ -29,7 +30,6 @@ def devices(as_json, env_for):
     PRCL_DEVICE (the ids are renumbered there; undo with
     unset OCL_ICD_FILENAMES OCL_ICD_VENDORS PRCL_DEVICE).
     """
-    from prcl.device import loader_restriction, one_driver_env
     if env_for is not None:
         env = one_driver_env(env_for)
         if as_json:

@@ -7,6 +7,7 @@ import click
 
 from prcl import io, metrics
 from prcl.errors import InputError
+from prcl.eval.plots import plot_matrices, plot_pr_curves, require_matplotlib
 
 from . import options
 
@@ -61,7 +62,6 @@ def eval_cmd(sims, gt, key, as_json, plot, matrix_png):
       prcl eval S.npy S_opt.npy --gt gt.npz --plot pr.png
     """
     if plot or matrix_png:
-        from prcl.eval.plots import require_matplotlib
         require_matplotlib()
     GThard, GTsoft = io.load_ground_truth(gt)
     rows, curves, mats = [], {}, {}
@@ -82,10 +82,8 @@ def eval_cmd(sims, gt, key, as_json, plot, matrix_png):
     else:
         click.echo(table(rows))
     if plot:
-        from prcl.eval.plots import plot_pr_curves
         plot_pr_curves(curves, plot)
         options.info(f"wrote {plot}", level=0)
     if matrix_png:
-        from prcl.eval.plots import plot_matrices
         plot_matrices(mats, matrix_png, gt=GThard)
         options.info(f"wrote {matrix_png}", level=0)

@@ -7,10 +7,12 @@ import time
 import click
 import numpy as np
 
+import prcl
 from prcl import io
 from prcl.errors import InputError
 
 from . import options
+from .eval import evaluate as evaluate_matrix, table
 
 
 class LiveLine(options.TerminalLine):
@@ -40,28 +42,47 @@ class LiveLine(options.TerminalLine):
         self._write(self.line(t, self.n, j, answer, seconds))
 
 
+#: The online protocol's options (prcl.Online's plan; --centred is Params' causal=False).
+PLAN_OPTIONS = [
+    click.option("--lag", type=click.IntRange(min=0), default=5, show_default=True, metavar="K",
+                 help="Answer query j at the arrival of query j + K."),
+    click.option("--window", type=click.IntRange(min=2), default=None, metavar="W",
+                 help="Query columns kept (default: enough for the lines of the active columns, >= 2L)."),
+    click.option("--active", type=click.IntRange(min=1), default=None, metavar="A",
+                 help="Newest columns optimised at each arrival (default: max(lag + 1, L // 2 + 1))."),
+    click.option("--sweeps", type=click.IntRange(min=1), default=None, metavar="N",
+                 help="ICM sweeps per arrival after the warm-up (default: 2 for mul, 3 for min)."),
+    click.option("--warmup", type=click.IntRange(min=0), default=None, metavar="N",
+                 help="First N queries: the whole window optimised to convergence (default: 0 for "
+                      "mul, the window for min)."),
+]
+#: The run options of online ICM besides the factors (online defaults: 10 sweeps a warm-up
+#: arrival, trailing lines).
+RUN_OPTIONS = [
+    click.option("--max-iter", type=click.IntRange(min=1), default=10, show_default=True, metavar="N",
+                 help="Sweep budget of a warm-up arrival (restarts after a divergence backoff)."),
+    click.option("--tol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True, metavar="X",
+                 help="An arrival stops when max |S - P| < tol."),
+    click.option("--centred", is_flag=True,
+                 help="Centred sequence lines once L // 2 later queries are in (default: trailing)."),
+    click.option("--enhance", type=click.Choice(["contrast"]), default=None,
+                 help="ICM on SeqSLAM's local contrast enhancement of each query column (SPEC 7)."),
+]
+
+
+def _factors(centred, **values) -> dict:
+    return options.factor_values(causal=not centred, **values)
+
+
+def _plan(warmup, **values) -> dict:
+    return dict(values, warmup="auto" if warmup is None else warmup)
+
+
 @click.command("online", short_help="Replay a recorded run query by query (online ICM).")
 @options.problem_opts(q_desc_help="Query descriptors (N x d), replayed one by one; needs --db-desc.")
-@options.factor_opts
-@click.option("--lag", type=click.IntRange(min=0), default=5, show_default=True, metavar="K",
-              help="Answer query j at the arrival of query j + K.")
-@click.option("--window", type=click.IntRange(min=2), default=None, metavar="W",
-              help="Query columns kept (default: enough for the lines of the active columns, >= 2L).")
-@click.option("--active", type=click.IntRange(min=1), default=None, metavar="A",
-              help="Newest columns optimised at each arrival (default: max(lag + 1, L // 2 + 1)).")
-@click.option("--sweeps", type=click.IntRange(min=1), default=None, metavar="N",
-              help="ICM sweeps per arrival after the warm-up (default: 2 for mul, 3 for min).")
-@click.option("--warmup", type=click.IntRange(min=0), default=None, metavar="N",
-              help="First N queries: the whole window optimised to convergence (default: 0 for "
-                   "mul, the window for min).")
-@click.option("--max-iter", type=click.IntRange(min=1), default=10, show_default=True, metavar="N",
-              help="Sweep budget of a warm-up arrival (restarts after a divergence backoff).")
-@click.option("--tol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True, metavar="X",
-              help="An arrival stops when max |S - P| < tol.")
-@click.option("--centred", is_flag=True,
-              help="Centred sequence lines once L // 2 later queries are in (default: trailing).")
-@click.option("--enhance", type=click.Choice(["contrast"]), default=None,
-              help="ICM on SeqSLAM's local contrast enhancement of each query column (SPEC 7).")
+@options.output_opt()
+@options.option_group("factors", options.FACTOR_OPTIONS + RUN_OPTIONS, _factors)
+@options.option_group("plan", PLAN_OPTIONS, _plan)
 @click.option("--eval", "evaluate", is_flag=True,
               help="Print the online AP beside batch ICM's (centred and causal, same factors and "
                    "--enhance) and the raw S's; needs ground truth (GThard, optional GTsoft) in "
@@ -71,10 +92,7 @@ class LiveLine(options.TerminalLine):
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
-def online(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc, lag, window,
-           active, sweeps, warmup, method, no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q,
-           w_excl_q, max_iter, tol, centred, L, seq_target, no_normalize, enhance, evaluate, gt,
-           device):
+def online(problem, output, factors, plan, evaluate, gt, device):
     """Replay the recorded run INPUT (rows = database, columns = queries) query by query
     through online ICM (SPEC 8): query t sees only queries 0..t, the answer for query j is
     given at the arrival of query j + lag and never changes. Writes the online matrix (the
@@ -90,18 +108,17 @@ def online(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_des
       prcl online S.npy --db S_db.npy --q S_q.npy --method min -o online.npz
       prcl online --db-desc D_db.npy --q-desc D_q.npy -o online.npz
     """
-    import prcl
-    options.check_problem(input, db, q, key, no_db, no_q, db_desc, q_desc)
-    if evaluate and gt is None and (db_desc is not None or q_desc is not None):
+    if evaluate and gt is None and problem.descriptors:
         raise click.UsageError("--eval needs ground truth: --gt FILE (with --db-desc / --q-desc)")
     handle = options.resolve_device(device)
-    problem = options.load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc)
+    input_file = problem.input
+    problem = problem.load()
     if evaluate and gt is None and not problem.has_gt:
-        raise click.UsageError(f"--eval needs ground truth: {input} has no GThard (give --gt FILE)")
+        raise click.UsageError(f"--eval needs ground truth: {input_file} has no GThard (give --gt FILE)")
     files = dict(problem.files)
     GThard = GTsoft = None
     if evaluate:                    # read and checked before the replay and before any output
-        gt_file = gt if gt is not None else input
+        gt_file = gt if gt is not None else input_file
         GThard, GTsoft = io.load_ground_truth(gt_file)
         files.update(GThard=gt_file, GTsoft=gt_file)
         M, N = problem.shape
@@ -110,11 +127,8 @@ def online(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_des
             raise InputError(f"the ground truth {gt_file} is {GThard.shape[0]} x {GThard.shape[1]} "
                              f"but the run is {M} x {N} (database x queries){hint}")
 
-    params = dict(options.factor_params(method, no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q,
-                                        w_excl_q, L, seq_target, no_normalize),
-                  max_iter=max_iter, tol=tol, enhance=enhance)
-    plan = dict(lag=lag, window=window, active=active, sweeps=sweeps,
-                warmup="auto" if warmup is None else warmup, causal=not centred)
+    params = {k: v for k, v in factors.items() if k != "causal"}
+    plan = dict(plan, causal=factors["causal"])
 
     live = LiveLine(problem.shape[1] or 0)
     try:
@@ -146,21 +160,19 @@ def online(input, output, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_des
 def _evaluate(result, problem, params, GThard, GTsoft, handle, files):
     """Online AP beside batch ICM (centred, causal; the same factors and enhancement) and the
     raw S (cli/eval.py's table)."""
-    import prcl
-    from .eval import evaluate, table
     # batch ICM with its own iteration budget (the online --max-iter is the warm-up's)
     params = {k: v for k, v in params.items() if k != "max_iter"}
     call = prcl.optimize_descriptors if problem.descriptors else prcl.optimize
     rows = []
     try:
         if not problem.descriptors:
-            rows.append({"name": "raw S", **evaluate(problem.inputs["S"], GThard, GTsoft)})
+            rows.append({"name": "raw S", **evaluate_matrix(problem.inputs["S"], GThard, GTsoft)})
         with options.reported_warnings(files):
             for causal, name in ((False, "centred"), (True, "causal")):
                 batch = call(**problem.inputs, device=handle.device, causal=causal, **params)
-                rows.append({"name": f"batch ICM ({name})", **evaluate(batch.S, GThard, GTsoft)})
+                rows.append({"name": f"batch ICM ({name})", **evaluate_matrix(batch.S, GThard, GTsoft)})
         rows.append({"name": f"online ICM (lag {result.params['lag']})",
-                     **evaluate(result.S, GThard, GTsoft)})
+                     **evaluate_matrix(result.S, GThard, GTsoft)})
     except InputError as e:
         raise options.data_error(e, files) from None
     click.echo(table(rows))

@@ -9,10 +9,18 @@ import sys
 import time
 import warnings
 
+import shutil
+from pathlib import Path
+
 import click
+import numpy as np
 
 import prcl
+from prcl import io
+from prcl.device import get_handle
 from prcl.errors import PrclError
+from prcl.eval.plots import require_matplotlib
+from prcl.io import check_output
 
 # ------------------------------------------------------------------------------ context
 
@@ -101,6 +109,32 @@ def handle_errors(func):
     return wrapper
 
 
+def option_group(name: str, opts, build):
+    """Click options that reach the command as ONE argument: the decorator adds ``opts`` and
+    hands the command ``name=build(**their values)`` instead of the values one by one (so a
+    command's function takes about ten parameters). build may raise click's usage errors;
+    a PrclError it raises (an invalid parameter) becomes a one-line error like handle_errors'."""
+    probe = lambda: None                     # noqa: E731  the options' parameter names
+    for opt in opts:
+        probe = opt(probe)
+    keys = [p.name for p in probe.__click_params__]
+
+    def deco(f):
+        @functools.wraps(f)
+        def wrapper(*args, **kwargs):
+            values = {k: kwargs.pop(k) for k in keys}
+            try:
+                kwargs[name] = build(**values)
+            except PrclError as e:
+                raise click.ClickException(cli_words(str(e))) from None
+            return f(*args, **kwargs)
+        wrapper.__click_params__ = list(getattr(f, "__click_params__", []))
+        for opt in reversed(opts):
+            wrapper = opt(wrapper)
+        return wrapper
+    return deco
+
+
 @contextlib.contextmanager
 def reported_warnings(files: dict | None = None):
     """Collect warnings raised inside and print them as one line each on stderr: prcl's own
@@ -159,7 +193,6 @@ def check_output_callback(exts):
     def callback(ctx, param, value):
         if value is None:
             return value
-        from prcl.io import check_output
         try:
             check_output(value, exts)
         except PrclError as e:
@@ -207,7 +240,6 @@ def input_path(name="input", required=True, nargs=1):
 
 def resolve_device(device):
     """The Handle for --device, resolved before any work; DeviceError names the choices."""
-    from prcl.device import get_handle
     return get_handle(device)
 
 
@@ -240,7 +272,6 @@ class TerminalLine:
 
 
 def _terminal_columns() -> int:
-    import shutil
     return shutil.get_terminal_size((100, 24)).columns
 
 
@@ -295,10 +326,6 @@ class Progress(TerminalLine):
 def plot_dir(path):
     """Check (and create) a --plot DIR before any work (matplotlib present, the folder
     writable); usage errors name the option. Returns it as a Path."""
-    from pathlib import Path
-
-    from prcl.io import check_output
-    from prcl.eval.plots import require_matplotlib
     require_matplotlib()
     p = Path(path)
     if not p.exists():
@@ -338,60 +365,108 @@ def format_table(header, rows, aligns=None) -> str:
 
 
 def problem_opts(q_desc_help="Query descriptors (N x d) instead of INPUT; needs --db-desc."):
-    """INPUT, -o and the options naming S, S_db, S_q or the descriptors (load_problem)."""
-    def deco(f):
-        for opt in reversed([
-            input_path("input", required=False),
-            output_opt(),
-            click.option("--db", "db", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
-                         help="Intra-database similarities S_db (M x M). Default: S_db of an "
-                              ".npz/.mat INPUT."),
-            click.option("--q", "q", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
-                         help="Intra-query similarities S_q (N x N). Default: S_q of an .npz/.mat INPUT."),
-            key_opt,
-            click.option("--db-key", metavar="NAME", default=None,
-                         help="Array in an .npz/.mat --db or --db-desc (default: S_db, resp. D_db / X_db)."),
-            click.option("--q-key", metavar="NAME", default=None,
-                         help="Array in an .npz/.mat --q or --q-desc (default: S_q, resp. D_q / X_q)."),
-            click.option("--no-db", is_flag=True, help="Ignore an S_db carried by INPUT (no database factors)."),
-            click.option("--no-q", is_flag=True, help="Ignore an S_q carried by INPUT (no query factors)."),
-            click.option("--db-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
-                         help="Database descriptors (M x d) instead of INPUT; needs --q-desc."),
-            click.option("--q-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
-                         help=q_desc_help),
-        ]):
-            f = opt(f)
-        return f
-    return deco
+    """INPUT and the options naming S, S_db, S_q or the descriptors: the command gets
+    ``problem``, a :class:`ProblemSpec` whose usage was checked (check_problem) before any
+    work; ``problem.load()`` reads the arrays (after the device is resolved)."""
+    return option_group("problem", [
+        input_path("input", required=False),
+        click.option("--db", "db", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                     help="Intra-database similarities S_db (M x M). Default: S_db of an "
+                          ".npz/.mat INPUT."),
+        click.option("--q", "q", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                     help="Intra-query similarities S_q (N x N). Default: S_q of an .npz/.mat INPUT."),
+        key_opt,
+        click.option("--db-key", metavar="NAME", default=None,
+                     help="Array in an .npz/.mat --db or --db-desc (default: S_db, resp. D_db / X_db)."),
+        click.option("--q-key", metavar="NAME", default=None,
+                     help="Array in an .npz/.mat --q or --q-desc (default: S_q, resp. D_q / X_q)."),
+        click.option("--no-db", is_flag=True, help="Ignore an S_db carried by INPUT (no database factors)."),
+        click.option("--no-q", is_flag=True, help="Ignore an S_q carried by INPUT (no query factors)."),
+        click.option("--db-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                     help="Database descriptors (M x d) instead of INPUT; needs --q-desc."),
+        click.option("--q-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                     help=q_desc_help),
+    ], ProblemSpec.checked)
 
 
-def factor_opts(f):
-    """--method, --no-seq, the five weights, --L, --seq-target, --no-normalize."""
-    for opt in reversed([
-        click.option("--method", type=click.Choice(["mul", "min"]), default="mul", show_default=True,
-                     help="Exclusion factor: product (mul) or the paper's min form."),
-        click.option("--no-seq", is_flag=True, help="Leave out the sequence factor."),
-        nonneg("--w-seq", "Sequence weight (default 0.5 for mul, 0.2 for min)."),
-        nonneg("--w-loop-db", "Database loop-closure weight.", 1.0),
-        nonneg("--w-excl-db", "Database exclusion weight.", 20.0),
-        nonneg("--w-loop-q", "Query loop-closure weight.", 1.0),
-        nonneg("--w-excl-q", "Query exclusion weight.", 20.0),
-        L_opt,
-        click.option("--seq-target", type=click.Choice(["sum", "mean"]), default="sum",
-                     show_default=True, help="Sequence target of the seq factor: line sum (SPEC) or mean."),
-        click.option("--no-normalize", is_flag=True,
-                     help="Use the inputs as given (they must already be in [0, 1])."),
-    ]):
-        f = opt(f)
-    return f
+class ProblemSpec:
+    """What problem_opts named: INPUT (+ --db / --q / keys) or --db-desc / --q-desc."""
+
+    def __init__(self, input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc):
+        self.input, self.db, self.q, self.key, self.db_key, self.q_key = input, db, q, key, db_key, q_key
+        self.no_db, self.no_q, self.db_desc, self.q_desc = no_db, no_q, db_desc, q_desc
+
+    @classmethod
+    def checked(cls, **values) -> "ProblemSpec":
+        spec = cls(**values)
+        check_problem(spec.input, spec.db, spec.q, spec.key, spec.no_db, spec.no_q, spec.db_desc,
+                      spec.q_desc)
+        return spec
+
+    @property
+    def descriptors(self) -> bool:
+        return self.db_desc is not None
+
+    def load(self) -> "Problem":
+        return load_problem(self.input, self.db, self.q, self.key, self.db_key, self.q_key,
+                            self.no_db, self.no_q, self.db_desc, self.q_desc)
 
 
-def factor_params(method, no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q, w_excl_q, L, seq_target,
-                  no_normalize) -> dict:
-    """The keyword arguments of prcl.optimize / prcl.Online from factor_opts' values."""
+#: --method, --no-seq, the five weights, --L, --seq-target, --no-normalize: the factors
+#: (shared by optimize, online and the candidates' options).
+FACTOR_OPTIONS = [
+    click.option("--method", type=click.Choice(["mul", "min"]), default="mul", show_default=True,
+                 help="Exclusion factor: product (mul) or the paper's min form."),
+    click.option("--no-seq", is_flag=True, help="Leave out the sequence factor."),
+    nonneg("--w-seq", "Sequence weight (default 0.5 for mul, 0.2 for min)."),
+    nonneg("--w-loop-db", "Database loop-closure weight.", 1.0),
+    nonneg("--w-excl-db", "Database exclusion weight.", 20.0),
+    nonneg("--w-loop-q", "Query loop-closure weight.", 1.0),
+    nonneg("--w-excl-q", "Query exclusion weight.", 20.0),
+    L_opt,
+    click.option("--seq-target", type=click.Choice(["sum", "mean"]), default="sum",
+                 show_default=True, help="Sequence target of the seq factor: line sum (SPEC) or mean."),
+    click.option("--no-normalize", is_flag=True,
+                 help="Use the inputs as given (they must already be in [0, 1])."),
+]
+
+
+def factor_values(method, no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q, w_excl_q, L, seq_target,
+                  no_normalize, **rest) -> dict:
+    """Params fields from FACTOR_OPTIONS' values (and any other option named as a field)."""
     return dict(method=method, seq=not no_seq, w_seq=w_seq, w_loop_db=w_loop_db,
                 w_excl_db=w_excl_db, w_loop_q=w_loop_q, w_excl_q=w_excl_q, L=L,
-                seq_target=seq_target, normalize=not no_normalize)
+                seq_target=seq_target, normalize=not no_normalize, **rest)
+
+
+#: The options of one batch run besides the factors (params_opts).
+RUN_OPTIONS = [
+        click.option("--max-iter", type=click.IntRange(min=1), default=200, show_default=True,
+                     metavar="N", help="Iteration budget (restarts after a divergence backoff)."),
+        click.option("--tol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
+                     metavar="X", help="Stop when max |S - P| < tol."),
+        causal_opt,
+        click.option("--enhance", type=click.Choice(["contrast", "seqslam"]), default=None,
+                     help="ICM on an enhanced S (SPEC 7): SeqSLAM's local contrast enhancement "
+                          "norm(-DD), or SeqSLAM's output norm(seqslam(S)) (then consider --no-seq)."),
+        click.option("--on-stall", type=click.Choice(["stop", "backoff"]), default="stop",
+                     show_default=True,
+                     help="When the budget runs out unconverged: stop (SPEC 4), or back off w_seq as "
+                          "for a divergence and restart (never down to w_seq 0)."),
+        click.option("--accelerate", is_flag=True,
+                     help="Chebyshev-accelerated iterates (mul only): the same fixed point and "
+                          "stopping rule as SPEC 4, fewer iterations (one more M x N buffer)."),
+        click.option("--storage", type=click.Choice(["float", "half"]), default="float",
+                     show_default=True,
+                     help="Device storage of the normalised S_db / S_q: float32, or half precision "
+                          "(half their memory; the sums are computed by the OpenCL kernels then)."),
+]
+
+
+def params_opts(f):
+    """FACTOR_OPTIONS + RUN_OPTIONS: the command gets ``params``, one validated prcl.Params."""
+    return option_group("params", FACTOR_OPTIONS + RUN_OPTIONS,
+                        lambda **v: prcl.Params(**factor_values(**v)))(f)
 
 
 class Problem:
@@ -410,7 +485,6 @@ class Problem:
 
 def _side(path, key, name, hint, bundle, input_file, disabled):
     """S_db / S_q: the given file, else the array of that name in INPUT's bundle."""
-    from prcl import io
     if path is not None:
         return io.load_array(path, key, (name,), hint)
     if key is not None:
@@ -423,7 +497,6 @@ def _side(path, key, name, hint, bundle, input_file, disabled):
 
 
 def _rows(A) -> int | None:
-    import numpy as np
     return int(np.shape(A)[0]) if np.ndim(A) == 2 else None
 
 
@@ -446,7 +519,6 @@ def check_problem(input, db, q, key, no_db, no_q, db_desc, q_desc):
 def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc) -> Problem:
     """Read the arrays that problem_opts name (checked by check_problem; an .npz / .mat INPUT
     opened once)."""
-    from prcl import io
     if db_desc is not None:
         X_db, lab_db = io.load_array(db_desc, db_key, ("D_db", "X_db"), "--db-key")
         X_q, lab_q = io.load_array(q_desc, q_key, ("D_q", "X_q"), "--q-key")
@@ -464,7 +536,6 @@ def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc)
     finally:
         if bundle is not None:
             bundle.close()                      # every array it holds has been read
-    import numpy as np
     shape = tuple(int(x) for x in np.shape(S)) if np.ndim(S) == 2 else (None, None)
     info(f"S: {lab_s}" + (f", S_db: {lab_db}" if lab_db else ", no S_db")
          + (f", S_q: {lab_q}" if lab_q else ", no S_q"), level=1)
