@@ -31,7 +31,8 @@ def _register():
     from .devices import devices
     from .compare import compare
     from .online import online
-    for cmd in (optimize, seqconv, eval_cmd, demo, devices, compare, online):
+    from .gt import gt
+    for cmd in (optimize, seqconv, eval_cmd, demo, devices, compare, online, gt):
         cli.add_command(cmd)
 
 

@@ -488,7 +488,7 @@ def save_ground_truth(path, GThard, GTsoft=None, facts=None) -> Path:
     (what ``prcl eval --gt`` and ``np.load`` read). Sparse (scipy.sparse): scipy's save_npz
     layout for GThard (``data``, ``indices``, ``indptr``, ``shape``, ``format``), GTsoft's
     CSR arrays as ``GTsoft_data`` / ``GTsoft_indices`` / ``GTsoft_indptr``. ``facts``: small
-    numbers / strings stored beside them as 0-d arrays."""
+    numbers / strings stored beside them as 0-d arrays (None values left out)."""
     io.check_output(path, (".npz",))
     arrays = {}
     if scipy.sparse.issparse(GThard):
@@ -505,9 +505,10 @@ def save_ground_truth(path, GThard, GTsoft=None, facts=None) -> Path:
                 GTsoft = GTsoft.toarray()
             arrays["GTsoft"] = np.asarray(GTsoft, dtype=bool)
     for k, v in (facts or {}).items():
-        if k in arrays:
+        if k in arrays or k.startswith("GT"):
             raise InputError(f"fact name {k!r} is reserved")
-        arrays[k] = np.array(v if v is not None else "None")
+        if v is not None:                                   # an unset option is not a fact
+            arrays[k] = np.array(v)
     return io.write_atomic(path, lambda f: np.savez_compressed(f, **arrays))
 
 
