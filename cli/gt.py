@@ -11,6 +11,9 @@ from prcl.eval.ground_truth import (DENSE_MAX_CELLS, frames_ground_truth, ground
 
 from . import options
 
+#: GThard's radius in metres (gmberton/VPR-methods-evaluation's positive_dist_threshold).
+DEFAULT_RADIUS = 25.0
+
 
 def _shape(ctx, param, value):
     if value is None:
@@ -37,8 +40,9 @@ def _check_usage(db_pos, q_pos, radius, soft_radius, utm_zone, frames, offset, s
                             ("--shape", shape), ("--like", like), ("--key", key)):
             if value is not None:
                 raise click.UsageError(f"{name} goes with --frames, not with positions")
-        if soft_radius is not None and soft_radius < radius:
-            raise click.UsageError(f"--soft-radius {soft_radius:g} is below --radius {radius:g}: "
+        hard = DEFAULT_RADIUS if radius is None else radius
+        if soft_radius is not None and soft_radius < hard:
+            raise click.UsageError(f"--soft-radius {soft_radius:g} is below --radius {hard:g}: "
                                    "GTsoft holds GThard")
         return
     for name, value in (("--radius", radius), ("--soft-radius", soft_radius),
@@ -107,7 +111,7 @@ def gt(db_pos, q_pos, radius, soft_radius, utm_zone, frames, offset, soft_frames
                  shape, like, key)
     facts = {}
     if frames is None:
-        radius = 25.0 if radius is None else radius
+        radius = DEFAULT_RADIUS if radius is None else radius
         db, q = read_position_pair(db_pos, q_pos, utm_zone)
         GThard, GTsoft = ground_truth(db, q, radius, soft_radius, sparse=sparse)
         facts.update(radius=radius, soft_radius=soft_radius, db_positions=db.kind,
