@@ -25,6 +25,8 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from .errors import BuildError, DeviceError
 
 INSTALL_HINT = ("install an OpenCL driver: `pip install 'pyopencl[pocl]'` (PoCL CPU driver, no root) "
@@ -82,13 +84,13 @@ class Kernel:
     """One kernel of a kernels/ file built for a handle, its argument types declared once
     (``args``: one letter of ARG_TYPES per argument, e.g. "iibbf") and its work-group size the
     largest power of two <= ``want`` that the device allows (with ``local_bytes_per_item`` of
-    __local memory per work-item). Calling it launches over ``items`` work-items ((n0,) or
-    (n0, n1)): n0 is rounded up to a whole number of work-groups here, nowhere else."""
+    __local memory per work-item; ``want=None``: the driver chooses). Calling it launches over
+    ``items`` work-items ((n0,) or (n0, n1)): the work-group lies along dimension ``axis`` (0
+    by default) and that dimension is rounded up to whole work-groups here, nowhere else."""
 
-    def __init__(self, handle, file: str, name: str, defines: dict, args: str, want: int = 64,
-                 local_bytes_per_item: int = 0):
-        import numpy as np
-        self.h = handle
+    def __init__(self, handle, file: str, name: str, defines: dict, args: str, want: int | None = 64,
+                 local_bytes_per_item: int = 0, axis: int = 0):
+        self.h, self.axis = handle, axis
         self.name = name
         self.kernel = handle.kernel(file, name, defines)
         try:
@@ -98,13 +100,22 @@ class Kernel:
         if len(types) != self.kernel.num_args:
             raise ValueError(f"{name} takes {self.kernel.num_args} arguments, args names {len(types)}")
         self.kernel.set_scalar_arg_dtypes(types)
-        self.local = handle.local_size(self.kernel, want, local_bytes_per_item)
+        self.local = None if want is None else handle.local_size(self.kernel, want,
+                                                                 local_bytes_per_item)
 
     def grid(self, items, local=None):
-        """(global, local) for ``items`` work-items: the first dimension rounded up."""
-        l0 = self.local if local is None else local
+        """(global, local) for ``items`` work-items: dimension ``axis`` rounded up to whole
+        work-groups of ``local`` (default self.local) items; (items, None) for want=None; a
+        tuple ``local`` (e.g. square tiles) rounds every dimension to its own size."""
         items = tuple(int(n) for n in items)
-        return ((-(-items[0] // l0) * l0,) + items[1:], (l0,) + (1,) * (len(items) - 1))
+        size = self.local if local is None else local
+        if size is None:
+            return items, None
+        if isinstance(size, tuple):              # an explicit local size per dimension
+            return tuple(-(-n // s) * s for n, s in zip(items, size)), size
+        a = self.axis
+        g = items[:a] + (-(-items[a] // size) * size,) + items[a + 1:]
+        return g, tuple(size if k == a else 1 for k in range(len(items)))
 
     def __call__(self, items, *args, local=None, wait_for=None):
         g, l = self.grid(items, local)
@@ -283,10 +294,10 @@ class Handle:
         the typed launcher the engines use."""
         return self.cl.Kernel(self.program(files, defines), name)
 
-    def launcher(self, file: str, name: str, defines: dict, args: str, want: int = 64,
-                 local_bytes_per_item: int = 0) -> "Kernel":
+    def launcher(self, file: str, name: str, defines: dict, args: str, want: int | None = 64,
+                 local_bytes_per_item: int = 0, axis: int = 0) -> "Kernel":
         """Kernel(self, ...): the typed launcher of one kernel."""
-        return Kernel(self, file, name, defines, args, want, local_bytes_per_item)
+        return Kernel(self, file, name, defines, args, want, local_bytes_per_item, axis)
 
     def local_size(self, kernel, want: int, local_bytes_per_item: int = 0) -> int:
         """The largest power of two <= want that the device and the built kernel allow,

@@ -16,6 +16,7 @@ import pytest
 import prcl
 from prcl import reference
 from prcl.icm.dense import opencl_stepper
+from prcl.icm.loop import run_stepper
 from prcl.params import make_params
 from prcl.validate import check_inputs
 
@@ -124,13 +125,13 @@ def test_every_reduce_path_matches_reference(cl_handle, path, method, M, N):
 
 @pytest.mark.parametrize("vec", [1, 4, 16])
 @pytest.mark.parametrize("causal", [False, True])
-def test_update_kernel_widths_match_reference(cl_handle, monkeypatch, vec, causal):
+def test_update_kernel_widths_match_reference(cl_handle, vec, causal):
     """The update's node-per-work-item form (GPUs) and other vector widths, tested on PoCL."""
-    import importlib
-    monkeypatch.setattr(importlib.import_module("prcl.icm.update"), "UPDATE_VEC", vec)
     for M, N in ((64, 65), (23, 40), (5, 3)):
         S, S_db, S_q = random_problem(M, N, seed=M + N)
         kw = dict(method="mul", max_iter=3, tol=0, causal=causal)
-        dev = prcl.optimize(S, S_db, S_q, **kw)
+        st = opencl_stepper(S, S_db, S_q, make_params(**kw), cols=vec)
+        assert st.cols == vec
+        dev = run_stepper(st, st.params, None, "opencl", "", 0.0)
         ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw)
         _compare(dev.S, ref.S, "mul")

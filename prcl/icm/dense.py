@@ -58,8 +58,10 @@ def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="o
                        f"{stepper.h.description}; {stepper.reducer_description}", t0)
 
 
-def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "OpenCLStepper":
-    """The device state of a dense run on checked inputs (see check_inputs), iterate = S_hat."""
+def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None,
+                   cols=None) -> "OpenCLStepper":
+    """The device state of a dense run on checked inputs (see check_inputs), iterate = S_hat;
+    cols: the update kernel's nodes per work-item (OpenCLStepper)."""
     handle = get_handle(device)
     M, N = S.shape
     history = 4 * (M * N + SLACK_FLOATS) if params.accelerate else 0     # accelerate's H buffer
@@ -81,7 +83,7 @@ def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None) -> "Ope
             reducer = DenseReducer(handle, M, N, S_db, S_q, params, path=path, shat_norm=norm)
         # a borrowed S_hat has no slack: the stepper knows it from the start (reset reads S)
         return OpenCLStepper(handle, shat, reducer, params, shape=(M, N),
-                             shat_norm=None if norm is None else (S, norm[0], norm[1]))
+                             shat_norm=None if norm is None else (S, norm[0], norm[1]), cols=cols)
     except BaseException:
         if reducer is not None:
             reducer.release()

@@ -42,12 +42,34 @@ SQUARES = ("opencl", "numpy", "threads")
 SCAN_PREFETCH = 8
 
 
+def min_scan_kernel(handle, dv: int, prefetch: int = SCAN_PREFETCH, **switches):
+    """The typed launcher of kernels/lowrank.cl's prcl_min_scan (`min`'s comparison sums from
+    sorted keys; also the online X_db mode's): descriptors of dv float8 vectors, the other
+    -D switches (PRCL_FIRST, PRCL_OUT_T, ...) as given. Arguments: n, nseg, seg0, keys, X,
+    a_elem, a_seg, c_cnt, c_dot, seg_stride, elem_stride, out; one segment per work-item."""
+    return handle.launcher(KERNEL_FILE, "prcl_min_scan",
+                           {**switches, **scan_defines(handle, dv, prefetch)}, "iiibbbbffllb",
+                           want=1 if handle.is_cpu else 64)
+
+
 def scan_defines(handle, dv: int, prefetch: int = SCAN_PREFETCH) -> dict:
     """-D switches of prcl_min_scan for descriptors of dv float8 vectors on this device."""
     d = {"PRCL_DV": dv}
     if prefetch and handle.is_cpu and handle.is_pocl:
         d["PRCL_PREFETCH"] = prefetch
     return d
+
+
+def min_scan_kernel(handle, dv: int, *, first: bool = True, out_t: bool = True, tile: int = 1,
+                    prefetch: int = SCAN_PREFETCH):
+    """prcl_min_scan (kernels/lowrank.cl) as a typed prcl.device.Kernel for descriptors of dv
+    float8 vectors (PRCL_FIRST = first, PRCL_OUT_T = out_t), one work-item per segment (one
+    per group on CPU devices). Call it as ``k((nseg,), n, nseg, seg0, keys, X, a_elem, a_seg,
+    c_cnt, c_dot, seg_stride, elem_stride, out)``."""
+    defines = {**scan_defines(handle, dv, prefetch), "PRCL_TILE": tile, "PRCL_FIRST": int(first),
+               "PRCL_OUT_T": int(out_t)}
+    return handle.launcher(KERNEL_FILE, "prcl_min_scan", defines, args="iiibbbbffllb",
+                           want=1 if handle.is_cpu else 64)
 
 
 class LowRankReducer:
@@ -160,10 +182,11 @@ class LowRankReducer:
             self.neg_Xa_q = np.ascontiguousarray(-q.Xa)
             if self.square == "opencl":
                 base = {"PRCL_DV": 1, "PRCL_TILE": 1, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
-                self.k_square = self.h.kernel([KERNEL_FILE], "prcl_square", base)
-                self.l_square = self.h.local_size(self.k_square, 64 if self.h.is_cpu else 256)
+                want = 64 if self.h.is_cpu else 256
+                self.k_square = self.h.launcher(KERNEL_FILE, "prcl_square", base, "lbb", want)
                 if self.params.accelerate:
-                    self.k_extrap_square = self.h.kernel([KERNEL_FILE], "prcl_extrapolate_square", base)
+                    self.k_extrap_square = self.h.launcher(KERNEL_FILE, "prcl_extrapolate_square",
+                                                           base, "lfbb", want)
 
     def vectors(self):
         """(alpha, beta, alpha2, beta2) of the update kernel (None for the unused `min` pair)."""
@@ -185,8 +208,8 @@ class LowRankReducer:
         """num = P o P (the num buffer is scratch until the num GEMM): the OpenCL kernel on the
         unmapped buffers, or numpy on the maps Pm, Nm (one thread, or row blocks in the pool)."""
         if self.square == "opencl":
-            n, ls = self.M * self.N, self.l_square
-            self.k_square(self.h.queue, (-(-n // ls) * ls,), (ls,), np.int64(n), P, num)
+            n = self.M * self.N
+            self.k_square((n,), n, P, num)
             self.h.queue.finish()
         elif self.square == "threads" and self.pool is not None:
             cuts = np.linspace(0, self.M, self.threads + 1).astype(int)
@@ -198,9 +221,8 @@ class LowRankReducer:
 
     def extrapolate_square(self, omega, S, H):
         """H = omega S + (1 - omega) H and S = H^2 in one pass (LowRankStepper.extrapolate)."""
-        n, ls = self.M * self.N, self.l_square
-        self.k_extrap_square(self.h.queue, (-(-n // ls) * ls,), (ls,), np.int64(n),
-                             np.float32(omega), S, H)
+        n = self.M * self.N
+        self.k_extrap_square((n,), n, omega, S, H)
         self.h.queue.finish()
 
     def _call_panel(self, P, num, den, squared=False):
@@ -272,20 +294,19 @@ class LowRankReducer:
         tile = 16
         while True:
             base = {"PRCL_DV": 1, "PRCL_TILE": tile, "PRCL_FIRST": 1, "PRCL_OUT_T": 1}
-            self.k_pack_cols = h.kernel([KERNEL_FILE], "prcl_pack_cols", base)
-            self.k_store_t = h.kernel([KERNEL_FILE], "prcl_store_transposed", base)
-            if tile == 1 or all(h.local_size(k, tile * tile) >= tile * tile
-                                for k in (self.k_pack_cols, self.k_store_t)):
+            # M, N, j0, ncols, P (resp. T), keys (resp. den), tile: work-groups of tile x tile
+            self.k_pack_cols = h.launcher(KERNEL_FILE, "prcl_pack_cols", base, "iiiibbb",
+                                          want=tile * tile)
+            self.k_store_t = h.launcher(KERNEL_FILE, "prcl_store_transposed", base, "iiiibbb",
+                                        want=tile * tile)
+            if tile == 1 or all(k.local >= tile * tile for k in (self.k_pack_cols, self.k_store_t)):
                 break
             tile //= 2
         self.tile = tile
-        self.k_pack_rows = h.kernel([KERNEL_FILE], "prcl_pack_rows", base)
-        self.k_scan_db = h.kernel([KERNEL_FILE], "prcl_min_scan",
-                                  {**base, **scan_defines(h, dv_db, self.prefetch)})
-        self.k_scan_q = h.kernel([KERNEL_FILE], "prcl_min_scan",
-                                 {**base, **scan_defines(h, dv_q, self.prefetch), "PRCL_FIRST": 0, "PRCL_OUT_T": 0})
-        self.l_scan = h.local_size(self.k_scan_db, 1 if h.is_cpu else 64)
-        self.l_scan_q = h.local_size(self.k_scan_q, 1 if h.is_cpu else 64)
+        self.k_pack_rows = h.launcher(KERNEL_FILE, "prcl_pack_rows", base, "iiiibb", want=64)
+        self.k_scan_db = min_scan_kernel(h, dv_db, self.prefetch, **base)
+        self.k_scan_q = min_scan_kernel(h, dv_q, self.prefetch,
+                                        **{**base, "PRCL_FIRST": 0, "PRCL_OUT_T": 0})
 
     def _sort_keys(self, nseg, n):
         """Sort each of the nseg segments (rows of n keys) of the key buffer, on the host."""
@@ -306,7 +327,6 @@ class LowRankReducer:
     def _min_side(self, P, den, side):
         h, cl = self.h, self.h.cl
         M, N, T = self.M, self.N, self.tile
-        i32 = np.int32
         if side == "db":
             n, total, chunk = M, N, self.seg_db
             X, a_elem, a_seg, kern = self.xdb, self.adb, self.aq, self.k_scan_db
@@ -317,30 +337,23 @@ class LowRankReducer:
             s, out = self.q, den
         c_cnt = np.float32(s.c_excl * (1.0 + s.lo / s.s))
         c_dot = np.float32(s.c_excl / s.s)
-        up = lambda a: -(-a // T) * T
-        lp = h.local_size(self.k_pack_rows, 64)
         tile_mem = cl.LocalMemory(4 * T * (T + 1))
         for g0 in range(0, total, chunk):
             ns = min(chunk, total - g0)
             t = time.perf_counter()
             if side == "db":
-                self.k_pack_cols(h.queue, (up(ns), up(M)), (T, T), i32(M), i32(N), i32(g0),
-                                 i32(ns), P, self.keys, tile_mem)
+                self.k_pack_cols((ns, M), M, N, g0, ns, P, self.keys, tile_mem, local=(T, T))
             else:
-                self.k_pack_rows(h.queue, (-(-N // lp) * lp, ns), (lp, 1), i32(M), i32(N), i32(g0),
-                                 i32(ns), P, self.keys)
+                self.k_pack_rows((N, ns), M, N, g0, ns, P, self.keys)
             h.queue.finish()
             self._tick("pack", t)
             t = time.perf_counter()
             self._sort_keys(ns, n)
             self._tick("sort", t)
             t = time.perf_counter()
-            ls = self.l_scan if side == "db" else self.l_scan_q
-            kern(h.queue, (-(-ns // ls) * ls,), (ls,), i32(n), i32(ns), i32(g0), self.keys, X,
-                 a_elem, a_seg, c_cnt, c_dot, np.int64(N), np.int64(1), out)
+            kern((ns,), n, ns, g0, self.keys, X, a_elem, a_seg, c_cnt, c_dot, N, 1, out)
             if side == "db":
-                self.k_store_t(h.queue, (up(ns), up(M)), (T, T), i32(M), i32(N), i32(g0), i32(ns),
-                               self.scratch, den, tile_mem)
+                self.k_store_t((ns, M), M, N, g0, ns, self.scratch, den, tile_mem, local=(T, T))
             h.queue.finish()
             self._tick("scan", t)
 

@@ -370,22 +370,26 @@ class DenseReducer:
                            "PRCL_ALIGNED": aligned,
                            "PRCL_DB_W": int(is_min and not blas and kname == "db"),
                            "PRCL_HALF": int(self.half)}
-                self._kernels.append(handle.kernel([KERNEL_FILE], "prcl_reduce", defines))
+                # M, N, K, A, B, P, shat, a_vec, c_loop, c_excl, num, den, shat_lo, shat_scale;
+                # panels: work-groups along the columns (dimension 1)
+                self._kernels.append(handle.launcher(KERNEL_FILE, "prcl_reduce", defines,
+                                                     "iiibbbbbffbbff", want=self.plan.local0,
+                                                     axis=1 if self.panel else 0))
                 self._defines = defines
         if self.panel and self.sides:
             self._setup_panels()
 
     def _setup_panels(self):
         h, pl = self.handle, self.plan
-        self._pack = h.kernel([KERNEL_FILE], "prcl_pack_panels", self._defines)   # same program
+        self._pack = h.launcher(KERNEL_FILE, "prcl_pack_panels", self._defines, "iibb",
+                                want=None)                                    # same program
         nb = -(-self.N // pl.vec)
         for kname, side, *_rest in self.sides:
             if kname == "db":
                 self._panels = _alloc(h, nb * pl.vec * self.M + SLACK_FLOATS)
             elif not self.half:   # Q0^T is constant: pack it once, keep only the panels
                 qp = _alloc(h, nb * pl.vec * self.N + SLACK_FLOATS, read_only=False)
-                self._pack(h.queue, (nb, self.N), None, np.int32(self.N), np.int32(self.N),
-                           side.buf, qp)
+                self._pack((nb, self.N), self.N, self.N, side.buf, qp)
                 h.queue.finish()
                 side.replace_buffer(h, qp)       # (the host BLAS never reads Q0^T here)
 
@@ -431,26 +435,20 @@ class DenseReducer:
                 for v in views:
                     if v is not None:
                         unmap_matrix(h, v)
-        pl, h = self.plan, self.handle
-        M, N = np.int32(self.M), np.int32(self.N)
-        g0 = -(-self.N // pl.vec)
-        g1 = -(-self.M // pl.rows)
+        pl, M, N = self.plan, self.M, self.N
+        g0 = -(-N // pl.vec)
+        g1 = -(-M // pl.rows)
         for kern, (kname, side, abuf, c_loop, c_excl, _a) in zip(self._kernels, self.sides):
-            l0 = h.local_size(kern, pl.local0)
             if kname == "db":              # A = D0 (M x M), B = P
                 A, K = side.buf, M
                 if self.panel:
-                    self._pack(h.queue, (g0, self.M), None, M, N, P, self._panels)
+                    self._pack((g0, M), M, N, P, self._panels)
                 B = self._panels if self.panel else P
             else:                           # A = P, B = Q0^T (N x N)
                 A, K = P, N
                 B = side.buf
-            if self.panel:
-                grid, local = (g1, -(-g0 // l0) * l0), (1, l0)
-            else:
-                grid, local = (-(-g0 // l0) * l0, g1), (l0, 1)
-            kern(h.queue, grid, local, M, N, K, A, B, P, shat, abuf, c_loop, c_excl, num, den,
-                 *self._shat_args)
+            kern((g1, g0) if self.panel else (g0, g1), M, N, K, A, B, P, shat, abuf, c_loop,
+                 c_excl, num, den, *self._shat_args)
 
     def release(self):
         if getattr(self, "_host", None) is not None:

@@ -38,12 +38,15 @@ class OpenCLStepper:
     it with s in place; P and S swap on commit. Four M x N buffers (three without sums).
     """
 
-    def __init__(self, handle, S_hat, reducer, params: Params, shape=None, shat_norm=None):
+    def __init__(self, handle, S_hat, reducer, params: Params, shape=None, shat_norm=None,
+                 cols=None):
         """S_hat: the normalised M x N matrix (uploaded here), or a device buffer of it made
         by prcl.reduce.device_matrix (then ``shape`` is required; the stepper takes it over).
         shat_norm: (S, lo, scale) where the buffer S_hat is the caller's float32 M x N array S
         itself (prcl.reduce.borrow_matrix: no slack after it): S_hat = (S - lo) * scale, in
-        float32, computed where it is read; reset() then fills P from S on the host."""
+        float32, computed where it is read; reset() then fills P from S on the host.
+        cols: consecutive nodes per work-item of the update kernel (default UPDATE_VEC on CPU
+        devices, 1 on GPUs; tests build the other forms)."""
         cl = handle.cl
         self.h, self.params, self.reducer = handle, params, reducer
         self.P = self.S = self.den = self.delta_bits = self.shat = self.H = None
@@ -64,11 +67,11 @@ class OpenCLStepper:
             self.den = empty_matrix(handle, M, N) if reducer.has_sums else None
             self.H = empty_matrix(handle, M, N) if params.accelerate else None   # x_{t-1}
             self.delta_bits = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4)
-            self.cols = UPDATE_VEC if handle.is_cpu else 1
+            self.cols = (UPDATE_VEC if handle.is_cpu else 1) if cols is None else cols
             defines = update_defines(params, self.cols, PRCL_HAS_SUMS=int(reducer.has_sums))
-            self.update = handle.kernel(UPDATE_FILE, "prcl_update", defines)
-            self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256,
-                                        local_bytes_per_item=4)
+            # M, N, P, S_hat, num, den, w_seq, out, delta_bits, scratch
+            self.update = handle.launcher(UPDATE_FILE, "prcl_update", defines, "iibbbbfbbb",
+                                          want=64 if handle.is_cpu else 256, local_bytes_per_item=4)
             self._build_extrapolate(defines)
         except BaseException:
             self._release_buffers()
@@ -112,11 +115,9 @@ class OpenCLStepper:
         if sums:
             self.reducer(self.P, self.shat, self.S, self.den)
         cl.enqueue_fill_buffer(q, self.delta_bits, np.int32(0), 0, 4)
-        width = -(-self.N // self.cols)
-        self.update(q, (-(-width // self.l0) * self.l0, self.M), (self.l0, 1),
-                    np.int32(self.M), np.int32(self.N), self.P, self.shat,
-                    self.S if sums else self.shat, self.den if sums else self.shat,
-                    np.float32(w_seq), self.S, self.delta_bits, cl.LocalMemory(4 * self.l0))
+        self.update((-(-self.N // self.cols), self.M), self.M, self.N, self.P, self.shat,
+                    self.S if sums else self.shat, self.den if sums else self.shat, w_seq, self.S,
+                    self.delta_bits, cl.LocalMemory(4 * self.update.local))
         cl.enqueue_copy(q, self._host_bits, self.delta_bits)      # blocking: one scalar
         return float(self._host_bits.view(np.float32)[0])
 
@@ -128,16 +129,16 @@ class OpenCLStepper:
 
     def _build_extrapolate(self, defines):
         if self.params.accelerate:
-            self.extrap = self.h.kernel(UPDATE_FILE, "prcl_extrapolate",
-                                        {**defines, "PRCL_ACCELERATE": 1})
-            self.l_extrap = self.h.local_size(self.extrap, 64 if self.h.is_cpu else 256)
+            # n, omega, S, H
+            self.extrap = self.h.launcher(UPDATE_FILE, "prcl_extrapolate",
+                                          {**defines, "PRCL_ACCELERATE": 1}, "lfbb",
+                                          want=64 if self.h.is_cpu else 256)
 
     def extrapolate(self, omega: float):
         """accelerate: the next iterate is omega S + (1 - omega) H (H: the iterate before P),
         computed in H's buffer; P becomes the iterate before it."""
-        n, ls = self.M * self.N, self.l_extrap
-        self.extrap(self.h.queue, (-(-n // ls) * ls,), (ls,), np.int64(n), np.float32(omega),
-                    self.S, self.H)
+        n = self.M * self.N
+        self.extrap((n,), n, omega, self.S, self.H)
         self.H, self.P = self.P, self.H
 
     def load(self, P):
@@ -211,9 +212,10 @@ class LowRankStepper(OpenCLStepper):
             defines = update_defines(params, self.cols, PRCL_HAS_SUMS=1,
                                      PRCL_LOWRANK=2 if params.method == "mul" else 1,
                                      PRCL_LOWRANK_SHAT=int(shat is not None))
-            self.update = handle.kernel(UPDATE_FILE, "prcl_update_lowrank", defines)
-            self.l0 = handle.local_size(self.update, 64 if handle.is_cpu else 256,
-                                        local_bytes_per_item=4)
+            # M, N, P, S_hat, num, den, a, b, a2, b2, w_seq, delta_bits, scratch
+            self.update = handle.launcher(UPDATE_FILE, "prcl_update_lowrank", defines,
+                                          "iibbbbbbbbfbb", want=64 if handle.is_cpu else 256,
+                                          local_bytes_per_item=4)
             self._build_extrapolate(defines)
         except BaseException:
             self._release_buffers()
@@ -251,13 +253,10 @@ class LowRankStepper(OpenCLStepper):
         self.reducer(self.P, self.shat, self.S, self.den, squared=squared)
         t = time.perf_counter()
         cl.enqueue_fill_buffer(q, self.delta_bits, np.int32(0), 0, 4)
-        width = -(-self.N // self.cols)
         a, b, a2, b2 = self.vecs
-        self.update(q, (-(-width // self.l0) * self.l0, self.M), (self.l0, 1),
-                    np.int32(self.M), np.int32(self.N), self.P,
+        self.update((-(-self.N // self.cols), self.M), self.M, self.N, self.P,
                     self.shat if self.shat is not None else self.P, self.S, self.den,
-                    a, b, a2, b2, np.float32(w_seq), self.delta_bits,
-                    cl.LocalMemory(4 * self.l0))
+                    a, b, a2, b2, w_seq, self.delta_bits, cl.LocalMemory(4 * self.update.local))
         cl.enqueue_copy(q, self._host_bits, self.delta_bits)      # blocking: one scalar
         self.reducer._tick("update", t)
         return float(self._host_bits.view(np.float32)[0])
