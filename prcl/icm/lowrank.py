@@ -60,18 +60,6 @@ def scan_defines(handle, dv: int, prefetch: int = SCAN_PREFETCH) -> dict:
     return d
 
 
-def min_scan_kernel(handle, dv: int, *, first: bool = True, out_t: bool = True, tile: int = 1,
-                    prefetch: int = SCAN_PREFETCH):
-    """prcl_min_scan (kernels/lowrank.cl) as a typed prcl.device.Kernel for descriptors of dv
-    float8 vectors (PRCL_FIRST = first, PRCL_OUT_T = out_t), one work-item per segment (one
-    per group on CPU devices). Call it as ``k((nseg,), n, nseg, seg0, keys, X, a_elem, a_seg,
-    c_cnt, c_dot, seg_stride, elem_stride, out)``."""
-    defines = {**scan_defines(handle, dv, prefetch), "PRCL_TILE": tile, "PRCL_FIRST": int(first),
-               "PRCL_OUT_T": int(out_t)}
-    return handle.launcher(KERNEL_FILE, "prcl_min_scan", defines, args="iiibbbbffllb",
-                           want=1 if handle.is_cpu else 64)
-
-
 class LowRankReducer:
     """Exact loop / exclusion sums from the descriptors (the reducer interface of prcl.reduce).
 
