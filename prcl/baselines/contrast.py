@@ -30,15 +30,10 @@ def _vec(h) -> int:
     return CPU_VEC if h.is_cpu else 1
 
 
-def _kernel(h, name, file=KERNEL_FILE):
-    """A kernel of baselines.cl (its vector width is the only build option)."""
-    return h.kernel(file, name, {"PRCL_VEC": _vec(h)})
-
-
-def _grid(h, kern, n0, n1, want=64):
-    """(global, local) for n0 x n1 work-items, n0 rounded up to the work-group size."""
-    l0 = h.local_size(kern, want)
-    return (-(-n0 // l0) * l0, n1), (l0, 1)
+def _kernel(h, name, args, file=KERNEL_FILE, want=64):
+    """The typed launcher of a kernel of contrast.cl / delta.cl (the vector width _vec(h) is
+    the only build option)."""
+    return h.launcher(file, name, {"PRCL_VEC": _vec(h)}, args, want)
 
 
 def new_matrix(h, M: int, N: int):
@@ -52,11 +47,10 @@ def new_matrix(h, M: int, N: int):
 def zscore(h, X, M: int, N: int, R: int = SEQSLAM_R):
     """Z = -DD before its global shift (kernels/baselines.cl prcl_zscore) of the M x N device
     matrix X (norm(S) or S) into a new device matrix; the caller releases it."""
-    kern = _kernel(h, "prcl_zscore")
+    kern = _kernel(h, "prcl_zscore", "iiibb")
     Z = new_matrix(h, M, N)
     try:
-        g, l = _grid(h, kern, -(-N // _vec(h)), M)
-        kern(h.queue, g, l, np.int32(M), np.int32(N), np.int32(R // 2), X, Z)
+        kern((-(-N // _vec(h)), M), M, N, R // 2, X, Z)
     except BaseException:
         Z.release()
         raise
@@ -67,17 +61,16 @@ def minmax(h, X, n: int):
     """(min, max) of the first n floats of the device buffer X (a device reduction to
     MINMAX_ITEMS partial pairs, combined on the host)."""
     cl = h.cl
-    kern = _kernel(h, "prcl_minmax")
     if _vec(h) > 1:     # CPUs: contiguous chunks, a few per compute unit
-        l0 = 1
+        kern = _kernel(h, "prcl_minmax", "llbb", want=1)
         G = min(8 * int(h.device.max_compute_units), max(1, n // 4096))
     else:               # GPUs: strided over many work-items
-        l0 = h.local_size(kern, 64)
-        G = -(-MINMAX_ITEMS // l0) * l0
+        kern = _kernel(h, "prcl_minmax", "llbb")
+        G = kern.grid((MINMAX_ITEMS,))[0][0]
     chunk = -(-n // G)
     part = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 8 * G)
     try:
-        kern(h.queue, (G,), (l0,), np.int64(n), np.int64(chunk), X, part)
+        kern((G,), n, chunk, X, part)
         host = np.empty(2 * G, dtype=np.float32)
         cl.enqueue_copy(h.queue, host, part)
     finally:
@@ -87,10 +80,8 @@ def minmax(h, X, n: int):
 
 def affine(h, X, n: int, lo: float, scale: float):
     """X = (X - lo) * scale in place on the device (the first n floats)."""
-    kern = _kernel(h, "prcl_affine")
-    l0 = h.local_size(kern, 64)
-    items = -(-n // _vec(h))
-    kern(h.queue, (-(-items // l0) * l0,), (l0,), np.int64(n), np.float32(lo), np.float32(scale), X)
+    kern = _kernel(h, "prcl_affine", "lffb")
+    kern((-(-n // _vec(h)),), n, lo, scale, X)
 
 
 def seq_affine(h, P, out, M: int, N: int, L: int, causal: bool, slopes=SLOPES_TENTHS,
@@ -101,9 +92,8 @@ def seq_affine(h, P, out, M: int, N: int, L: int, causal: bool, slopes=SLOPES_TE
     defines = seq_defines(L, True, causal, slopes)
     if width > 1:
         defines["PRCL_SEQ_VEC"] = width
-    kern = h.kernel(KERNEL_FILE, "prcl_seq_affine", defines)
-    g, l = _grid(h, kern, -(-N // width), M)
-    kern(h.queue, g, l, np.int32(M), np.int32(N), P, np.float32(lo), np.float32(scale), out)
+    kern = h.launcher(KERNEL_FILE, "prcl_seq_affine", defines, "iibffb")
+    kern((-(-N // width), M), M, N, P, lo, scale, out)
 
 
 def upload_normalized(h, S, lo: float, scale: float):

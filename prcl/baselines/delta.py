@@ -10,7 +10,7 @@ from ..params import _count
 from ..reference import baselines as reference
 from ..validate import as_matrix, check_backend, check_square, min_max_finite
 from . import contrast
-from .contrast import _check_memory, _grid, _handle, _kernel, new_matrix, read_matrix
+from .contrast import _check_memory, _handle, _kernel, new_matrix, read_matrix
 
 KERNEL_FILE = "delta.cl"
 
@@ -142,9 +142,9 @@ def delta(S, S_db, S_q, L: int = 16, device=None, backend: str = "opencl") -> np
             bufs.append(_upload_vector(h, v))
         out = new_matrix(h, M, N)
         bufs.append(out)
-        cols = _kernel(h, "prcl_delta_cols", KERNEL_FILE)
-        g, l = _grid(h, cols, -(-N // contrast._vec(h)), M)
-        cols(h.queue, g, l, np.int32(M), np.int32(N), np.int32(L), np.float32(w), T, *bufs[1:4], out)
+        # M, N, L, w, T, r, inv_db, inv_q, out
+        cols = _kernel(h, "prcl_delta_cols", "iiifbbbbb", KERNEL_FILE)
+        cols((-(-N // contrast._vec(h)), M), M, N, L, w, T, *bufs[1:4], out)
         return read_matrix(h, out, M, N)
     finally:
         for b in bufs:

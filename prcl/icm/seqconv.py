@@ -41,9 +41,8 @@ def seqconv(S, L: int = 11, causal: bool = False, backend: str = "opencl", devic
     P = device_matrix(h, S)          # converted block by block into the buffer
     out = empty_matrix(h, M, N)
     try:
-        kern = h.kernel([KERNEL_FILE], "prcl_seqconv", seq_defines(L, target == "mean", causal))
-        l0 = h.local_size(kern, 64)
-        kern(h.queue, (-(-N // l0) * l0, M), (l0, 1), np.int32(M), np.int32(N), P, out)
+        kern = h.launcher(KERNEL_FILE, "prcl_seqconv", seq_defines(L, target == "mean", causal), "iibb")
+        kern((N, M), M, N, P, out)
         res = np.empty(M * N, dtype=np.float32)
         cl.enqueue_copy(h.queue, res, out)
         return res.reshape(M, N)
