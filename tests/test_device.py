@@ -244,28 +244,31 @@ def test_a_wrong_or_missing_library_is_an_error(cl_handle, monkeypatch):
 
 
 def test_two_libraries_offering_the_device_are_an_error(cl_handle, monkeypatch):
-    """Two candidates list the same platform (here one file as a bare soname and as a path):
+    """Two candidates list the same platform (one file as a bare soname and as a path):
     which one holds the device is not decided silently; the error names both. The same path
-    named twice is one candidate."""
+    named twice is one candidate. Self-contained: where the device's driver is registered by
+    its full path (the PyPI wheel alone), the bare soname is made loadable for the probes
+    through LD_LIBRARY_PATH, so the situation exists on every machine."""
     import os
     for k in _CLEAN:
         monkeypatch.delenv(k, raising=False)
-    with open("/proc/self/maps") as f:
-        mapped = [ln.split()[-1] for ln in f if ln.split()[-1].startswith("/")]
-    for d in prcl.devices():
-        lib = device.one_driver_env(d.id)["OCL_ICD_FILENAMES"]
-        path = next((m for m in mapped if os.path.basename(m) == lib), None)
-        if "/" not in lib and path is not None:
-            break
-    else:
-        pytest.skip("no driver here is named by a bare soname")
+    d = next(x for x in prcl.devices() if x.default)
+    lib = device.one_driver_env(d.id)["OCL_ICD_FILENAMES"]
+    if "/" in lib:                   # registered by path: its soname is found beside it
+        path, lib = lib, os.path.basename(lib)
+        old = os.environ.get("LD_LIBRARY_PATH", "")
+        monkeypatch.setenv("LD_LIBRARY_PATH", os.path.dirname(path) + (":" + old if old else ""))
+    else:                            # registered by soname: the file this process mapped
+        with open("/proc/self/maps") as f:
+            mapped = [ln.split()[-1] for ln in f if ln.split()[-1].startswith("/")]
+        path = next(m for m in mapped if os.path.basename(m) == lib)
     monkeypatch.setattr(device, "driver_libraries", lambda: [lib, path])
     with pytest.raises(DeviceError, match=f"more than one OpenCL driver library offers device "
                                           f"{d.id} .*{lib}, {path}"):
         device.one_driver_env(d.id)
     monkeypatch.undo()
-    monkeypatch.setenv("OCL_ICD_FILENAMES", f"{path}:{os.path.dirname(path)}/./{lib}")
-    assert [x for x in device.driver_libraries() if x.endswith(lib)] == [path, lib]
+    monkeypatch.setenv("OCL_ICD_FILENAMES", f"{path}:{os.path.dirname(path)}/./{lib}:{lib}")
+    assert [x for x in device.driver_libraries() if x.endswith(lib)][:2] == [path, lib]
 
 
 def test_pick_driver_rules():
