@@ -6,6 +6,14 @@ import click
 import prcl
 
 from . import options
+from .compare import compare
+from .demo import demo
+from .devices import devices
+from .eval import eval_cmd
+from .gt import gt
+from .online import online
+from .optimize import optimize
+from .seqconv import seqconv
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -23,20 +31,8 @@ def cli(ctx, verbose, quiet):
     ctx.obj = options.Context(verbose - quiet)
 
 
-def _register():
-    from .optimize import optimize
-    from .seqconv import seqconv
-    from .eval import eval_cmd
-    from .demo import demo
-    from .devices import devices
-    from .compare import compare
-    from .online import online
-    from .gt import gt
-    for cmd in (optimize, seqconv, eval_cmd, demo, devices, compare, online, gt):
-        cli.add_command(cmd)
-
-
-_register()
+for _command in (optimize, seqconv, eval_cmd, demo, devices, compare, online, gt):
+    cli.add_command(_command)
 
 
 def main(argv=None):

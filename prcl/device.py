@@ -18,10 +18,14 @@ driver of one device (less resident memory; `prcl devices --env ID` prints it fo
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
+import subprocess
+import sys
 import tempfile
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -401,9 +405,8 @@ def driver_libraries() -> list:
                or "/etc/OpenCL/vendors")
     folders = [(Path(vendors), False)]
     try:
-        import pyopencl
-        folders.append((Path(pyopencl.__file__).resolve().parent / ".libs", True))
-    except ImportError:   # pragma: no cover
+        folders.append((Path(_cl().__file__).resolve().parent / ".libs", True))
+    except DeviceError:   # pragma: no cover - pyopencl missing
         pass
     for folder, local in folders:
         try:
@@ -438,10 +441,6 @@ def probe_drivers(libraries=None, timeout: float = 120.0) -> dict:
     """{library: its platforms as _platform_identity lists, or a str saying why the probe
     failed}, each listed by a subprocess (in parallel) under restricted_env(library) on top of
     this process's environment (POCL_DEVICES, CUDA_VISIBLE_DEVICES... apply as here)."""
-    import json
-    import subprocess
-    import sys
-    import time
     libs = driver_libraries() if libraries is None else list(libraries)
     out, procs = {}, {}
     for lib in libs:

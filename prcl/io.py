@@ -12,6 +12,7 @@ Supported outputs: ``.npy`` (the matrix) and ``.npz`` (the matrix ``S`` plus nam
 from __future__ import annotations
 
 import json
+from importlib import resources
 import os
 import tempfile
 import zipfile
@@ -389,8 +390,7 @@ def read_facts(path) -> dict:
 def packaged_data_dir() -> Path:
     """The folder of the packaged real data (prcl/data inside the installed package)."""
     try:
-        from importlib.resources import files
-        p = Path(str(files("prcl.data")))
+        p = Path(str(resources.files("prcl.data")))
         if p.is_dir():
             return p
     except Exception:  # pragma: no cover - fall back to the module path
