@@ -209,7 +209,7 @@ def w_big(M, N, d, iters, method, tol):
     res, setup, per, total = timed_run(
         lambda pr: prcl.optimize_descriptors(X_db, X_q, method=method, max_iter=iters, tol=tol,
                                              progress=pr))
-    tim = desc.last_timings
+    tim = res.timings
     calls = max(1, tim.get("calls", 1))
     reducer = sum(v for k, v in tim.items() if k != "calls") / calls
     return {"s_per_iter": float(np.median(per)), "reducer_s": reducer,
@@ -235,24 +235,29 @@ def w_dense_peer(M, N, d, iters, method):
 def _run_profiled(X_db, X_q, method, max_iter, tol, accelerate, variant=None):
     """One optimize_descriptors run with per-iteration wall / CPU stamps and the phase timings."""
     import prcl
+    from prcl.device import get_handle
     from prcl.icm import descriptors as desc
+    from prcl.icm.loop import run_stepper
     variant = variant or {}
-    desc.LAYOUT = variant.get("layout", "panel")
-    desc.SQUARE = variant.get("square", "opencl")
-    desc._stepper_class().vec = variant.get("vec", 16)
     marks, first = [], {}
+    t0, c0 = time.perf_counter(), cpu_seconds()
+    # optimize_descriptors' run, with the stepper's layout / square / width options
+    h = get_handle(None)
+    params = prcl.Params(method=method, max_iter=max_iter, tol=tol, accelerate=accelerate)
+    A, B = desc._normalized_pair(X_db, X_q)
+    st = desc.descriptor_stepper(h, A, B, params, layout=variant.get("layout", "panel"),
+                                 square=variant.get("square", "opencl"), cols=variant.get("vec", 16))
+    del A, B
 
     def progress(it, delta, w):
         marks.append((time.perf_counter(), cpu_seconds(), delta))
         if it == 1:                    # the phases after the first iteration (page faults, builds)
-            first.update(desc.last_timings)
-    t0, c0 = time.perf_counter(), cpu_seconds()
-    res = prcl.optimize_descriptors(X_db, X_q, method=method, max_iter=max_iter, tol=tol,
-                                    accelerate=accelerate, progress=progress)
+            first.update(st.timings)
+    res = run_stepper(st, params, progress, "opencl", h.description, t0)
     t1, c1 = time.perf_counter(), cpu_seconds()
     walls = np.diff([t0] + [m[0] for m in marks])
     cpus = np.diff([c0] + [m[1] for m in marks])
-    tim = dict(desc.last_timings)
+    tim = dict(res.timings)
     calls = tim.pop("calls", 1)
     if calls > 1:
         tim = {k: v - first.get(k, 0.0) for k, v in tim.items()}

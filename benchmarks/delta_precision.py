@@ -21,6 +21,7 @@ import numpy as np
 sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 from prcl import baselines, reference  # noqa: E402
+from prcl.io import packaged_path  # noqa: E402
 
 
 def unit(X):
@@ -28,7 +29,7 @@ def unit(X):
 
 
 def cases():
-    z = np.load(Path(reference.__file__).parent / "data" / "nordland357_spring__winter.npz")
+    z = np.load(packaged_path("nordland357_spring__winter"))
     D_db, D_q = unit(z["D_db"].astype(np.float64)), unit(z["D_q"].astype(np.float64))
     for off in (0, 1, 10):
         yield f"nordland + {off}", D_db + off, D_q + off

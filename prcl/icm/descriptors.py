@@ -289,10 +289,12 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
     return run_stepper(stepper, params, progress, "opencl", handle.description, t0)
 
 
-def descriptor_stepper(handle, A, B, params, layout: str = "panel", square: str = "opencl"):
+def descriptor_stepper(handle, A, B, params, layout: str = "panel", square: str = "opencl",
+                       cols: int | None = None):
     """The device state of a descriptor-mode run on row-normalised descriptors A (M x d), B
     (N x d): LowRankStepper ("panel", optimize_descriptors) or the dense path's stepper on a
-    LowRankReducer ("blocks", kept for comparison); square: LowRankReducer's option."""
+    LowRankReducer ("blocks", kept for comparison); square: LowRankReducer's option; cols:
+    the update kernel's nodes per work-item (default: the stepper's)."""
     if layout not in LAYOUTS:
         raise InputError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     M, N = A.shape[0], B.shape[0]
@@ -313,11 +315,11 @@ def descriptor_stepper(handle, A, B, params, layout: str = "panel", square: str 
         if layout == "blocks":
             return make_stepper(handle, shat, lambda: LowRankReducer(handle, db, q, params,
                                                                      square=square),
-                                params, shape=(M, N))
+                                params, shape=(M, N), cols=cols)
         reducer = LowRankReducer(handle, db, q, params, fused=True, shat_factor=factor,
                                  square=square)
         try:
-            return LowRankStepper(handle, reducer, params, shat=shat)
+            return LowRankStepper(handle, reducer, params, shat=shat, cols=cols)
         except BaseException:
             reducer.release()
             raise

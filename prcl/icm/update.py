@@ -188,7 +188,7 @@ class LowRankStepper(OpenCLStepper):
     #: consecutive nodes per work-item of the update kernel on CPU devices
     vec = 16
 
-    def __init__(self, handle, reducer, params, shat=None):
+    def __init__(self, handle, reducer, params, shat=None, cols=None):
         cl = handle.cl
         self.h, self.params, self.reducer = handle, params, reducer
         self.P = self.S = self.den = self.delta_bits = self.shat = self.H = None
@@ -208,7 +208,7 @@ class LowRankStepper(OpenCLStepper):
                 padded = np.zeros(v.size + SLACK_FLOATS, dtype=np.float32)
                 padded[:v.size] = v
                 self.vecs.append(cl.Buffer(handle.context, ro, hostbuf=padded))
-            self.cols = self.vec if handle.is_cpu else 1
+            self.cols = (self.vec if handle.is_cpu else 1) if cols is None else cols
             defines = update_defines(params, self.cols, PRCL_HAS_SUMS=1,
                                      PRCL_LOWRANK=2 if params.method == "mul" else 1,
                                      PRCL_LOWRANK_SHAT=int(shat is not None))
@@ -290,10 +290,10 @@ class LowRankStepper(OpenCLStepper):
         self.vecs = []
 
 
-def make_stepper(handle, S_hat, make_reducer, params, shape=None) -> "OpenCLStepper":
+def make_stepper(handle, S_hat, make_reducer, params, shape=None, cols=None) -> "OpenCLStepper":
     reducer = make_reducer()
     try:
-        return OpenCLStepper(handle, S_hat, reducer, params, shape=shape)
+        return OpenCLStepper(handle, S_hat, reducer, params, shape=shape, cols=cols)
     except BaseException:
         reducer.release()
         raise
