@@ -156,3 +156,11 @@ def enhance_buffer(h, X, M: int, N: int, enhance: str, L: int = 11, causal: bool
 
 def _check_memory(h, M, N):
     check_memory(h, M, N, 0)
+
+
+def device_input(S, device, lo: float, scale: float):
+    """(handle, norm(S) as a new device matrix) for a baseline on S: the device resolved, the
+    memory checked, S uploaded (upload_normalized)."""
+    h = _handle(device)
+    _check_memory(h, *S.shape)
+    return h, upload_normalized(h, S, lo, scale)

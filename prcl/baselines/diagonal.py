@@ -7,7 +7,7 @@ import numpy as np
 from ..params import _count
 from ..reference import baselines as reference
 from ..validate import as_matrix, check_backend, normalization
-from .contrast import _check_memory, _handle, new_matrix, read_matrix, seq_affine, upload_normalized
+from .contrast import device_input, new_matrix, read_matrix, seq_affine
 
 
 #: The Diagonal baseline's single slope, in tenths (v = 1.0).
@@ -23,10 +23,8 @@ def diagonal(S, L: int = 11, device=None, backend: str = "opencl") -> np.ndarray
     lo, scale = normalization(S, "S", True, purpose="Diagonal")
     if backend == "numpy":
         return reference.diagonal(S, L).astype(np.float32)
-    h = _handle(device)
     M, N = S.shape
-    _check_memory(h, M, N)
-    X = upload_normalized(h, S, lo, scale)
+    h, X = device_input(S, device, lo, scale)
     out = None
     try:
         out = new_matrix(h, M, N)

@@ -7,7 +7,7 @@ import numpy as np
 from ..params import SEQSLAM_R, _count, _seq_length
 from ..reference import baselines as reference
 from ..validate import as_matrix, check_backend, min_max_finite, normalization
-from .contrast import _check_memory, _handle, minmax, read_matrix, seq_affine, upload_normalized, zscore
+from .contrast import device_input, minmax, read_matrix, seq_affine, zscore
 
 
 KERNEL_FILE = "baselines.cl"
@@ -39,10 +39,8 @@ def seqslam(S, L: int = 11, R: int = SEQSLAM_R, causal: bool = False, device=Non
     lo, scale = normalization(S, "S", True, purpose="SeqSLAM (D = 1 - norm(S))")
     if backend == "numpy":
         return reference.seqslam(S, L, R, causal).astype(np.float32)
-    h = _handle(device)
     M, N = S.shape
-    _check_memory(h, M, N)
-    X = upload_normalized(h, S, lo, scale)
+    h, X = device_input(S, device, lo, scale)
     Z = None
     try:
         Z = zscore(h, X, M, N, R)
