@@ -28,11 +28,16 @@ from prcl.eval.plots import plot_pr_curves
 from prcl.validate import as_matrix, min_max_finite
 
 from . import options
-from .eval import check_shapes, evaluate
+from .eval import check_shapes, evaluate, position_gt_opts, recall_meaning, recall_opts
 
 METRICS = ("AP", "R@100P", "R@1")
 METRIC_TITLES = {"AP": "average precision (multi-match, the authors' createPR)",
                  "R@100P": "recall at 100 % precision", "R@1": "single-best-match recall@1"}
+
+
+def metric_names(recall_at=(1,)) -> tuple:
+    """AP, R@100P and one R@K per K: the tables' metrics."""
+    return ("AP", "R@100P") + tuple(f"R@{k}" for k in recall_at)
 DATASET_EXTENSIONS = (".npz", ".mat")
 
 
@@ -132,9 +137,10 @@ def _check_matrix(A, lab):
     return A
 
 
-def load_dataset(path, name=None) -> Dataset:
+def load_dataset(path, name=None, gt=None) -> Dataset:
     """A dataset file (.npz / .mat): S and GThard (+ GTsoft, S_db, S_q, D_db, D_q), checked up
-    front (shapes, values); InputError naming the file otherwise."""
+    front (shapes, values); InputError naming the file otherwise. gt: (GThard, GTsoft, label)
+    from elsewhere (positions), used instead of the file's (which then needs none)."""
     path = str(path)
     ext = Path(path).suffix.lower()
     if ext not in DATASET_EXTENSIONS:
@@ -142,17 +148,21 @@ def load_dataset(path, name=None) -> Dataset:
                          f"(got {ext or 'no extension'})")
     with io.open_bundle(path) as bundle:          # every array is read before it closes
         keys = list(bundle)
-        for k in ("S", "GThard"):
+        for k in ("S",) if gt is not None else ("S", "GThard"):
             if k not in bundle:
                 raise InputError(f"{path}: no array named {k!r} (keys present: "
                                  f"{', '.join(sorted(keys)) or 'none'}); a dataset needs S and GThard")
         arrays = {k: bundle[k] for k in ("S", "S_db", "S_q", "D_db", "D_q") if k in bundle}
     S = _check_matrix(arrays["S"], io.label(path, "S"))
-    GThard, GTsoft = io.load_ground_truth(path)
+    if gt is not None:
+        GThard, GTsoft, gt_label = gt
+    else:
+        GThard, GTsoft = io.load_ground_truth(path)
+        gt_label = io.label(path, "GThard")
     M, N = S.shape
-    check_shapes(S, io.label(path, "S"), GThard, io.label(path, "GThard"))
+    check_shapes(S, io.label(path, "S"), GThard, gt_label)
     if not GThard.any():
-        raise InputError(f"{io.label(path, 'GThard')}: has no true match (precision and recall "
+        raise InputError(f"{gt_label}: has no true match (precision and recall "
                          "are undefined)")
     d = Dataset(name or Path(path).stem, path, S, GThard, GTsoft)
     d.labels = {"S": io.label(path, "S")}
@@ -245,25 +255,25 @@ def _cells(methods, vals: dict) -> list:
     return out
 
 
-def averages(datasets, methods, results) -> dict:
+def averages(datasets, methods, results, names=METRICS) -> dict:
     out = {}
     for m in methods:
         rows = [results[d.name][m] for d in datasets if m in results[d.name]]
         if rows:
-            out[m] = {k: float(np.mean([r[k] for r in rows])) for k in METRICS}
+            out[m] = {k: float(np.mean([r[k] for r in rows])) for k in names}
             out[m]["datasets"] = len(rows)
     return out
 
 
-def csv_text(datasets, methods, results) -> str:
+def csv_text(datasets, methods, results, names=METRICS) -> str:
     buf = _io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["dataset", "method"] + list(METRICS) + ["seconds"])
+    w.writerow(["dataset", "method"] + list(names) + ["seconds"])
     for d in datasets:
         for m in methods:
             r = results[d.name].get(m)
             if r is not None:
-                w.writerow([d.name, m] + [f"{r[k]:.6f}" for k in METRICS] + [f"{r['seconds']:.4f}"])
+                w.writerow([d.name, m] + [f"{r[k]:.6f}" for k in names] + [f"{r['seconds']:.4f}"])
     return buf.getvalue()
 
 
@@ -282,10 +292,13 @@ def csv_text(datasets, methods, results) -> str:
               help="Also write dataset,method,AP,R@100P,R@1,seconds to FILE (atomically).")
 @click.option("--plot", "plot_dir", metavar="DIR", default=None, type=click.Path(file_okay=False),
               help="Write one precision-recall PNG per dataset into DIR (needs matplotlib).")
+@recall_opts(default="1")
+@position_gt_opts
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
-def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
+def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, recall_over, positions,
+            device):
     """Run the methods on every dataset DATA (.npz / .mat with S, GThard, optional GTsoft,
     S_db, S_q, descriptors D_db / D_q) and print AP, R@100P and R@1 tables: rows are
     datasets, columns methods, '*' the best of a row, and (with two or more datasets) the
@@ -302,13 +315,22 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
       icm-*+contrast    ICM with seq on, on SeqSLAM's contrast-enhanced S
       icm-min/seqslam   ICM min with seq off, on SeqSLAM's output
 
+    --recall-at 1,5,10 adds an R@K table per K; --recall-over says what R@K divides by
+    (the queries with a true match, or all). With --db-pos / --q-pos (one DATA file, which
+    then needs only S) the ground truth comes from positions, as in prcl eval.
+
     \b
     Examples:
       prcl compare --packaged
       prcl compare data.npz --methods raw,seqslam,icm-min --csv table.csv
+      prcl compare S.npz --db-pos DB.csv --q-pos Q.csv --recall-at 1,5 --recall-over all
     """
     if not data and not packaged:
         raise click.UsageError("give dataset files (DATA...) or --packaged")
+    if positions.given and (len(data) != 1 or packaged):
+        raise click.UsageError("--db-pos/--q-pos give the ground truth of one dataset: give "
+                               "exactly one DATA file (and no --packaged)")
+    names_m = metric_names(recall_at)
     plot_path = options.plot_dir(plot_dir) if plot_dir is not None else None
     handle = options.resolve_device(device)
     paths = [str(p) for p in data]
@@ -317,7 +339,10 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
         for n in io.packaged_datasets():
             paths.append(str(io.packaged_path(n)))
             names.append(n)
-    datasets = [load_dataset(p, n) for p, n in zip(paths, names)]     # every file checked first
+    gt = None
+    if positions.given:
+        gt = (*positions.load(), positions.label)
+    datasets = [load_dataset(p, n, gt) for p, n in zip(paths, names)]     # every file checked first
 
     results, notes, curves = {}, [], {}
     status = StatusLine()
@@ -349,7 +374,7 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
                     notes.append(f"{m} failed on {d.name}: {what or type(e).__name__}")
                     continue
                 seconds = time.perf_counter() - t0
-                row = evaluate(out, d.GThard, d.GTsoft, ks=(1,))
+                row = evaluate(out, d.GThard, d.GTsoft, ks=recall_at, over=recall_over)
                 row.update(seconds=seconds, **extra)
                 results[d.name][m] = row
                 if plot_path is not None:
@@ -363,24 +388,28 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, device):
             "device": handle.description, "methods": methods,
             "datasets": [{"name": d.name, "path": d.path, "M": d.shape[0], "N": d.shape[1],
                           "results": results[d.name]} for d in datasets],
-            "average": averages(datasets, methods, results), "notes": notes}, indent=2))
+            "average": averages(datasets, methods, results, names_m), "notes": notes,
+            "recall_over": recall_over}, indent=2))
     else:
-        for i, metric in enumerate(METRICS):
+        for i, metric in enumerate(names_m):
             if i:
                 click.echo("")
             click.echo(metric_table(metric, datasets, methods, results))
         click.echo("")
         for line in notes:
             click.echo(f"note: {line}")
-        avg = averages(datasets, methods, results)
+        avg = averages(datasets, methods, results, names_m)
         partial = [m for m, a in avg.items() if a["datasets"] < len(datasets)]
         if partial and len(datasets) > 1:
             click.echo(f"note: the average of {', '.join(partial)} is over the datasets it ran on")
         click.echo("*: best of the row. " + "; ".join(f"{k}: {METRIC_TITLES[k]}" for k in METRICS[:2])
                    + ";\n" + f"R@1: {METRIC_TITLES['R@1']}. Methods: prcl compare --help.")
+        if recall_at != (1,) or recall_over != "matched":
+            for d in datasets:
+                click.echo(f"{d.name}: " + recall_meaning(recall_over, d.GThard))
         click.echo(f"device: {handle.description}")
     if csv_path is not None:
-        text = csv_text(datasets, methods, results)
+        text = csv_text(datasets, methods, results, names_m)
         io.write_atomic(csv_path, lambda f: f.write(text.encode()))
         options.info(f"wrote {csv_path}")
     if plot_path is not None:

@@ -4,20 +4,96 @@ from __future__ import annotations
 import click
 
 import prcl
-from prcl import io
+from prcl import io, pairs
 from prcl.errors import InputError
+from prcl.eval.ground_truth import load_ground_truth
 
 from . import options
+
+
+def _named(path, what):
+    return f"{path}: {what}" if path else what
+
+
+class Retrieval:
+    """--pairs / --matches / --top / --gt: each query's top-K database images after the run."""
+
+    def __init__(self, pairs, matches, top, gt):
+        self.pairs, self.matches, self.top, self.gt = pairs, matches, top, gt
+
+    @classmethod
+    def checked(cls, pairs, matches, top, gt) -> "Retrieval":
+        if pairs is None and matches is None:
+            if top is not None:
+                raise click.UsageError("--top goes with --pairs or --matches")
+            if gt is not None:
+                raise click.UsageError("--gt goes with --matches (its correct column)")
+        return cls(pairs, matches, 20 if top is None else top, gt)
+
+    @property
+    def wanted(self) -> bool:
+        return self.pairs is not None or self.matches is not None
+
+    def prepare(self, problem, spec):
+        """Names and ground truth, checked before the run: (db names, query names, GThard)."""
+        M, N = problem.shape
+        if M is None or N is None:            # S is not a matrix: the run says so
+            return None, None, None
+        db_names, q_names = problem.names
+        strict = self.pairs is not None       # a pairs line is split at whitespace
+        db_names = pairs.check_names(db_names, M, _named(spec.db_names or spec.db_desc, "database names"),
+                                     for_pairs=strict)
+        q_names = pairs.check_names(q_names, N, _named(spec.q_names or spec.q_desc, "query names"),
+                                    for_pairs=strict)
+        GThard = None
+        if self.matches is not None:
+            if self.gt is not None:
+                GThard, _ = load_ground_truth(self.gt)
+                label = str(self.gt)
+            elif problem.has_gt:
+                GThard, _ = io.load_ground_truth(spec.input)
+                label = io.label(spec.input, "GThard")
+            if GThard is not None and tuple(GThard.shape) != (M, N):
+                raise InputError(f"{label}: the ground truth is {GThard.shape[0]} x {GThard.shape[1]} "
+                                 f"but S is {M} x {N}")
+        return db_names, q_names, GThard
+
+    def write(self, S, db_names, q_names, GThard):
+        if self.pairs is not None:
+            pairs.write_pairs(self.pairs, S, self.top, db_names, q_names)
+            options.info(f"{self.pairs}: the {self.top} best database images of each of the "
+                         f"{S.shape[1]} queries (query_name db_name)")
+        if self.matches is not None:
+            pairs.write_matches(self.matches, S, self.top, db_names, q_names, GThard)
+            options.info(f"{self.matches}: query,rank,database,score"
+                         + (",correct" if GThard is not None else "") + f" (top {self.top})")
+
+
+retrieval_opts = options.option_group("retrieval", [
+    click.option("--pairs", metavar="TXT", default=None, callback=options.check_output_callback((".txt",)),
+                 help="Also write each query's --top best database images after the optimisation as "
+                      "hloc's pairs file (query_name db_name per line, best first; names from HDF5 "
+                      "descriptors or --db-names / --q-names, else the indices)."),
+    click.option("--matches", metavar="CSV", default=None, callback=options.check_output_callback((".csv",)),
+                 help="Also write them as a CSV: query,rank,database,score, and correct (1/0) where "
+                      "there is ground truth (--gt, or GThard carried by an .npz/.mat INPUT)."),
+    click.option("--top", type=click.IntRange(min=1), default=None, metavar="K",
+                 help="How many database images per query for --pairs / --matches. [default: 20]"),
+    click.option("--gt", metavar="FILE", type=click.Path(exists=True, dir_okay=False), default=None,
+                 help="Ground truth for --matches' correct column (.npz from prcl gt, or GThard "
+                      "as prcl eval reads it)."),
+], Retrieval.checked)
 
 
 @click.command(short_help="Optimise a similarity matrix with ICM.")
 @options.problem_opts()
 @options.output_opt()
 @options.params_opts
+@retrieval_opts
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
-def optimize(problem, output, params, device):
+def optimize(problem, output, params, retrieval, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -28,10 +104,14 @@ def optimize(problem, output, params, device):
       prcl optimize S.npy --db S_db.npy --q S_q.npy -o S_opt.npy
       prcl optimize data.npz --method min -o result.npz
       prcl optimize --db-desc D_db.npy --q-desc D_q.npy -o S_opt.npz
+      prcl optimize --db-desc feats.h5 --db-prefix db/ --q-desc feats.h5 --q-prefix query/ \\
+          -o S_opt.npz --pairs pairs.txt --top 20
     """
     handle = options.resolve_device(device)
     descriptors = problem.descriptors
-    problem = problem.load()
+    spec, problem = problem, problem.load()
+    if retrieval.wanted:
+        db_names, q_names, GThard = retrieval.prepare(problem, spec)
     call = prcl.optimize_descriptors if descriptors else prcl.optimize
     run = lambda progress: call(**problem.inputs, params=params, device=handle.device,  # noqa: E731
                                 progress=progress)
@@ -55,3 +135,5 @@ def optimize(problem, output, params, device):
     options.info(f"{output}: {M} x {N}, {result.iterations} iterations, {state}, "
                  f"w_seq {result.w_seq:g}, {result.backoffs} backoff{'s' if result.backoffs != 1 else ''}, "
                  f"{result.seconds:.2f} s on {result.device}")
+    if retrieval.wanted:
+        retrieval.write(result.S, db_names, q_names, GThard)

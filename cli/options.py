@@ -18,7 +18,9 @@ import numpy as np
 import prcl
 from prcl import io
 from prcl.device import get_handle
-from prcl.errors import PrclError
+from prcl.errors import InputError, PrclError
+from prcl.hdf5 import GLOBAL_DESCRIPTOR, read_descriptors
+from prcl.pairs import read_names
 from prcl.eval.plots import require_matplotlib
 from prcl.io import check_output
 
@@ -386,21 +388,46 @@ def problem_opts(q_desc_help="Query descriptors (N x d) instead of INPUT; needs 
                      help="Database descriptors (M x d) instead of INPUT; needs --q-desc."),
         click.option("--q-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
                      help=q_desc_help),
+        click.option("--db-prefix", metavar="PREFIX", default=None,
+                     help="HDF5 --db-desc (hloc's layout: one group per image, dataset "
+                          "global_descriptor): the images whose name starts with PREFIX (e.g. db/), "
+                          "sorted by name."),
+        click.option("--q-prefix", metavar="PREFIX", default=None,
+                     help="HDF5 --q-desc: the images whose name starts with PREFIX (e.g. query/)."),
+        click.option("--db-names", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                     help="List file of database image names, one a line: with an HDF5 --db-desc "
+                          "the images and their order; otherwise the names of S's rows (for "
+                          "--pairs / --matches)."),
+        click.option("--q-names", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
+                     help="List file of query image names (as --db-names, for S's columns)."),
     ], ProblemSpec.checked)
 
 
-class ProblemSpec:
-    """What problem_opts named: INPUT (+ --db / --q / keys) or --db-desc / --q-desc."""
+#: Descriptor files read as HDF5 (prcl.hdf5, hloc's layout).
+HDF5_EXTENSIONS = (".h5", ".hdf5")
 
-    def __init__(self, input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc):
+
+def is_hdf5(path) -> bool:
+    return path is not None and Path(path).suffix.lower() in HDF5_EXTENSIONS
+
+
+class ProblemSpec:
+    """What problem_opts named: INPUT (+ --db / --q / keys) or --db-desc / --q-desc (+ HDF5
+    prefixes), and the image names (--db-names / --q-names)."""
+
+    def __init__(self, input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc,
+                 db_prefix=None, q_prefix=None, db_names=None, q_names=None):
         self.input, self.db, self.q, self.key, self.db_key, self.q_key = input, db, q, key, db_key, q_key
         self.no_db, self.no_q, self.db_desc, self.q_desc = no_db, no_q, db_desc, q_desc
+        self.db_prefix, self.q_prefix, self.db_names, self.q_names = db_prefix, q_prefix, db_names, q_names
 
     @classmethod
     def checked(cls, **values) -> "ProblemSpec":
         spec = cls(**values)
         check_problem(spec.input, spec.db, spec.q, spec.key, spec.no_db, spec.no_q, spec.db_desc,
                       spec.q_desc)
+        check_names_usage(spec.db_desc, spec.db_prefix, spec.db_names, "--db")
+        check_names_usage(spec.q_desc, spec.q_prefix, spec.q_names, "--q")
         return spec
 
     @property
@@ -409,7 +436,17 @@ class ProblemSpec:
 
     def load(self) -> "Problem":
         return load_problem(self.input, self.db, self.q, self.key, self.db_key, self.q_key,
-                            self.no_db, self.no_q, self.db_desc, self.q_desc)
+                            self.no_db, self.no_q, self.db_desc, self.q_desc, self.db_prefix,
+                            self.q_prefix, self.db_names, self.q_names)
+
+
+def check_names_usage(desc, prefix, names, side):
+    """--db-prefix needs an HDF5 --db-desc, and goes without --db-names (likewise --q-)."""
+    if prefix is not None and not is_hdf5(desc):
+        raise click.UsageError(f"{side}-prefix picks images of an HDF5 {side}-desc "
+                               f"({', '.join(HDF5_EXTENSIONS)})")
+    if prefix is not None and names is not None:
+        raise click.UsageError(f"give either {side}-prefix or {side}-names, not both")
 
 
 #: --method, --no-seq, the five weights, --L, --seq-target, --no-normalize: the factors
@@ -475,8 +512,9 @@ class Problem:
     (the facts' source_* entries), ``shape`` (M, N as far as known) and ``has_gt`` (the
     INPUT bundle carries GThard)."""
 
-    def __init__(self, inputs, files, sources, shape, has_gt=False):
+    def __init__(self, inputs, files, sources, shape, has_gt=False, names=(None, None)):
         self.inputs, self.files, self.sources, self.shape, self.has_gt = inputs, files, sources, shape, has_gt
+        self.names = names              # (database names, query names): lists of str, or None
 
     @property
     def descriptors(self) -> bool:
@@ -516,14 +554,36 @@ def check_problem(input, db, q, key, no_db, no_q, db_desc, q_desc):
         raise click.UsageError("--q and --no-q contradict each other")
 
 
-def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc) -> Problem:
+def _descriptors(path, key, prefix, names_file, default_keys, hint):
+    """(X, label, names) of --db-desc / --q-desc: HDF5 in hloc's layout (prcl.hdf5; names
+    from the file), else an array file (names from the list file, if any)."""
+    if is_hdf5(path):
+        with reported_warnings():
+            X, names = read_descriptors(path, prefix or "", names_file, key or GLOBAL_DESCRIPTOR)
+        return X, (f"{path}[{prefix}]" if prefix else str(path)), names
+    X, lab = io.load_array(path, key, default_keys, hint)
+    return X, lab, (read_names(names_file) if names_file is not None else None)
+
+
+def _check_count(names, count, names_file, what):
+    if names is not None and count is not None and len(names) != count:
+        raise InputError(f"{names_file}: {len(names)} names for {count} {what}")
+    return names
+
+
+def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc, db_prefix=None,
+                 q_prefix=None, db_names=None, q_names=None) -> Problem:
     """Read the arrays that problem_opts name (checked by check_problem; an .npz / .mat INPUT
-    opened once)."""
+    opened once) and the image names (HDF5 descriptors, or --db-names / --q-names)."""
     if db_desc is not None:
-        X_db, lab_db = io.load_array(db_desc, db_key, ("D_db", "X_db"), "--db-key")
-        X_q, lab_q = io.load_array(q_desc, q_key, ("D_q", "X_q"), "--q-key")
+        X_db, lab_db, n_db = _descriptors(db_desc, db_key, db_prefix, db_names, ("D_db", "X_db"),
+                                          "--db-key")
+        X_q, lab_q, n_q = _descriptors(q_desc, q_key, q_prefix, q_names, ("D_q", "X_q"), "--q-key")
+        shape = (_rows(X_db), _rows(X_q))
+        names = (_check_count(n_db, shape[0], db_names, "database descriptors (rows of --db-desc)"),
+                 _check_count(n_q, shape[1], q_names, "query descriptors (rows of --q-desc)"))
         return Problem(dict(X_db=X_db, X_q=X_q), {"X_db": lab_db, "X_q": lab_q, "S": f"{lab_db} x {lab_q}"},
-                       {"db_desc": lab_db, "q_desc": lab_q}, (_rows(X_db), _rows(X_q)))
+                       {"db_desc": lab_db, "q_desc": lab_q}, shape, names=names)
     bundle = io.open_bundle(input)              # .npz / .mat: opened once, arrays read once
     if bundle is not None:
         S, lab_s = io.pick_array(bundle, input, key, ("S",), "--key")
@@ -539,8 +599,12 @@ def load_problem(input, db, q, key, db_key, q_key, no_db, no_q, db_desc, q_desc)
     shape = tuple(int(x) for x in np.shape(S)) if np.ndim(S) == 2 else (None, None)
     info(f"S: {lab_s}" + (f", S_db: {lab_db}" if lab_db else ", no S_db")
          + (f", S_q: {lab_q}" if lab_q else ", no S_q"), level=1)
+    names = (_check_count(read_names(db_names) if db_names else None, shape[0], db_names,
+                          f"database images (rows of {lab_s})"),
+             _check_count(read_names(q_names) if q_names else None, shape[1], q_names,
+                          f"query images (columns of {lab_s})"))
     return Problem(dict(S=S, S_db=S_db, S_q=S_q), {"S": lab_s, "S_db": lab_db, "S_q": lab_q},
-                   {"input": lab_s, "db": lab_db or "", "q": lab_q or ""}, shape, has_gt)
+                   {"input": lab_s, "db": lab_db or "", "q": lab_q or ""}, shape, has_gt, names)
 
 
 def result_facts(result, sources: dict) -> dict:
