@@ -36,5 +36,9 @@ from ..validate import BACKENDS
 from .delta import delta, delta_descriptors, delta_rows, delta_sq_norms
 from .diagonal import DIAGONAL_SLOPES, diagonal
 from .seqslam import seqslam
+from .able import able
+from .opr import OPR, opr
+from .vpr import VPR, vpr
 
-__all__ = ["seqslam", "delta", "delta_descriptors", "diagonal", "SEQSLAM_R", "BACKENDS"]
+__all__ = ["seqslam", "delta", "delta_descriptors", "diagonal", "SEQSLAM_R", "BACKENDS",
+           "able", "opr", "OPR", "vpr", "VPR"]
