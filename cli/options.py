@@ -379,13 +379,15 @@ def problem_opts(q_desc_help="Query descriptors (N x d) instead of INPUT; needs 
                      help="Intra-query similarities S_q (N x N). Default: S_q of an .npz/.mat INPUT."),
         key_opt,
         click.option("--db-key", metavar="NAME", default=None,
-                     help="Array in an .npz/.mat --db or --db-desc (default: S_db, resp. D_db / X_db)."),
+                     help="Array in an .npz/.mat --db or --db-desc (default: S_db, resp. D_db / X_db); "
+                          "in an HDF5 --db-desc the dataset of each image (default: global_descriptor)."),
         click.option("--q-key", metavar="NAME", default=None,
                      help="Array in an .npz/.mat --q or --q-desc (default: S_q, resp. D_q / X_q)."),
         click.option("--no-db", is_flag=True, help="Ignore an S_db carried by INPUT (no database factors)."),
         click.option("--no-q", is_flag=True, help="Ignore an S_q carried by INPUT (no query factors)."),
         click.option("--db-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
-                     help="Database descriptors (M x d) instead of INPUT; needs --q-desc."),
+                     help="Database descriptors (M x d) instead of INPUT; needs --q-desc. An .h5 / "
+                          ".hdf5 file is read in hloc's layout (see --db-prefix, --db-names)."),
         click.option("--q-desc", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
                      help=q_desc_help),
         click.option("--db-prefix", metavar="PREFIX", default=None,
