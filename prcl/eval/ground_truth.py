@@ -425,8 +425,9 @@ def _frames(M, N, K, offset, sparse):
     counts = np.maximum(hi - lo, 0)
     if sparse:
         indptr = np.concatenate([[0], np.cumsum(counts)])
-        indices = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi) if b > a]
-                                 or [np.zeros(0, np.int64)])
+        # row i's columns lo_i .. hi_i - 1, all rows at once: position in the row + lo_i
+        indices = (np.arange(indptr[-1], dtype=np.int64) - np.repeat(indptr[:-1], counts)
+                   + np.repeat(lo, counts))
         return scipy.sparse.csr_matrix((np.ones(len(indices), dtype=bool), indices, indptr),
                                        shape=(M, N))
     i = np.arange(M)[:, None]
