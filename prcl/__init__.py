@@ -11,8 +11,9 @@ from .icm import Result, optimize, optimize_descriptors, seqconv
 from .online import Online, OnlineResult, online_replay
 from . import baselines
 from .eval import metrics
+from .eval.sparse import SparseResult
 
 __version__ = "0.1.0"
 
-__all__ = ["Params", "optimize", "optimize_descriptors", "seqconv", "Online", "OnlineResult", "online_replay", "devices", "metrics", "Result", "PrclError", "InputError",
+__all__ = ["Params", "optimize", "optimize_descriptors", "seqconv", "Online", "OnlineResult", "online_replay", "devices", "metrics", "Result", "SparseResult", "PrclError", "InputError",
            "DeviceError", "BuildError", "DeviceMemoryError", "DivergenceError", "__version__"]

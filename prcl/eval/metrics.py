@@ -10,6 +10,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..validate import as_ground_truth, as_matrix, min_max_finite
+from . import sparse
 
 
 N_THRESHOLDS = 100
@@ -37,7 +38,10 @@ def pr_curve(S, GThard, GTsoft=None, n_thresh: int = N_THRESHOLDS):
 
     Returns (precision, recall), numpy arrays of length n_thresh + 1 starting at (R=0, P=1),
     for the thresholds linspace(max S, min S, n_thresh), each counting S >= t.
+    A sparse S (prcl.SparseResult, scipy.sparse): SPEC 9's rule (prcl.eval.sparse.pr_curve).
     """
+    if sparse.is_sparse(S):
+        return sparse.pr_curve(S, GThard, GTsoft, n_thresh)
     S, GT, GTsoft = _check(S, GThard, GTsoft)
     S = _masked(S, GT, GTsoft)
     precision, recall = [1.0], [0.0]
@@ -85,6 +89,8 @@ def recall_at_k(S, GThard, k: int = 1, GTsoft=None, over: str = "matched") -> fl
         raise InputError(f"k must be a positive integer, got {k!r}")
     if over not in RECALL_OVER:
         raise InputError(f"over must be one of {', '.join(RECALL_OVER)}, got {over!r}")
+    if sparse.is_sparse(S):     # SPEC 9: only stored entries are retrieved
+        return sparse.recall_at_k(S, GThard, k, GTsoft, over)
     S, GT, GTsoft = _check(S, GThard, GTsoft)
     S = _masked(S, GT, GTsoft)
     cols = GT.any(axis=0)

@@ -17,13 +17,14 @@ from ..reference import icm as reference
 from ..reference.baselines import enhanced
 from ..validate import (AsymmetryWarning, check_backend, check_inputs, min_max_finite,
                         normalization, warn_if_asymmetric)
+from .candidates import optimize_candidates
 from .loop import Result, run_stepper
 from .reduce import PATHS, DenseReducer
 from .update import OpenCLStepper
 
 
 def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="opencl",
-             device=None, progress=None, path=None, **overrides) -> Result:
+             device=None, progress=None, path=None, candidates=None, **overrides) -> Result:
     """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
 
     S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
@@ -37,8 +38,14 @@ def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="o
     (``PRCL_REDUCE_PATH``, else blas for `mul` on CPU devices, opencl otherwise: what measured
     faster). ``accelerate=True``: Chebyshev-accelerated iterates (prcl/icm/accelerate.py), SPEC
     4's stopping rule and fixed point, fewer iterations (one more M x N buffer on the device).
+    ``candidates``: candidate ICM (SPEC 9; prcl/icm/candidates.py): a count K (True: the
+    default K), or an N x K' integer array of database rows per query (-1 for none); returns a
+    :class:`prcl.SparseResult` and never forms an M x N buffer.
     """
     params = resolve(params, overrides)
+    if candidates is not None:
+        return optimize_candidates(S, S_db, S_q, candidates, params, backend=backend,
+                                   device=device, progress=progress)
     check_backend(backend, progress)
     if path is not None and path not in PATHS:
         raise InputError(f"path must be one of {', '.join(PATHS)} or None, got {path!r}")

@@ -40,6 +40,7 @@ from ..errors import DeviceMemoryError, InputError
 from ..memory import SLACK_FLOATS, available_host_memory, check_memory, device_matrix
 from ..params import Params, resolve
 from ..validate import as_matrix, check_backend, fill_normalized, min_max_finite, normalization
+from .candidates import optimize_descriptors_candidates
 from .dense import optimize
 from .loop import run_stepper
 from .lowrank import LowRankReducer
@@ -260,7 +261,8 @@ def _check_memory(handle, M, N, d, method, accelerate=False, stored_shat=False, 
 
 
 def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="opencl",
-                         device=None, progress=None, mode="lowrank", **overrides):
+                         device=None, progress=None, mode="lowrank", candidates=None,
+                         **overrides):
     """ICM on the descriptors X_db (M x d, database) and X_q (N x d, queries).
 
     Rows are L2-normalised; the result equals ``prcl.optimize(S, S_db, S_q)`` on their cosine
@@ -268,8 +270,13 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
     S_db or S_q: O(M N d) work and O(M N + (M + N) d) memory per iteration. ``mode="dense"``
     builds the three similarity matrices and calls prcl.optimize (also what backend="numpy"
     does: the float64 reference). ``params`` / ``overrides``: as in prcl.optimize.
+    ``candidates``: candidate ICM (SPEC 9) as in prcl.optimize: one streaming pass of GEMM
+    blocks, no M x N buffer; returns a :class:`prcl.SparseResult`.
     """
     params = resolve(params, overrides)
+    if candidates is not None:
+        return optimize_descriptors_candidates(X_db, X_q, candidates, params, backend=backend,
+                                               device=device, progress=progress, mode=mode)
     check_backend(backend, progress)
     if mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")

@@ -1,0 +1,435 @@
+/* prcl: candidate (sparse) ICM, SPEC.md section 9, launched by prcl/icm/candidates.py.
+ * OpenCL C 1.2, float32.
+ *
+ * The variables are the nnz candidate nodes, numbered column by column (rows ascending within a
+ * column). Every frozen node (not a candidate) keeps p = s_hat for ever, so everything it adds
+ * to a node's sums was computed once on the host: per node, nbase (s_hat + the loop factors'
+ * sums over every node at s_hat) and dbase (1 + the loop row sums + the `mul` exclusion sums
+ * over every node at s_hat), and per node and slope the line sum of s_hat. Each iteration adds
+ * the candidates' part with y = p - s_hat (and y2 = p^2 - s_hat^2):
+ *   num = nbase + c_loop_db sum_{k in C_j, k != i} D_ik y_kj + c_loop_q (the same along row i)
+ *         + w_seq seq
+ *   den = dbase + `mul`: c_excl sum (1 - D_ik) y2_kj (+ row i)
+ *               `min`:  c_excl sum_{k in C_j: p_ij < p_kj} (1 - D_ik) (+ row i; frozen nodes
+ *                       add nothing, SPEC 9) + w_seq
+ * A side (the database factors along a column's candidates, the query factors along a row's) is a
+ * list of segments (a column, a row); its weights are stored per pair of a segment
+ * (prcl_cand_pairs) or come from the descriptors of the side (prcl_cand_lowrank: one work-item
+ * per segment, sums of descriptors, and for `min` the segment sorted by p and scanned).
+ *
+ * The streaming pass over S (in column blocks, rows = database) uses prcl_cand_topk: the K
+ * largest entries of each column of a block, ties to the lower row.
+ */
+#include "groupmax.h"
+
+#ifndef PRCL_VEC
+#define PRCL_VEC 1
+#endif
+
+/* ------------------------------------------------------------------ the streaming pass */
+#ifdef PRCL_TOPK
+#if PRCL_VEC > 1
+#define PRCL_TOPK_CAT_(a, b) a##b
+#define PRCL_TOPK_CAT(a, b) PRCL_TOPK_CAT_(a, b)
+#define PRCL_TOPK_FV PRCL_TOPK_CAT(float, PRCL_VEC)
+#define PRCL_TOPK_LOAD(p) PRCL_TOPK_CAT(vload, PRCL_VEC)(0, (p))
+#define PRCL_TOPK_STORE(v, p) PRCL_TOPK_CAT(vstore, PRCL_VEC)((v), 0, (p))
+#endif
+/* Insert (v, i) into the sorted list (descending; equal values keep their order, so an earlier,
+ * lower row stays ahead) of *cnt <= K entries; returns the list's new threshold: the value an
+ * entry must exceed to enter (-INFINITY until the list is full). */
+inline float prcl_topk_insert(__global float *restrict vals, __global int *restrict idx,
+                              int *cnt, const int K, const float v, const int i)
+{
+    int p;
+    if (*cnt < K) {
+        p = *cnt;
+        *cnt += 1;
+    } else {
+        p = K - 1;
+    }
+    while (p > 0 && vals[p - 1] < v) {
+        vals[p] = vals[p - 1];
+        idx[p] = idx[p - 1];
+        --p;
+    }
+    vals[p] = v;
+    idx[p] = i;
+    return *cnt < K ? -INFINITY : vals[K - 1];
+}
+
+/* Columns c0 .. c0 + nc - 1 of the M x ld row-major block X: the rows of the K largest values
+ * of each column (ties to the lower row) into idx[q * K ...] (q = column - c0), best first;
+ * vals is scratch of the same size. Work-item g takes PRCL_VEC consecutive columns, scanning the
+ * rows once with vector loads; an entry enters only above the column's threshold (rarely, after
+ * the first rows). Global size ceil(nc / PRCL_VEC). */
+__kernel void prcl_cand_topk(const int M, const int ld, const int c0, const int nc, const int K,
+                             __global const float *restrict X, __global float *restrict vals,
+                             __global int *restrict idx)
+{
+    const int q0 = (int)get_global_id(0) * PRCL_VEC;
+    if (q0 >= nc)
+        return;
+    const int lanes = min(PRCL_VEC, nc - q0);
+    int cnt[PRCL_VEC];
+    float thr[PRCL_VEC];
+    for (int t = 0; t < PRCL_VEC; ++t) {
+        cnt[t] = 0;
+        thr[t] = -INFINITY;
+    }
+    __global const float *restrict x = X + c0 + q0;
+#if PRCL_VEC > 1
+    if (lanes == PRCL_VEC) {
+        for (int i = 0; i < M; ++i) {
+            const PRCL_TOPK_FV v = PRCL_TOPK_LOAD(x + (size_t)i * ld);
+            const PRCL_TOPK_FV th = PRCL_TOPK_LOAD(thr);
+            if (any(v > th)) {
+                float lane[PRCL_VEC];
+                PRCL_TOPK_STORE(v, lane);
+                for (int t = 0; t < PRCL_VEC; ++t)
+                    if (lane[t] > thr[t])
+                        thr[t] = prcl_topk_insert(vals + (size_t)(q0 + t) * K, idx + (size_t)(q0 + t) * K,
+                                                  &cnt[t], K, lane[t], i);
+            }
+        }
+        return;
+    }
+#endif
+    for (int i = 0; i < M; ++i)
+        for (int t = 0; t < lanes; ++t) {
+            const float v = x[(size_t)i * ld + t];
+            if (v > thr[t])
+                thr[t] = prcl_topk_insert(vals + (size_t)(q0 + t) * K, idx + (size_t)(q0 + t) * K,
+                                          &cnt[t], K, v, i);
+        }
+}
+#endif
+
+/* --------------------------------------------------------------- one-time: line references */
+#ifdef PRCL_CAND_U
+/* The distinct sample positions of SeqConv's lines (prcl.seqlines.line_offsets): position u is
+ * (row offset PR[u], column offset PC[u]); sample t of slope s is position POS[s * L + t]. */
+__constant int prcl_cand_pr[PRCL_CAND_U] = PRCL_CAND_PR;
+__constant int prcl_cand_pc[PRCL_CAND_U] = PRCL_CAND_PC;
+__constant int prcl_cand_pos[PRCL_CAND_S * PRCL_CAND_L] = PRCL_CAND_POS;
+
+/* refs[n * U + u] = the candidate node at position u of node n's lines, or -1 (a frozen node, or
+ * outside the matrix): a binary search among the rows of that column's candidates. */
+__kernel void prcl_cand_refs(const int nnz, const int M, const int N,
+                             __global const int *restrict rows, __global const int *restrict cols,
+                             __global const int *restrict indptr, __global int *restrict refs)
+{
+    const int n = (int)get_global_id(0);
+    if (n >= nnz)
+        return;
+    const int i = rows[n], j = cols[n];
+    for (int u = 0; u < PRCL_CAND_U; ++u) {
+        const int r = i + prcl_cand_pr[u], c = j + prcl_cand_pc[u];
+        int found = -1;
+        if (r >= 0 && r < M && c >= 0 && c < N) {
+            int lo = indptr[c], hi = indptr[c + 1] - 1;
+            while (lo <= hi) {
+                const int mid = (lo + hi) >> 1;
+                const int v = rows[mid];
+                if (v == r) {
+                    found = mid;
+                    break;
+                }
+                if (v < r)
+                    lo = mid + 1;
+                else
+                    hi = mid - 1;
+            }
+        }
+        refs[(size_t)n * PRCL_CAND_U + u] = found;
+    }
+}
+#endif
+
+/* ------------------------------------------------------------------------ every iteration */
+#ifdef PRCL_CAND_ITER
+/* y = p - s_hat, y2 = p^2 - s_hat^2 (PRCL_CAND_MUL) of every candidate. */
+__kernel void prcl_cand_prep(const int nnz, __global const float *restrict p,
+                             __global const float *restrict shat, __global float *restrict y,
+                             __global float *restrict y2)
+{
+    const int n = (int)get_global_id(0);
+    if (n >= nnz)
+        return;
+    const float v = p[n], s = shat[n];
+    y[n] = v - s;
+#if PRCL_CAND_MUL
+    y2[n] = v * v - s * s;
+#endif
+}
+
+/* Write (PRCL_CAND_FIRST) or add the candidates' part of one side's sums into num / den.
+ * Work-item t is position t of the side's member order (the column side: the node order itself,
+ * PRCL_CAND_IDENTITY; the row side: members[t]); its segment is seg[t], the segment's members
+ * positions segptr[g] .. segptr[g + 1] - 1, and its pair weights W[wptr[g] + a * n + b] (n x n,
+ * zero diagonal: D_ik, or Q_jl). */
+__kernel void prcl_cand_pairs(const int count, __global const int *restrict seg,
+                              __global const int *restrict segptr, __global const long *restrict wptr,
+                              __global const float *restrict W, __global const int *restrict members,
+                              __global const float *restrict p, __global const float *restrict y,
+                              __global const float *restrict y2, const float c_loop,
+                              const float c_excl, __global float *restrict num,
+                              __global float *restrict den)
+{
+    const int t = (int)get_global_id(0);
+    if (t >= count)
+        return;
+    const int g = seg[t];
+    const int a0 = segptr[g], n = segptr[g + 1] - a0, a = t - a0;
+#if PRCL_CAND_IDENTITY
+    const int node = t;
+#define PRCL_MEMBER(b) (a0 + (b))
+#else
+    const int node = members[t];
+#define PRCL_MEMBER(b) members[a0 + (b)]
+#endif
+    __global const float *restrict w = W + wptr[g] + (long)a * n;
+    const float pa = p[node];
+    float loop = 0.0f, excl = 0.0f;
+    for (int b = 0; b < n; ++b) {
+        const int nb = PRCL_MEMBER(b);
+        const float wb = w[b];
+#if PRCL_CAND_LOOP
+        loop = fma(wb, y[nb], loop);
+#endif
+#if PRCL_CAND_EXCL
+#if PRCL_CAND_MUL
+        if (b != a)
+            excl = fma(1.0f - wb, y2[nb], excl);
+#else
+        if (pa < p[nb])
+            excl += 1.0f - wb;
+#endif
+#endif
+    }
+#undef PRCL_MEMBER
+#if PRCL_CAND_FIRST
+    num[node] = c_loop * loop;
+    den[node] = c_excl * excl;
+#else
+    num[node] += c_loop * loop;
+    den[node] += c_excl * excl;
+#endif
+}
+
+#ifdef PRCL_DV
+/* x . C for a descriptor row x (PRCL_DV float8 vectors) and a private sum C. */
+inline float prcl_cand_dot(__global const float *restrict x, const float8 *C)
+{
+    float8 a0 = (float8)(0.0f), a1 = (float8)(0.0f);
+    int t = 0;
+    for (; t + 1 < PRCL_DV; t += 2) {
+        a0 = fma(vload8(t, x), C[t], a0);
+        a1 = fma(vload8(t + 1, x), C[t + 1], a1);
+    }
+    for (; t < PRCL_DV; ++t)
+        a0 = fma(vload8(t, x), C[t], a0);
+    const float8 acc = a0 + a1;
+    const float4 h = acc.lo + acc.hi;
+    return (h.x + h.y) + (h.z + h.w);
+}
+
+/* The same sums from the side's descriptors (the weights W_ab = (u_a . u_b - lo) / s for a != b,
+ * u = X[uidx]), one work-item per segment g:
+ *   loop:  sum_{b != a} W_ab y_b = (u_a . Z - lo sum y) / s - g_a y_a,  Z = sum_b y_b u_b
+ *   `mul`: sum_{b != a} (1 - W_ab) y2_b = (sum y2 - y2_a) - ((u_a . Z2 - lo sum y2) / s - g_a y2_a)
+ *   `min`: sum_{b: p_a < p_b} (1 - W_ab) = c (1 + lo / s) - (u_a . C) / s, c the number of
+ *          strictly greater members and C the sum of their descriptors: the segment's positions
+ *          in order[] are kept sorted by p, descending (insertion sort from the last iteration's
+ *          order: nearly sorted already), then scanned with the running sum C; a group of
+ *          equal p is scored first, then added (ties add nothing).
+ * gself[u] = (u . u - lo) / s. X rows hold 8 PRCL_DV floats (zero-padded). */
+__kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict segptr,
+                                __global const int *restrict members,
+                                __global const int *restrict uidx, __global const float *restrict X,
+                                __global const float *restrict gself,
+                                __global const float *restrict p, __global const float *restrict y,
+                                __global const float *restrict y2, const float lo, const float inv_s,
+                                const float c_loop, const float c_excl, __global int *restrict order,
+                                __global float *restrict num, __global float *restrict den)
+{
+    const int g = (int)get_global_id(0);
+    if (g >= nseg)
+        return;
+    const int a0 = segptr[g], a1 = segptr[g + 1];
+    if (a0 == a1)
+        return;
+#if PRCL_CAND_IDENTITY
+#define PRCL_NODE(m) (m)
+#else
+#define PRCL_NODE(m) members[m]
+#endif
+    float8 Z[PRCL_DV];
+#if PRCL_CAND_LOOP
+    for (int t = 0; t < PRCL_DV; ++t)
+        Z[t] = (float8)(0.0f);
+    float sy = 0.0f;
+    for (int m = a0; m < a1; ++m) {
+        const float v = y[PRCL_NODE(m)];
+        __global const float *restrict x = X + (size_t)uidx[m] * (8 * PRCL_DV);
+        for (int t = 0; t < PRCL_DV; ++t)
+            Z[t] = fma((float8)(v), vload8(t, x), Z[t]);
+        sy += v;
+    }
+    for (int m = a0; m < a1; ++m) {
+        const int node = PRCL_NODE(m);
+        const int u = uidx[m];
+        const float val = (prcl_cand_dot(X + (size_t)u * (8 * PRCL_DV), Z) - lo * sy) * inv_s
+                          - gself[u] * y[node];
+#if PRCL_CAND_FIRST
+        num[node] = c_loop * val;
+#else
+        num[node] += c_loop * val;
+#endif
+    }
+#elif PRCL_CAND_FIRST
+    for (int m = a0; m < a1; ++m)
+        num[PRCL_NODE(m)] = 0.0f;
+#endif
+#if PRCL_CAND_EXCL && PRCL_CAND_MUL
+    for (int t = 0; t < PRCL_DV; ++t)
+        Z[t] = (float8)(0.0f);
+    float sy2 = 0.0f;
+    for (int m = a0; m < a1; ++m) {
+        const float v = y2[PRCL_NODE(m)];
+        __global const float *restrict x = X + (size_t)uidx[m] * (8 * PRCL_DV);
+        for (int t = 0; t < PRCL_DV; ++t)
+            Z[t] = fma((float8)(v), vload8(t, x), Z[t]);
+        sy2 += v;
+    }
+    for (int m = a0; m < a1; ++m) {
+        const int node = PRCL_NODE(m);
+        const int u = uidx[m];
+        const float v = y2[node];
+        const float w = (prcl_cand_dot(X + (size_t)u * (8 * PRCL_DV), Z) - lo * sy2) * inv_s
+                        - gself[u] * v;
+        const float val = (sy2 - v) - w;
+#if PRCL_CAND_FIRST
+        den[node] = c_excl * val;
+#else
+        den[node] += c_excl * val;
+#endif
+    }
+#elif PRCL_CAND_EXCL
+    /* `min`: sort the positions a0..a1-1 of order[] by p, descending (insertion sort) */
+    for (int m = a0 + 1; m < a1; ++m) {
+        const int key = order[m];
+        const float pk = p[PRCL_NODE(key)];
+        int q = m - 1;
+        while (q >= a0 && p[PRCL_NODE(order[q])] < pk) {
+            order[q + 1] = order[q];
+            --q;
+        }
+        order[q + 1] = key;
+    }
+    for (int t = 0; t < PRCL_DV; ++t)
+        Z[t] = (float8)(0.0f);
+    const float base = 1.0f + lo * inv_s;
+    int r = a0;
+    while (r < a1) {
+        const float pv = p[PRCL_NODE(order[r])];
+        int r1 = r + 1;
+        while (r1 < a1 && p[PRCL_NODE(order[r1])] == pv)
+            ++r1;
+        const float cnt = (float)(r - a0);
+        for (int q = r; q < r1; ++q) {
+            const int m = order[q];
+            const float val = cnt * base
+                              - prcl_cand_dot(X + (size_t)uidx[m] * (8 * PRCL_DV), Z) * inv_s;
+#if PRCL_CAND_FIRST
+            den[PRCL_NODE(m)] = c_excl * val;
+#else
+            den[PRCL_NODE(m)] += c_excl * val;
+#endif
+        }
+        for (int q = r; q < r1; ++q) {
+            __global const float *restrict x = X + (size_t)uidx[order[q]] * (8 * PRCL_DV);
+            for (int t = 0; t < PRCL_DV; ++t)
+                Z[t] += vload8(t, x);
+        }
+        r = r1;
+    }
+#elif PRCL_CAND_FIRST
+    for (int m = a0; m < a1; ++m)
+        den[PRCL_NODE(m)] = 0.0f;
+#endif
+#undef PRCL_NODE
+}
+#endif
+
+/* The update of every candidate: s = num / den with
+ *   num = nbase + acc_num + w_seq seq,  den = dbase + acc_den + w_seq
+ * (acc_*: the sides' sums, PRCL_CAND_SUMS; seq: max over slopes of the line sum (or mean,
+ * PRCL_CAND_MEAN) of p, from lsum (s_hat's line sums, nnz x S) plus the candidates' y on the
+ * line). delta = max |s - p| into *delta_bits (groupmax.h); a non-finite s makes it +inf. */
+__kernel void prcl_cand_update(const int nnz, const int M, const int N,
+                               __global const int *restrict rows, __global const int *restrict cols,
+                               __global const float *restrict p, __global const float *restrict y,
+                               __global const float *restrict nbase,
+                               __global const float *restrict dbase,
+                               __global const float *restrict acc_num,
+                               __global const float *restrict acc_den,
+                               __global const float *restrict lsum, __global const int *restrict refs,
+                               const float w_seq, __global float *restrict out,
+                               __global int *restrict delta_bits, __local float *scratch)
+{
+    const int n = (int)get_global_id(0);
+    float diff = 0.0f;
+    if (n < nnz) {
+        float num = nbase[n], den = dbase[n];
+#if PRCL_CAND_SUMS
+        num += acc_num[n];
+        den += acc_den[n];
+#endif
+#ifdef PRCL_CAND_U
+        if (w_seq > 0.0f) {
+            __global const int *restrict ref = refs + (size_t)n * PRCL_CAND_U;
+#if PRCL_CAND_MEAN
+            const int i = rows[n], j = cols[n];
+#endif
+            float best = -INFINITY;
+            for (int s = 0; s < PRCL_CAND_S; ++s) {
+                float sum = lsum[(size_t)n * PRCL_CAND_S + s];
+#if PRCL_CAND_MEAN
+                int count = 0;
+#endif
+                for (int t = 0; t < PRCL_CAND_L; ++t) {
+                    const int u = prcl_cand_pos[s * PRCL_CAND_L + t];
+                    const int r = ref[u];
+                    if (r >= 0)
+                        sum += y[r];
+#if PRCL_CAND_MEAN
+                    const int ri = i + prcl_cand_pr[u], cj = j + prcl_cand_pc[u];
+                    count += (ri >= 0 && ri < M && cj >= 0 && cj < N);
+#endif
+                }
+#if PRCL_CAND_MEAN
+                sum /= (float)count;
+#endif
+                best = fmax(best, sum);
+            }
+            num += w_seq * best;
+            den += w_seq;
+        }
+#endif
+        const float s = num / den;
+        out[n] = s;
+        diff = isfinite(s) ? fabs(s - p[n]) : INFINITY;
+    }
+    prcl_group_max(diff, scratch, delta_bits);
+}
+
+/* accelerate=True: h = omega * s + (1 - omega) * h over the nnz candidates, in place. */
+__kernel void prcl_cand_extrapolate(const int nnz, const float omega,
+                                    __global const float *restrict s, __global float *restrict h)
+{
+    const int n = (int)get_global_id(0);
+    if (n < nnz)
+        h[n] = omega * s[n] + (1.0f - omega) * h[n];
+}
+#endif
