@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -185,3 +185,170 @@ ROBUST_K = 2
 #: outside a frozen range keep their order and an outlier weighs at most that much. (A
 #: clipped Q, q_clip, is clamped to [0, 1]: Q and 1 - Q are factor weights.)
 CLIP = (-1.0, 2.0)
+
+
+# ------------------------------------------------------------------------------ online (SPEC 8)
+# The online protocol's knobs: a Plan, resolved against the run's Params by make_plan. The
+# Params fields (method, factors, L, causal, enhance, max_iter, ...) live in Params only; a
+# Plan holds what batch ICM does not have (the lag, the window, the sweeps per arrival ...).
+
+#: How the normalisation range of S follows the stream: "freeze" (the min / max of the first
+#: window of queries, then fixed, S_hat clipped) or "running" (of every value seen).
+S_ADAPT = ("freeze", "running")
+
+#: Method-dependent defaults of the online protocol (prcl/online/online.py says why);
+#: warmup None: the window.
+ONLINE_METHOD_DEFAULTS = {"mul": {"q_count": 1, "q_far": True, "warmup": 0, "sweeps": 2},
+                          "min": {"q_count": 200, "q_far": False, "warmup": None, "sweeps": 3}}
+
+#: The two Params fields whose online default differs from batch's: trailing sequence lines
+#: (a centred line needs later queries) and a warm-up budget of 10 sweeps. They apply where
+#: the caller gives no Params object (params=None); a given Params is taken as it is.
+ONLINE_PARAM_DEFAULTS = {"causal": True, "max_iter": 10}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The resolved online protocol of one run (prcl.Online and the float64 reference
+    prcl.reference.OnlineReference take the same object). Made by :func:`make_plan` from the
+    run's Params and the caller's knobs; ``knobs`` keeps those (make_plan(params, **knobs)
+    gives this Plan again, or its resolution for other Params).
+
+    s_range / q_range are the ranges in use: the caller's, the contrast bound, (0, 1)
+    without normalisation, or None (adapted to the stream, ``s_adapt``); s_clip / q_clip:
+    S_hat / Q clipped (a range that does not follow every value)."""
+    lag: int
+    window: int
+    active: int
+    sweeps: int
+    warmup: int
+    q_count: int
+    q_far: bool
+    s_range: tuple | None
+    q_range: tuple | None
+    s_adapt: str = "freeze"
+    s_clip: bool = False
+    q_clip: bool = False
+    knobs: tuple = field(default=(), compare=False, repr=False)
+
+    def as_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "knobs"}
+
+
+#: The keywords make_plan takes (the caller's knobs of a Plan), in order.
+PLAN_NAMES = ("lag", "window", "active", "sweeps", "warmup", "q_count", "q_far", "s_range",
+              "q_range", "s_adapt")
+
+
+def contrast_bound(R: int = SEQSLAM_R) -> float:
+    """|z| <= (n - 1) / sqrt(n) for a z-score (ddof 1) over n = R + 1 rows (3.015 for R = 10)."""
+    n = R + 1
+    return (n - 1) / math.sqrt(n)
+
+
+def _range(name, value):
+    if value is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a pair (lo, hi) of numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or not hi > lo:
+        raise InputError(f"{name} must be finite with lo < hi, got {value!r}")
+    return lo, hi
+
+
+def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, warmup="auto",
+              q_count=None, q_far=None, s_range=None, q_range=None, s_adapt="freeze") -> Plan:
+    """Check the online knobs against ``params`` and fill in the defaults.
+
+    lag: query j is answered at the arrival of query j + lag. active (default
+    max(lag + 1, L // 2 + 1)): the newest columns optimised at an arrival. window (default
+    max(active + L - 1 - g, 2 L), g = 0 for trailing lines, min(lag, L // 2) centred): the
+    columns kept. sweeps: per arrival (default 2 for `mul`, 3 for `min`). warmup: the first
+    queries that optimise the whole window for up to params.max_iter sweeps ("auto": 0 for
+    `mul`, the window for `min`; None: the window). q_count, q_far: the query factors' n_q and
+    far field (defaults ONLINE_METHOD_DEFAULTS). s_range / q_range: fixed (clipped) ranges;
+    s_adapt: how an adapted S range follows the stream (S_ADAPT). params.enhance must be None
+    or "contrast" (column-local)."""
+    if not isinstance(params, Params):
+        raise InputError(f"params must be a prcl.Params, got {type(params).__name__}")
+    knobs = (("lag", lag), ("window", window), ("active", active), ("sweeps", sweeps),
+             ("warmup", warmup), ("q_count", q_count), ("q_far", q_far), ("s_range", s_range),
+             ("q_range", q_range), ("s_adapt", s_adapt))
+    lag = _number("lag", lag, integer=True, minimum=0)
+    L = params.L
+    # default: the answered column and every column within half a line of the newest stay
+    # active (lag 0 with 1 active column measured far worse: mul AP 0.44 vs 0.74 on gp dl/dr)
+    if active is None:
+        active = max(lag + 1, L // 2 + 1)
+    active = _number("active", active, integer=True, minimum=1)
+    if active < lag + 1:
+        raise InputError(f"active must be >= lag + 1 = {lag + 1} (the answered column must still "
+                         f"be optimised when it is answered), got {active}")
+    g = 0 if params.causal else min(lag, L // 2)
+    need = active + (L - 1 - g)            # every active column sees its whole past line
+    if window is None:
+        window = max(need, 2 * L)
+    window = _number("window", window, integer=True, minimum=2)
+    if window < need:
+        raise InputError(f"window must be >= active + (L - 1 - {g}) = {need} so that every active "
+                         f"column's sequence lines see their past, got {window}")
+    d = ONLINE_METHOD_DEFAULTS[params.method]
+    sweeps = d["sweeps"] if sweeps is None else _number("sweeps", sweeps, integer=True, minimum=1)
+    if isinstance(warmup, str) and warmup == "auto":
+        warmup = d["warmup"]
+    warmup = window if warmup is None else _number("warmup", warmup, integer=True, minimum=0)
+    q_count = d["q_count"] if q_count is None else _number("q_count", q_count, integer=True, minimum=1)
+    q_far = d["q_far"] if q_far is None else bool(q_far)
+    enhance = params.enhance
+    if enhance not in (None, "contrast"):
+        raise InputError("enhance='seqslam' is not available online (SeqSLAM's centred line "
+                         "search over S_hat would need the later queries); use "
+                         "enhance='contrast' or None")
+    if s_adapt not in S_ADAPT:
+        raise InputError(f"s_adapt must be one of {', '.join(S_ADAPT)}, got {s_adapt!r}")
+    s_range, q_range = _range("s_range", s_range), _range("q_range", q_range)
+    s_clip, q_clip = s_range is not None, q_range is not None
+    if not params.normalize:
+        for name, r in (("s_range", s_range), ("q_range", q_range)):
+            if r is not None:
+                raise InputError(f"{name} needs normalize=True: with normalize=False the inputs "
+                                 "are used as given (already in [0, 1])")
+        q_range = (0.0, 1.0)
+        if enhance is None:
+            s_range = (0.0, 1.0)
+    if enhance == "contrast" and s_range is None:
+        # -DD is a z-score over at most n = R + 1 rows: |z| <= (n - 1) / sqrt(n) (3.015 for
+        # R = 10; the packaged data reach 2.76..3.00). A fixed range from the bound instead of
+        # a running one: measured far better (the running range of z-scores keeps widening).
+        # Batch ICM normalises -DD whatever normalize says (SPEC 7), so this range does too.
+        b = contrast_bound()
+        s_range = (-b, b)
+    if s_range is None:
+        s_clip = True
+    return Plan(lag=lag, window=window, active=active, sweeps=sweeps, warmup=warmup,
+                q_count=q_count, q_far=q_far, s_range=s_range, q_range=q_range, s_adapt=s_adapt,
+                s_clip=s_clip, q_clip=q_clip, knobs=knobs)
+
+
+def online_run(params=None, plan=None, overrides: dict | None = None):
+    """(Params, Plan) of one online run: the keyword ``overrides`` split by name between the
+    Params fields (PARAM_NAMES) and the Plan's knobs (PLAN_NAMES), any other name an
+    InputError. ``params`` None: Params with ONLINE_PARAM_DEFAULTS (causal=True,
+    max_iter=10) under the overrides; a Params: taken as it is, the overrides applied.
+    ``plan`` None: make_plan(params, **knobs); a Plan: its knobs with the overrides,
+    resolved again against params."""
+    overrides = dict(overrides or {})
+    check_names(overrides, PARAM_NAMES + PLAN_NAMES, "online parameter")
+    knobs = {k: overrides.pop(k) for k in PLAN_NAMES if k in overrides}
+    if params is None:
+        params = Params(**{**ONLINE_PARAM_DEFAULTS, **overrides})
+    else:
+        params = resolve(params, overrides)
+    if plan is not None:
+        if not isinstance(plan, Plan):
+            raise InputError(f"plan must be a prcl.params.Plan (from make_plan) or None, got "
+                             f"{type(plan).__name__}")
+        knobs = {**dict(plan.knobs), **knobs}
+    return params, make_plan(params, **knobs)

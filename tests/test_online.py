@@ -17,7 +17,8 @@ import prcl
 import prcl.io
 from prcl.errors import DivergenceError, InputError
 from prcl.online import Online, make_plan, online_replay
-from prcl.params import make_params
+from prcl.online.kernels import Launcher, signature
+from prcl.params import Params, Plan, make_params, online_run
 
 from conftest import load_dataset, random_problem
 
@@ -142,17 +143,17 @@ def test_values_beyond_float32_are_an_input_error(backend):
 
 
 @pytest.mark.parametrize("vec", [1, 4, 8])
-def test_other_vector_widths_match_reference(cl_handle, monkeypatch, vec):
-    """The kernels at the widths of other devices (GPUs get 4), on PoCL."""
-    import prcl.online.stream as online
-    monkeypatch.setattr(online, "CPU_VEC", vec)
+def test_other_vector_widths_match_reference(cl_handle, vec):
+    """The kernels at the widths of other devices (GPUs get 4), on PoCL (vector_width=)."""
     rng = np.random.default_rng(vec)
     X_db, X_q = rng.standard_normal((23, 5)), rng.standard_normal((27, 5))
     for method in ("mul", "min"):
         S, S_db, S_q = random_problem(21, 30, seed=vec)
-        dev, ref = _both(S, S_db, S_q, method=method)
+        dev = online_replay(S, S_db, S_q, method=method, vector_width=vec)
+        ref = online_replay(S, S_db, S_q, method=method, backend="numpy")
+        assert (dev.backoffs, dev.w_seq) == (ref.backoffs, ref.w_seq)
         _compare(dev.S, ref.S, method)
-        dev = online_replay(X_db=X_db, X_q=X_q, method=method)
+        dev = online_replay(X_db=X_db, X_q=X_q, method=method, vector_width=vec)
         ref = online_replay(X_db=X_db, X_q=X_q, method=method, backend="numpy")
         _compare(dev.S, ref.S, method)
 
@@ -165,11 +166,13 @@ def test_reference_is_batch_icm_when_everything_is_active(causal):
     from prcl import reference
     S, S_db, S_q = random_problem(13, 17, seed=2)
     for method in ("mul", "min"):
-        params = make_params(method=method, tol=0)
+        params = make_params(method=method, tol=0, causal=causal)
         D, Q = reference.normalize(S_db), reference.normalize(S_q)
-        on = reference.OnlineReference(D, params, lag=8, window=17, active=17, sweeps=1,
-                                       warmup=0, q_count=17, q_far=False, causal=causal,
-                                       s_range=(S.min(), S.max()), q_range=(S_q.min(), S_q.max()))
+        # every column active, the window no longer than the run: a Plan make_plan would
+        # refuse (its window must hold the active columns' past lines), made directly
+        plan = Plan(lag=8, window=17, active=17, sweeps=1, warmup=0, q_count=17, q_far=False,
+                    s_range=(S.min(), S.max()), q_range=(S_q.min(), S_q.max()))
+        on = reference.OnlineReference(D, params, plan)
         for t in range(17):
             on.add(S[:, t], S_q[t, :t])
         rng = np.random.default_rng(0)
@@ -189,10 +192,10 @@ def test_query_weights_without_far_field_do_not_fade(method):
     t = 30 and at t = 3000 (with n_q = t + 1 it fell as 1 / t)."""
     from prcl import reference
     S, S_db, S_q = random_problem(13, 30, seed=3)
-    params = make_params(method=method)
-    on = reference.OnlineReference(reference.normalize(S_db), params, lag=5, window=22,
-                                   active=6, sweeps=2, warmup=0, q_count=200, q_far=False,
-                                   causal=True, s_range=(0.0, 1.0), q_range=(0.0, 1.0))
+    params = make_params(method=method, causal=True)
+    plan = make_plan(params, lag=5, window=22, active=6, sweeps=2, warmup=0, q_count=200,
+                     q_far=False, s_range=(0.0, 1.0), q_range=(0.0, 1.0))
+    on = reference.OnlineReference(reference.normalize(S_db), params, plan)
     for t in range(30):
         on.add(S[:, t], S_q[t, max(0, t - 21):t])
     Pw, Q = np.array(on.P), on._Q()
@@ -341,7 +344,7 @@ def test_memory_does_not_grow_with_the_stream(cl_handle, method):
         feed = lambda t: (S[:, t % 60], S_q[t % 60, :][np.arange(t - min(t, W - 1), t) % 60])  # noqa: E731
         for t in range(3 * W):
             on.add(*feed(t))
-        bufs = list(on._dev.bufs)
+        bufs = on._dev.buffers()
         tracemalloc.start()
         try:
             before = tracemalloc.get_traced_memory()[0]
@@ -353,16 +356,16 @@ def test_memory_does_not_grow_with_the_stream(cl_handle, method):
         n = N - 3 * W
         per_query = 8 + 3 * 4 + 2          # latency (double), sweeps_done / total (int), stopped
         assert grown < n * per_query + 64 * 1024, f"{grown} bytes over {n} queries"
-        assert on._dev.bufs == bufs
+        assert on._dev.buffers() == bufs
 
 
 def test_window_default_and_bounds():
-    p = make_params(method="mul")
+    p = make_params(method="mul", causal=True)
     plan = make_plan(p, lag=5)
     assert plan.active == 6 and plan.window >= plan.active + 10      # causal lines: L - 1 back
     assert make_plan(p, lag=0).active == 6 and make_plan(p, lag=8).active == 9
     assert make_plan(make_params(method="mul", L=5), lag=0).active == 3
-    centred = make_plan(make_params(method="mul", causal=False), lag=5, causal=False)
+    centred = make_plan(make_params(method="mul", causal=False), lag=5)
     assert centred.window >= centred.active + 5
     with pytest.raises(InputError, match="window must be >="):
         make_plan(p, lag=5, window=10)
@@ -499,7 +502,11 @@ def test_descriptor_mode_errors(cl_handle):
     ({"active": 1, "lag": 3}, "active must be >= lag"),
     ({"sweeps": 0}, "sweeps must be >= 1"),
     ({"enhance": "seqslam"}, "not available online"),
-    ({"enhance": "sharpen"}, "enhance must be None or 'contrast'"),
+    ({"enhance": "sharpen"}, "enhance must be one of"),
+    ({"lags": 3}, "unknown online parameter 'lags'"),
+    ({"vector_width": 3}, "vector_width must be one of 1, 2, 4, 8, 16"),
+    ({"params": {"method": "min"}}, "params must be a prcl.Params"),
+    ({"plan": {"lag": 3}}, "plan must be a prcl.params.Plan"),
     ({"method": "max"}, "method must be one of"),
     ({"backend": "cuda"}, "backend must be one of"),
     ({"s_range": (1.0, 1.0)}, "s_range must be finite with lo < hi"),
@@ -579,3 +586,92 @@ def test_iterations_and_convergence_semantics(backend):
     easy = online_replay(S, S_db, S_q, sweeps=200, tol=1e-2, backend=backend)
     assert easy.converged and easy.converged_queries == 40
     assert easy.iterations == int(easy.sweeps.sum()) and np.all(easy.sweeps < 200)
+
+
+# ------------------------------------------------------------------------------ Params + Plan
+
+
+def test_params_and_plan_objects_are_the_keywords(backend):
+    """Online(params=Params, plan=make_plan(...)) is the keyword form; overrides go to the
+    object that owns the name; a given Plan is resolved again for other Params."""
+    S, S_db, S_q = random_problem(19, 30, seed=20)
+    params = Params(method="min", causal=True, max_iter=10, w_excl_q=10.0)
+    plan = make_plan(params, lag=3, sweeps=4)
+    a = online_replay(S, S_db, S_q, params=params, plan=plan, backend=backend)
+    b = online_replay(S, S_db, S_q, method="min", w_excl_q=10.0, lag=3, sweeps=4, backend=backend)
+    assert np.array_equal(a.S, b.S) and a.params == b.params
+    # overrides on top of the objects
+    c = online_replay(S, S_db, S_q, params=params.replace(w_excl_q=20.0), plan=plan, lag=4,
+                      backend=backend)
+    d = online_replay(S, S_db, S_q, params=params, plan=plan, w_excl_q=20.0, lag=4,
+                      backend=backend)
+    assert np.array_equal(c.S, d.S) and d.params["lag"] == 4 and d.params["sweeps"] == 4
+    assert d.params["active"] == 6                  # re-resolved: max(lag + 1, L // 2 + 1)
+
+
+def test_online_defaults_apply_without_params():
+    """params=None: causal=True and max_iter=10 (online's defaults); a given Params is taken as
+    it is (batch's causal=False, max_iter=200), and its plan follows (centred window)."""
+    p, plan = online_run(None, None, {"method": "min", "lag": 2})
+    assert (p.causal, p.max_iter, p.method, plan.lag) == (True, 10, "min", 2)
+    p2, plan2 = online_run(Params(method="min"), None, {"lag": 2})
+    assert (p2.causal, p2.max_iter) == (False, 200)
+    assert plan2.window == max(plan2.active + 10 - 2, 22)
+    p3, _ = online_run(None, None, {"causal": False, "max_iter": 3})
+    assert (p3.causal, p3.max_iter) == (False, 3)
+    assert make_plan(p, **dict(plan.knobs)) == plan            # knobs give the plan again
+    with pytest.raises(InputError, match="unknown online parameter 'sweep'.*lag, window"):
+        online_run(None, None, {"sweep": 2})
+
+
+def test_reference_takes_the_same_objects():
+    """OnlineReference(D, params, plan): the numpy backend is that object, step by step."""
+    from prcl import reference
+    S, S_db, S_q = random_problem(17, 25, seed=21)
+    params, plan = online_run(None, None, {"method": "mul", "lag": 2})
+    ref = reference.OnlineReference(reference.normalize(S_db), params, plan)
+    cols = [ref.add(S[:, t], S_q[t, max(0, t - plan.window + 1):t] if t else None)
+            for t in range(25)]
+    got = np.stack([c for c in cols if c is not None] + ref.flush(), axis=1)
+    want = online_replay(S, S_db, S_q, params=params, plan=plan, backend="numpy").S
+    assert np.array_equal(got, want)
+
+
+# ------------------------------------------------------------------------------ typed launches
+
+
+ONLINE_KERNELS = {"window.cl": ["prcl_online_sweep", "prcl_online_arrive", "prcl_online_reset",
+                                "prcl_online_affine", "prcl_online_acc_affine"],
+                  "dense_side.cl": ["prcl_online_db"],
+                  "descriptor_side.cl": ["prcl_online_lr_compress", "prcl_online_lr_reduce",
+                                         "prcl_online_lr_expand", "prcl_online_dots",
+                                         "prcl_online_pack"]}
+
+
+def test_signatures_are_read_from_the_prototypes():
+    sig = signature("window.cl", "prcl_online_sweep")
+    names = [n for n, _ in sig]
+    assert len(sig) == 33 and names[:3] == ["M", "ms", "W"] and names[-1] == "scratch"
+    assert dict(sig)["lo"] == "f" and dict(sig)["pa"] == "b" and dict(sig)["slot"] == "i"
+    with pytest.raises(ValueError, match="has no kernel"):
+        signature("window.cl", "prcl_nothing")
+
+
+def test_keyword_launches_check_every_name(cl_handle):
+    """Each online kernel builds with the types of its prototype (Kernel checks the count
+    against the built kernel); a missing or unknown argument name is a TypeError."""
+    from prcl.online.window import PAD_LEFT, line_defines
+    defines = {"PRCL_V": 4, "PRCL_PADL": PAD_LEFT, "PRCL_MIN": 0, "PRCL_DB_MODE": 0,
+               "PRCL_CLIP_LO": "-1.0f", "PRCL_CLIP_HI": "2.0f", "PRCL_DB_ROWS": 1,
+               "PRCL_DB_COLS": 1, "PRCL_LR_ROWS": 2, **line_defines(11, True, 5, False)}
+    for file, names in ONLINE_KERNELS.items():
+        for name in names:
+            k = Launcher(cl_handle, file, name, defines)
+            assert len(k.names) == k.kernel.kernel.num_args
+    k = Launcher(cl_handle, "window.cl", "prcl_online_acc_affine", defines)
+    buf = cl_handle.cl.Buffer(cl_handle.context, cl_handle.cl.mem_flags.READ_WRITE, 4 * 64)
+    with pytest.raises(TypeError, match="argument 'n' missing"):
+        k((1,), M=1, ms=32, acc=buf, ca=1.0, cb=0.0)
+    with pytest.raises(TypeError, match="no argument"):
+        k((1,), M=1, ms=32, acc=buf, ca=1.0, cb=0.0, n=1.0, extra=1)
+    buf.release()

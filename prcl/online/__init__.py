@@ -1,4 +1,10 @@
-"""Online ICM (SPEC.md section 8): queries arrive one at a time."""
-from .stream import Online, OnlineResult, latency_stats, make_plan, online_replay
+"""Online ICM (SPEC.md section 8): queries arrive one at a time.
 
-__all__ = ["Online", "OnlineResult", "online_replay", "make_plan", "latency_stats"]
+online.py: the public Online object, online_replay, OnlineResult, latency_stats; window.py: the
+device state of the window (kernels/window.cl); dense_side.py / descriptor_side.py: the
+database factors from S_db / X_db; ranges.py: the normalisation ranges; kernels.py: keyword
+launches and buffers. The Plan (make_plan) lives in prcl.params beside Params."""
+from ..params import Plan, make_plan
+from .online import Online, OnlineResult, latency_stats, online_replay
+
+__all__ = ["Online", "OnlineResult", "online_replay", "make_plan", "latency_stats", "Plan"]

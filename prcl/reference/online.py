@@ -67,7 +67,8 @@ class _RunningRange:
 
 
 class OnlineReference:
-    """SPEC 8, the protocol of prcl.Online, in float64.
+    """SPEC 8, the protocol of prcl.Online, in float64: ``OnlineReference(D, params, plan)``
+    with the run's Params and Plan (prcl.params.make_plan / online_run).
 
     State: the window of the last W query columns (raw values, iterates), the raw S_q among
     them, running normalisation ranges, the current sequence weight. At the arrival of
@@ -104,26 +105,27 @@ class OnlineReference:
       the window (older than its first or newer than query t) or outside 0..M-1 dropped.
     """
 
-    def __init__(self, D, params, *, lag, window, active, sweeps, warmup, q_count, q_far,
-                 causal, s_range=None, q_range=None, enhance=None, s_adapt="running",
-                 s_clip=False, q_clip=False, R: int = 10, M=None):
-        """s_range / q_range: the ranges in use (None: adapted to the stream as s_adapt says;
-        prcl.online.make_plan resolves them: (0, 1) without normalisation, the z-score bound
-        with contrast)."""
-        self.params = params
+    def __init__(self, D, params, plan, *, R: int = 10, M=None):
+        """D: the normalised S_db (M x M, or None); params: the run's prcl.Params; plan: its
+        prcl.params.Plan (make_plan), whose s_range / q_range are the ranges in use (None:
+        adapted to the stream as plan.s_adapt says; (0, 1) without normalisation, the z-score
+        bound with contrast)."""
+        self.params, self.plan = params, plan
         self.D = None if D is None else np.asarray(D, dtype=np.float64)
         self.M = self.D.shape[0] if self.D is not None else M
         if self.D is not None:
             n = self.D.shape[0]
             self.D0 = self.D * (1.0 - np.eye(n))                 # sums over k != i
             self.W_db = (1.0 - self.D) * (1.0 - np.eye(n))       # (1 - D_ik), k != i
-        self.lag, self.W, self.A, self.K = int(lag), int(window), int(active), int(sweeps)
-        self.warmup, self.q_count, self.q_far = int(warmup), int(q_count), bool(q_far)
-        self.enhance, self.R = enhance, R
-        self.dcol, self.drow = online_line_offsets(params.L, causal, lag)
-        self.s_norm = _RunningRange(s_range, until=None if s_adapt == "running" else self.W,
-                                    clip=CLIP if s_clip or s_range is None else None, k=ROBUST_K)
-        self.q_norm = _RunningRange(q_range, clip=(0.0, 1.0) if q_clip else None)
+        self.lag, self.W, self.A, self.K = plan.lag, plan.window, plan.active, plan.sweeps
+        self.warmup, self.q_count, self.q_far = plan.warmup, plan.q_count, plan.q_far
+        self.enhance, self.R = params.enhance, R
+        self.dcol, self.drow = online_line_offsets(params.L, params.causal, plan.lag)
+        self.s_norm = _RunningRange(plan.s_range,
+                                    until=None if plan.s_adapt == "running" else self.W,
+                                    clip=CLIP if plan.s_clip or plan.s_range is None else None,
+                                    k=ROBUST_K)
+        self.q_norm = _RunningRange(plan.q_range, clip=(0.0, 1.0) if plan.q_clip else None)
         self.q_sum, self.q_n = 0.0, 0
         self.w = params.w_seq if params.seq else 0.0
         self.backoffs = 0

@@ -1,0 +1,154 @@
+"""Online ICM's database side from descriptors X_db (kernels/descriptor_side.cl): the loop and
+exclusion sums of the active columns through the low-rank identities of descriptor mode
+(prcl/icm/descriptors.py's Side: O(M d) per column), `min`'s comparison sums by a per-column
+sort (host, on the mapped keys) and kernels/lowrank.cl's scan (prcl.icm.lowrank's launcher),
+and the new query's similarities s and s_q as dot products on the device (X_db and a ring of
+the window's query descriptors)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..icm.descriptors import Side
+from ..icm.lowrank import min_scan_kernel
+from .kernels import Buffers, Launcher
+
+KERNEL_FILE = "descriptor_side.cl"
+
+#: Database images per chunk of the compress pass (one partial sum per chunk and row).
+CHUNK = 512
+
+
+class DescriptorSide:
+    """The database factors of X (M x d, rows L2-normalised, float32) for one window.
+    ``defines``: the window's PRCL_V and PRCL_PADL; ``method``: "mul" ([P; P^2] through the
+    low-rank form) or "min" (P through it, the comparison sums by sort + scan); ``capacity``:
+    the most active columns; ``active``: those of a steady-state arrival; ``window``: the
+    query descriptors kept."""
+
+    def __init__(self, h, X, params, defines: dict, capacity: int, active: int, window: int):
+        self.h = h
+        self.bufs = Buffers(h)
+        self.side = side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+        self.min = params.method == "min"
+        self.V = V = defines["PRCL_V"]
+        self.Acap, self.W = capacity, window
+        self.M, self.d_in = X.shape
+        # one group holds the rows of a steady-state sweep: [P; P^2] (mul), P (min)
+        self.lr_rows = min(12, active if self.min else 2 * active)
+        lr = dict(defines, PRCL_LR_ROWS=self.lr_rows)
+        # the compress pass: work-group left to the driver (as before the typed launches)
+        self.k_comp = Launcher(h, KERNEL_FILE, "prcl_online_lr_compress", lr, want=None)
+        self.k_red = Launcher(h, KERNEL_FILE, "prcl_online_lr_reduce", lr)
+        self.k_exp = Launcher(h, KERNEL_FILE, "prcl_online_lr_expand", lr,
+                              want=16 if h.is_cpu else 64)
+        self.k_dots = Launcher(h, KERNEL_FILE, "prcl_online_dots", lr)
+        if self.min:
+            self.scan_dv = -(-side.d // 8)
+            self.k_scan = min_scan_kernel(h, self.scan_dv, PRCL_TILE=1, PRCL_FIRST=1,
+                                          PRCL_OUT_T=1)
+            self.k_pack = Launcher(h, KERNEL_FILE, "prcl_online_pack", lr)
+        self.c_loop, self.c_excl = side.c_loop, side.c_excl
+
+    def allocate(self, X, ms: int, adb, gdb):
+        """Upload the descriptor panels; adb[:M] = 1 + a, gdb[:M] = g (Side's factors)."""
+        h, cl, side, M, V = self.h, self.h.cl, self.side, self.M, self.V
+        self.ms = ms
+        K = side.d + 1
+        adb[:M] = 1.0 + side.a
+        gdb[:M] = side.g
+        # dbv = D~ Y = Lb (Xa^T Y) in kernels (compress, reduce, expand): Xa (M x kp) and
+        # LbT (K rows of ms floats), zero-padded
+        kp = -(-K // V) * V
+        self.K, self.kp = K, kp
+        self.chunks = -(-M // CHUNK)
+        self.mp = mp = self.chunks * CHUNK
+        XaP = np.zeros((mp, kp), dtype=np.float32)            # panels: XaP[kb, i, t] = Xa[i, kb V + t]
+        XaP[:M, :K] = side.Xa
+        self.XaP = self.bufs.upload(np.ascontiguousarray(XaP.reshape(mp, kp // V, V).transpose(1, 0, 2)))
+        nb = -(-M // V)
+        LbP = np.zeros((nb * V, K), dtype=np.float32)         # panels: LbP[ib, k, t] = Lb[ib V + t, k]
+        LbP[:M] = side.Lb
+        self.Lb = self.bufs.upload(np.ascontiguousarray(LbP.reshape(nb, V, K).transpose(0, 2, 1)))
+        self.part = self.bufs.zeros(self.chunks * 2 * self.Acap * kp)
+        self.Zb = self.bufs.zeros(2 * self.Acap * kp)
+        # the similarities of a new query: dots with X_db and with the window's query
+        # descriptors (a device ring of W rows), zero-padded to dp
+        dp = -(-X.shape[1] // V) * V
+        self.dp = dp
+        Xn = np.zeros((M, dp), dtype=np.float32)
+        Xn[:, :X.shape[1]] = X
+        self.Xn = self.bufs.upload(Xn)
+        self.xq = self.bufs.zeros(self.W * dp)
+        self.xbuf = self.bufs.zeros(dp)
+        self.scan = None
+        if self.min:
+            Xp = np.zeros((M, 8 * self.scan_dv), dtype=np.float32)
+            Xp[:, :side.d] = side.X
+            self.scan_X = self.bufs.upload(Xp)
+            self.scan_a = self.bufs.upload(side.a.astype(np.float32))
+            self.scan_zero = self.bufs.upload(np.zeros(self.Acap, dtype=np.float32))
+            self.keys = self.bufs.keep(cl.Buffer(
+                h.context, cl.mem_flags.READ_WRITE | (cl.mem_flags.ALLOC_HOST_PTR if h.is_cpu else 0),
+                8 * self.Acap * M))
+            self.scan = self.bufs.zeros(self.Acap * M + 16)
+            self.scan_c_cnt = side.c_excl * (1.0 + side.lo / side.s)
+            self.scan_c_dot = side.c_excl / side.s
+
+    # ---------------------------------------------------------------- the sums of a sweep
+    def sums(self, pa, na: int, dbv):
+        """dbv = D~ [P; P^2] (`mul`) or D~ P (`min`, then its scan into self.scan)."""
+        M, ms = self.M, self.ms
+        R = na if self.min else 2 * na
+        G = -(-R // self.lr_rows)
+        self.k_comp((self.kp // self.V, self.chunks, G), M=M, ms=ms, R=R, mp=self.mp, kp=self.kp,
+                    chunk=CHUNK, Y=pa, XaP=self.XaP, part=self.part)
+        self.k_red((R * self.kp,), R=R, kp=self.kp, chunks=self.chunks, part=self.part, ZT=self.Zb)
+        self.k_exp((-(-M // self.V), G), M=M, ms=ms, R=R, K=self.K, ZT=self.Zb, LbP=self.Lb,
+                   dbv=dbv)
+        if self.min:
+            self._min_scan(pa, na)
+
+    def aux(self, na: int):
+        """(buffer, offset) of colsum(P^2) of the active columns for the `mul` exclusion: the
+        ones column of Xa in Z, Z[r][d] = sum_i Y_r[i] (rows na.. of [P; P^2]); a placeholder
+        for `min`."""
+        if not self.min:
+            return self.Zb, (self.K - 1) * 2 * na + na
+        return self.Zb, 0
+
+    def _min_scan(self, pa, na: int):
+        h, cl, M = self.h, self.h.cl, self.M
+        self.k_pack((M, na), M=M, ms=self.ms, na=na, pa=pa, keys=self.keys)
+        arr, _ = cl.enqueue_map_buffer(h.queue, self.keys, cl.map_flags.READ | cl.map_flags.WRITE,
+                                       0, (na, M), np.uint64)
+        try:
+            arr.sort(axis=1)
+        finally:
+            arr.base.release(h.queue)
+        self.k_scan((na,), M, na, 0, self.keys, self.scan_X, self.scan_a, self.scan_zero,
+                    self.scan_c_cnt, self.scan_c_dot, M, 1, self.scan)
+
+    # ---------------------------------------------------------------- a new query
+    def similarities(self, x, t: int, out, slot):
+        """s = X_db x and s_q = (the window's query descriptors) x on the device, for the
+        L2-normalised descriptor x of query t, written to out[0:M] and out[M:M + W] (and read
+        back); x joins the ring of query descriptors. slot(col): a column's ring slot.
+        Returns (s, s_q) in float64."""
+        h, cl, W, M = self.h, self.h.cl, self.W, self.M
+        xp = np.zeros(self.dp, dtype=np.float32)
+        xp[:x.shape[0]] = x
+        self._x_host = xp                   # kept alive: the uploads are not blocking
+        cl.enqueue_copy(h.queue, self.xbuf, xp, is_blocking=False)
+        # s into out[0:M], the similarities to the ring of query descriptors after it
+        self.k_dots((M,), n=M, dp=self.dp, X=self.Xn, x=self.xbuf, out=out, off=0)
+        self.k_dots((W,), n=W, dp=self.dp, X=self.xq, x=self.xbuf, out=out, off=M)
+        both = np.empty(M + W, dtype=np.float32)
+        cl.enqueue_copy(h.queue, both, out)           # one read (blocking) for both
+        cl.enqueue_copy(h.queue, self.xq, xp, dst_offset=4 * slot(t) * self.dp,
+                        is_blocking=False)
+        prev = min(t, W - 1)
+        s_q = both[M + np.array([slot(t - prev + k) for k in range(prev)], dtype=np.int64)]
+        return both[:M].astype(np.float64), s_q.astype(np.float64)
+
+    def release(self):
+        self.bufs.release()

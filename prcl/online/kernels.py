@@ -1,0 +1,103 @@
+"""Keyword launches of the online kernels and the device buffers they use.
+
+A kernel's argument names and types are declared once, in its C prototype in kernels/: a
+:class:`Launcher` reads them from there (:func:`signature`), builds a typed
+prcl.device.Kernel (scalar types set once, the work-group size from the device, the grid
+rounded there) and is called with keyword arguments named as in the prototype, so a wrong
+order cannot pass silently: a missing or unknown name is a TypeError.
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from ..device import kernel_source
+from ..memory import _alloc
+
+_COMMENT = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)
+_PROTOTYPE = re.compile(r"__kernel\s+void\s+(\w+)\s*\(([^)]*)\)")
+#: C scalar types of kernel arguments -> prcl.device.ARG_TYPES letters (pointers and __local
+#: memory are "b")
+_SCALARS = {"int": "i", "float": "f", "long": "l"}
+
+
+def signature(file: str, name: str) -> tuple:
+    """((argument name, ARG_TYPES letter), ...) of kernel ``name`` in kernels/``file``, as its
+    prototype declares them."""
+    text = _COMMENT.sub(" ", kernel_source(file))
+    for m in _PROTOTYPE.finditer(text):
+        if m.group(1) != name:
+            continue
+        out = []
+        for param in m.group(2).split(","):
+            words = param.replace("*", " * ").split()
+            if "*" in words:
+                letter = "b"
+            elif len(words) >= 2 and words[-2] in _SCALARS:
+                letter = _SCALARS[words[-2]]
+            else:
+                raise ValueError(f"{file}: {name}: argument {param.strip()!r} has no known type")
+            out.append((words[-1], letter))
+        return tuple(out)
+    raise ValueError(f"{file} has no kernel {name}")
+
+
+class Launcher:
+    """One kernel of a kernels/ file (prcl.device.Kernel), called as
+    ``launcher(items, name=value, ...)`` with every argument of its prototype by name."""
+
+    def __init__(self, handle, file: str, name: str, defines: dict, want: int = 64,
+                 local_bytes_per_item: int = 0):
+        self.name = name
+        self.names, letters = zip(*signature(file, name))
+        self.kernel = handle.launcher(file, name, defines, "".join(letters), want,
+                                      local_bytes_per_item)
+        self.local = self.kernel.local
+
+    def __call__(self, items, **args):
+        try:
+            values = [args.pop(n) for n in self.names]
+        except KeyError as e:
+            raise TypeError(f"{self.name}: argument {e} missing") from None
+        if args:
+            raise TypeError(f"{self.name} has no argument(s) {', '.join(args)}")
+        return self.kernel(items, *values)
+
+
+class Buffers:
+    """The device buffers of one object, released together."""
+
+    def __init__(self, handle):
+        self.h = handle
+        self.all = []
+
+    def keep(self, buf):
+        self.all.append(buf)
+        return buf
+
+    def zeros(self, nfloats, host=False, dtype=np.float32):
+        """A zero-filled buffer of nfloats values (host-visible memory on CPU devices, or
+        where ``host``)."""
+        h, cl = self.h, self.h.cl
+        nbytes = int(nfloats) * np.dtype(dtype).itemsize
+        if host or h.is_cpu:
+            b = _alloc(h, -(-nbytes // 4))
+        else:
+            b = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, nbytes)
+        cl.enqueue_fill_buffer(h.queue, b, np.float32(0), 0, 4 * (-(-nbytes // 4)))
+        return self.keep(b)
+
+    def upload(self, host, dtype=np.float32):
+        """A read-only buffer holding a copy of the host array."""
+        cl = self.h.cl
+        return self.keep(cl.Buffer(self.h.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                   hostbuf=np.ascontiguousarray(host, dtype=dtype)))
+
+    def release(self):
+        for b in self.all:
+            try:
+                b.release()
+            except Exception:
+                pass
+        self.all = []

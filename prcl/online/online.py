@@ -1,0 +1,442 @@
+"""Online ICM (SPEC.md section 8): one query at a time, bounded latency and memory.
+
+A robot sees query t after queries 0..t-1 and must answer within its frame time. An
+:class:`Online` object keeps a window of the last ``window`` query columns in device memory
+and, at each arrival, optimises only the newest ``active`` columns (default
+max(lag + 1, L // 2 + 1)), warm-started from their last iterate, for at most ``sweeps``
+synchronous ICM sweeps (default 2 for `mul`, 3 for `min`: the latency targets at M = 2133
+with the AP of 3 sweeps within 0.03); older window columns are frozen
+and serve as the fixed values of the sequence lines and the query-side sums. The answer for
+query j is a copy of its column at the arrival of query j + lag; it never changes.
+
+The protocol, exactly (the float64 reference is ``prcl.reference.OnlineReference``,
+``backend="numpy"``):
+
+- normalisation: S_hat = (s - lo) / (hi - lo). ``s_adapt`` says how lo, hi follow the stream:
+  "freeze" (default): the min / max of every s of the first ``window`` queries, then fixed,
+  and later values outside that range are clipped (S_hat in [0, 1]): one outlier entry
+  after the first window changes nothing but its own node; "running": the min / max of every
+  s seen so far (one outlier entry then compresses every later S_hat for good). A fixed
+  ``s_range`` (clipped likewise) overrides both. When the range widens, the stored iterates
+  are mapped to the new units. S_q: the running min / max of every s_q value (or a fixed,
+  clipped ``q_range``). D = norm(S_db) as in SPEC 1. With ``normalize=False`` the inputs are
+  used as given (S_hat = s, Q = S_q; s_range / q_range are then an error).
+- database factors: SPEC 2 (they are column-local: sums over k of D_ik p_kj).
+- query factors: over the window columns, with coefficients w / (n_q - 1). With ``q_far``
+  (default for `mul`) n_q = max(queries seen, q_count) and the queries that left the window
+  still count through their per-row sums with the mean similarity (`mul` needs their
+  exclusion term to stay stable, as batch `mul` without S_q backs off to w_seq 0.1 on every
+  packaged dataset); without it (default for `min`) n_q = q_count, fixed: the window alone,
+  with weights that do not fade as the stream grows. Defaults, measured on the packaged data:
+  `mul` q_count 1 with q_far; `min` q_count 200 without (its comparison sums of the window
+  alone, weakly weighted).
+- sequence: SPEC 3's lines, trailing (``causal=True``, the default online) or centred once
+  L // 2 later queries are in (``causal=False``: offsets -(L-1-g)..g, g = min(lag, L // 2));
+  samples outside the window or the matrix are dropped.
+- while fewer than ``warmup`` queries have arrived every window column is active and each
+  arrival runs SPEC 4 on them for up to ``max_iter`` sweeps (online default 10): `min` with
+  the paper's w_seq = 0.2 is unstable (batch backs off on every packaged dataset), and only an
+  iteration over the whole prefix shows it as SPEC 4's divergence before many answers are
+  given (with frozen columns it grows along the query axis instead, and delta > 2 comes late).
+  10 sweeps suffice for that (the same AP as 200 on the packaged data). Default warmup: 0 for
+  `mul` (a warm-up measured worse there), the window for `min`.
+- divergence: delta > 2 backs off w_seq (SPEC 4) and resets the window to S_hat. Non-finite
+  with nothing left to back off is a DivergenceError, after which the object refuses work.
+- ``flush()`` ends the stream: it returns the pending answers, and add() / flush() after it
+  are errors (a column, once answered, never changes).
+
+Parameters: one :class:`prcl.Params` (the factors, L, causal, enhance, max_iter, ...) and one
+:class:`prcl.params.Plan` (lag, window, active, sweeps, warmup, q_count, q_far, the ranges;
+prcl.params.make_plan). ``Online(S_db, params=None, plan=None, **overrides)``: each keyword
+goes to the one of the two that has it (prcl.params.online_run; any other name is an
+InputError). Two Params fields default differently online: ``causal=True`` and
+``max_iter=10`` (the warm-up budget). They apply where no Params is given (params=None); a
+given Params is used as it is (Params() itself is batch's: causal=False, max_iter=200).
+
+Everything runs in OpenCL kernels: the window (prcl/online/window.py, kernels/window.cl: the
+query side, the sequence lines and the update in one kernel, the bookkeeping of an arrival
+in one kernel), the database sums of the active columns (prcl/online/dense_side.py: one pass
+over D per sweep, all active columns at once; prcl/online/descriptor_side.py with X_db); per
+sweep one float is read back, per arrival the answer column. Every kernel is built in the
+constructor.
+The raw similarities are stored in float32 minus a float64 offset fixed by the host (the
+minimum of query 0), so large offsets keep their digits; values beyond float32's range are an
+InputError. With ``X_db`` the database side uses the low-rank identities of
+prcl/icm/descriptors.py (O(M d) per column) in kernels, `min`'s comparison sums by a
+per-column sort (host, on the mapped keys) and a scan (kernels/lowrank.cl); s and s_q of a new
+descriptor are dot products on the device (X_db and a ring of the window's query descriptors).
+``enhance="contrast"`` (SPEC 7, column-local) runs kernels/contrast.cl's z-score kernel on
+each new column, normalised with the fixed range of the z-score bound.
+"""
+from __future__ import annotations
+
+import math
+import time
+from array import array
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..device import get_handle
+from ..errors import DivergenceError, InputError
+from ..icm.descriptors import l2_normalize_rows
+from ..icm.loop import Result
+from ..params import Params, Plan, online_run
+from ..reference.icm import normalize as ref_norm
+from ..reference.online import OnlineReference
+from ..validate import (as_matrix, check_backend, check_inputs, normalization,
+                        warn_if_asymmetric)
+from .window import VECTOR_WIDTHS, Window
+
+#: The largest magnitude a raw value may have on the device.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _vector(v, name, n=None):
+    a = np.asarray(v)
+    if a.dtype.kind not in "fiu":
+        raise InputError(f"{name} must hold real numbers, got dtype {a.dtype}")
+    if a.ndim != 1:
+        raise InputError(f"{name} must be a 1-D vector, got shape {a.shape}")
+    if n is not None and a.shape[0] != n:
+        raise InputError(f"{name} must have {n} values, got {a.shape[0]}")
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        k = int(np.flatnonzero(~np.isfinite(a))[0])
+        raise InputError(f"{name} has non-finite values (NaN/inf); the first is {a[k]} at [{k}]")
+    return a
+
+
+class Online:
+    """ICM one query at a time (SPEC 8). See the module docstring for the protocol.
+
+    ``Online(S_db, method=..., lag=5)`` then, per query t, ``add(s, s_q)`` with s the M
+    similarities of query t to the database and s_q its similarities to the previous queries
+    (most recent last; only the last ``window - 1`` are used; None or omitted for every query:
+    no query factors); or ``add(x=descriptor)`` when built with ``X_db`` (database descriptors,
+    M x d; s and s_q are then computed on the device from X_db and the stored recent query
+    descriptors, all rows L2-normalised). Returns the float32 M scores of query t - lag (a new
+    array, never changed later), or None while t < lag. ``flush()`` returns the pending answers
+    and ends the stream. ``latency`` holds the seconds each add() took (every query, the
+    warm-up included). Use as a context manager or call close().
+
+    ``params`` (a prcl.Params, None: the online defaults) and ``plan`` (a prcl.params.Plan,
+    None: make_plan's defaults) with ``overrides`` split between them by name (module
+    docstring). ``vector_width``: the float vector width of the row kernels (1, 2, 4, 8 or
+    16; None: 16 on CPU devices, 4 on others).
+    """
+
+    def __init__(self, S_db=None, *, X_db=None, params: Params | None = None,
+                 plan: Plan | None = None, backend="opencl", device=None, vector_width=None,
+                 **overrides):
+        self._dev = None
+        self.closed = False
+        self.ended = False          # flush() was called: the stream is over
+        self.failed = None          # the message of a DivergenceError: the object refuses work
+        self.params, self.plan = online_run(params, plan, overrides)
+        check_backend(backend)
+        if vector_width is not None and vector_width not in VECTOR_WIDTHS:
+            raise InputError(f"vector_width must be one of {', '.join(map(str, VECTOR_WIDTHS))} "
+                             f"or None, got {vector_width!r}")
+        if S_db is not None and X_db is not None:
+            raise InputError("give S_db or X_db, not both")
+        self.backend = backend
+        self.latency = array("d")           # seconds per add(), 8 bytes a query
+        self.t = -1
+        self.use_q = None
+        self.descriptors = X_db is not None
+        self.M = None
+        self._off = None                    # the float64 offset of the raw values (query 0's min)
+        D = None
+        if S_db is not None:
+            S_db = as_matrix(S_db, "S_db")
+            if S_db.shape[0] != S_db.shape[1]:
+                raise InputError(f"S_db must be M x M, got {S_db.shape[0]} x {S_db.shape[1]}")
+            if S_db.shape[0] < 2:
+                raise InputError("S_db needs M >= 2 database images (its factors divide by M - 1)")
+            warn_if_asymmetric(S_db, "S_db", stacklevel=3)
+            lo, scale = normalization(S_db, "S_db", self.params.normalize)
+            D = (S_db, lo, scale)           # normalised block by block where it is stored
+            self.M = S_db.shape[0]
+        X = None
+        if X_db is not None:
+            X = l2_normalize_rows(X_db, "X_db")
+            if X.shape[0] < 2:
+                raise InputError("X_db needs M >= 2 descriptors (the database factors divide by M - 1)")
+            self.M, self.d = X.shape
+        if backend == "numpy":
+            self._ref = None
+            self._ref_D = None
+            if D is not None:
+                S_db, lo, scale = D
+                self._ref_D = np.asarray(S_db, dtype=np.float64)
+                if scale is not None:
+                    self._ref_D = (self._ref_D - lo) * scale
+            if X is not None:
+                Xd = X.astype(np.float64)
+                self._ref_D = Xd @ Xd.T
+                if self.params.normalize:
+                    self._ref_D = ref_norm(self._ref_D, "X_db X_db^T")
+                self._X = X
+                self._xq = []
+            self.device = "numpy (float64 reference)"
+            return
+        self.handle = get_handle(device)
+        self.device = self.handle.description
+        # every kernel is built here (the device buffers too once M is known), never in add()
+        self._dev = Window(self.handle, self.params, self.plan, D, X, vector_width)
+
+    # -- the public interface ---------------------------------------------------------------
+    def _check_open(self):
+        if self.closed:
+            raise InputError("this Online object is closed")
+        if self.failed is not None:
+            raise InputError(f"this Online object failed ({self.failed}); start a new one")
+        if self.ended:
+            raise InputError("the stream has ended: flush() was called (a column, once "
+                             "answered, never changes); start a new Online object")
+
+    def add(self, s=None, s_q=None, *, x=None):
+        """Query t: its M similarities s to the database (and s_q, see the class docstring),
+        or its descriptor x with X_db. Returns the answer for query t - lag (float32, M) or None."""
+        t0 = time.perf_counter()
+        self._check_open()
+        if self.descriptors:
+            if s is not None or s_q is not None:
+                raise InputError("this Online was built with X_db: pass the query descriptor "
+                                 "as x=, not s / s_q")
+            if x is None:
+                raise InputError("x (the query descriptor) is required with X_db")
+        else:
+            if x is not None:
+                raise InputError("x needs an Online built with X_db (descriptor mode); pass the "
+                                 "similarities s (and s_q) instead")
+            if s is None:
+                raise InputError("s (the query's similarities to the database) is required")
+        t = self.t + 1
+        prev = min(t, self.plan.window - 1)
+        sv = xn = None
+        if self.descriptors:
+            xv = _vector(x, "x")
+            if xv.shape[0] != self.d:
+                raise InputError(f"x must have the descriptor length d = {self.d} of X_db, got "
+                                 f"{xv.shape[0]}")
+            nrm = float(np.linalg.norm(xv.astype(np.float64)))
+            if nrm == 0:
+                raise InputError("x is an all-zero descriptor: it cannot be L2-normalised")
+            xn = (xv / nrm).astype(np.float32)
+        else:
+            sv = np.asarray(_vector(s, "s", self.M), dtype=np.float64)
+            big = np.abs(sv) > FLOAT32_MAX
+            if big.any():
+                k = int(np.flatnonzero(big)[0])
+                raise InputError(f"s of query {t} has values beyond float32's range (the device "
+                                 f"stores float32); the first is {sv[k]:g} at [{k}]")
+            off = float(sv.min()) if self._off is None else self._off
+            far = np.abs(sv - off) > FLOAT32_MAX
+            if far.any():
+                k = int(np.flatnonzero(far)[0])
+                raise InputError(f"s of query {t}: {sv[k]:g} at [{k}] is too far from query 0's "
+                                 f"minimum {off:g} for float32 (stored relative to it)")
+            if s_q is not None:
+                s_q = _vector(s_q, "s_q")
+                if s_q.shape[0] > t:
+                    raise InputError(f"s_q has {s_q.shape[0]} values but only {t} queries came "
+                                     f"before query {t}")
+                if s_q.shape[0] < prev:
+                    raise InputError(f"s_q must hold the similarities to the {prev} most recent "
+                                     f"previous queries (most recent last), got {s_q.shape[0]}")
+            if t > 0:
+                given = s_q is not None
+                if self.use_q is None:
+                    self.use_q = given
+                elif given != self.use_q:
+                    raise InputError(f"s_q {'given' if given else 'missing'} at query {t} but "
+                                     f"{'not ' if given else ''}at query 1: the query factors are "
+                                     "on or off for the whole run")
+            if self.M is None:
+                self.M = sv.shape[0]
+                if self.backend == "opencl":
+                    self._dev.allocate(self.M)
+            self._off = off
+        if self.descriptors and t > 0:
+            self.use_q = True
+        self.t = t
+        try:
+            if self.backend == "numpy":
+                out = self._add_numpy(sv, s_q, xn)
+            else:
+                out = self._dev.add(sv, s_q, xn, bool(self.use_q), self._off)
+        except DivergenceError as e:
+            self.failed = f"DivergenceError at query {t}"
+            raise e from None
+        self.latency.append(time.perf_counter() - t0)
+        return out
+
+    def _add_numpy(self, s, s_q, x):
+        if self._ref is None:
+            self._ref = OnlineReference(self._ref_D, self.params, self.plan, M=self.M)
+        if x is not None:
+            x64 = x.astype(np.float64)
+            s = self._X.astype(np.float64) @ x64
+            prev = min(self.t, self.plan.window - 1)
+            s_q = np.array([float(q @ x64) for q in self._xq[len(self._xq) - prev:]]) if self.t else None
+            self._xq.append(x.astype(np.float64))
+            if len(self._xq) > self.plan.window:
+                self._xq.pop(0)
+        return self._ref.add(s, s_q if self.use_q else None)
+
+    def flush(self) -> list:
+        """The answers still pending at the end of a run (queries t - lag + 1 .. t), oldest
+        first. It ends the stream: add() or flush() after it is an InputError."""
+        self._check_open()
+        self.ended = True
+        if self.t < 0:
+            return []
+        if self.backend == "numpy":
+            return self._ref.flush()
+        return self._dev.flush(min(self.plan.lag, self.t + 1))
+
+    def _state(self, name, default):
+        src = self._ref if self.backend == "numpy" else self._dev
+        return getattr(src, name) if src is not None else default
+
+    @property
+    def w_seq(self) -> float:
+        """The current sequence weight (after backoffs)."""
+        return self._state("w", self.params.w_seq if self.params.seq else 0.0)
+
+    @property
+    def backoffs(self) -> int:
+        return self._state("backoffs", 0)
+
+    @property
+    def sweeps_done(self) -> list:
+        """Sweeps run at each arrival after its last backoff (those the answer rests on)."""
+        return list(self._state("sweeps_done", []))
+
+    @property
+    def sweeps_total(self) -> list:
+        """Sweeps run at each arrival, those before a backoff included."""
+        return list(self._state("sweeps_total", []))
+
+    @property
+    def stopped(self) -> list:
+        """Per arrival: its last sweep moved no node by tol or more (SPEC 4's convergence)."""
+        return list(self._state("stopped", []))
+
+    def close(self):
+        if self._dev is not None:
+            self._dev.release()
+            self._dev = None
+        self.closed = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+# ------------------------------------------------------------------------------ replay
+
+
+@dataclass(repr=False)
+class OnlineResult(Result):
+    """What online_replay returns: a Result whose S is the online matrix (SPEC 8: column j is
+    the answer given at the arrival of query j + lag, the last ones from flush()), with the
+    seconds each query took (``latency``, every query: the warm-up included) and per arrival
+    the sweeps its answer rests on (``sweeps``: after its last backoff).
+
+    ``iterations`` is every sweep run (those before a backoff included, SPEC 4's total);
+    ``converged`` is True when every arrival stopped on SPEC 4's rule (its last sweep moved
+    no node by tol or more) rather than on its sweep budget (rare with the default 2 or 3
+    sweeps: the online mode bounds the work, it does not iterate to convergence);
+    ``converged_queries`` counts the arrivals that did; ``delta`` is not tracked (NaN)."""
+    latency: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    sweeps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    converged_queries: int = 0
+
+    def __repr__(self):
+        lat = self.latency
+        med = float(np.median(lat)) * 1e3 if lat.size else math.nan
+        return (f"OnlineResult(S={self.S.shape[0]}x{self.S.shape[1]}, sweeps={self.iterations}, "
+                f"w_seq={self.w_seq}, backoffs={self.backoffs}, median latency={med:.2f} ms, "
+                f"device={self.device!r})")
+
+
+def latency_stats(latency, warmup: int = 0) -> dict:
+    """median, p95, p99 and max of per-query seconds over every query (NaN for an empty run),
+    and the max of the first ``warmup`` queries (NaN without)."""
+    lat = np.asarray(latency, dtype=np.float64)
+    if lat.size == 0:
+        out = {k: math.nan for k in ("median", "p95", "p99", "max")}
+    else:
+        out = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
+               "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+    w = lat[:max(0, int(warmup))]
+    out["warmup_max"] = float(w.max()) if w.size else math.nan
+    return out
+
+
+def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None,
+                  params: Params | None = None, plan: Plan | None = None, backend="opencl",
+                  device=None, vector_width=None, progress=None, **overrides) -> OnlineResult:
+    """Replay a recorded run query by query through :class:`Online` (params, plan, backend,
+    device, vector_width and the keyword overrides as Online takes them).
+
+    S (M x N, rows = database) with optional S_db (M x M) and S_q (N x N), or descriptors
+    X_db (M x d) and X_q (N x d). ``progress(t, answer_column_index, answer, seconds)`` is
+    called after each query (answer None while t < lag). Returns an :class:`OnlineResult`.
+    """
+    kwargs = dict(params=params, plan=plan, backend=backend, device=device,
+                  vector_width=vector_width, **overrides)
+    if progress is not None and not callable(progress):
+        raise InputError("progress must be a callable (t, j, answer, seconds) or None")
+    t0 = time.perf_counter()
+    if X_db is not None or X_q is not None:
+        if S is not None or S_db is not None or S_q is not None:
+            raise InputError("give S (with S_db, S_q) or X_db and X_q, not both")
+        if X_db is None or X_q is None:
+            raise InputError("X_db and X_q go together: give both")
+        X_q = as_matrix(X_q, "X_q")
+        N = X_q.shape[0]
+        feed = lambda t: {"x": X_q[t]}                       # noqa: E731
+        on = Online(X_db=X_db, **kwargs)
+        M = on.M
+    else:
+        if S is None:
+            raise InputError("S (M x N similarities) is required, or X_db and X_q")
+        S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
+        on = Online(S_db, **kwargs)
+        W = on.plan.window
+        feed = lambda t: {"s": S[:, t],                      # noqa: E731
+                          "s_q": None if S_q is None else S_q[t, max(0, t - W + 1):t]}
+    out = np.empty((M, N), dtype=np.float32)
+    lag = on.plan.lag
+    try:
+        for t in range(N):
+            a = on.add(**feed(t))
+            if a is not None:
+                out[:, t - lag] = a
+            if progress is not None:
+                progress(t, t - lag if a is not None else None, a, on.latency[-1])
+        for k, col in enumerate(on.flush()):
+            out[:, N - min(lag, N) + k] = col
+        stopped = np.asarray(on.stopped, dtype=bool)
+        params = dict(on.params.as_dict(), **on.plan.as_dict())
+        return OnlineResult(S=out, iterations=int(np.sum(on.sweeps_total)),
+                            converged=bool(stopped.size and stopped.all()),
+                            w_seq=on.w_seq, backoffs=on.backoffs, backend=on.backend,
+                            device=on.device, seconds=time.perf_counter() - t0, params=params,
+                            latency=np.asarray(on.latency, dtype=np.float64),
+                            sweeps=np.asarray(on.sweeps_done, dtype=np.int64),
+                            converged_queries=int(stopped.sum()))
+    finally:
+        on.close()
