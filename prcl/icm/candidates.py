@@ -184,6 +184,11 @@ def _reference_run(S, S_db, S_q, kind, value, params, progress, t0) -> SparseRes
                           value if kind == "k" else None)
 
 
+def run_problem(handle, prob, params, progress=None, t0=None) -> SparseResult:
+    """Run a built Problem (build_dense / build_descriptors) on the device."""
+    return _device_run(handle, prob, params, progress, time.perf_counter() if t0 is None else t0)
+
+
 def _device_run(handle, prob, params, progress, t0) -> SparseResult:
     stepper = CandidateStepper(handle, prob, params)
     try:
@@ -327,7 +332,7 @@ class _Pass:
     """Column blocks of T over the device: the candidates, T at them, their raw line sums, the
     min / max of T; from descriptors the accumulated sums (callbacks on each block)."""
 
-    def __init__(self, handle, M, N, params: Params, kind, value, fill):
+    def __init__(self, handle, M, N, params: Params, kind, value, fill, block=None):
         self.h, self.M, self.N, self.p = handle, M, N, params
         self.kind, self.value, self.fill = kind, value, fill
         self.L, self.causal = params.L, params.causal
@@ -339,8 +344,9 @@ class _Pass:
         # seqslam: T = SeqConv(Z) needs the halo twice
         self.extra = (self.left, self.right) if self.enhance == "seqslam" else (0, 0)
         halo = self.left + self.right + sum(self.extra)
-        self.block = int(max(8, min(MAX_BLOCK, BLOCK_FLOATS // max(M, 1) - halo)))
-        self.block = max(1, min(self.block, N))
+        if block is None:
+            block = int(max(8, min(MAX_BLOCK, BLOCK_FLOATS // max(M, 1) - halo)))
+        self.block = max(1, min(int(block), N))
         self.width = min(N, self.block + halo)
         self.tmin, self.tmax = math.inf, -math.inf
         self.timings = {}
@@ -496,8 +502,9 @@ def _range_of(tmin, tmax, normalize, what):
 # ---------------------------------------------------------------------------- dense inputs
 
 
-def build_dense(handle, S, S_db, S_q, kind, value, params: Params) -> Problem:
-    """The problem from dense S (M x N), S_db (M x M or None), S_q (N x N or None)."""
+def build_dense(handle, S, S_db, S_q, kind, value, params: Params, block=None) -> Problem:
+    """The problem from dense S (M x N), S_db (M x M or None), S_q (N x N or None) (checked
+    inputs; kind, value: resolve_candidates'; block: columns per block of the pass)."""
     M, N = S.shape
     timings = {}
     t = time.perf_counter()
@@ -506,7 +513,7 @@ def build_dense(handle, S, S_db, S_q, kind, value, params: Params) -> Problem:
     def fill(c0, c1, out):
         out[...] = S[:, c0:c1]
 
-    ps = _Pass(handle, M, N, params, kind, value, fill)
+    ps = _Pass(handle, M, N, params, kind, value, fill, block)
     indptr, rows, traw, lraw = ps.run()
     timings.update(ps.timings)
     prob = Problem(M, N, indptr, rows, ps.K)
@@ -699,9 +706,18 @@ def gram_range(X: np.ndarray):
     return lo, hi
 
 
-def build_descriptors(handle, A, B, kind, value, params: Params) -> Problem:
+#: build_descriptors(sides=): how a side's candidate sums are formed ("auto": pairs where
+#: cheaper and within PAIR_BYTES, else the descriptors)
+SIDE_KINDS = ("auto", "pairs", "lowrank")
+
+
+def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
+                      sides: str = "auto") -> Problem:
     """The problem from row-normalised float32 descriptors A (M x d) and B (N x d): one pass of
-    GEMM blocks X_db X_q[J]^T; the frozen sums low-rank (enhance=None) or accumulated."""
+    GEMM blocks X_db X_q[J]^T; the frozen sums low-rank (enhance=None) or accumulated. block:
+    columns per block of the pass; sides: SIDE_KINDS."""
+    if sides not in SIDE_KINDS:
+        raise InputError(f"sides must be one of {', '.join(SIDE_KINDS)}, got {sides!r}")
     M, d = A.shape
     N = B.shape[0]
     timings = {}
@@ -716,7 +732,7 @@ def build_descriptors(handle, A, B, kind, value, params: Params) -> Problem:
     def fill(c0, c1, out):
         np.matmul(A, B[c0:c1].T, out=out)
 
-    ps = _Pass(handle, M, N, params, kind, value, fill)
+    ps = _Pass(handle, M, N, params, kind, value, fill, block)
     indptr, rows, traw, lraw = ps.run(acc.add if (need_lin or need_sq) else None)
     acc.finish()
     timings.update(ps.timings)
@@ -788,23 +804,24 @@ def build_descriptors(handle, A, B, kind, value, params: Params) -> Problem:
     acc.release()
     side = SideData("db", prob.indptr, None, prob.rows, c_loop_db, c_excl_db)
     if _side_used(side):
-        _descriptor_side(side, A, lo_d, s_d)
+        _descriptor_side(side, A, lo_d, s_d, sides)
         prob.db = side
     segptr, order, ucols = prob.row_side_order()
     side = SideData("query", segptr, order, ucols, c_loop_q, c_excl_q)
     if _side_used(side):
-        _descriptor_side(side, B, lo_q, s_q)
+        _descriptor_side(side, B, lo_q, s_q, sides)
         prob.q = side
     _tick(timings, "precompute: sides", t)
     prob.timings = timings
     return prob
 
 
-def _descriptor_side(side: SideData, X, lo, s):
+def _descriptor_side(side: SideData, X, lo, s, sides="auto"):
     """Pair weights where they are cheaper than the descriptors (and fit PAIR_BYTES), else the
-    low-rank form."""
+    low-rank form (sides: SIDE_KINDS)."""
     nnz = int(side.segptr[-1])
-    if 4 * side.pairs <= PAIR_BYTES and side.pairs <= nnz * X.shape[1]:
+    cheaper = 4 * side.pairs <= PAIR_BYTES and side.pairs <= nnz * X.shape[1]
+    if sides == "pairs" or (sides == "auto" and cheaper):
         side.set_pairs(lambda idx: (np.matmul(X[idx], X[idx].transpose(0, 2, 1), dtype=np.float64)
                                     - lo) / s, width=X.shape[1])
     else:
