@@ -361,8 +361,8 @@ def test_online_running_range_normalises_each_column_at_arrival():
 def test_online_fixed_range_outside_values():
     s = OPR(4, s_range=(0.0, 1.0))
     s.add([-0.5, 2.0, 5e-10, 2e-9])                  # below lo: +inf; above hi: c = 0.5
-    assert s.costs(0, 0, 4) == [math.inf, 0.5, math.inf, 5e8]      # the 1e-9 floor
-    assert refgraph.node_costs([[5e-10, 2e-9, 0.0, 0.5]]).tolist() == [[math.inf, 5e8, math.inf, 2.0]]
+    assert s.costs(0, 0, 4) == [math.inf, 0.5, math.inf, 1 / 2e-9]      # the 1e-9 floor
+    assert refgraph.node_costs([[5e-10, 2e-9, 0.0, 0.5]]).tolist() == [[math.inf, 1 / 2e-9, math.inf, 2.0]]
 
 
 def test_vpr_online_matches_batch():

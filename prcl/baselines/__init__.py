@@ -6,6 +6,9 @@ delta, diagonal (ABLE, SPEC 10), with SeqSLAM's contrast enhancement in contrast
 - :func:`delta` / :func:`delta_descriptors`: Delta descriptors (Garg et al. 2020) from the raw
   dot-product matrices S, S_db, S_q, or from the descriptors;
 - :func:`diagonal`: the mean of norm(S) along the slope-1 diagonal over the trailing L frames.
+- SPEC 10, host algorithms (numpy / heapq, no kernels): :func:`able` (= diagonal), :func:`opr`
+  / :class:`OPR` and :func:`vpr` / :class:`VPR` (graph searches, batch and online), :func:`mcn`
+  (the minicolumn network on descriptors).
 
 Each returns a float32 M x N matrix, higher = more similar, so SPEC 6's metric applies.
 ``backend="numpy"`` runs the float64 reference (prcl.reference.baselines) instead of the kernels.
@@ -39,6 +42,7 @@ from .seqslam import seqslam
 from .able import able
 from .opr import OPR, opr
 from .vpr import VPR, vpr
+from .mcn import mcn
 
 __all__ = ["seqslam", "delta", "delta_descriptors", "diagonal", "SEQSLAM_R", "BACKENDS",
-           "able", "opr", "OPR", "vpr", "VPR"]
+           "able", "opr", "OPR", "vpr", "VPR", "mcn"]

@@ -70,8 +70,8 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 from ..params import _count, _number
-from ..reference import mcn as reference
 from ..reference.mcn import MCNParams, n_set, project, projection_matrix
+from ..reference.mcn import mcn as reference_mcn
 from ..validate import as_matrix, check_backend, min_max_finite
 
 
@@ -336,7 +336,7 @@ def mcn(X_db, X_q, seed: int = 0, *, n_proj: int = 4096, sparsity: float = 0.25,
                           k_active, p_add_con)
     X_db, X_q = check_mcn_descriptors(X_db, X_q)
     if backend == "numpy":
-        return reference.mcn(X_db, X_q, seed, params).astype(np.float32)
+        return reference_mcn(X_db, X_q, seed, params).astype(np.float32)
     rng = np.random.default_rng(seed)
     P = projection_matrix(rng, X_db.shape[1], params.n_proj)
     B_db = slsbh(project(X_db, P), params)

@@ -5,9 +5,10 @@ from .baselines import (contrast_enhance, delta, delta_descriptors, delta_filter
                         diagonal, enhanced, seqslam, window_zscore)
 from .graph import GraphResult, graph_search, opr, vpr
 from .icm import ReferenceStepper, icm_step, normalize, seq_lines, seq_sum, seqconv
+from .mcn import MCNParams, mcn
 from .online import OnlineReference, local_zscore, online_line_offsets
 
 __all__ = ["normalize", "seq_lines", "seq_sum", "seqconv", "icm_step", "ReferenceStepper",
            "window_zscore", "contrast_enhance", "seqslam", "delta_filter", "delta_matrix", "delta",
            "delta_descriptors", "diagonal", "enhanced", "online_line_offsets", "local_zscore",
-           "OnlineReference", "graph_search", "GraphResult", "opr", "vpr"]
+           "OnlineReference", "graph_search", "GraphResult", "opr", "vpr", "mcn", "MCNParams"]
