@@ -19,7 +19,8 @@ import pytest
 from prcl import baselines
 from prcl.errors import InputError
 from prcl.eval import metrics
-from prcl.reference import mcn as refmcn_module  # noqa: F401  (the module, see below)
+
+from conftest import load_dataset
 
 mcn_mod = importlib.import_module("prcl.baselines.mcn")
 ref = importlib.import_module("prcl.reference.mcn")
@@ -257,7 +258,6 @@ def test_jaccard():
 
 
 def test_mcn_lifts_ap_on_nordland():
-    from conftest import load_dataset
     z = load_dataset("nordland357_spring__winter")
     n = 100
     G, Gs = z["GThard"][:n, :n], z["GTsoft"][:n, :n]

@@ -22,6 +22,8 @@ from prcl.baselines.vpr import VPR, descriptor_bits
 from prcl.errors import InputError
 from prcl.reference import graph as refgraph
 
+from conftest import load_dataset
+
 SIZES = [(1, 9), (9, 1), (2, 2), (2, 7), (7, 2), (7, 13), (13, 7), (37, 29), (29, 37), (64, 5)]
 
 
@@ -133,7 +135,6 @@ def test_random_runs_match_reference_many_shapes():
 
 
 def test_gardens_point_runs_match_reference():
-    from conftest import load_dataset
     S = load_dataset()["S"][:80, :80]
     R = refgraph.graph_search(S)
     assert_same_run(run_fast(S, 5, 0.7, 3.7), R)
@@ -320,7 +321,6 @@ def test_idf_sums_are_exact_in_any_order():
 # --- online forms ----------------------------------------------------------------------------
 
 def test_online_with_the_batch_range_is_the_batch_run():
-    from conftest import load_dataset
     S = load_dataset()["S"][:60, :70]
     lo, hi = float(S.min()), float(S.max())
     s = OPR(60, s_range=(lo, hi))
@@ -366,7 +366,6 @@ def test_online_fixed_range_outside_values():
 
 
 def test_vpr_online_matches_batch():
-    from conftest import load_dataset
     z = load_dataset("nordland357_spring__winter")
     S, X_db, X_q = z["S"][:50, :60], z["D_db"][:50], z["D_q"][:60]
     s = VPR(X_db, s_range=(float(S.min()), float(S.max())))
