@@ -650,9 +650,12 @@ ONLINE_KERNELS = {"window.cl": ["prcl_online_sweep", "prcl_online_arrive", "prcl
 
 def test_signatures_are_read_from_the_prototypes():
     sig = signature("window.cl", "prcl_online_sweep")
-    names = [n for n, _ in sig]
+    names = [n for n, _, _ in sig]
+    letters = {n: letter for n, letter, _ in sig}
     assert len(sig) == 33 and names[:3] == ["M", "ms", "W"] and names[-1] == "scratch"
-    assert dict(sig)["lo"] == "f" and dict(sig)["pa"] == "b" and dict(sig)["slot"] == "i"
+    assert letters["lo"] == "f" and letters["pa"] == "b" and letters["slot"] == "i"
+    assert [n for n, _, local in sig if local] == ["scratch"]
+    assert [letter for _, letter, _ in signature("lowrank.cl", "prcl_min_scan")] == list("iiibbbbffllb")
     with pytest.raises(ValueError, match="has no kernel"):
         signature("window.cl", "prcl_nothing")
 
@@ -666,12 +669,62 @@ def test_keyword_launches_check_every_name(cl_handle):
                "PRCL_DB_COLS": 1, "PRCL_LR_ROWS": 2, **line_defines(11, True, 5, False)}
     for file, names in ONLINE_KERNELS.items():
         for name in names:
-            k = Launcher(cl_handle, file, name, defines)
+            k = Launcher.build(cl_handle, file, name, defines)
             assert len(k.names) == k.kernel.kernel.num_args
-    k = Launcher(cl_handle, "window.cl", "prcl_online_acc_affine", defines)
+    k = Launcher.build(cl_handle, "window.cl", "prcl_online_acc_affine", defines)
     buf = cl_handle.cl.Buffer(cl_handle.context, cl_handle.cl.mem_flags.READ_WRITE, 4 * 64)
     with pytest.raises(TypeError, match="argument 'n' missing"):
         k((1,), M=1, ms=32, acc=buf, ca=1.0, cb=0.0)
     with pytest.raises(TypeError, match="no argument"):
         k((1,), M=1, ms=32, acc=buf, ca=1.0, cb=0.0, n=1.0, extra=1)
     buf.release()
+
+
+# ------------------------------------------------------------------------------ first launches
+
+FIRST_LAUNCH_CHILD = r"""
+import os, sys
+import numpy as np
+import prcl
+
+def files():
+    return {os.path.join(r, f) for r, _, fs in os.walk(os.environ["POCL_CACHE_DIR"]) for f in fs
+            if f.endswith(".so")}
+
+rng = np.random.default_rng(0)
+M, N = 41, 30
+S = rng.random((M, N)); S_db = rng.random((M, M)); S_db = (S_db + S_db.T) / 2
+S_q = rng.random((N, N)); S_q = (S_q + S_q.T) / 2
+X_db, X_q = rng.standard_normal((M, 6)), rng.standard_normal((N, 6))
+for name, make, feed in [
+        ("mul S_db", lambda: prcl.Online(S_db, method="mul"), lambda on, t: on.add(S[:, t], S_q[t, max(0, t - 21):t])),
+        ("min X_db", lambda: prcl.Online(X_db=X_db, method="min"), lambda on, t: on.add(x=X_q[t])),
+        ("min contrast, no S_db", lambda: prcl.Online(method="min", enhance="contrast"),
+         lambda on, t: on.add(S[:, t], S_q[t, max(0, t - 21):t]))]:
+    on = make()
+    built = files()
+    for t in range(N):
+        feed(on, t)
+    on.close()
+    new = sorted(os.path.relpath(f, os.environ["POCL_CACHE_DIR"]) for f in files() - built)
+    print(f"{name}: {len(built)} work-group functions after the constructor, {len(new)} in add(): {new}")
+"""
+
+
+def test_no_compilation_in_add_with_an_empty_kernel_cache(cl_handle, tmp_path):
+    """PoCL compiles a kernel's work-group function (one per local size) at its first launch,
+    into its kernel cache: with an empty cache (POCL_CACHE_DIR, a new process) every such
+    file must exist after the constructor (its dummy launches), none may appear in add()."""
+    import os
+    import subprocess
+    import sys
+    if not cl_handle.is_pocl:
+        pytest.skip("the kernel cache check reads PoCL's cache")
+    env = dict(os.environ, POCL_CACHE_DIR=str(tmp_path))
+    r = subprocess.run([sys.executable, "-c", FIRST_LAUNCH_CHILD], env=env, text=True,
+                       capture_output=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.strip().splitlines()
+    assert len(lines) == 3, r.stdout
+    for line in lines:
+        assert " 0 in add(): []" in line, line

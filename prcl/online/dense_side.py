@@ -23,7 +23,7 @@ class DenseSide:
         rows = 2 if h.is_cpu else 1
         cols = cols if h.is_cpu and defines["PRCL_V"] > 1 else 1
         self.rows, self.cols = rows, cols
-        self.k_db = Launcher(h, KERNEL_FILE, "prcl_online_db",
+        self.k_db = Launcher.build(h, KERNEL_FILE, "prcl_online_db",
                              dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=cols),
                              want=8 if h.is_cpu else 64)
         self.scan = None
@@ -54,6 +54,9 @@ class DenseSide:
     def aux(self, na: int):
         """No descriptor-mode colsum(P^2): a placeholder (buffer, offset)."""
         return self.D, 0
+
+    def launchers(self) -> list:
+        return [self.k_db]
 
     def release(self):
         self.bufs.release()

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..icm.descriptors import Side
-from ..icm.lowrank import min_scan_kernel
+from ..icm import lowrank
 from .kernels import Buffers, Launcher
 
 KERNEL_FILE = "descriptor_side.cl"
@@ -36,17 +36,19 @@ class DescriptorSide:
         # one group holds the rows of a steady-state sweep: [P; P^2] (mul), P (min)
         self.lr_rows = min(12, active if self.min else 2 * active)
         lr = dict(defines, PRCL_LR_ROWS=self.lr_rows)
-        # the compress pass: work-group left to the driver (as before the typed launches)
-        self.k_comp = Launcher(h, KERNEL_FILE, "prcl_online_lr_compress", lr, want=None)
-        self.k_red = Launcher(h, KERNEL_FILE, "prcl_online_lr_reduce", lr)
-        self.k_exp = Launcher(h, KERNEL_FILE, "prcl_online_lr_expand", lr,
+        # the compress pass: one work-item per group (PoCL chose one group of kp / V x chunks
+        # items when left to the driver: the whole pass on one thread)
+        self.k_comp = Launcher.build(h, KERNEL_FILE, "prcl_online_lr_compress", lr, want=1)
+        self.k_red = Launcher.build(h, KERNEL_FILE, "prcl_online_lr_reduce", lr)
+        self.k_exp = Launcher.build(h, KERNEL_FILE, "prcl_online_lr_expand", lr,
                               want=16 if h.is_cpu else 64)
-        self.k_dots = Launcher(h, KERNEL_FILE, "prcl_online_dots", lr)
+        self.k_dots = Launcher.build(h, KERNEL_FILE, "prcl_online_dots", lr)
         if self.min:
             self.scan_dv = -(-side.d // 8)
-            self.k_scan = min_scan_kernel(h, self.scan_dv, PRCL_TILE=1, PRCL_FIRST=1,
-                                          PRCL_OUT_T=1)
-            self.k_pack = Launcher(h, KERNEL_FILE, "prcl_online_pack", lr)
+            self.k_scan = Launcher(lowrank.min_scan_kernel(h, self.scan_dv, PRCL_TILE=1,
+                                                           PRCL_FIRST=1, PRCL_OUT_T=1),
+                                   lowrank.KERNEL_FILE)
+            self.k_pack = Launcher.build(h, KERNEL_FILE, "prcl_online_pack", lr)
         self.c_loop, self.c_excl = side.c_loop, side.c_excl
 
     def allocate(self, X, ms: int, adb, gdb):
@@ -125,8 +127,9 @@ class DescriptorSide:
             arr.sort(axis=1)
         finally:
             arr.base.release(h.queue)
-        self.k_scan((na,), M, na, 0, self.keys, self.scan_X, self.scan_a, self.scan_zero,
-                    self.scan_c_cnt, self.scan_c_dot, M, 1, self.scan)
+        self.k_scan((na,), n=M, nseg=na, seg0=0, keys=self.keys, X=self.scan_X, a_elem=self.scan_a,
+                    a_seg=self.scan_zero, c_cnt=self.scan_c_cnt, c_dot=self.scan_c_dot,
+                    seg_stride=M, elem_stride=1, out=self.scan)
 
     # ---------------------------------------------------------------- a new query
     def similarities(self, x, t: int, out, slot):
@@ -149,6 +152,10 @@ class DescriptorSide:
         prev = min(t, W - 1)
         s_q = both[M + np.array([slot(t - prev + k) for k in range(prev)], dtype=np.int64)]
         return both[:M].astype(np.float64), s_q.astype(np.float64)
+
+    def launchers(self) -> list:
+        return [self.k_comp, self.k_red, self.k_exp, self.k_dots] + (
+            [self.k_scan, self.k_pack] if self.min else [])
 
     def release(self):
         self.bufs.release()

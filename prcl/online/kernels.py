@@ -12,7 +12,7 @@ import re
 
 import numpy as np
 
-from ..device import kernel_source
+from ..device import Kernel, kernel_source
 from ..memory import _alloc
 
 _COMMENT = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)
@@ -23,8 +23,8 @@ _SCALARS = {"int": "i", "float": "f", "long": "l"}
 
 
 def signature(file: str, name: str) -> tuple:
-    """((argument name, ARG_TYPES letter), ...) of kernel ``name`` in kernels/``file``, as its
-    prototype declares them."""
+    """((argument name, ARG_TYPES letter, is __local), ...) of kernel ``name`` in
+    kernels/``file``, as its prototype declares them."""
     text = _COMMENT.sub(" ", kernel_source(file))
     for m in _PROTOTYPE.finditer(text):
         if m.group(1) != name:
@@ -38,22 +38,31 @@ def signature(file: str, name: str) -> tuple:
                 letter = _SCALARS[words[-2]]
             else:
                 raise ValueError(f"{file}: {name}: argument {param.strip()!r} has no known type")
-            out.append((words[-1], letter))
+            out.append((words[-1], letter, "__local" in words))
         return tuple(out)
     raise ValueError(f"{file} has no kernel {name}")
 
 
 class Launcher:
-    """One kernel of a kernels/ file (prcl.device.Kernel), called as
-    ``launcher(items, name=value, ...)`` with every argument of its prototype by name."""
+    """A prcl.device.Kernel of kernels/``file`` called as ``launcher(items, name=value, ...)``
+    with every argument of its prototype by name (:meth:`build` makes the Kernel from the
+    prototype's types; a Kernel made elsewhere, e.g. by the module that owns its file, is
+    wrapped as it is)."""
 
-    def __init__(self, handle, file: str, name: str, defines: dict, want: int = 64,
-                 local_bytes_per_item: int = 0):
-        self.name = name
-        self.names, letters = zip(*signature(file, name))
-        self.kernel = handle.launcher(file, name, defines, "".join(letters), want,
-                                      local_bytes_per_item)
-        self.local = self.kernel.local
+    def __init__(self, kernel: Kernel, file: str):
+        self.kernel, self.name = kernel, kernel.name
+        self.sig = signature(file, kernel.name)
+        self.names = tuple(n for n, _, _ in self.sig)
+        if len(self.names) != kernel.kernel.num_args:
+            raise ValueError(f"{file}: {kernel.name} takes {kernel.kernel.num_args} arguments, "
+                             f"its prototype names {len(self.names)}")
+        self.local = kernel.local
+
+    @classmethod
+    def build(cls, handle, file: str, name: str, defines: dict, want: int = 64,
+              local_bytes_per_item: int = 0) -> "Launcher":
+        letters = "".join(letter for _, letter, _ in signature(file, name))
+        return cls(handle.launcher(file, name, defines, letters, want, local_bytes_per_item), file)
 
     def __call__(self, items, **args):
         try:
@@ -63,6 +72,17 @@ class Launcher:
         if args:
             raise TypeError(f"{self.name} has no argument(s) {', '.join(args)}")
         return self.kernel(items, *values)
+
+    def warm(self, dummy):
+        """One launch that does nothing (every scalar 0: each kernel then returns at its bounds
+        check) with this kernel's work-group size, so that the driver compiles its work-group
+        function now: PoCL compiles one per kernel and local size at the first launch (up to
+        1.4 s each with an empty kernel cache), which would otherwise fall into the first
+        add(). ``dummy``: a small zeroed buffer for every buffer argument."""
+        cl = self.kernel.h.cl
+        values = [cl.LocalMemory(4 * max(1, self.local or 1)) if local else
+                  (dummy if letter == "b" else 0) for _, letter, local in self.sig]
+        self.kernel((1,), *values)
 
 
 class Buffers:

@@ -76,7 +76,7 @@ class Window:
                            PRCL_CLIP_LO=f"{CLIP[0]!r}f", PRCL_CLIP_HI=f"{CLIP[1]!r}f",
                            **line_defines(params.L, params.causal, plan.lag,
                                           params.seq_target == "mean"))
-            k = lambda name, **kw: Launcher(h, KERNEL_FILE, name, defines, **kw)   # noqa: E731
+            k = lambda name, **kw: Launcher.build(h, KERNEL_FILE, name, defines, **kw)   # noqa: E731
             self.k_sweep = k("prcl_online_sweep", want=16 if h.is_cpu else 64,
                              local_bytes_per_item=4)
             self.k_arrive = k("prcl_online_arrive")
@@ -85,7 +85,9 @@ class Window:
             self.k_acc = k("prcl_online_acc_affine")
             if params.enhance == "contrast":
                 # SPEC 7's z-score of one column: kernels/contrast.cl (prcl.baselines.contrast)
-                self.k_z = contrast._kernel(h, "prcl_zscore", "iiibb")
+                self.k_z = Launcher(contrast._kernel(h, "prcl_zscore", "iiibb"),
+                                    contrast.KERNEL_FILE)
+            self._warm()
             if D is not None:
                 self.allocate(D[0].shape[0], D)
             elif X is not None:
@@ -94,9 +96,25 @@ class Window:
             self.release()
             raise
 
-    @property
-    def d_in(self) -> int:
-        return self.side.d_in
+    def launchers(self) -> list:
+        """Every kernel this window launches (its database side's included)."""
+        own = [self.k_sweep, self.k_arrive, self.k_affine, self.k_reset, self.k_acc]
+        if self.params.enhance == "contrast":
+            own.append(self.k_z)
+        return own + (self.side.launchers() if self.side is not None else [])
+
+    def _warm(self):
+        """A launch of every kernel with its work-group size, doing nothing (Launcher.warm):
+        the driver's first-launch compilation happens here, never in add()."""
+        cl, h = self.h.cl, self.h
+        dummy = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4096)
+        try:
+            cl.enqueue_fill_buffer(h.queue, dummy, np.float32(0), 0, 4096)
+            for k in self.launchers():
+                k.warm(dummy)
+            h.queue.finish()
+        finally:
+            dummy.release()
 
     # ---------------------------------------------------------------- buffers
     def allocate(self, M: int, D=None, X=None):
@@ -260,7 +278,7 @@ class Window:
         if not on_device:
             self._z_host = np.ascontiguousarray(s - off, dtype=np.float32)
             cl.enqueue_copy(h.queue, self.zin, self._z_host, is_blocking=False)
-        self.k_z((1, M), M, 1, SEQSLAM_R // 2, self.zin, self.snew)
+        self.k_z((1, M), M=M, N=1, hw=SEQSLAM_R // 2, X=self.zin, Z=self.snew)
         z = np.empty(M, dtype=np.float32)
         cl.enqueue_copy(h.queue, z, self.snew)
         z = z.astype(np.float64)
