@@ -1,4 +1,4 @@
-"""prcl compare: ICM beside the sequence baselines (SPEC 7) on datasets, the paper's Table III.
+"""prcl compare: ICM beside the sequence baselines (SPEC 7, 10) on datasets, the paper's Table III.
 
 Rows are datasets, columns methods; one table of AP, then R@100P and R@1, the best of each
 row marked with '*', an average row. A method a dataset cannot feed (delta without S_db / S_q
@@ -86,8 +86,26 @@ def _delta(d, dev, progress):
     raise Skip("needs S_db and S_q (dot products), or descriptors D_db and D_q")
 
 
-def _diagonal(d, dev, progress):
-    return baselines.diagonal(d.S, device=dev), {}
+def _able(d, dev, progress):
+    return baselines.able(d.S, device=dev), {}
+
+
+def _descriptors(d):
+    if d.D_db is None or d.D_q is None:
+        raise Skip("needs descriptors D_db and D_q")
+    return d.D_db, d.D_q
+
+
+def _opr(d, dev, progress):
+    return baselines.opr(d.S), {}
+
+
+def _vpr(d, dev, progress):
+    return baselines.vpr(d.S, *_descriptors(d)), {}
+
+
+def _mcn(d, dev, progress):
+    return baselines.mcn(*_descriptors(d), seed=MCN_SEED), {"seed": MCN_SEED}
 
 
 def _icm(method, enhance=None, seq=True):
@@ -105,13 +123,20 @@ METHODS = {
     "seqconv": (_seqconv, "SeqConv: max over slopes 0.8..1.2 of the mean of S along L = 11 lines (SPEC 3)"),
     "seqslam": (_seqslam, "SeqSLAM: local contrast enhancement (R = 10) then SeqConv's line search on it"),
     "delta": (_delta, "Delta descriptors (L = 16): cosine of the temporally differenced descriptors"),
-    "diagonal": (_diagonal, "mean of norm(S) along the slope-1 diagonal over the last 11 frames"),
+    "able": (_able, "ABLE (= Diagonal): mean of norm(S) along the slope-1 diagonal over the last 11 frames"),
+    "opr": (_opr, "OPR: lazy shortest-path search for one match per query on 1 / norm(S) (SPEC 10)"),
+    "vpr": (_vpr, "VPR: OPR plus hash-vote relocalization on the descriptors (needs D_db, D_q)"),
+    "mcn": (_mcn, "MCN: the minicolumn network on the descriptors, seed 0 (needs D_db, D_q)"),
     "icm-mul": (_icm("mul"), "ICM, mul exclusion, seq on, the paper's defaults"),
     "icm-min": (_icm("min"), "ICM, min exclusion, seq on, the paper's defaults"),
     "icm-mul+contrast": (_icm("mul", "contrast"), "ICM mul+seq on SeqSLAM's contrast-enhanced S"),
     "icm-min+contrast": (_icm("min", "contrast"), "ICM min+seq on SeqSLAM's contrast-enhanced S"),
     "icm-min/seqslam": (_icm("min", "seqslam", seq=False), "ICM min, seq off, on SeqSLAM's output"),
 }
+#: Other names of methods: a column keeps the name asked for.
+ALIASES = {"diagonal": "able"}
+#: MCN is stochastic (SPEC 10): compare runs it with this seed.
+MCN_SEED = 0
 
 
 def parse_methods(ctx, param, value):
@@ -123,7 +148,7 @@ def parse_methods(ctx, param, value):
         raise click.BadParameter("no method given; choose from " + ", ".join(METHODS), ctx=ctx,
                                  param=param)
     for n in names:
-        if n not in METHODS:
+        if n not in METHODS and n not in ALIASES:
             raise click.BadParameter(f"unknown method {n!r}; choose from {', '.join(METHODS)} "
                                      "(or all)", ctx=ctx, param=param)
     return list(dict.fromkeys(names))
@@ -279,7 +304,7 @@ def csv_text(datasets, methods, results, names=METRICS) -> str:
 
 # ------------------------------------------------------------------------------ the command
 
-@click.command(short_help="ICM beside SeqSLAM, Delta, Diagonal, SeqConv: the paper's table.")
+@click.command(short_help="ICM beside SeqSLAM, Delta, ABLE, OPR, VPR, MCN, SeqConv: the paper's table.")
 @click.argument("data", nargs=-1, type=click.Path(exists=True, dir_okay=False))
 @click.option("--methods", "methods", default="all", show_default=True, metavar="LIST",
               callback=parse_methods,
@@ -310,7 +335,10 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, rec
       seqconv           SeqConv, the mean along sequence lines (SPEC 3)
       seqslam           SeqSLAM: local contrast enhancement, then the line search
       delta             Delta descriptors (needs S_db, S_q or D_db, D_q)
-      diagonal          mean along the diagonal over the last 11 frames
+      able (diagonal)   ABLE: mean along the diagonal over the last 11 frames
+      opr               OPR: one match per query by a lazy graph search
+      vpr               VPR: OPR with relocalization (needs D_db, D_q)
+      mcn               MCN: minicolumn network, seed 0 (needs D_db, D_q)
       icm-mul, icm-min  ICM with seq on
       icm-*+contrast    ICM with seq on, on SeqSLAM's contrast-enhanced S
       icm-min/seqslam   ICM min with seq off, on SeqSLAM's output
@@ -356,7 +384,7 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, rec
                 k += 1
                 prefix = f"[{k}/{total}] {d.name} {d.shape[0]} x {d.shape[1]}: {m}"
                 status.show(prefix + " ...")
-                func = METHODS[m][0]
+                func = METHODS[ALIASES.get(m, m)][0]
                 t0 = time.perf_counter()
                 try:
                     with options.reported_warnings(d.labels):
