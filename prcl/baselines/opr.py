@@ -142,11 +142,15 @@ class OPR:
         lower row), visited or not."""
         M, node, heap = self.M, self._node, self._heap
         self.expanded += 1
-        if key == self.source:
-            jc, r0, r1 = 0, 0, M
-        else:
-            j, i = divmod(key, M)
-            jc, r0, r1 = j + 1, max(0, i - self.F), min(M - 1, i + self.F) + 1
+        if key == self.source:                  # every (i, 0), none visited: in one go
+            costs = self.costs(0, 0, M)
+            accs = [acc_x + c for c in costs]
+            node.update(zip(range(M), zip(accs, [key] * M, costs)))
+            heap.extend(zip(accs, [0] * M, range(M)))
+            heapq.heapify(heap)                 # keys are unique: the pop order is the keys'
+            return min(range(M), key=costs.__getitem__)      # the first least c: lower row
+        j, i = divmod(key, M)
+        jc, r0, r1 = j + 1, max(0, i - self.F), min(M - 1, i + self.F) + 1
         base = jc * M
         best_c, p = INF, base + r0
         r = r0
