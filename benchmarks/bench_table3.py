@@ -17,6 +17,8 @@ is make_inputs' S bit for bit.
 - MCN (``--mcn M x N``, default the Oxford size): the database pass (learning) and the query
   pass (inference) timed apart; per query = the query pass / N (the database pass is the
   map-building cost, also per database image).
+The max of a 2-core machine shared with other jobs is noisy (a descheduled process); p99 is
+printed beside it, and (#k) the query or image of the max (query 0 expands the source: M children).
 AP (SPEC 6, the route's ground truth) where the matrix is small enough to score.
 """
 from __future__ import annotations
@@ -73,9 +75,14 @@ def timed_run(search, columns, X_q=None):
     return np.array(lat) * 1e3
 
 
+HEADER = ("| method | M x N | mean ms / query | median | p99 | max | notes |\n"
+          "|---|---|---|---|---|---|---|")
+
+
 def row(name, size_txt, lat_ms, extra=""):
     print(f"| {name} | {size_txt} | {lat_ms.mean():.3f} | {np.median(lat_ms):.3f} | "
-          f"{lat_ms.max():.3f} | {extra} |", flush=True)
+          f"{np.percentile(lat_ms, 99):.3f} | {lat_ms.max():.3f} (#{int(np.argmax(lat_ms))}) | "
+          f"{extra} |", flush=True)
 
 
 def oxford(M, N, device):
@@ -85,8 +92,7 @@ def oxford(M, N, device):
     lo, hi = float(S.min()), float(S.max())
     cols = np.ascontiguousarray(S.T)
     print(f"\n### {M} x {N} (Oxford size), S's own range: the batch runs\n")
-    print("| method | M x N | mean ms / query | median | max | notes |")
-    print("|---|---|---|---|---|---|")
+    print(HEADER)
     ap_raw = metrics.average_precision(S, gt)
     for name, make, xq, batch in (
             ("OPR", lambda: OPR(M, s_range=(lo, hi)), None, lambda: opr(S)),
@@ -110,17 +116,16 @@ def oxford(M, N, device):
         A = able(S, device=device)
         ta = time.perf_counter() - t0
         lat = np.array([ta / N * 1e3])
-        print(f"| ABLE | {M} x {N} | {lat[0]:.4f} | - | - | the whole matrix on the device "
+        print(f"| ABLE | {M} x {N} | {lat[0]:.4f} | - | - | - | the whole matrix on the device "
               f"in {ta * 1e3:.1f} ms, / N; AP {metrics.average_precision(A, gt):.3f} |", flush=True)
     except Exception as e:                                    # no device: say so, go on
-        print(f"| ABLE | {M} x {N} | - | - | - | not run: {e} |")
+        print(f"| ABLE | {M} x {N} | - | - | - | - | not run: {e} |")
 
 
 def big(M, N):
     Xdb, Xq, db, q = route_descriptors(M, N, seed=1)
     print(f"\n### {M} x {N} with descriptors d = {Xdb.shape[1]}: online, the running range\n")
-    print("| method | M x N | mean ms / query | median | max | notes |")
-    print("|---|---|---|---|---|---|")
+    print(HEADER)
 
     def columns():
         for j0 in range(0, N, 256):
@@ -170,8 +175,7 @@ def mcn_time(M, N):
     t_sim = time.perf_counter() - t0
     lat_db, lat_q = np.array(lat_db) * 1e3, np.array(lat_q) * 1e3
     total = t_enc + (lat_db.sum() + lat_q.sum()) / 1e3 + t_sim
-    print("| method | M x N | mean ms / query | median | max | notes |")
-    print("|---|---|---|---|---|---|")
+    print(HEADER)
     row("MCN query pass", f"{M} x {N}", lat_q,
         f"{net.n_cols} minicolumns; AP {metrics.average_precision(S, gt):.3f} (raw "
         f"{metrics.average_precision(Xdb @ Xq.T, gt):.3f})")
