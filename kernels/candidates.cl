@@ -146,6 +146,55 @@ __kernel void prcl_cand_refs(const int nnz, const int M, const int N,
 }
 #endif
 
+/* ------------------------------------------------------- one-time: dot products, pair weights */
+#ifdef PRCL_SETUP_DV
+/* x . y of two rows of 8 PRCL_SETUP_DV floats */
+inline float prcl_cand_dot2(__global const float *restrict x, __global const float *restrict y)
+{
+    float8 a0 = (float8)(0.0f), a1 = (float8)(0.0f);
+    int t = 0;
+    for (; t + 1 < PRCL_SETUP_DV; t += 2) {
+        a0 = fma(vload8(t, x), vload8(t, y), a0);
+        a1 = fma(vload8(t + 1, x), vload8(t + 1, y), a1);
+    }
+    for (; t < PRCL_SETUP_DV; ++t)
+        a0 = fma(vload8(t, x), vload8(t, y), a0);
+    const float8 acc = a0 + a1;
+    const float4 h = acc.lo + acc.hi;
+    return (h.x + h.y) + (h.z + h.w);
+}
+
+/* out[t] = X[xi[t]] . Y[yi[t]] (the per-node dot products of the frozen sums). */
+__kernel void prcl_cand_dots(const int count, __global const int *restrict xi,
+                             __global const int *restrict yi, __global const float *restrict X,
+                             __global const float *restrict Y, __global float *restrict out)
+{
+    const int t = (int)get_global_id(0);
+    if (t < count)
+        out[t] = prcl_cand_dot2(X + (size_t)xi[t] * (8 * PRCL_SETUP_DV),
+                                Y + (size_t)yi[t] * (8 * PRCL_SETUP_DV));
+}
+
+/* Pair weights of a side from its descriptors: row a (position t) of segment g's block,
+ * W[wptr[g] + a n + b] = (x_a . x_b - lo) / s for b != a, 0 for b = a (x = X[uidx]). */
+__kernel void prcl_cand_pairw(const int count, __global const int *restrict seg,
+                              __global const int *restrict segptr, __global const long *restrict wptr,
+                              __global const int *restrict uidx, __global const float *restrict X,
+                              const float lo, const float inv_s, __global float *restrict W)
+{
+    const int t = (int)get_global_id(0);
+    if (t >= count)
+        return;
+    const int g = seg[t];
+    const int a0 = segptr[g], n = segptr[g + 1] - a0, a = t - a0;
+    __global float *restrict w = W + wptr[g] + (long)a * n;
+    __global const float *restrict xa = X + (size_t)uidx[t] * (8 * PRCL_SETUP_DV);
+    for (int b = 0; b < n; ++b)
+        w[b] = b == a ? 0.0f
+                      : (prcl_cand_dot2(xa, X + (size_t)uidx[a0 + b] * (8 * PRCL_SETUP_DV)) - lo) * inv_s;
+}
+#endif
+
 /* ------------------------------------------------------------------------ every iteration */
 #ifdef PRCL_CAND_ITER
 /* y = p - s_hat, y2 = p^2 - s_hat^2 (PRCL_CAND_MUL) of every candidate. */
@@ -163,11 +212,32 @@ __kernel void prcl_cand_prep(const int nnz, __global const float *restrict p,
 #endif
 }
 
+/* The member order of a side that is not the node order (the query side: by row): pq, yq, y2q
+ * = p, y, y2 of members[t], so that a segment's values are contiguous for prcl_cand_pairs. */
+__kernel void prcl_cand_gather(const int count, __global const int *restrict members,
+                               __global const float *restrict p, __global const float *restrict y,
+                               __global const float *restrict y2, __global float *restrict pq,
+                               __global float *restrict yq, __global float *restrict y2q)
+{
+    const int t = (int)get_global_id(0);
+    if (t >= count)
+        return;
+    const int n = members[t];
+    pq[t] = p[n];
+    yq[t] = y[n];
+#if PRCL_CAND_MUL
+    y2q[t] = y2[n];
+#endif
+}
+
 /* Write (PRCL_CAND_FIRST) or add the candidates' part of one side's sums into num / den.
  * Work-item t is position t of the side's member order (the column side: the node order itself,
- * PRCL_CAND_IDENTITY; the row side: members[t]); its segment is seg[t], the segment's members
- * positions segptr[g] .. segptr[g + 1] - 1, and its pair weights W[wptr[g] + a * n + b] (n x n,
- * zero diagonal: D_ik, or Q_jl). */
+ * PRCL_CAND_IDENTITY; the row side: node members[t], its values gathered into member order by
+ * prcl_cand_gather); its segment is seg[t], the segment's positions segptr[g] .. segptr[g+1]-1,
+ * and its pair weights the row a of W[wptr[g] ...] (n x n, zero diagonal: D_ik, or Q_jl):
+ *   loop  sum_b W_ab y_b;  `mul` sum_{b != a} (1 - W_ab) y2_b = sum_b (1 - W_ab) y2_b - y2_a;
+ *   `min` sum_{b: p_a < p_b} (1 - W_ab)
+ * (float8 vectors over b: a segment's weights and values are contiguous). */
 __kernel void prcl_cand_pairs(const int count, __global const int *restrict seg,
                               __global const int *restrict segptr, __global const long *restrict wptr,
                               __global const float *restrict W, __global const int *restrict members,
@@ -183,31 +253,48 @@ __kernel void prcl_cand_pairs(const int count, __global const int *restrict seg,
     const int a0 = segptr[g], n = segptr[g + 1] - a0, a = t - a0;
 #if PRCL_CAND_IDENTITY
     const int node = t;
-#define PRCL_MEMBER(b) (a0 + (b))
 #else
     const int node = members[t];
-#define PRCL_MEMBER(b) members[a0 + (b)]
 #endif
     __global const float *restrict w = W + wptr[g] + (long)a * n;
-    const float pa = p[node];
-    float loop = 0.0f, excl = 0.0f;
-    for (int b = 0; b < n; ++b) {
-        const int nb = PRCL_MEMBER(b);
-        const float wb = w[b];
+    __global const float *restrict ps = p + a0;
+    __global const float *restrict ys = y + a0;
+    __global const float *restrict y2s = y2 + a0;
+    const float pa = ps[a];
+    float8 lv = (float8)(0.0f), ev = (float8)(0.0f);
+    int b = 0;
+    for (; b + 8 <= n; b += 8) {
+        const float8 wv = vload8(0, w + b);
 #if PRCL_CAND_LOOP
-        loop = fma(wb, y[nb], loop);
+        lv = fma(wv, vload8(0, ys + b), lv);
 #endif
 #if PRCL_CAND_EXCL
 #if PRCL_CAND_MUL
-        if (b != a)
-            excl = fma(1.0f - wb, y2[nb], excl);
+        ev = fma((float8)(1.0f) - wv, vload8(0, y2s + b), ev);
 #else
-        if (pa < p[nb])
+        ev += select((float8)(0.0f), (float8)(1.0f) - wv, (int8)((float8)(pa) < vload8(0, ps + b)));
+#endif
+#endif
+    }
+    const float4 l4 = lv.lo + lv.hi, e4 = ev.lo + ev.hi;
+    float loop = (l4.x + l4.y) + (l4.z + l4.w), excl = (e4.x + e4.y) + (e4.z + e4.w);
+    for (; b < n; ++b) {
+        const float wb = w[b];
+#if PRCL_CAND_LOOP
+        loop = fma(wb, ys[b], loop);
+#endif
+#if PRCL_CAND_EXCL
+#if PRCL_CAND_MUL
+        excl = fma(1.0f - wb, y2s[b], excl);
+#else
+        if (pa < ps[b])
             excl += 1.0f - wb;
 #endif
 #endif
     }
-#undef PRCL_MEMBER
+#if PRCL_CAND_EXCL && PRCL_CAND_MUL
+    excl -= y2s[a];                                    /* b = a: (1 - W_aa) y2_a, W_aa = 0 */
+#endif
 #if PRCL_CAND_FIRST
     num[node] = c_loop * loop;
     den[node] = c_excl * excl;
@@ -388,21 +475,29 @@ __kernel void prcl_cand_update(const int nnz, const int M, const int N,
 #endif
 #ifdef PRCL_CAND_U
         if (w_seq > 0.0f) {
+            /* y at the distinct positions of the node's lines (0 where frozen or outside),
+             * loaded once, then each slope's line from the private copy */
             __global const int *restrict ref = refs + (size_t)n * PRCL_CAND_U;
+            float yu[PRCL_CAND_U];
+#pragma unroll
+            for (int u = 0; u < PRCL_CAND_U; ++u) {
+                const int r = ref[u];
+                yu[u] = r >= 0 ? y[r] : 0.0f;
+            }
 #if PRCL_CAND_MEAN
             const int i = rows[n], j = cols[n];
 #endif
             float best = -INFINITY;
+#pragma unroll
             for (int s = 0; s < PRCL_CAND_S; ++s) {
                 float sum = lsum[(size_t)n * PRCL_CAND_S + s];
 #if PRCL_CAND_MEAN
                 int count = 0;
 #endif
+#pragma unroll
                 for (int t = 0; t < PRCL_CAND_L; ++t) {
                     const int u = prcl_cand_pos[s * PRCL_CAND_L + t];
-                    const int r = ref[u];
-                    if (r >= 0)
-                        sum += y[r];
+                    sum += yu[u];
 #if PRCL_CAND_MEAN
                     const int ri = i + prcl_cand_pr[u], cj = j + prcl_cand_pc[u];
                     count += (ri >= 0 && ri < M && cj >= 0 && cj < N);

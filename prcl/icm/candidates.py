@@ -715,18 +715,27 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
                       sides: str = "auto") -> Problem:
     """The problem from row-normalised float32 descriptors A (M x d) and B (N x d): one pass of
     GEMM blocks X_db X_q[J]^T; the frozen sums low-rank (enhance=None) or accumulated. block:
-    columns per block of the pass; sides: SIDE_KINDS."""
+    columns per block of the pass; sides: SIDE_KINDS.
+
+    The frozen sums at node (i, j), with S_hat = (T - lo) sc, D = (A A^T - lo_d) / s_d:
+      sum_{k != i} D_ik s_kj = (a_i . V_j - lo_d c_j) / s_d - g_i s_ij,
+      V_j = sum_k a_k s_kj = sc (G_d b_j - lo sum_k a_k) (G_d = A^T A; accumulated for enhance=),
+      sum_{k != i} (1 - D_ik) s_kj^2 = (c2_j - s_ij^2) - ((a_i . V2_j - lo_d c2_j) / s_d - g_i s_ij^2),
+      V2_j = sum_k a_k s_kj^2 (accumulated); the query side alike along the rows with B.
+    V, V2 are formed (centred, float64) per column and the per-node dot products a_i . V_j run
+    on the device (prcl_cand_dots)."""
     if sides not in SIDE_KINDS:
         raise InputError(f"sides must be one of {', '.join(SIDE_KINDS)}, got {sides!r}")
     M, d = A.shape
     N = B.shape[0]
     timings = {}
-    t = time.perf_counter()
     mul = params.method == "mul"
     c_loop_db, c_excl_db = params.w_loop_db / (M - 1), params.w_excl_db / (M - 1)
     c_loop_q, c_excl_q = params.w_loop_q / (N - 1), params.w_excl_q / (N - 1)
-    need_sq = mul and (c_excl_db > 0 or c_excl_q > 0)
-    need_lin = params.enhance is not None and (c_loop_db > 0 or c_loop_q > 0 or need_sq)
+    db_loop, db_sq = c_loop_db > 0, mul and c_excl_db > 0
+    q_loop, q_sq = c_loop_q > 0, mul and c_excl_q > 0
+    need_sq = db_sq or q_sq
+    need_lin = params.enhance is not None and (db_loop or q_loop or need_sq)
     acc = _Accumulator(A, B, need_lin, need_sq)
 
     def fill(c0, c1, out):
@@ -760,46 +769,45 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
     g_q = (np.einsum("ij,ij->i", B64, B64) - lo_q) / s_q
     rs_d = (A64 @ asum - M * lo_d) / s_d - g_d
     rs_q = (B64 @ bsum - N * lo_q) / s_q - g_q
-    # raw (T-space) column sums of the database side: Vraw_j = [sum_k a_k T_kj, sum_k T_kj]
-    if params.enhance is None:
-        G_d, G_q = A64.T @ A64, B64.T @ B64
-        vraw = lambda cols: np.hstack([B64[cols] @ G_d, (B64[cols] @ asum)[:, None]])
-        uraw = lambda rows_: np.hstack([A64[rows_] @ G_q, (A64[rows_] @ bsum)[:, None]])
-    else:
-        vraw = lambda cols: acc.V[cols] if acc.V is not None else None
-        uraw = lambda rows_: acc.U[rows_] if acc.U is not None else None
-    prob.nbase = prob.shat.copy()
-    prob.dbase = 1.0 + c_loop_db * rs_d[prob.rows] + c_loop_q * rs_q[prob.cols]
-    for k0 in range(0, prob.nnz, NODE_CHUNK):
-        sl = slice(k0, k0 + NODE_CHUNK)
-        r, c, x = prob.rows[sl], prob.cols[sl], prob.shat[sl]
-        Ar, Bc = A64[r], B64[c]
-        if c_loop_db > 0 or (mul and c_excl_db > 0):
-            V = vraw(c)                                    # T-space, (n, d + 1)
-            Vs = sc * (V[:, :d] - lo * asum)               # sum_k a_k s_kj
-            cs = sc * (V[:, d] - M * lo)                   # sum_k s_kj
-            if c_loop_db > 0:
-                F = (np.einsum("ij,ij->i", Ar, Vs) - lo_d * cs) / s_d - g_d[r] * x
-                prob.nbase[sl] += c_loop_db * F
-            if mul and c_excl_db > 0:
-                V2 = acc.V2[c]
-                V2s = sc * sc * (V2[:, :d] - 2 * lo * V[:, :d] + lo * lo * asum)
-                c2 = sc * sc * (V2[:, d] - 2 * lo * V[:, d] + M * lo * lo)
-                E = (c2 - x * x) - ((np.einsum("ij,ij->i", Ar, V2s) - lo_d * c2) / s_d - g_d[r] * x * x)
-                prob.dbase[sl] += c_excl_db * E
-        if c_loop_q > 0 or (mul and c_excl_q > 0):
-            U = uraw(r)
-            Us = sc * (U[:, :d] - lo * bsum)
-            rsum = sc * (U[:, d] - N * lo)
-            if c_loop_q > 0:
-                F = (np.einsum("ij,ij->i", Bc, Us) - lo_q * rsum) / s_q - g_q[c] * x
-                prob.nbase[sl] += c_loop_q * F
-            if mul and c_excl_q > 0:
-                U2 = acc.U2[r]
-                U2s = sc * sc * (U2[:, :d] - 2 * lo * U[:, :d] + lo * lo * bsum)
-                r2 = sc * sc * (U2[:, d] - 2 * lo * U[:, d] + N * lo * lo)
-                E = (r2 - x * x) - ((np.einsum("ij,ij->i", Bc, U2s) - lo_q * r2) / s_q - g_q[c] * x * x)
-                prob.dbase[sl] += c_excl_q * E
+    r, c, x = prob.rows, prob.cols, prob.shat
+    prob.nbase = x.copy()
+    prob.dbase = 1.0 + c_loop_db * rs_d[r] + c_loop_q * rs_q[c]
+    dots = _Dots(handle, r, c)
+    # S_hat-space sums per column (database side) and per row (query side), centred: the
+    # accumulator's centre c0 (T - c0 accumulated), delta = lo - c0
+    for side_loop, side_sq, X64, Y64, xsum, G, n_side, lo_s, s_s, gs, cl_, ce_, by_col, accs in (
+            (db_loop, db_sq, A64, B64, asum, None, M, lo_d, s_d, g_d, c_loop_db, c_excl_db, True,
+             (acc.V, acc.V2)),
+            (q_loop, q_sq, B64, A64, bsum, None, N, lo_q, s_q, g_q, c_loop_q, c_excl_q, False,
+             (acc.U, acc.U2))):
+        if not (side_loop or side_sq):
+            continue
+        seg_idx, mem_idx = (c, r) if by_col else (r, c)     # the sum's index, the node's own image
+        # V1[k] = sum over the side of x_m (T_m,k - lo) and its count column (T space, centred)
+        if params.enhance is None:
+            Gm = X64.T @ X64
+            V1 = np.empty((Y64.shape[0], X64.shape[1] + 1))
+            V1[:, :-1] = Y64 @ Gm - lo * xsum[None, :]
+            V1[:, -1] = Y64 @ xsum - n_side * lo
+        else:
+            V1 = accs[0] - (lo - acc.c0) * acc.count_row(xsum, n_side)[None, :]
+        own = mem_idx
+        if side_loop:
+            dv = dots(X64, own, V1[:, :-1], seg_idx)          # x_i . sum_k x_k (T_kj - lo)
+            F = (sc * dv - lo_s * sc * V1[seg_idx, -1]) / s_s - gs[own] * x
+            prob.nbase += cl_ * F
+        if side_sq:
+            delta = lo - acc.c0
+            if params.enhance is None:
+                V1c = V1 + (lo - acc.c0) * acc.count_row(xsum, n_side)[None, :]   # centred at c0
+            else:
+                V1c = accs[0]
+            V2 = accs[1] - 2.0 * delta * V1c + delta * delta * acc.count_row(xsum, n_side)[None, :]
+            dv2 = dots(X64, own, V2[:, :-1], seg_idx)         # x_i . sum_k x_k (T_kj - lo)^2
+            c2 = sc * sc * V2[seg_idx, -1]
+            E = (c2 - x * x) - ((sc * sc * dv2 - lo_s * c2) / s_s - gs[own] * x * x)
+            prob.dbase += ce_ * E
+    dots.release()
     t = _tick(timings, "precompute: frozen sums", t)
     acc.release()
     side = SideData("db", prob.indptr, None, prob.rows, c_loop_db, c_excl_db)
@@ -816,28 +824,80 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
     return prob
 
 
+def _padded(X) -> np.ndarray:
+    """X as float32 rows of a whole number of float8 vectors (zero-padded)."""
+    d = X.shape[1]
+    dv = max(1, -(-d // 8))
+    out = np.zeros((X.shape[0], 8 * dv), dtype=np.float32)
+    out[:, :d] = X
+    return out
+
+
+class _Dots:
+    """out[n] = X[xi[n]] . Y[yi[n]] for every node on the device (prcl_cand_dots, float32)."""
+
+    def __init__(self, handle, rows, cols):
+        cl = handle.cl
+        self.h = handle
+        self.n = rows.size
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        self.idx = {}
+        for name, a in (("rows", rows), ("cols", cols)):
+            host = np.ascontiguousarray(a, dtype=np.int32) if a.size else np.zeros(1, np.int32)
+            self.idx[id(a)] = cl.Buffer(handle.context, ro, hostbuf=host)
+        self.out = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4 * max(1, self.n))
+
+    def __call__(self, X, xi, Y, yi) -> np.ndarray:
+        if self.n == 0:
+            return np.zeros(0)
+        cl, h = self.h.cl, self.h
+        Xp, Yp = _padded(X), _padded(Y)
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        bx = cl.Buffer(h.context, ro, hostbuf=Xp)
+        by = cl.Buffer(h.context, ro, hostbuf=Yp)
+        try:
+            k = h.launcher(KERNEL_FILE, "prcl_cand_dots", {"PRCL_SETUP_DV": Xp.shape[1] // 8},
+                           "ibbbbb")
+            k((self.n,), self.n, self.idx[id(xi)], self.idx[id(yi)], bx, by, self.out)
+            out = np.empty(self.n, dtype=np.float32)
+            cl.enqueue_copy(h.queue, out, self.out)
+        finally:
+            bx.release()
+            by.release()
+        return out.astype(np.float64)
+
+    def release(self):
+        for b in self.idx.values():
+            b.release()
+        self.out.release()
+
+
 def _descriptor_side(side: SideData, X, lo, s, sides="auto"):
-    """Pair weights where they are cheaper than the descriptors (and fit PAIR_BYTES), else the
-    low-rank form (sides: SIDE_KINDS)."""
+    """Pair weights (made on the device from X) where they are cheaper than the descriptors
+    and fit PAIR_BYTES, else the low-rank form (sides: SIDE_KINDS)."""
     nnz = int(side.segptr[-1])
     cheaper = 4 * side.pairs <= PAIR_BYTES and side.pairs <= nnz * X.shape[1]
+    side.set_lowrank(X, lo, s)
     if sides == "pairs" or (sides == "auto" and cheaper):
-        side.set_pairs(lambda idx: (np.matmul(X[idx], X[idx].transpose(0, 2, 1), dtype=np.float64)
-                                    - lo) / s, width=X.shape[1])
-    else:
-        side.set_lowrank(X, lo, s)
+        side.kind = "pairs"                    # W from X on the device (prcl_cand_pairw)
+        n = side.sizes
+        side.wptr = np.zeros(n.size + 1, dtype=np.int64)
+        np.cumsum(n * n, out=side.wptr[1:])
 
 
 class _Accumulator:
-    """The pass's sums that are not low-rank, in T space, from descriptors A (M x d), B (N x d):
-    V2 = [A, 1]^T (T o T) (N x (d + 1), by column), U2 = (T o T) [B, 1] (M x (d + 1)); with
-    enhance= also V = [A, 1]^T T and U = T [B, 1]. float32 GEMMs, added in float64 (database
-    axis in ROW_CHUNK rows, query axis every FLUSH_BLOCKS blocks)."""
+    """The pass's sums that are not low-rank, in T space centred at c0 (the first block's
+    minimum, so that (T - c0)^2 keeps its precision), from descriptors A (M x d), B (N x d):
+    V2 = [A, 1]^T (T - c0)^2 (N x (d + 1), by column), U2 = (T - c0)^2 [B, 1] (M x (d + 1)); with
+    enhance= also V = [A, 1]^T (T - c0) and U = (T - c0) [B, 1]. float32 GEMMs, added in float64
+    (database axis in ROW_CHUNK rows, query axis every FLUSH_BLOCKS blocks)."""
 
     def __init__(self, A, B, lin, sq):
         M, d = A.shape
         N = B.shape[0]
         self.lin, self.sq = lin, sq
+        self.c0 = 0.0
+        self._centred = False
         self.A1 = np.hstack([A, np.ones((M, 1), dtype=np.float32)]) if (lin or sq) else None
         self.B1 = np.hstack([B, np.ones((N, 1), dtype=np.float32)]) if (lin or sq) else None
         self.V = np.zeros((N, d + 1)) if lin else None
@@ -847,14 +907,24 @@ class _Accumulator:
         self._u32 = np.zeros((M, d + 1), dtype=np.float32) if lin else None
         self._u232 = np.zeros((M, d + 1), dtype=np.float32) if sq else None
         self._blocks = 0
-        self._sq = None
+        self._x = self._x2 = None
+
+    @staticmethod
+    def count_row(xsum, n):
+        """[sum of the side's descriptors, n]: what a constant 1 in T accumulates to."""
+        return np.append(xsum, n)
 
     def add(self, T, j0, j1):
+        if not self._centred:
+            self.c0, self._centred = float(T.min()), True
+        if self._x is None or self._x.shape != T.shape:
+            self._x = np.empty(T.shape, dtype=np.float32)
+            self._x2 = np.empty(T.shape, dtype=np.float32) if self.sq else None
+        np.subtract(T, np.float32(self.c0), out=self._x)
         if self.sq:
-            if self._sq is None or self._sq.shape != T.shape:
-                self._sq = np.empty(T.shape, dtype=np.float32)
-            np.square(T, out=self._sq)
-        for on, X, V, U32 in ((self.lin, T, self.V, self._u32), (self.sq, self._sq, self.V2, self._u232)):
+            np.square(self._x, out=self._x2)
+        for on, X, V, U32 in ((self.lin, self._x, self.V, self._u32),
+                              (self.sq, self._x2, self.V2, self._u232)):
             if not on:
                 continue
             for r0 in range(0, X.shape[0], ROW_CHUNK):
@@ -872,7 +942,7 @@ class _Accumulator:
 
     def finish(self):
         self._flush()
-        self._sq = None
+        self._x = self._x2 = None
 
     def release(self):
         self.V = self.U = self.V2 = self.U2 = self._u32 = self._u232 = None
@@ -953,7 +1023,9 @@ class CandidateStepper:
         self._host_bits = np.zeros(1, dtype=np.int32)
 
     def _side(self, side: SideData, base, first, upload):
-        h = self.h
+        """The launch of one side's sums (its buffers uploaded, pair weights made on the device
+        from the descriptors where the side has no host W)."""
+        h, cl = self.h, self.h.cl
         identity = side.members is None
         defines = {**base, "PRCL_CAND_FIRST": int(first), "PRCL_CAND_IDENTITY": int(identity),
                    "PRCL_CAND_LOOP": int(side.c_loop > 0), "PRCL_CAND_EXCL": int(side.c_excl > 0)}
@@ -965,12 +1037,38 @@ class CandidateStepper:
             seg = (self.cols if identity else
                    upload(np.repeat(np.arange(nseg), side.sizes), np.int32))
             wptr = upload(side.wptr, np.int64)
-            W = upload(side.W, np.float32)
+            if side.W is not None:
+                W = upload(side.W, np.float32)
+            else:                           # from the side's descriptors, on the device
+                W = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * max(1, int(side.wptr[-1])))
+                self._bufs.append(W)
+                uidx = upload(side.uidx, np.int32)
+                X = upload(side.X, np.float32)
+                kw = h.launcher(KERNEL_FILE, "prcl_cand_pairw", {"PRCL_SETUP_DV": side.dv},
+                                "ibbbbbffb")
+                if count:
+                    kw((count,), count, seg, segptr, wptr, uidx, X, np.float32(side.lo),
+                       np.float32(1.0 / side.s), W)
+                    h.queue.finish()
+                for buf in (uidx, X):       # only the weights stay
+                    self._bufs.remove(buf)
+                    buf.release()
             k = h.launcher(KERNEL_FILE, "prcl_cand_pairs", defines, "ibbbbbbbbffbb")
-            args = (count, seg, segptr, wptr, W, members)
             consts = (np.float32(side.c_loop), np.float32(side.c_excl))
-            return lambda: k((count,), *args, self.P, self.y, self.y2, *consts, self.acc_num,
-                             self.acc_den)
+            if identity:
+                return lambda: k((count,), count, seg, segptr, wptr, W, members, self.P, self.y,
+                                 self.y2, *consts, self.acc_num, self.acc_den)
+            pq = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * max(1, count))
+            yq = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * max(1, count))
+            y2q = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * max(1, count)) if self.mul else yq
+            self._bufs += [pq, yq] + ([y2q] if self.mul else [])
+            kg = h.launcher(KERNEL_FILE, "prcl_cand_gather", defines, "ibbbbbbb")
+
+            def call():
+                kg((count,), count, members, self.P, self.y, self.y2, pq, yq, y2q)
+                k((count,), count, seg, segptr, wptr, W, members, pq, yq, y2q, *consts,
+                  self.acc_num, self.acc_den)
+            return call
         defines["PRCL_DV"] = side.dv
         uidx = upload(side.uidx, np.int32)
         X = upload(side.X, np.float32)
