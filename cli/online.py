@@ -11,7 +11,7 @@ import prcl
 from prcl import io
 from prcl.errors import InputError
 
-from . import options
+from . import online_graph, options
 from .eval import evaluate as evaluate_matrix, table
 
 
@@ -81,18 +81,20 @@ def _plan(warmup, **values) -> dict:
 @click.command("online", short_help="Replay a recorded run query by query (online ICM).")
 @options.problem_opts(q_desc_help="Query descriptors (N x d), replayed one by one; needs --db-desc.")
 @options.output_opt()
-@options.option_group("factors", options.FACTOR_OPTIONS + RUN_OPTIONS, _factors)
+@options.option_group("factors", online_graph.factor_options(options.FACTOR_OPTIONS) + RUN_OPTIONS,
+                      _factors)
 @options.option_group("plan", PLAN_OPTIONS, _plan)
+@options.option_group("graph", online_graph.GRAPH_OPTIONS, online_graph.graph_values)
 @click.option("--eval", "evaluate", is_flag=True,
               help="Print the online AP beside batch ICM's (centred and causal, same factors and "
                    "--enhance) and the raw S's; needs ground truth (GThard, optional GTsoft) in "
-                   "INPUT or --gt.")
+                   "INPUT or --gt. With --method opr / vpr: beside its batch run and online ICM (mul).")
 @click.option("--gt", "gt", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
               help="Ground truth for --eval (default: GThard / GTsoft of an .npz/.mat INPUT).")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
-def online(problem, output, factors, plan, evaluate, gt, device):
+def online(problem, output, factors, plan, graph, evaluate, gt, device):
     """Replay the recorded run INPUT (rows = database, columns = queries) query by query
     through online ICM (SPEC 8): query t sees only queries 0..t, the answer for query j is
     given at the arrival of query j + lag and never changes. Writes the online matrix (the
@@ -102,15 +104,22 @@ def online(problem, output, factors, plan, evaluate, gt, device):
     descriptors with --db-desc / --q-desc. A live line (query, best match, score, latency)
     is shown on a terminal.
 
+    --method opr / vpr replays the run through SPEC 10's graph search instead (host, one
+    answer per query at its arrival: best's row, lag 0; --opr-* its settings, online ICM's
+    options a usage error; see cli/online_graph.py).
+
     \b
     Examples:
       prcl online data.npz --lag 5 -o online.npz --eval
       prcl online S.npy --db S_db.npy --q S_q.npy --method min -o online.npz
       prcl online --db-desc D_db.npy --q-desc D_q.npy -o online.npz
+      prcl online data.npz --method opr -o opr.npz --eval
     """
     if evaluate and gt is None and problem.descriptors:
         raise click.UsageError("--eval needs ground truth: --gt FILE (with --db-desc / --q-desc)")
-    handle = options.resolve_device(device)
+    graph_search = online_graph.check_usage(factors["method"], problem,
+                                            options.FACTOR_OPTIONS + RUN_OPTIONS + PLAN_OPTIONS)
+    handle = options.resolve_device(device) if evaluate or not graph_search else None
     input_file = problem.input
     problem = problem.load()
     if evaluate and gt is None and not problem.has_gt:
@@ -126,6 +135,9 @@ def online(problem, output, factors, plan, evaluate, gt, device):
             hint = " (transposed? rows must be database images)" if GThard.shape == (N, M) else ""
             raise InputError(f"the ground truth {gt_file} is {GThard.shape[0]} x {GThard.shape[1]} "
                              f"but the run is {M} x {N} (database x queries){hint}")
+    if graph_search:
+        return online_graph.run(problem, input_file, output, factors["method"], graph, GThard,
+                                GTsoft, handle, files)
 
     params = {k: v for k, v in factors.items() if k != "causal"}
     plan = dict(plan, causal=factors["causal"])
