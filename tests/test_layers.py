@@ -12,11 +12,11 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = [
     ("base", ["prcl.errors", "prcl.params", "prcl.validate", "prcl.seqlines", "prcl.device",
               "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs"]),
+    ("eval", ["prcl.eval"]),
     ("reference", ["prcl.reference"]),
     ("baselines", ["prcl.baselines"]),
     ("icm", ["prcl.icm"]),
     ("online", ["prcl.online"]),
-    ("eval", ["prcl.eval"]),
     ("api", ["prcl"]),
     ("cli", ["prcl.cli"]),
 ]
