@@ -104,9 +104,9 @@ def online(problem, output, factors, plan, graph, evaluate, gt, device):
     descriptors with --db-desc / --q-desc. A live line (query, best match, score, latency)
     is shown on a terminal.
 
-    --method opr / vpr replays the run through SPEC 10's graph search instead (host, one
-    answer per query at its arrival: best's row, lag 0; --opr-* its settings, online ICM's
-    options a usage error; see cli/online_graph.py).
+    --method opr / vpr replays the run through SPEC 10's graph search instead (on the host,
+    each query answered at its arrival: lag 0). Its settings are --opr-F/-e/-h/--opr-range;
+    online ICM's own options (--lag, the weights, ...) are a usage error with it.
 
     \b
     Examples:
