@@ -9,6 +9,7 @@ malformed file is a one-line error before any method runs.
 from __future__ import annotations
 
 import csv
+import functools
 import io as _io
 import json
 import math
@@ -25,6 +26,7 @@ from prcl import baselines, io
 from prcl.errors import InputError, PrclError
 from prcl.eval import metrics
 from prcl.eval.plots import plot_pr_curves
+from prcl.reference.candidates import DEFAULT_K
 from prcl.validate import as_matrix, min_max_finite
 
 from . import options
@@ -117,6 +119,17 @@ def _icm(method, enhance=None, seq=True):
     return run
 
 
+def _icm_cand(method):
+    """Candidate ICM (SPEC 9) with K candidates per query; the result is a SparseResult, which
+    prcl.metrics scores by SPEC 9's rule."""
+    def run(d, dev, progress, K=DEFAULT_K):
+        r = prcl.optimize(d.S, d.S_db, d.S_q, method=method, candidates=K, device=dev,
+                          progress=progress)
+        return r, {"iterations": r.iterations, "converged": r.converged, "w_seq": r.w_seq,
+                   "backoffs": r.backoffs, "K": K, "nnz": r.nnz}
+    return run
+
+
 #: name -> (function(dataset, device, progress) -> (matrix, extra facts), one-line description)
 METHODS = {
     "raw": (_raw, "the input S itself"),
@@ -132,7 +145,11 @@ METHODS = {
     "icm-mul+contrast": (_icm("mul", "contrast"), "ICM mul+seq on SeqSLAM's contrast-enhanced S"),
     "icm-min+contrast": (_icm("min", "contrast"), "ICM min+seq on SeqSLAM's contrast-enhanced S"),
     "icm-min/seqslam": (_icm("min", "seqslam", seq=False), "ICM min, seq off, on SeqSLAM's output"),
+    "icm-mul/cand": (_icm_cand("mul"), "candidate ICM mul (SPEC 9), K of --candidates per query"),
+    "icm-min/cand": (_icm_cand("min"), "candidate ICM min (SPEC 9), K of --candidates per query"),
 }
+#: Methods that "all" leaves out unless --candidates is given.
+CANDIDATE_METHODS = ("icm-mul/cand", "icm-min/cand")
 #: Other names of methods: a column keeps the name asked for.
 ALIASES = {"diagonal": "able"}
 #: MCN is stochastic (SPEC 10): compare runs it with this seed.
@@ -142,7 +159,7 @@ MCN_SEED = 0
 def parse_methods(ctx, param, value):
     """'raw,icm-min' (commas and/or spaces, case-insensitive; 'all') -> the method names."""
     if value is None or value.strip().lower() == "all":
-        return list(METHODS)
+        return [m for m in METHODS if m not in CANDIDATE_METHODS]
     names = [n.strip().lower() for n in value.replace(",", " ").split()]
     if not names:
         raise click.BadParameter("no method given; choose from " + ", ".join(METHODS), ctx=ctx,
@@ -319,11 +336,15 @@ def csv_text(datasets, methods, results, names=METRICS) -> str:
               help="Write one precision-recall PNG per dataset into DIR (needs matplotlib).")
 @recall_opts(default="1")
 @position_gt_opts
+@click.option("--candidates", type=click.IntRange(min=1), default=None, metavar="K",
+              help="Add the columns icm-mul/cand and icm-min/cand: candidate ICM (SPEC 9) with K "
+                   "candidates per query (also the K of those methods named in --methods; "
+                   "default K 25).")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
 def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, recall_over, positions,
-            device):
+            candidates, device):
     """Run the methods on every dataset DATA (.npz / .mat with S, GThard, optional GTsoft,
     S_db, S_q, descriptors D_db / D_q) and print AP, R@100P and R@1 tables: rows are
     datasets, columns methods, '*' the best of a row, and (with two or more datasets) the
@@ -342,6 +363,7 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, rec
       icm-mul, icm-min  ICM with seq on
       icm-*+contrast    ICM with seq on, on SeqSLAM's contrast-enhanced S
       icm-min/seqslam   ICM min with seq off, on SeqSLAM's output
+      icm-*/cand        candidate ICM (SPEC 9), K per query (--candidates K adds them)
 
     --recall-at 1,5,10 adds an R@K table per K; --recall-over says what R@K divides by
     (the queries with a true match, or all). With --db-pos / --q-pos (one DATA file, which
@@ -358,6 +380,8 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, rec
     if positions.given and (len(data) != 1 or packaged):
         raise click.UsageError("--db-pos/--q-pos give the ground truth of one dataset: give "
                                "exactly one DATA file (and no --packaged)")
+    if candidates is not None:
+        methods = list(methods) + [m for m in CANDIDATE_METHODS if m not in methods]
     names_m = metric_names(recall_at)
     plot_path = options.plot_dir(plot_dir) if plot_dir is not None else None
     handle = options.resolve_device(device)
@@ -385,6 +409,8 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, rec
                 prefix = f"[{k}/{total}] {d.name} {d.shape[0]} x {d.shape[1]}: {m}"
                 status.show(prefix + " ...")
                 func = METHODS[ALIASES.get(m, m)][0]
+                if m in CANDIDATE_METHODS and candidates is not None:
+                    func = functools.partial(func, K=candidates)
                 t0 = time.perf_counter()
                 try:
                     with options.reported_warnings(d.labels):

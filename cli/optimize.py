@@ -1,7 +1,10 @@
 """prcl optimize: ICM on a similarity matrix (or on descriptors), result to .npy / .npz."""
 from __future__ import annotations
 
+import json
+
 import click
+import numpy as np
 
 import prcl
 from prcl import io, pairs
@@ -85,15 +88,33 @@ retrieval_opts = options.option_group("retrieval", [
 ], Retrieval.checked)
 
 
+def save_sparse(path, result, facts) -> None:
+    """A candidate run's SparseResult as a scipy sparse .npz (scipy.sparse.load_npz reads it:
+    data, indices, indptr, format 'csc', shape), with the facts beside it as save_matrix writes
+    them (each a 0-d array, and facts_json)."""
+    io.check_output(path, (".npz",))
+    C = result.to_scipy()
+    arrays = {"data": C.data, "indices": C.indices, "indptr": C.indptr, "format": np.array("csc"),
+              "shape": np.array(C.shape)}
+    for k, v in facts.items():
+        arrays[f"fact_{k}"] = np.array(v if isinstance(v, (bool, int, float)) else str(v))
+    arrays["facts_json"] = np.array(json.dumps(facts, sort_keys=True, default=str))
+    io.write_atomic(path, lambda f: np.savez(f, **arrays))
+
+
 @click.command(short_help="Optimise a similarity matrix with ICM.")
 @options.problem_opts()
 @options.output_opt()
 @options.params_opts
 @retrieval_opts
+@click.option("--candidates", type=click.IntRange(min=1), default=None, metavar="K",
+              help="Candidate ICM (SPEC 9): only each query's K best database images by S and by "
+                   "SeqConv(S) are optimised, the others stay fixed; no M x N buffer. OUT must be "
+                   ".npz: a scipy sparse matrix (scipy.sparse.load_npz) of the candidates' values.")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
-def optimize(problem, output, params, retrieval, device):
+def optimize(problem, output, params, retrieval, candidates, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -106,15 +127,22 @@ def optimize(problem, output, params, retrieval, device):
       prcl optimize --db-desc D_db.npy --q-desc D_q.npy -o S_opt.npz
       prcl optimize --db-desc feats.h5 --db-prefix db/ --q-desc feats.h5 --q-prefix query/ \\
           -o S_opt.npz --pairs pairs.txt --top 20
+      prcl optimize --db-desc D_db.npy --q-desc D_q.npy --candidates 25 -o S_cand.npz
     """
+    if candidates is not None:
+        if not str(output).lower().endswith(".npz"):
+            raise click.UsageError("--candidates writes a scipy sparse matrix: OUT must be .npz")
+        if retrieval.wanted:
+            raise click.UsageError("--pairs / --matches need the dense result; not with --candidates")
     handle = options.resolve_device(device)
     descriptors = problem.descriptors
     spec, problem = problem, problem.load()
     if retrieval.wanted:
         db_names, q_names, GThard = retrieval.prepare(problem, spec)
     call = prcl.optimize_descriptors if descriptors else prcl.optimize
+    extra = {} if candidates is None else {"candidates": candidates}
     run = lambda progress: call(**problem.inputs, params=params, device=handle.device,  # noqa: E731
-                                progress=progress)
+                                progress=progress, **extra)
     files, sources = problem.files, problem.sources
 
     progress = options.Progress(params.max_iter, params.tol)
@@ -127,12 +155,18 @@ def optimize(problem, output, params, retrieval, device):
         progress.close()
 
     facts = options.result_facts(result, sources)
-    io.save_matrix(output, result.S, facts)       # .npy outputs carry S only
-    M, N = result.S.shape
+    if candidates is not None:
+        facts.update(candidates=int(candidates), nnz=int(result.nnz))
+        save_sparse(output, result, facts)
+        M, N = result.shape
+    else:
+        io.save_matrix(output, result.S, facts)       # .npy outputs carry S only
+        M, N = result.S.shape
     tol = params.tol
     state = (f"converged (delta {result.delta:.3g} < tol {tol:g})" if result.converged
              else f"NOT converged (delta {result.delta:.3g} >= tol {tol:g}; raise --max-iter)")
-    options.info(f"{output}: {M} x {N}, {result.iterations} iterations, {state}, "
+    stored = "" if candidates is None else f" ({result.nnz} candidates stored, K = {candidates})"
+    options.info(f"{output}: {M} x {N}{stored}, {result.iterations} iterations, {state}, "
                  f"w_seq {result.w_seq:g}, {result.backoffs} backoff{'s' if result.backoffs != 1 else ''}, "
                  f"{result.seconds:.2f} s on {result.device}")
     if retrieval.wanted:
