@@ -26,6 +26,15 @@
 #define PRCL_VEC 1
 #endif
 
+#ifdef PRCL_CAND_U
+/* The distinct sample positions of SeqConv's lines (prcl.seqlines.line_offsets): position u is
+ * (row offset PR[u], column offset PC[u]); sample t of slope s is position POS[s * L + t];
+ * RMIN..RMAX, CMIN..CMAX the extremes of the offsets. */
+__constant int prcl_cand_pr[PRCL_CAND_U] = PRCL_CAND_PR;
+__constant int prcl_cand_pc[PRCL_CAND_U] = PRCL_CAND_PC;
+__constant int prcl_cand_pos[PRCL_CAND_S * PRCL_CAND_L] = PRCL_CAND_POS;
+#endif
+
 /* ------------------------------------------------------------------ the streaming pass */
 #ifdef PRCL_TOPK
 #if PRCL_VEC > 1
@@ -59,30 +68,43 @@ inline float prcl_topk_insert(__global float *restrict vals, __global int *restr
 }
 
 /* Columns c0 .. c0 + nc - 1 of the M x ld row-major block X: the rows of the K largest values
- * of each column (ties to the lower row) into idx[q * K ...] (q = column - c0), best first;
- * vals is scratch of the same size. Work-item g takes PRCL_VEC consecutive columns, scanning the
- * rows once with vector loads; an entry enters only above the column's threshold (rarely, after
- * the first rows). Global size ceil(nc / PRCL_VEC). */
+ * of each column (ties to the lower row) into idx[q * K ...] (q = column - c0), best first
+ * (vals: scratch of the same size), and each column's min / max into mins[q], maxs[q]. Work-item
+ * g takes PRCL_VEC consecutive columns, scanning the rows once with vector loads; an entry enters
+ * only above the column's threshold (rarely, after the first rows). Global size
+ * ceil(nc / PRCL_VEC). */
 __kernel void prcl_cand_topk(const int M, const int ld, const int c0, const int nc, const int K,
                              __global const float *restrict X, __global float *restrict vals,
-                             __global int *restrict idx)
+                             __global int *restrict idx, __global float *restrict mins,
+                             __global float *restrict maxs)
 {
     const int q0 = (int)get_global_id(0) * PRCL_VEC;
     if (q0 >= nc)
         return;
     const int lanes = min(PRCL_VEC, nc - q0);
     int cnt[PRCL_VEC];
-    float thr[PRCL_VEC];
+    float thr[PRCL_VEC], lo[PRCL_VEC], hi[PRCL_VEC];
     for (int t = 0; t < PRCL_VEC; ++t) {
         cnt[t] = 0;
         thr[t] = -INFINITY;
+        lo[t] = INFINITY;
+        hi[t] = -INFINITY;
     }
     __global const float *restrict x = X + c0 + q0;
 #if PRCL_VEC > 1
     if (lanes == PRCL_VEC) {
+        PRCL_TOPK_FV vlo = (PRCL_TOPK_FV)(INFINITY), vhi = (PRCL_TOPK_FV)(-INFINITY);
+        PRCL_TOPK_FV th = (PRCL_TOPK_FV)(-INFINITY);
         for (int i = 0; i < M; ++i) {
+#ifdef PRCL_PREFETCH
+            /* rows ld floats apart: a page apart for wide blocks, where the hardware prefetcher
+             * stops; ask for the row PRCL_PREFETCH ahead (PoCL CPU devices: clang's builtin) */
+            if (i + PRCL_PREFETCH < M)
+                __builtin_prefetch((__global const char *)(x + (size_t)(i + PRCL_PREFETCH) * ld));
+#endif
             const PRCL_TOPK_FV v = PRCL_TOPK_LOAD(x + (size_t)i * ld);
-            const PRCL_TOPK_FV th = PRCL_TOPK_LOAD(thr);
+            vlo = fmin(vlo, v);
+            vhi = fmax(vhi, v);
             if (any(v > th)) {
                 float lane[PRCL_VEC];
                 PRCL_TOPK_STORE(v, lane);
@@ -90,28 +112,94 @@ __kernel void prcl_cand_topk(const int M, const int ld, const int c0, const int 
                     if (lane[t] > thr[t])
                         thr[t] = prcl_topk_insert(vals + (size_t)(q0 + t) * K, idx + (size_t)(q0 + t) * K,
                                                   &cnt[t], K, lane[t], i);
+                th = PRCL_TOPK_LOAD(thr);
             }
         }
+        PRCL_TOPK_STORE(vlo, mins + q0);
+        PRCL_TOPK_STORE(vhi, maxs + q0);
         return;
     }
 #endif
     for (int i = 0; i < M; ++i)
         for (int t = 0; t < lanes; ++t) {
             const float v = x[(size_t)i * ld + t];
+            lo[t] = fmin(lo[t], v);
+            hi[t] = fmax(hi[t], v);
             if (v > thr[t])
                 thr[t] = prcl_topk_insert(vals + (size_t)(q0 + t) * K, idx + (size_t)(q0 + t) * K,
                                           &cnt[t], K, v, i);
         }
+    for (int t = 0; t < lanes; ++t) {
+        mins[q0 + t] = lo[t];
+        maxs[q0 + t] = hi[t];
+    }
+}
+
+#ifdef PRCL_CAND_U
+/* At the candidates of a block: T (tval) and, per slope, the raw line sum of T (lsum) and the
+ * number of in-range samples (lcnt), for node n at row rows[n], block column lcols[n]. */
+__kernel void prcl_cand_lines(const int count, const int M, const int ld,
+                              __global const int *restrict rows, __global const int *restrict lcols,
+                              __global const float *restrict X, __global float *restrict tval,
+                              __global float *restrict lsum, __global float *restrict lcnt)
+{
+    const int n = (int)get_global_id(0);
+    if (n >= count)
+        return;
+    const int i = rows[n], c = lcols[n];
+    tval[n] = X[(size_t)i * ld + c];
+    for (int s = 0; s < PRCL_CAND_S; ++s) {
+        float sum = 0.0f;
+        int k = 0;
+        for (int t = 0; t < PRCL_CAND_L; ++t) {
+            const int u = prcl_cand_pos[s * PRCL_CAND_L + t];
+            const int r = i + prcl_cand_pr[u], cc = c + prcl_cand_pc[u];
+            if (r >= 0 && r < M && cc >= 0 && cc < ld) {
+                sum += X[(size_t)r * ld + cc];
+                ++k;
+            }
+        }
+        lsum[(size_t)n * PRCL_CAND_S + s] = sum;
+        lcnt[(size_t)n * PRCL_CAND_S + s] = (float)k;
+    }
+}
+#endif
+
+/* out[i * nc + q] = (X[i * ld + c0 + q] - c)^2 (and out1 = X - c with PRCL_CAND_LIN): the
+ * centred T and its square of a block's own columns, contiguous, for the host's GEMMs.
+ * Global size (ceil(nc / PRCL_VEC), M). */
+__kernel void prcl_cand_square(const int M, const int ld, const int c0, const int nc, const float c,
+                               __global const float *restrict X, __global float *restrict out1,
+                               __global float *restrict out2)
+{
+    const int q0 = (int)get_global_id(0) * PRCL_VEC;
+    const int i = (int)get_global_id(1);
+    if (q0 >= nc || i >= M)
+        return;
+    __global const float *restrict x = X + (size_t)i * ld + c0 + q0;
+    const size_t o = (size_t)i * nc + q0;
+#if PRCL_VEC > 1
+    if (q0 + PRCL_VEC <= nc) {
+        const PRCL_TOPK_FV v = PRCL_TOPK_LOAD(x) - c;
+#if PRCL_CAND_LIN
+        PRCL_TOPK_STORE(v, out1 + o);
+#endif
+        PRCL_TOPK_STORE(v * v, out2 + o);
+        return;
+    }
+#endif
+    for (int t = 0; t < PRCL_VEC && q0 + t < nc; ++t) {
+        const float v = x[t] - c;
+#if PRCL_CAND_LIN
+        out1[o + t] = v;
+#endif
+        out2[o + t] = v * v;
+    }
 }
 #endif
 
 /* --------------------------------------------------------------- one-time: line references */
 #ifdef PRCL_CAND_U
-/* The distinct sample positions of SeqConv's lines (prcl.seqlines.line_offsets): position u is
- * (row offset PR[u], column offset PC[u]); sample t of slope s is position POS[s * L + t]. */
-__constant int prcl_cand_pr[PRCL_CAND_U] = PRCL_CAND_PR;
-__constant int prcl_cand_pc[PRCL_CAND_U] = PRCL_CAND_PC;
-__constant int prcl_cand_pos[PRCL_CAND_S * PRCL_CAND_L] = PRCL_CAND_POS;
 
 /* refs[n * U + u] = the candidate node at position u of node n's lines, or -1 (a frozen node, or
  * outside the matrix): a binary search among the rows of that column's candidates. */

@@ -4,13 +4,14 @@ other node keeps S_hat for ever, and still enters every sum and every line with 
 
 Never an M x N buffer. Three phases:
 
-1. **The streaming pass** over S in column blocks (from descriptors: GEMM blocks X_db X_q[J]^T;
-   a block carries the L // 2 halo columns of SeqConv's lines): the block goes to the device,
-   SeqConv(T) runs there (contrast.seq_affine) and prcl_cand_topk picks every column's K best
-   rows of T and of SeqConv(T) (ties to the lower row); the host keeps their union, T at the
-   candidates, the raw line sums through them, the global min / max of T and, from descriptors,
-   the sums that are not low-rank (X_db^T (T o T) and (T o T) X_q for `mul`, and X_db^T T,
-   T X_q with enhance=). T is S, or with ``enhance=`` the column-local z-score (contrast) /
+1. **The streaming pass** over S in column blocks (from descriptors: GEMM blocks X_db X_q[J]^T
+   into a mapped device buffer; a block carries the L // 2 halo columns of SeqConv's lines):
+   SeqConv(T) runs there (contrast.seq_affine) and a device scan (prcl_cand_topk) picks every
+   column's K best rows of T and of SeqConv(T) (ties to the lower row), and T's min / max (a
+   fused scan measured 2x slower than the two); the host keeps their union;
+   prcl_cand_lines takes T at the candidates and the raw line sums through them; from
+   descriptors the sums that are not low-rank (X_db^T (T o T) and (T o T) X_q for `mul`, and
+   X_db^T T, T X_q with enhance=) are float32 GEMMs on the centred block (prcl_cand_square). T is S, or with ``enhance=`` the column-local z-score (contrast) /
    its SeqConv (seqslam), whose global normalisation norm(T) = S_hat is an affine map with a
    positive scale: it commutes with the ranking, the line means and every sum, so one pass
    suffices (the affine map is applied afterwards). From dense S_db / S_q (where no descriptors
@@ -68,6 +69,9 @@ NODE_CHUNK = 1 << 15
 ROW_CHUNK = 1 << 14
 #: Blocks whose float32 query-axis accumulations are summed before adding them in float64.
 FLUSH_BLOCKS = 8
+#: prcl_cand_topk on PoCL CPU devices: prefetch the row this many rows ahead (27,600 x 1,034
+#: block: 0.29 -> 0.18 s; 16, 32 no better; float16 columns per work-item no better).
+TOPK_PREFETCH = 8
 #: Pair weights of one side at most (bytes); beyond, or where the descriptors are cheaper, a
 #: side with descriptors uses prcl_cand_lowrank.
 PAIR_BYTES = 1 << 30
@@ -234,7 +238,9 @@ def _table(a) -> str:
 def line_defines(L: int, causal: bool) -> dict:
     pr, pc, pos, _ = line_positions(L, causal)
     return {"PRCL_CAND_U": len(pr), "PRCL_CAND_S": pos.shape[0], "PRCL_CAND_L": pos.shape[1],
-            "PRCL_CAND_PR": _table(pr), "PRCL_CAND_PC": _table(pc), "PRCL_CAND_POS": _table(pos)}
+            "PRCL_CAND_PR": _table(pr), "PRCL_CAND_PC": _table(pc), "PRCL_CAND_POS": _table(pos),
+            "PRCL_CAND_RMIN": int(pr.min()), "PRCL_CAND_RMAX": int(pr.max()),
+            "PRCL_CAND_CMIN": int(pc.min()), "PRCL_CAND_CMAX": int(pc.max())}
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -353,29 +359,43 @@ class _Pass:
         self.all_rows = kind == "k" and value >= M
         self.K = value if kind == "k" else None
 
-    def run(self, on_block=None):
-        """Every column block once; on_block(T, J0, J1, c_off) with T the M x W host view of the
-        block (columns c_off.. of T are J0..), after the candidates of J0..J1-1 are known."""
+    def run(self, acc=None):
+        """Every column block once. acc (the descriptor path's _Accumulator, or None): its
+        centre c0 is set from the first block, and each block's centred T - c0 and (T - c0)^2
+        of its own columns (made on the device, prcl_cand_square) go to acc.add(X1, X2, j0, j1).
+        Returns (indptr, rows, T at the nodes, raw line sums (nodes, 2, slopes) or None)."""
         h, M, N = self.h, self.M, self.N
         cl = h.cl
         bufs = []
         W = self.width
+        vec = 8 if h.is_cpu else 1
+        lines = dict(line_defines(self.L, self.causal), PRCL_TOPK=1, PRCL_VEC=vec)
+        if h.is_cpu and h.is_pocl:     # the top-K scan's rows are a page apart (wide blocks)
+            lines["PRCL_PREFETCH"] = TOPK_PREFETCH
+        S_ = self.pos.shape[0]
         try:
             sbuf = _alloc(h, M * W + SLACK_FLOATS)
             bufs.append(sbuf)
             cl.enqueue_fill_buffer(h.queue, sbuf, np.float32(0), 0, 4 * (M * W + SLACK_FLOATS))
             select = self.kind == "k" and not self.all_rows
             if select:
-                scbuf = new_matrix(h, M, W)
-                bufs.append(scbuf)
                 K = self.K
-                vals = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.block * K)
-                idx = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.block * K)
-                bufs += [vals, idx]
-                vec = 8 if h.is_cpu else 1
-                topk = h.launcher(KERNEL_FILE, "prcl_cand_topk", {"PRCL_TOPK": 1, "PRCL_VEC": vec},
-                                  "iiiiibbb", want=1 if h.is_cpu else 64)
+                scbuf = new_matrix(h, M, W)
+                scratch = [cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.block * K)
+                           for _ in range(2)]
+                mm = [cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * (self.block + SLACK_FLOATS))
+                      for _ in range(2)]
+                bufs += [scbuf] + scratch + mm
+                k_topk = h.launcher(KERNEL_FILE, "prcl_cand_topk", lines, "iiiiibbbbb",
+                                    want=1 if h.is_cpu else 64)
                 host_idx = np.empty(self.block * K, dtype=np.int32)
+                host_mm = np.empty(self.block, dtype=np.float32)
+            k_lines = h.launcher(KERNEL_FILE, "prcl_cand_lines", lines, "iiibbbbbb")
+            if acc is not None:
+                sq_def = dict(lines, PRCL_CAND_LIN=int(acc.lin))
+                k_square = h.launcher(KERNEL_FILE, "prcl_cand_square", sq_def, "iiiifbbb")
+                xbufs = [_alloc(h, M * self.block + SLACK_FLOATS) for _ in range(2)]
+                bufs += xbufs
             rows_parts, counts = [], np.zeros(N, dtype=np.int64)
             t_parts, l_parts = [], []
             for j0 in range(0, N, self.block):
@@ -390,54 +410,103 @@ class _Pass:
                 view.base.release(h.queue)
                 t = _tick(self.timings, "pass: S blocks", t)
                 tbuf, owned = self._transform(sbuf, w)
-                t = _tick(self.timings, "pass: enhance", t) if self.enhance else t
-                nb, c_off = j1 - j0, j0 - a2
-                if select:
-                    seq_affine(h, tbuf, scbuf, M, w, self.L, self.causal)
-                    picks = []
-                    for src in (tbuf, scbuf):
-                        topk((-(-nb // vec),), M, w, c_off, nb, K, src, vals, idx)
-                        cl.enqueue_copy(h.queue, host_idx[:nb * K], idx)
-                        picks.append(host_idx[:nb * K].reshape(nb, K).astype(np.int64))
-                    t = _tick(self.timings, "pass: SeqConv + top-K (device)", t)
-                    rows_blk, cnt = _union(picks[0], picks[1])
-                elif self.all_rows:
-                    rows_blk = np.tile(np.arange(M, dtype=np.int64), nb)
-                    cnt = np.full(nb, M, dtype=np.int64)
-                else:
-                    rows_blk, cnt = _lists_rows(self.value[j0:j1])
-                counts[j0:j1] = cnt
-                mapped, _ = cl.enqueue_map_buffer(h.queue, tbuf, cl.map_flags.READ, 0, (M * w,),
-                                                  np.float32)
                 try:
-                    T = mapped.reshape(M, w)
-                    TJ = T[:, c_off:c_off + nb]
-                    self.tmin = min(self.tmin, float(TJ.min()))
-                    self.tmax = max(self.tmax, float(TJ.max()))
-                    cols_blk = np.repeat(np.arange(j0, j1, dtype=np.int64), cnt)
-                    t_parts.append(T[rows_blk, cols_blk - a2].astype(np.float64))
-                    if self.p.seq:
-                        l_parts.append(self._line_sums(T, rows_blk, cols_blk, a2))
+                    if self.enhance:
+                        h.queue.finish()
+                        t = _tick(self.timings, "pass: enhance", t)
+                    nb, c_off = j1 - j0, j0 - a2
+                    if select:
+                        # SeqConv of the block (contrast.seq_affine: vectors along the rows), then
+                        # one scan of each for the K best rows (the T scan last: its min / max)
+                        seq_affine(h, tbuf, scbuf, M, w, self.L, self.causal)
+                        picks = []
+                        for src in (scbuf, tbuf):
+                            k_topk((-(-nb // vec),), M, w, c_off, nb, K, src, *scratch, *mm)
+                            cl.enqueue_copy(h.queue, host_idx[:nb * K], scratch[1])
+                            picks.append(host_idx[:nb * K].reshape(nb, K).astype(np.int64))
+                        cl.enqueue_copy(h.queue, host_mm[:nb], mm[0])
+                        self.tmin = min(self.tmin, float(host_mm[:nb].min()))
+                        cl.enqueue_copy(h.queue, host_mm[:nb], mm[1])
+                        self.tmax = max(self.tmax, float(host_mm[:nb].max()))
+                        t = _tick(self.timings, "pass: SeqConv + top-K (device)", t)
+                        rows_blk, cnt = _union(picks[0], picks[1])
+                    else:
+                        mapped, _ = cl.enqueue_map_buffer(h.queue, tbuf, cl.map_flags.READ, 0,
+                                                          (M * w,), np.float32)
+                        TJ = mapped.reshape(M, w)[:, c_off:c_off + nb]
+                        self.tmin = min(self.tmin, float(TJ.min()))
+                        self.tmax = max(self.tmax, float(TJ.max()))
+                        del TJ
+                        mapped.base.release(h.queue)
+                        if self.all_rows:
+                            rows_blk = np.tile(np.arange(M, dtype=np.int64), nb)
+                            cnt = np.full(nb, M, dtype=np.int64)
+                        else:
+                            rows_blk, cnt = _lists_rows(self.value[j0:j1])
+                        t = _tick(self.timings, "pass: min / max", t)
+                    counts[j0:j1] = cnt
                     rows_parts.append(rows_blk)
+                    t_parts.append(self._gather(k_lines, tbuf, w, rows_blk, cnt, c_off, l_parts))
                     t = _tick(self.timings, "pass: gathers", t)
-                    if on_block is not None:
-                        on_block(TJ, j0, j1)
+                    if acc is not None:
+                        if not acc.centred:
+                            acc.set_centre(self.tmin)
+                        k_square((-(-nb // vec), M), M, w, c_off, nb, np.float32(acc.c0), tbuf,
+                                 *xbufs)
+                        maps = [cl.enqueue_map_buffer(h.queue, xb, cl.map_flags.READ, 0, (M * nb,),
+                                                      np.float32)[0] for xb in xbufs]
+                        try:
+                            acc.add(maps[0].reshape(M, nb) if acc.lin else None,
+                                    maps[1].reshape(M, nb) if acc.sq else None, j0, j1)
+                        finally:
+                            for m_ in maps:
+                                m_.base.release(h.queue)
                         t = _tick(self.timings, "pass: accumulations", t)
                 finally:
-                    del T, TJ
-                    mapped.base.release(h.queue)
                     if owned:
                         tbuf.release()
             indptr = np.zeros(N + 1, dtype=np.int64)
             np.cumsum(counts, out=indptr[1:])
             rows = np.concatenate(rows_parts) if rows_parts else np.zeros(0, dtype=np.int64)
             traw = np.concatenate(t_parts) if t_parts else np.zeros(0)
-            lraw = (np.concatenate(l_parts) if l_parts else np.zeros((0, 2, self.pos.shape[0]))) \
+            lraw = (np.concatenate(l_parts) if l_parts else np.zeros((0, 2, S_))) \
                 if self.p.seq else None
             return indptr, rows, traw, lraw
         finally:
             for buf in bufs:
                 buf.release()
+
+    def _gather(self, k_lines, tbuf, w, rows_blk, cnt, c_off, l_parts):
+        """T at a block's candidates and (seq) their raw line sums, on the device."""
+        h = self.h
+        cl = h.cl
+        n = int(rows_blk.size)
+        if n == 0:
+            if self.p.seq:
+                l_parts.append(np.zeros((0, 2, self.pos.shape[0])))
+            return np.zeros(0)
+        S_ = self.pos.shape[0]
+        lcols = np.repeat(np.arange(cnt.size, dtype=np.int32) + np.int32(c_off), cnt)
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        b_rows = cl.Buffer(h.context, ro, hostbuf=rows_blk.astype(np.int32))
+        b_cols = cl.Buffer(h.context, ro, hostbuf=lcols)
+        outs = [cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * n * k) for k in (1, S_, S_)]
+        try:
+            k_lines((n,), n, self.M, w, b_rows, b_cols, tbuf, *outs)
+            tval = np.empty(n, dtype=np.float32)
+            cl.enqueue_copy(h.queue, tval, outs[0])
+            if self.p.seq:
+                ls = np.empty((n, 2, S_), dtype=np.float32)
+                host = np.empty((n, S_), dtype=np.float32)
+                cl.enqueue_copy(h.queue, host, outs[1])
+                ls[:, 0] = host
+                cl.enqueue_copy(h.queue, host, outs[2])
+                ls[:, 1] = host
+                l_parts.append(ls.astype(np.float64))
+        finally:
+            for buf in (b_rows, b_cols, *outs):
+                buf.release()
+        return tval.astype(np.float64)
 
     def _transform(self, sbuf, w):
         """T of the block in a device buffer: S itself, or enhance='contrast' / 'seqslam'."""
@@ -452,20 +521,6 @@ class _Pass:
         finally:
             Z.release()
         return T, True
-
-    def _line_sums(self, T, rows, cols, c0):
-        """(nodes, 2, slopes): the raw line sums of T through each node and their in-range
-        sample counts, per slope."""
-        M, N = self.M, self.N
-        out = np.empty((rows.size, 2, self.pos.shape[0]))
-        for k0 in range(0, rows.size, NODE_CHUNK):
-            r = rows[k0:k0 + NODE_CHUNK, None] + self.pr[None, :]
-            c = cols[k0:k0 + NODE_CHUNK, None] + self.pc[None, :]
-            inside = (r >= 0) & (r < M) & (c >= 0) & (c < N)
-            vals = np.where(inside, T[np.clip(r, 0, M - 1), np.clip(c - c0, 0, T.shape[1] - 1)], 0.0)
-            out[k0:k0 + NODE_CHUNK, 0] = vals @ self.member
-            out[k0:k0 + NODE_CHUNK, 1] = inside @ self.member
-        return out
 
 
 def _union(a: np.ndarray, b: np.ndarray):
@@ -697,7 +752,7 @@ def gram_range(X: np.ndarray):
     (float32 products, as the dense S_db = X X^T; prcl.icm.descriptors.gram_range's rule)."""
     lo, hi = math.inf, -math.inf
     n = X.shape[0]
-    block = max(1, min(1024, (1 << 22) // n))
+    block = max(1, min(1024, (1 << 25) // n))
     for r0 in range(0, n, block):
         G = X[r0:r0 + block] @ X[r0:].T
         lo = min(lo, float(G.min()))
@@ -742,7 +797,7 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
         np.matmul(A, B[c0:c1].T, out=out)
 
     ps = _Pass(handle, M, N, params, kind, value, fill, block)
-    indptr, rows, traw, lraw = ps.run(acc.add if (need_lin or need_sq) else None)
+    indptr, rows, traw, lraw = ps.run(acc if (need_lin or need_sq) else None)
     acc.finish()
     timings.update(ps.timings)
     t = time.perf_counter()
@@ -907,24 +962,22 @@ class _Accumulator:
         self._u32 = np.zeros((M, d + 1), dtype=np.float32) if lin else None
         self._u232 = np.zeros((M, d + 1), dtype=np.float32) if sq else None
         self._blocks = 0
-        self._x = self._x2 = None
 
     @staticmethod
     def count_row(xsum, n):
         """[sum of the side's descriptors, n]: what a constant 1 in T accumulates to."""
         return np.append(xsum, n)
 
-    def add(self, T, j0, j1):
-        if not self._centred:
-            self.c0, self._centred = float(T.min()), True
-        if self._x is None or self._x.shape != T.shape:
-            self._x = np.empty(T.shape, dtype=np.float32)
-            self._x2 = np.empty(T.shape, dtype=np.float32) if self.sq else None
-        np.subtract(T, np.float32(self.c0), out=self._x)
-        if self.sq:
-            np.square(self._x, out=self._x2)
-        for on, X, V, U32 in ((self.lin, self._x, self.V, self._u32),
-                              (self.sq, self._x2, self.V2, self._u232)):
+    @property
+    def centred(self) -> bool:
+        return self._centred
+
+    def set_centre(self, c0: float):
+        self.c0, self._centred = float(c0), True
+
+    def add(self, X1, X2, j0, j1):
+        """A block's T - c0 (X1, lin) and (T - c0)^2 (X2, sq), M x (j1 - j0) each."""
+        for on, X, V, U32 in ((self.lin, X1, self.V, self._u32), (self.sq, X2, self.V2, self._u232)):
             if not on:
                 continue
             for r0 in range(0, X.shape[0], ROW_CHUNK):
@@ -942,7 +995,6 @@ class _Accumulator:
 
     def finish(self):
         self._flush()
-        self._x = self._x2 = None
 
     def release(self):
         self.V = self.U = self.V2 = self.U2 = self._u32 = self._u232 = None
