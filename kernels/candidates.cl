@@ -136,6 +136,90 @@ __kernel void prcl_cand_topk(const int M, const int ld, const int c0, const int 
 }
 
 #ifdef PRCL_CAND_U
+#ifdef PRCL_CAND_NSL
+/* SeqConv (SPEC 3, the mean of the lines, max over slopes) of the columns c0 .. c0 + nc - 1 of
+ * the M x ld block X into out (M x nc). The slopes' lines share positions: every line holds the
+ * PRCL_CAND_NCORE core positions (PRCL_CAND_CORE), and the PRCL_CAND_NSL distinct lines (equal
+ * slopes merged: 0.9 and 1.0 for L = 11) add their own PRCL_CAND_NREST positions (PRCL_CAND_REST,
+ * -1 padded): 28 additions for L = 11 instead of 55. Vectors of PRCL_VEC columns where the
+ * whole window is inside, else prcl_cand_seqconv1 (every slope, border counts).
+ * Global size (ceil(nc / PRCL_VEC), M). */
+__constant int prcl_cand_core[PRCL_CAND_NCORE] = PRCL_CAND_CORE;
+__constant int prcl_cand_rest[PRCL_CAND_NSL * PRCL_CAND_NREST] = PRCL_CAND_REST;
+
+/* The same for one node with border checks (samples outside dropped, the mean over the in-range
+ * ones), summed in the vector path's order: equal windows give equal values on either path. */
+inline float prcl_cand_seqconv1(__global const float *restrict X, const int M, const int ld,
+                                const int i, const int c)
+{
+    float core = 0.0f;
+    int ncore = 0;
+    for (int k = 0; k < PRCL_CAND_NCORE; ++k) {
+        const int u = prcl_cand_core[k];
+        const int r = i + prcl_cand_pr[u], cc = c + prcl_cand_pc[u];
+        if (r >= 0 && r < M && cc >= 0 && cc < ld) {
+            core += X[(size_t)r * ld + cc];
+            ++ncore;
+        }
+    }
+    float best = -INFINITY;
+    for (int s = 0; s < PRCL_CAND_NSL; ++s) {
+        float sum = core;
+        int count = ncore;
+        for (int k = 0; k < PRCL_CAND_NREST; ++k) {
+            const int u = prcl_cand_rest[s * PRCL_CAND_NREST + k];
+            if (u < 0)
+                continue;
+            const int r = i + prcl_cand_pr[u], cc = c + prcl_cand_pc[u];
+            if (r >= 0 && r < M && cc >= 0 && cc < ld) {
+                sum += X[(size_t)r * ld + cc];
+                ++count;
+            }
+        }
+        best = fmax(best, sum / (float)count);
+    }
+    return best;
+}
+
+__kernel void prcl_cand_seqconv(const int M, const int ld, const int c0, const int nc,
+                                __global const float *restrict X, __global float *restrict out)
+{
+    const int q0 = (int)get_global_id(0) * PRCL_VEC;
+    const int i = (int)get_global_id(1);
+    if (q0 >= nc || i >= M)
+        return;
+    const int cb = c0 + q0;
+#if PRCL_VEC > 1
+    if (q0 + PRCL_VEC <= nc && i + PRCL_CAND_RMIN >= 0 && i + PRCL_CAND_RMAX < M &&
+        cb + PRCL_CAND_CMIN >= 0 && cb + PRCL_VEC - 1 + PRCL_CAND_CMAX < ld) {
+        __global const float *restrict base = X + (size_t)i * ld + cb;
+        PRCL_TOPK_FV core = (PRCL_TOPK_FV)(0.0f);
+#pragma unroll
+        for (int k = 0; k < PRCL_CAND_NCORE; ++k) {
+            const int u = prcl_cand_core[k];
+            core += PRCL_TOPK_LOAD(base + prcl_cand_pr[u] * ld + prcl_cand_pc[u]);
+        }
+        PRCL_TOPK_FV best = (PRCL_TOPK_FV)(-INFINITY);
+#pragma unroll
+        for (int s = 0; s < PRCL_CAND_NSL; ++s) {
+            PRCL_TOPK_FV sum = core;
+#pragma unroll
+            for (int k = 0; k < PRCL_CAND_NREST; ++k) {
+                const int u = prcl_cand_rest[s * PRCL_CAND_NREST + k];
+                if (u >= 0)
+                    sum += PRCL_TOPK_LOAD(base + prcl_cand_pr[u] * ld + prcl_cand_pc[u]);
+            }
+            best = fmax(best, sum);
+        }
+        PRCL_TOPK_STORE(best / (float)PRCL_CAND_L, out + (size_t)i * nc + q0);
+        return;
+    }
+#endif
+    for (int t = 0; t < PRCL_VEC && q0 + t < nc; ++t)
+        out[(size_t)i * nc + q0 + t] = prcl_cand_seqconv1(X, M, ld, i, cb + t);
+}
+#endif
+
 /* At the candidates of a block: T (tval) and, per slope, the raw line sum of T (lsum) and the
  * number of in-range samples (lcnt), for node n at row rows[n], block column lcols[n]. */
 __kernel void prcl_cand_lines(const int count, const int M, const int ld,

@@ -135,9 +135,13 @@ def test_candidates_are_the_rule(cl_handle, block, causal):
     """The streaming pass (blocks of 1, 4, 13 columns with their halos) picks SPEC 9's
     candidates, ties (duplicated rows, a constant block) to the lower row."""
     rng = np.random.default_rng(3)
-    base = rng.random((9, 40))
-    S = np.vstack([base, base, base[:4]])                       # rows r, r + 9, r + 18 tie
+    # rows r, r + 9, r + 18 tie (equal windows), and many more ties between line means; values
+    # k / 64 in [0, 1] (min 0, max 1: norm(S) = S) so that every line sum is exact in float32
+    # and float64 alike and both rank the same ties
+    base = rng.integers(0, 65, size=(9, 40)) / 64.0
+    S = np.vstack([base, base, base[:4]])
     S[:, 20:25] = 0.5                                           # a constant block
+    S[0, 0], S[1, 1] = 0.0, 1.0
     M, N = S.shape
     params = Params(causal=causal)
     for K in (1, 2, 5):

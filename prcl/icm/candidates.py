@@ -6,7 +6,7 @@ Never an M x N buffer. Three phases:
 
 1. **The streaming pass** over S in column blocks (from descriptors: GEMM blocks X_db X_q[J]^T
    into a mapped device buffer; a block carries the L // 2 halo columns of SeqConv's lines):
-   SeqConv(T) runs there (contrast.seq_affine) and a device scan (prcl_cand_topk) picks every
+   SeqConv(T) runs there (prcl_cand_seqconv) and a device scan (prcl_cand_topk) picks every
    column's K best rows of T and of SeqConv(T) (ties to the lower row), and T's min / max (a
    fused scan measured 2x slower than the two); the host keeps their union;
    prcl_cand_lines takes T at the candidates and the raw line sums through them; from
@@ -235,12 +235,31 @@ def _table(a) -> str:
     return "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"
 
 
+def shared_lines(pos):
+    """(core, rest): the positions on every slope's line, and for each distinct line (equal
+    slopes merged) its other positions, padded with -1 to one length."""
+    sets = []
+    for row in pos:
+        p = tuple(sorted(int(u) for u in row))
+        if p not in sets:
+            sets.append(p)
+    core = sorted(set.intersection(*(set(p) for p in sets)))
+    rest = [[u for u in p if u not in core] for p in sets]
+    width = max(1, max(len(r) for r in rest))
+    return core, [r + [-1] * (width - len(r)) for r in rest]
+
+
 def line_defines(L: int, causal: bool) -> dict:
     pr, pc, pos, _ = line_positions(L, causal)
+    core, rest = shared_lines(pos)
+    assert core, "every line holds its node (d = 0, o = 0)"
+    shared = {"PRCL_CAND_NCORE": len(core), "PRCL_CAND_CORE": _table(core),
+              "PRCL_CAND_NSL": len(rest), "PRCL_CAND_NREST": len(rest[0]),
+              "PRCL_CAND_REST": _table(rest)}
     return {"PRCL_CAND_U": len(pr), "PRCL_CAND_S": pos.shape[0], "PRCL_CAND_L": pos.shape[1],
             "PRCL_CAND_PR": _table(pr), "PRCL_CAND_PC": _table(pc), "PRCL_CAND_POS": _table(pos),
             "PRCL_CAND_RMIN": int(pr.min()), "PRCL_CAND_RMAX": int(pr.max()),
-            "PRCL_CAND_CMIN": int(pc.min()), "PRCL_CAND_CMAX": int(pc.max())}
+            "PRCL_CAND_CMIN": int(pc.min()), "PRCL_CAND_CMAX": int(pc.max()), **shared}
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -388,6 +407,7 @@ class _Pass:
                 bufs += [scbuf] + scratch + mm
                 k_topk = h.launcher(KERNEL_FILE, "prcl_cand_topk", lines, "iiiiibbbbb",
                                     want=1 if h.is_cpu else 64)
+                k_seq = h.launcher(KERNEL_FILE, "prcl_cand_seqconv", lines, "iiiibb")
                 host_idx = np.empty(self.block * K, dtype=np.int32)
                 host_mm = np.empty(self.block, dtype=np.float32)
             k_lines = h.launcher(KERNEL_FILE, "prcl_cand_lines", lines, "iiibbbbbb")
@@ -416,12 +436,13 @@ class _Pass:
                         t = _tick(self.timings, "pass: enhance", t)
                     nb, c_off = j1 - j0, j0 - a2
                     if select:
-                        # SeqConv of the block (contrast.seq_affine: vectors along the rows), then
-                        # one scan of each for the K best rows (the T scan last: its min / max)
-                        seq_affine(h, tbuf, scbuf, M, w, self.L, self.causal)
+                        # SeqConv of the block's own columns (prcl_cand_seqconv: the lines'
+                        # shared positions summed once), then one scan of each for the K best
+                        # rows (the T scan last: its min / max)
+                        k_seq((-(-nb // vec), M), M, w, c_off, nb, tbuf, scbuf)
                         picks = []
-                        for src in (scbuf, tbuf):
-                            k_topk((-(-nb // vec),), M, w, c_off, nb, K, src, *scratch, *mm)
+                        for src, ld_, off in ((scbuf, nb, 0), (tbuf, w, c_off)):
+                            k_topk((-(-nb // vec),), M, ld_, off, nb, K, src, *scratch, *mm)
                             cl.enqueue_copy(h.queue, host_idx[:nb * K], scratch[1])
                             picks.append(host_idx[:nb * K].reshape(nb, K).astype(np.int64))
                         cl.enqueue_copy(h.queue, host_mm[:nb], mm[0])
