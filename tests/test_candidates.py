@@ -288,3 +288,16 @@ def test_bad_input(cl_handle):
         prcl.optimize(S, S_db, S_q, candidates=3, methd="min")
     with pytest.raises(InputError, match="sides"):
         cand.build_descriptors(cl_handle, unit(Xd), unit(Xq), "k", 2, Params(), sides="dense")
+
+
+def test_memory_is_checked_up_front(cl_handle, monkeypatch):
+    from prcl.errors import DeviceMemoryError
+    S, S_db, S_q = random_problem(20, 18, seed=2)
+    params = Params()
+    prob = cand.build_dense(cl_handle, S, S_db, S_q, "k", 3, params)
+    need = cand.stepper_bytes(prob, params)
+    assert need > 4 * prob.nnz * 30
+    monkeypatch.setattr(cand, "available_host_memory", lambda: need // 2)
+    if cl_handle.is_cpu:
+        with pytest.raises(DeviceMemoryError, match="fewer candidates"):
+            cand.CandidateStepper(cl_handle, prob, params)

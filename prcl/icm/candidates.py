@@ -1025,6 +1025,44 @@ class _Accumulator:
 # -------------------------------------------------------------------------- the device side
 
 
+def stepper_bytes(prob: Problem, params: Params) -> int:
+    """Device bytes of a candidate run's buffers (CandidateStepper): per node the iterate, the
+    update, y (y2), the constants, the sums, the line sums and references, and each side."""
+    nnz = prob.nnz
+    words = 11 + bool(params.accelerate) + (params.method == "mul")
+    if params.seq:
+        pr, _, pos, _ = line_positions(params.L, params.causal)
+        words += pos.shape[0] + pr.size
+    total = 4 * nnz * words
+    for side in (prob.db, prob.q):
+        if side is None:
+            continue
+        count = int(side.segptr[-1])
+        total += 4 * (side.segptr.size + 3 * count)
+        if side.kind == "pairs":
+            total += 4 * int(side.wptr[-1]) + 8 * side.wptr.size + 4 * 3 * count
+        else:
+            total += side.X.nbytes + 4 * side.X.shape[0]
+    return total
+
+
+def check_stepper_memory(handle, prob: Problem, params: Params) -> int:
+    """Fail up front, naming the bytes, where the candidate run's buffers exceed the device's
+    memory (or, on CPU devices, whose buffers are host memory, the available host memory)."""
+    need = stepper_bytes(prob, params)
+    dev, gib = handle.device, 2.0 ** 30
+    if need > dev.global_mem_size:
+        raise DeviceMemoryError(f"candidate ICM with {prob.nnz} candidates needs {need / gib:.2f} GiB "
+                                f"of device memory but {dev.name} has {dev.global_mem_size / gib:.2f} "
+                                "GiB: use fewer candidates")
+    avail = available_host_memory() if handle.is_cpu else None
+    if avail is not None and need > avail:
+        raise DeviceMemoryError(f"candidate ICM with {prob.nnz} candidates needs {need / gib:.2f} GiB "
+                                f"of host memory (device buffers on {dev.name}) but only "
+                                f"{avail / gib:.2f} GiB is available: use fewer candidates")
+    return need
+
+
 class CandidateStepper:
     """The device state of a candidate run (the loop of prcl.icm.loop.run_icm drives it): the
     nnz candidates' iterate P, the update S, y / y2, the per-node constants and the sides."""
@@ -1053,6 +1091,7 @@ class CandidateStepper:
             self._bufs.append(buf)
             return buf
 
+        check_stepper_memory(handle, prob, params)
         try:
             self.shat = upload(prob.shat, np.float32)
             self.P, self.S = scratch(nnz), scratch(nnz)
