@@ -301,3 +301,17 @@ def test_memory_is_checked_up_front(cl_handle, monkeypatch):
     if cl_handle.is_cpu:
         with pytest.raises(DeviceMemoryError, match="fewer candidates"):
             cand.CandidateStepper(cl_handle, prob, params)
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_scalar_pass_kernels(cl_handle, monkeypatch, causal):
+    """The pass's one-column-per-work-item form (GPUs), tested on PoCL."""
+    monkeypatch.setattr(cand, "CPU_VEC", 1)
+    S, S_db, S_q = random_problem(33, 47, seed=20)
+    for method in ("mul", "min"):
+        kw = dict(method=method, max_iter=3, tol=0, candidates=3, causal=causal)
+        compare(prcl.optimize(S, S_db, S_q, **kw),
+                prcl.optimize(S, S_db, S_q, backend="numpy", **kw), method)
+        Xd, Xq = descriptors(33, 47, 10, seed=1)
+        compare(prcl.optimize_descriptors(Xd, Xq, **kw),
+                prcl.optimize_descriptors(Xd, Xq, backend="numpy", **kw), method)

@@ -69,6 +69,9 @@ NODE_CHUNK = 1 << 15
 ROW_CHUNK = 1 << 14
 #: Blocks whose float32 query-axis accumulations are summed before adding them in float64.
 FLUSH_BLOCKS = 8
+#: Columns per work-item of the pass's kernels on CPU devices (one float vector; 1 on GPUs,
+#: where neighbouring work-items read neighbouring columns).
+CPU_VEC = 8
 #: prcl_cand_topk on PoCL CPU devices: prefetch the row this many rows ahead (27,600 x 1,034
 #: block: 0.29 -> 0.18 s; 16, 32 no better; float16 columns per work-item no better).
 TOPK_PREFETCH = 8
@@ -387,7 +390,7 @@ class _Pass:
         cl = h.cl
         bufs = []
         W = self.width
-        vec = 8 if h.is_cpu else 1
+        vec = CPU_VEC if h.is_cpu else 1
         lines = dict(line_defines(self.L, self.causal), PRCL_TOPK=1, PRCL_VEC=vec)
         if h.is_cpu and h.is_pocl:     # the top-K scan's rows are a page apart (wide blocks)
             lines["PRCL_PREFETCH"] = TOPK_PREFETCH
