@@ -188,3 +188,8 @@ def _evaluate(result, problem, params, GThard, GTsoft, handle, files):
     except InputError as e:
         raise options.data_error(e, files) from None
     click.echo(table(rows))
+    ap = {r["name"]: r["AP"] for r in rows}
+    on = rows[-1]
+    click.echo(f"{on['name']}: AP {on['AP']:.3f}; batch centred {ap['batch ICM (centred)']:.3f} "
+               f"(gap {on['AP'] - ap['batch ICM (centred)']:+.3f}), batch causal "
+               f"{ap['batch ICM (causal)']:.3f} (gap {on['AP'] - ap['batch ICM (causal)']:+.3f})")

@@ -83,6 +83,11 @@ def test_eval_prints_online_beside_batch(bundle, tmp_path):
     batch = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q).S, G["GThard"], G["GTsoft"])
     line = next(l for l in r.output.splitlines() if l.startswith("batch ICM (centred)"))
     assert line.split()[3] == f"{batch:.3f}"
+    causal = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q, causal=True).S,
+                                            G["GThard"], G["GTsoft"])
+    gap = r.output.strip().splitlines()[-1]        # the gaps to both batch rows
+    assert gap == (f"online ICM (lag 5): AP {online_ap:.3f}; batch centred {batch:.3f} (gap "
+                   f"{online_ap - batch:+.3f}), batch causal {causal:.3f} (gap {online_ap - causal:+.3f})")
 
 
 def test_eval_batch_rows_use_the_same_enhancement(bundle, tmp_path):
