@@ -728,3 +728,32 @@ def test_no_compilation_in_add_with_an_empty_kernel_cache(cl_handle, tmp_path):
     assert len(lines) == 3, r.stdout
     for line in lines:
         assert " 0 in add(): []" in line, line
+
+
+# ------------------------------------------------------------------------------ quality (issue 21)
+
+#: Online AP at lag 5 on the packaged data with the default parameters (S_db and S_q), as
+#: measured (benchmarks/bench_online.py --lags, README-online.md): whole streams, and the
+#: first 100 queries of each dataset alone. A regression guard: the issue-21 bar (within 0.02
+#: of batch centred) is not met everywhere (Nordland, both methods; see the README).
+ONLINE_AP = {"gardenspoint_day_left__day_right": {"mul": (0.872, 0.845), "min": (0.993, 0.986)},
+             "gardenspoint_day_left__night_right": {"mul": (0.869, 0.877), "min": (0.991, 0.981)},
+             "gardenspoint_day_right__night_right": {"mul": (0.971, 0.983), "min": (1.000, 1.000)},
+             "nordland357_spring__winter": {"mul": (0.771, 0.547), "min": (0.852, 0.730)}}
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("name", sorted(ONLINE_AP))
+def test_online_quality_on_packaged_data(cl_handle, name, method):
+    """Whole stream: the pinned AP (to 0.005) and not below batch causal by more than 0.01;
+    the first 100 queries alone: the pinned AP."""
+    d = load_dataset(name)
+    ap = lambda S, n=None: prcl.metrics.average_precision(   # noqa: E731
+        S, d["GThard"][:, :n], d["GTsoft"][:, :n])
+    whole, first100 = ONLINE_AP[name][method]
+    got = ap(online_replay(d["S"], d["S_db"], d["S_q"], method=method).S)
+    assert got >= whole - 0.005, f"{name} {method}: online AP {got:.3f}, pinned {whole:.3f}"
+    causal = ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=method, causal=True).S)
+    assert got >= causal - 0.01, f"{name} {method}: online {got:.3f} < batch causal {causal:.3f}"
+    got = ap(online_replay(d["S"][:, :100], d["S_db"], d["S_q"][:100, :100], method=method).S, 100)
+    assert got >= first100 - 0.005, f"{name} {method}, first 100: {got:.3f}, pinned {first100:.3f}"
