@@ -15,7 +15,6 @@ import prcl
 from prcl import reference
 from prcl.errors import InputError
 from prcl.icm import candidates as cand
-from prcl.icm.loop import run_icm
 from prcl.params import Params
 from prcl.reference.candidates import candidate_mask, masked_step, resolve_candidates
 
