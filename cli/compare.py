@@ -145,11 +145,12 @@ METHODS = {
     "icm-mul+contrast": (_icm("mul", "contrast"), "ICM mul+seq on SeqSLAM's contrast-enhanced S"),
     "icm-min+contrast": (_icm("min", "contrast"), "ICM min+seq on SeqSLAM's contrast-enhanced S"),
     "icm-min/seqslam": (_icm("min", "seqslam", seq=False), "ICM min, seq off, on SeqSLAM's output"),
+}
+#: Candidate ICM (SPEC 9): named in --methods, or added by --candidates K; not in "all".
+CANDIDATE_METHODS = {
     "icm-mul/cand": (_icm_cand("mul"), "candidate ICM mul (SPEC 9), K of --candidates per query"),
     "icm-min/cand": (_icm_cand("min"), "candidate ICM min (SPEC 9), K of --candidates per query"),
 }
-#: Methods that "all" leaves out unless --candidates is given.
-CANDIDATE_METHODS = ("icm-mul/cand", "icm-min/cand")
 #: Other names of methods: a column keeps the name asked for.
 ALIASES = {"diagonal": "able"}
 #: MCN is stochastic (SPEC 10): compare runs it with this seed.
@@ -159,15 +160,16 @@ MCN_SEED = 0
 def parse_methods(ctx, param, value):
     """'raw,icm-min' (commas and/or spaces, case-insensitive; 'all') -> the method names."""
     if value is None or value.strip().lower() == "all":
-        return [m for m in METHODS if m not in CANDIDATE_METHODS]
+        return list(METHODS)
     names = [n.strip().lower() for n in value.replace(",", " ").split()]
     if not names:
         raise click.BadParameter("no method given; choose from " + ", ".join(METHODS), ctx=ctx,
                                  param=param)
     for n in names:
-        if n not in METHODS and n not in ALIASES:
-            raise click.BadParameter(f"unknown method {n!r}; choose from {', '.join(METHODS)} "
-                                     "(or all)", ctx=ctx, param=param)
+        if n not in METHODS and n not in ALIASES and n not in CANDIDATE_METHODS:
+            names_all = ", ".join([*METHODS, *CANDIDATE_METHODS])
+            raise click.BadParameter(f"unknown method {n!r}; choose from {names_all} (or all)",
+                                     ctx=ctx, param=param)
     return list(dict.fromkeys(names))
 
 
@@ -408,9 +410,12 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, rec
                 k += 1
                 prefix = f"[{k}/{total}] {d.name} {d.shape[0]} x {d.shape[1]}: {m}"
                 status.show(prefix + " ...")
-                func = METHODS[ALIASES.get(m, m)][0]
-                if m in CANDIDATE_METHODS and candidates is not None:
-                    func = functools.partial(func, K=candidates)
+                if m in CANDIDATE_METHODS:
+                    func = CANDIDATE_METHODS[m][0]
+                    if candidates is not None:
+                        func = functools.partial(func, K=candidates)
+                else:
+                    func = METHODS[ALIASES.get(m, m)][0]
                 t0 = time.perf_counter()
                 try:
                     with options.reported_warnings(d.labels):

@@ -77,5 +77,7 @@ def test_compare_names_a_candidate_method_without_the_option(cl_handle):
 
 
 def test_compare_all_leaves_the_candidate_columns_out():
-    from prcl.cli.compare import CANDIDATE_METHODS, parse_methods
-    assert not set(parse_methods(None, None, "all")) & set(CANDIDATE_METHODS)
+    from prcl.cli.compare import CANDIDATE_METHODS, METHODS, parse_methods
+    assert parse_methods(None, None, "all") == list(METHODS)
+    assert not set(METHODS) & set(CANDIDATE_METHODS)
+    assert parse_methods(None, None, "raw, ICM-min/cand") == ["raw", "icm-min/cand"]
