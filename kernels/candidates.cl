@@ -477,22 +477,6 @@ __kernel void prcl_cand_pairs(const int count, __global const int *restrict seg,
 }
 
 #ifdef PRCL_DV
-/* x . C for a descriptor row x (PRCL_DV float8 vectors) and a private sum C. */
-inline float prcl_cand_dot(__global const float *restrict x, const float8 *C)
-{
-    float8 a0 = (float8)(0.0f), a1 = (float8)(0.0f);
-    int t = 0;
-    for (; t + 1 < PRCL_DV; t += 2) {
-        a0 = fma(vload8(t, x), C[t], a0);
-        a1 = fma(vload8(t + 1, x), C[t + 1], a1);
-    }
-    for (; t < PRCL_DV; ++t)
-        a0 = fma(vload8(t, x), C[t], a0);
-    const float8 acc = a0 + a1;
-    const float4 h = acc.lo + acc.hi;
-    return (h.x + h.y) + (h.z + h.w);
-}
-
 /* The same sums from the side's descriptors (the weights W_ab = (u_a . u_b - lo) / s for a != b,
  * u = X[uidx]), one work-item per segment g:
  *   loop:  sum_{b != a} W_ab y_b = (u_a . Z - lo sum y) / s - g_a y_a,  Z = sum_b y_b u_b
@@ -523,58 +507,38 @@ __kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict seg
 #else
 #define PRCL_NODE(m) members[m]
 #endif
-    float8 Z[PRCL_DV];
+#define PRCL_ROW(m) (X + (size_t)uidx[m] * (8 * PRCL_DV))
+#define PRCL_MULX (PRCL_CAND_EXCL && PRCL_CAND_MUL)
+#define PRCL_MINX (PRCL_CAND_EXCL && !PRCL_CAND_MUL)
+    /* pass 1 (one read of each member's descriptor): Z = sum y u (loop), Z2 = sum y2 u (mul) */
+    float8 Z[PRCL_DV], Z2[PRCL_DV];
+    for (int t = 0; t < PRCL_DV; ++t)
+        Z[t] = Z2[t] = (float8)(0.0f);
+    float sy = 0.0f, sy2 = 0.0f;
+#if PRCL_CAND_LOOP || PRCL_MULX
+    for (int m = a0; m < a1; ++m) {
+        const int node = PRCL_NODE(m);
+        __global const float *restrict x = PRCL_ROW(m);
 #if PRCL_CAND_LOOP
-    for (int t = 0; t < PRCL_DV; ++t)
-        Z[t] = (float8)(0.0f);
-    float sy = 0.0f;
-    for (int m = a0; m < a1; ++m) {
-        const float v = y[PRCL_NODE(m)];
-        __global const float *restrict x = X + (size_t)uidx[m] * (8 * PRCL_DV);
-        for (int t = 0; t < PRCL_DV; ++t)
-            Z[t] = fma((float8)(v), vload8(t, x), Z[t]);
+        const float v = y[node];
         sy += v;
-    }
-    for (int m = a0; m < a1; ++m) {
-        const int node = PRCL_NODE(m);
-        const int u = uidx[m];
-        const float val = (prcl_cand_dot(X + (size_t)u * (8 * PRCL_DV), Z) - lo * sy) * inv_s
-                          - gself[u] * y[node];
-#if PRCL_CAND_FIRST
-        num[node] = c_loop * val;
-#else
-        num[node] += c_loop * val;
 #endif
-    }
-#elif PRCL_CAND_FIRST
-    for (int m = a0; m < a1; ++m)
-        num[PRCL_NODE(m)] = 0.0f;
+#if PRCL_MULX
+        const float v2 = y2[node];
+        sy2 += v2;
 #endif
-#if PRCL_CAND_EXCL && PRCL_CAND_MUL
-    for (int t = 0; t < PRCL_DV; ++t)
-        Z[t] = (float8)(0.0f);
-    float sy2 = 0.0f;
-    for (int m = a0; m < a1; ++m) {
-        const float v = y2[PRCL_NODE(m)];
-        __global const float *restrict x = X + (size_t)uidx[m] * (8 * PRCL_DV);
-        for (int t = 0; t < PRCL_DV; ++t)
-            Z[t] = fma((float8)(v), vload8(t, x), Z[t]);
-        sy2 += v;
-    }
-    for (int m = a0; m < a1; ++m) {
-        const int node = PRCL_NODE(m);
-        const int u = uidx[m];
-        const float v = y2[node];
-        const float w = (prcl_cand_dot(X + (size_t)u * (8 * PRCL_DV), Z) - lo * sy2) * inv_s
-                        - gself[u] * v;
-        const float val = (sy2 - v) - w;
-#if PRCL_CAND_FIRST
-        den[node] = c_excl * val;
-#else
-        den[node] += c_excl * val;
+        for (int t = 0; t < PRCL_DV; ++t) {
+            const float8 xv = vload8(t, x);
+#if PRCL_CAND_LOOP
+            Z[t] = fma((float8)(v), xv, Z[t]);
 #endif
+#if PRCL_MULX
+            Z2[t] = fma((float8)(v2), xv, Z2[t]);
+#endif
+        }
     }
-#elif PRCL_CAND_EXCL
+#endif
+#if PRCL_MINX
     /* `min`: sort the positions a0..a1-1 of order[] by p, descending (insertion sort) */
     for (int m = a0 + 1; m < a1; ++m) {
         const int key = order[m];
@@ -586,8 +550,9 @@ __kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict seg
         }
         order[q + 1] = key;
     }
-    for (int t = 0; t < PRCL_DV; ++t)
-        Z[t] = (float8)(0.0f);
+    /* pass 2 in that order: x . Z (loop) and x . C (C = the sum over the strictly greater
+     * members, in Z2) in one read; a member without ties is added to C in the same read, a
+     * group of equal p after all of it is scored */
     const float base = 1.0f + lo * inv_s;
     int r = a0;
     while (r < a1) {
@@ -596,28 +561,92 @@ __kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict seg
         while (r1 < a1 && p[PRCL_NODE(order[r1])] == pv)
             ++r1;
         const float cnt = (float)(r - a0);
+        const int single = r1 == r + 1;
         for (int q = r; q < r1; ++q) {
             const int m = order[q];
-            const float val = cnt * base
-                              - prcl_cand_dot(X + (size_t)uidx[m] * (8 * PRCL_DV), Z) * inv_s;
+            const int node = PRCL_NODE(m);
+            __global const float *restrict x = PRCL_ROW(m);
+            float8 dz = (float8)(0.0f), dc = (float8)(0.0f);
+            for (int t = 0; t < PRCL_DV; ++t) {
+                const float8 xv = vload8(t, x);
+#if PRCL_CAND_LOOP
+                dz = fma(xv, Z[t], dz);
+#endif
+                dc = fma(xv, Z2[t], dc);
+                if (single)
+                    Z2[t] += xv;
+            }
+            const float4 hz = dz.lo + dz.hi, hc = dc.lo + dc.hi;
+#if PRCL_CAND_LOOP
+            const float lv = ((hz.x + hz.y) + (hz.z + hz.w) - lo * sy) * inv_s - gself[uidx[m]] * y[node];
 #if PRCL_CAND_FIRST
-            den[PRCL_NODE(m)] = c_excl * val;
+            num[node] = c_loop * lv;
 #else
-            den[PRCL_NODE(m)] += c_excl * val;
+            num[node] += c_loop * lv;
+#endif
+#elif PRCL_CAND_FIRST
+            num[node] = 0.0f;
+#endif
+            const float ev = cnt * base - ((hc.x + hc.y) + (hc.z + hc.w)) * inv_s;
+#if PRCL_CAND_FIRST
+            den[node] = c_excl * ev;
+#else
+            den[node] += c_excl * ev;
 #endif
         }
-        for (int q = r; q < r1; ++q) {
-            __global const float *restrict x = X + (size_t)uidx[order[q]] * (8 * PRCL_DV);
-            for (int t = 0; t < PRCL_DV; ++t)
-                Z[t] += vload8(t, x);
-        }
+        if (!single)
+            for (int q = r; q < r1; ++q) {
+                __global const float *restrict x = PRCL_ROW(order[q]);
+                for (int t = 0; t < PRCL_DV; ++t)
+                    Z2[t] += vload8(t, x);
+            }
         r = r1;
     }
+#else
+    /* pass 2: x . Z and x . Z2 in one read */
+    for (int m = a0; m < a1; ++m) {
+        const int node = PRCL_NODE(m);
+        const int u = uidx[m];
+        __global const float *restrict x = PRCL_ROW(m);
+        float8 dz = (float8)(0.0f), d2 = (float8)(0.0f);
+        for (int t = 0; t < PRCL_DV; ++t) {
+            const float8 xv = vload8(t, x);
+#if PRCL_CAND_LOOP
+            dz = fma(xv, Z[t], dz);
+#endif
+#if PRCL_MULX
+            d2 = fma(xv, Z2[t], d2);
+#endif
+        }
+        const float4 hz = dz.lo + dz.hi, h2 = d2.lo + d2.hi;
+#if PRCL_CAND_LOOP
+        const float lv = ((hz.x + hz.y) + (hz.z + hz.w) - lo * sy) * inv_s - gself[u] * y[node];
+#if PRCL_CAND_FIRST
+        num[node] = c_loop * lv;
+#else
+        num[node] += c_loop * lv;
+#endif
 #elif PRCL_CAND_FIRST
-    for (int m = a0; m < a1; ++m)
-        den[PRCL_NODE(m)] = 0.0f;
+        num[node] = 0.0f;
+#endif
+#if PRCL_MULX
+        const float v2 = y2[node];
+        const float w = ((h2.x + h2.y) + (h2.z + h2.w) - lo * sy2) * inv_s - gself[u] * v2;
+        const float ev = (sy2 - v2) - w;
+#if PRCL_CAND_FIRST
+        den[node] = c_excl * ev;
+#else
+        den[node] += c_excl * ev;
+#endif
+#elif PRCL_CAND_FIRST
+        den[node] = 0.0f;
+#endif
+    }
 #endif
 #undef PRCL_NODE
+#undef PRCL_ROW
+#undef PRCL_MULX
+#undef PRCL_MINX
 }
 #endif
 

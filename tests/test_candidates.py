@@ -314,3 +314,12 @@ def test_scalar_pass_kernels(cl_handle, monkeypatch, causal):
         Xd, Xq = descriptors(33, 47, 10, seed=1)
         compare(prcl.optimize_descriptors(Xd, Xq, **kw),
                 prcl.optimize_descriptors(Xd, Xq, backend="numpy", **kw), method)
+
+
+def test_gram_range_is_the_min_max_of_the_gram_matrix(cl_handle, monkeypatch):
+    X = unit(np.random.default_rng(4).standard_normal((300, 7)))
+    G = X @ X.T
+    assert cand.gram_range(cl_handle, X) == (float(G.min()), float(G.max()))
+    monkeypatch.setattr(cand, "BLOCK_FLOATS", 300 * 16)         # blocks of 16 rows
+    lo, hi = cand.gram_range(cl_handle, X)
+    assert lo == pytest.approx(float(G.min()), abs=1e-6) and hi == pytest.approx(float(G.max()), abs=1e-6)

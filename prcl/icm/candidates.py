@@ -40,8 +40,9 @@ import time
 import warnings
 
 import numpy as np
+from scipy.linalg.blas import sgemm
 
-from ..baselines.contrast import new_matrix, seq_affine, zscore
+from ..baselines.contrast import minmax, new_matrix, seq_affine, zscore
 from ..device import get_handle
 from ..errors import DeviceMemoryError, InputError
 from ..eval.sparse import SparseResult
@@ -77,6 +78,8 @@ CPU_VEC = 8
 #: prcl_cand_topk on PoCL CPU devices: prefetch the row this many rows ahead (27,600 x 1,034
 #: block: 0.29 -> 0.18 s; 16, 32 no better; float16 columns per work-item no better).
 TOPK_PREFETCH = 8
+#: Work-items (segments) per work-group of prcl_cand_lowrank on CPU devices.
+LOWRANK_GROUP = 1
 #: Pair weights of one side at most (bytes); beyond, or where the descriptors are cheaper, a
 #: side with descriptors uses prcl_cand_lowrank.
 PAIR_BYTES = 1 << 30
@@ -778,17 +781,27 @@ def _dense_q_sums(S_q, lo, s, diag, prob, shat_block, excl):
 # ----------------------------------------------------------------------------- descriptors
 
 
-def gram_range(X: np.ndarray):
-    """(min, max) of X X^T, diagonal included, in row blocks of the upper block triangle
-    (float32 products, as the dense S_db = X X^T; prcl.icm.descriptors.gram_range's rule)."""
+def gram_range(handle, X: np.ndarray):
+    """(min, max) of X X^T, diagonal included (SPEC 1 on S_db = X X^T): float32 GEMM blocks of
+    the upper block triangle written into a mapped device buffer, each reduced there
+    (contrast.minmax: every core, one read) instead of two numpy passes."""
     lo, hi = math.inf, -math.inf
     n = X.shape[0]
-    block = max(1, min(1024, (1 << 25) // n))
-    for r0 in range(0, n, block):
-        G = X[r0:r0 + block] @ X[r0:].T
-        lo = min(lo, float(G.min()))
-        hi = max(hi, float(G.max()))
-        del G
+    block = max(1, min(1024, BLOCK_FLOATS // n))
+    cl = handle.cl
+    buf = _alloc(handle, block * n + SLACK_FLOATS)
+    try:
+        for r0 in range(0, n, block):
+            r1 = min(n, r0 + block)
+            m = (r1 - r0) * (n - r0)
+            view, _ = cl.enqueue_map_buffer(handle.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION,
+                                            0, (m,), np.float32)
+            np.matmul(X[r0:r1], X[r0:].T, out=view.reshape(r1 - r0, n - r0))
+            view.base.release(handle.queue)
+            a, b = minmax(handle, buf, m)
+            lo, hi = min(lo, a), max(hi, b)
+    finally:
+        buf.release()
     return lo, hi
 
 
@@ -839,8 +852,8 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
     _affine(prob, traw, lraw, lo, sc)
     # the Gram ranges (SPEC 1 on S_db = X_db X_db^T, S_q = X_q X_q^T): blocked passes
     if params.normalize:
-        lo_d, hi_d = gram_range(A)
-        lo_q, hi_q = gram_range(B)
+        lo_d, hi_d = gram_range(handle, A)
+        lo_q, hi_q = gram_range(handle, B)
         for l_, h_, nm in ((lo_d, hi_d, "X_db"), (lo_q, hi_q, "X_q")):
             if h_ == l_:
                 raise InputError(f"{nm} {nm}^T is constant (every value is {l_:g}): it cannot be "
@@ -1013,7 +1026,11 @@ class _Accumulator:
                 continue
             for r0 in range(0, X.shape[0], ROW_CHUNK):
                 V[j0:j1] += (X[r0:r0 + ROW_CHUNK].T @ self.A1[r0:r0 + ROW_CHUNK])
-            U32 += X @ self.B1[j0:j1]
+            # U32 += X B1[J] in place (BLAS beta = 1 on the transposed, Fortran-ordered view:
+            # no M x (d + 1) temporary per block)
+            out = sgemm(1.0, self.B1[j0:j1].T, X.T, beta=1.0, c=U32.T, overwrite_c=1)
+            if not np.shares_memory(out, U32):         # pragma: no cover - a copying BLAS
+                U32[...] = out.T
         self._blocks += 1
         if self._blocks % FLUSH_BLOCKS == 0:
             self._flush()
@@ -1197,7 +1214,7 @@ class CandidateStepper:
         gself = upload(side.gself, np.float32)
         order = upload(np.arange(count), np.int32, writable=True)
         k = h.launcher(KERNEL_FILE, "prcl_cand_lowrank", defines, "ibbbbbbbbffffbbb",
-                       want=1 if h.is_cpu else 64)
+                       want=LOWRANK_GROUP if h.is_cpu else 64)
         consts = (np.float32(side.lo), np.float32(1.0 / side.s), np.float32(side.c_loop),
                   np.float32(side.c_excl))
         return lambda: k((nseg,), nseg, segptr, members, uidx, X, gself, self.P, self.y, self.y2,
