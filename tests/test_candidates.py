@@ -323,3 +323,25 @@ def test_gram_range_is_the_min_max_of_the_gram_matrix(cl_handle, monkeypatch):
     monkeypatch.setattr(cand, "BLOCK_FLOATS", 300 * 16)         # blocks of 16 rows
     lo, hi = cand.gram_range(cl_handle, X)
     assert lo == pytest.approx(float(G.min()), abs=1e-6) and hi == pytest.approx(float(G.max()), abs=1e-6)
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("db", [True, False])
+def test_query_side_in_parts(cl_handle, monkeypatch, method, db):
+    """Hub rows (a row among many queries' candidates): pair weights for the short rows, the
+    descriptors for the long ones, as the reference."""
+    rng = np.random.default_rng(8)
+    M, N, d = 30, 60, 6
+    Xd, Xq = rng.standard_normal((M, d)), rng.standard_normal((N, d))
+    lists = np.stack([rng.choice(np.arange(1, M), size=3, replace=False) for _ in range(N)])
+    lists[: N // 2, 0] = 0                       # row 0 is a candidate of half the queries
+    monkeypatch.setattr(cand, "PAIR_BYTES", 4 * 900)
+    params = Params(method=method, max_iter=3, tol=0, w_loop_db=1.0 if db else 0.0,
+                    w_excl_db=20.0 if db else 0.0)
+    kind, value = resolve_candidates(lists, M, N)
+    prob = cand.build_descriptors(cl_handle, unit(Xd), unit(Xq), kind, value, params)
+    assert prob.q_parts is not None and [p.kind for p in prob.q_parts] == ["pairs", "lowrank"]
+    assert (prob.db is not None) == db
+    dev = cand.run_problem(cl_handle, prob, params)
+    ref = prcl.optimize_descriptors(Xd, Xq, params, backend="numpy", candidates=lists)
+    compare(dev, ref, method)

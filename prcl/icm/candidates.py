@@ -339,11 +339,20 @@ class Problem:
         self.nnz = int(self.indptr[-1])
         self.shat = self.lsum = self.nbase = self.dbase = None
         self.db = self.q = None
+        #: the query side in parts (the descriptor path's hybrid: pair weights for rows with
+        #: few candidates, the descriptors for the rest); None: the query side is self.q
+        self.q_parts = None
         self.timings = {}
 
     def describe(self) -> str:
-        sides = ", ".join(f"{s.name} {s.kind}" for s in (self.db, self.q) if s is not None)
+        sides = ", ".join(f"{s.name} {s.kind}" for s in self.sides)
         return f"nnz {self.nnz}" + (f"; {sides}" if sides else "")
+
+    @property
+    def sides(self) -> list:
+        """Every side (or part of one) whose sums run each iteration, the database side first."""
+        q = self.q_parts if self.q_parts is not None else ([self.q] if self.q is not None else [])
+        return ([self.db] if self.db is not None else []) + q
 
     def row_side_order(self):
         """(segptr, members, cols) of the nodes ordered by row (then column)."""
@@ -916,8 +925,14 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
     segptr, order, ucols = prob.row_side_order()
     side = SideData("query", segptr, order, ucols, c_loop_q, c_excl_q)
     if _side_used(side):
-        _descriptor_side(side, B, lo_q, s_q, sides)
         prob.q = side
+        parts = _split_side(side, B.shape[1]) if sides == "auto" else None
+        if parts is None:
+            _descriptor_side(side, B, lo_q, s_q, sides)
+        else:
+            prob.q_parts = parts
+            _descriptor_side(parts[0], B, lo_q, s_q, "pairs")
+            _descriptor_side(parts[1], B, lo_q, s_q, "lowrank")
     _tick(timings, "precompute: sides", t)
     prob.timings = timings
     return prob
@@ -969,6 +984,36 @@ class _Dots:
         for b in self.idx.values():
             b.release()
         self.out.release()
+
+
+def _split_side(side: SideData, d: int):
+    """(pairs part, low-rank part) of a side whose segments are very unequal (the query side's
+    hub rows: a database image among the candidates of thousands of queries): pair weights for
+    the segments of at most n_max members, the descriptors for the longer ones, n_max the
+    largest size <= 2 d (a pair sum costs n per member, the descriptors' 4 d) whose weights fit
+    PAIR_BYTES. None where one kind suits every segment."""
+    n = side.sizes
+    if n.size == 0 or n.max() <= 2 * d and 4 * side.pairs <= PAIR_BYTES:
+        return None
+    sizes = np.sort(n[n > 0])
+    fits = np.cumsum(sizes.astype(np.float64) ** 2) * 4 <= PAIR_BYTES
+    ok = sizes[fits & (sizes <= 2 * d)]
+    if ok.size == 0:
+        return None
+    n_max = int(ok.max())
+    small = n <= n_max
+    if small.all() or not small.any():
+        return None
+    pos_seg = np.repeat(np.arange(n.size), n)
+    parts = []
+    for keep, name in ((small, "query (rows of <= %d)" % n_max), (~small, "query (rows of > %d)" % n_max)):
+        segs = np.flatnonzero(keep & (n > 0))
+        at = keep[pos_seg]
+        segptr = np.zeros(segs.size + 1, dtype=np.int64)
+        np.cumsum(n[segs], out=segptr[1:])
+        parts.append(SideData(name, segptr, side.members[at], side.uidx[at], side.c_loop,
+                              side.c_excl))
+    return parts
 
 
 def _descriptor_side(side: SideData, X, lo, s, sides="auto"):
@@ -1061,9 +1106,7 @@ def stepper_bytes(prob: Problem, params: Params) -> int:
         pr, _, pos, _ = line_positions(params.L, params.causal)
         words += pos.shape[0] + pr.size
     total = 4 * nnz * words
-    for side in (prob.db, prob.q):
-        if side is None:
-            continue
+    for side in prob.sides:
         count = int(side.segptr[-1])
         total += 4 * (side.segptr.size + 3 * count)
         if side.kind == "pairs":
@@ -1131,7 +1174,7 @@ class CandidateStepper:
             self.cols = upload(prob.cols, np.int32)
             self.indptr = upload(prob.indptr, np.int32)
             self.delta_bits = scratch(1)
-            sides = [s for s in (prob.db, prob.q) if s is not None]
+            sides = prob.sides
             self.sums = bool(sides)
             self.acc_num = scratch(nnz) if self.sums else self.nbase
             self.acc_den = scratch(nnz) if self.sums else self.dbase
@@ -1154,7 +1197,10 @@ class CandidateStepper:
             if params.accelerate:
                 self.k_extrap = handle.launcher(KERNEL_FILE, "prcl_cand_extrapolate", base, "ifbb")
             self.side_calls = []
-            for first, side in zip((True, False) if len(sides) == 2 else (True,), sides):
+            # the first side over a node writes its sums, later ones add: the database side
+            # covers every node; the query side's parts cover disjoint rows
+            for k, side in enumerate(sides):
+                first = k == 0 or (prob.db is None)
                 self.side_calls.append(self._side(side, base, first, upload))
         except BaseException:
             self.close()
