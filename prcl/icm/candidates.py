@@ -59,8 +59,9 @@ from .loop import run_icm
 
 KERNEL_FILE = "candidates.cl"
 
-#: Floats per block buffer of the streaming pass (M x block columns; 128 MB).
-BLOCK_FLOATS = 1 << 25
+#: Floats per block buffer of the streaming pass (M x block columns; 256 MB: 640 columns at
+#: M = 100,000, wide enough for the accumulating GEMMs).
+BLOCK_FLOATS = 1 << 26
 #: Block columns are laid out on multiples of this many floats (one float8 vector).
 ALIGN = 8
 #: At most this many columns per block.
@@ -421,7 +422,7 @@ class _Pass:
             select = self.kind == "k" and not self.all_rows
             if select:
                 K = self.K
-                scbuf = new_matrix(h, M, W)
+                scbuf = new_matrix(h, M, self.block)
                 scratch = [cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.block * K)
                            for _ in range(2)]
                 mm = [cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * (self.block + SLACK_FLOATS))
@@ -436,8 +437,10 @@ class _Pass:
             if acc is not None:
                 sq_def = dict(lines, PRCL_CAND_LIN=int(acc.lin))
                 k_square = h.launcher(KERNEL_FILE, "prcl_cand_square", sq_def, "iiiifbbb")
-                xbufs = [_alloc(h, M * self.block + SLACK_FLOATS) for _ in range(2)]
-                bufs += xbufs
+                x2 = _alloc(h, M * self.block + SLACK_FLOATS)
+                x1 = _alloc(h, M * self.block + SLACK_FLOATS) if acc.lin else x2
+                xbufs = [x1, x2]
+                bufs += [x2] + ([x1] if acc.lin else [])
             rows_parts, counts = [], np.zeros(N, dtype=np.int64)
             t_parts, l_parts = [], []
             for j0 in range(0, N, self.block):
@@ -497,12 +500,15 @@ class _Pass:
                         k_square((-(-nb // vec), M), M, w, c_off, nb, np.float32(acc.c0), tbuf,
                                  *xbufs)
                         maps = [cl.enqueue_map_buffer(h.queue, xb, cl.map_flags.READ, 0, (M * nb,),
-                                                      np.float32)[0] for xb in xbufs]
+                                                      np.float32)[0]
+                                for xb in ([x1, x2] if acc.lin else [x2])]
+                        if not acc.lin:
+                            maps = [maps[0], maps[0]]
                         try:
                             acc.add(maps[0].reshape(M, nb) if acc.lin else None,
                                     maps[1].reshape(M, nb) if acc.sq else None, j0, j1)
                         finally:
-                            for m_ in maps:
+                            for m_ in (maps if acc.lin else maps[:1]):
                                 m_.base.release(h.queue)
                         t = _tick(self.timings, "pass: accumulations", t)
                 finally:
