@@ -8,6 +8,9 @@ strict comparison of nearly equal float32 / float64 values differently, so at mo
 MIN_FLIP_FRACTION of the answered nodes may differ by more than 2e-4 (and the run's backoffs
 and final w_seq must agree).
 """
+import os
+import subprocess
+import sys
 import tracemalloc
 
 import numpy as np
@@ -17,7 +20,9 @@ import prcl
 import prcl.io
 from prcl.errors import DivergenceError, InputError
 from prcl.online import Online, make_plan, online_replay
+from prcl import reference
 from prcl.online.kernels import Launcher, signature
+from prcl.online.window import PAD_LEFT, line_defines
 from prcl.params import Params, Plan, make_params, online_run
 
 from conftest import load_dataset, random_problem
@@ -163,7 +168,6 @@ def test_reference_is_batch_icm_when_everything_is_active(causal):
     """With the window, the active set and the query normaliser spanning the whole run, fixed
     ranges and the seq lines centred (causal: trailing), the last arrival's sweeps are SPEC 2
     steps of the batch problem: one sweep from P equals reference.icm_step on the full matrix."""
-    from prcl import reference
     S, S_db, S_q = random_problem(13, 17, seed=2)
     for method in ("mul", "min"):
         params = make_params(method=method, tol=0, causal=causal)
@@ -190,7 +194,6 @@ def test_query_weights_without_far_field_do_not_fade(method):
     """Without the far field the window's query factors keep the coefficient w / (q_count - 1)
     however long the stream: one sweep over the same window state gives the same result at
     t = 30 and at t = 3000 (with n_q = t + 1 it fell as 1 / t)."""
-    from prcl import reference
     S, S_db, S_q = random_problem(13, 30, seed=3)
     params = make_params(method=method, causal=True)
     plan = make_plan(params, lag=5, window=22, active=6, sweeps=2, warmup=0, q_count=200,
@@ -626,7 +629,6 @@ def test_online_defaults_apply_without_params():
 
 def test_reference_takes_the_same_objects():
     """OnlineReference(D, params, plan): the numpy backend is that object, step by step."""
-    from prcl import reference
     S, S_db, S_q = random_problem(17, 25, seed=21)
     params, plan = online_run(None, None, {"method": "mul", "lag": 2})
     ref = reference.OnlineReference(reference.normalize(S_db), params, plan)
@@ -663,7 +665,6 @@ def test_signatures_are_read_from_the_prototypes():
 def test_keyword_launches_check_every_name(cl_handle):
     """Each online kernel builds with the types of its prototype (Kernel checks the count
     against the built kernel); a missing or unknown argument name is a TypeError."""
-    from prcl.online.window import PAD_LEFT, line_defines
     defines = {"PRCL_V": 4, "PRCL_PADL": PAD_LEFT, "PRCL_MIN": 0, "PRCL_DB_MODE": 0,
                "PRCL_CLIP_LO": "-1.0f", "PRCL_CLIP_HI": "2.0f", "PRCL_DB_ROWS": 1,
                "PRCL_DB_COLS": 1, "PRCL_LR_ROWS": 2, **line_defines(11, True, 5, False)}
@@ -715,9 +716,6 @@ def test_no_compilation_in_add_with_an_empty_kernel_cache(cl_handle, tmp_path):
     """PoCL compiles a kernel's work-group function (one per local size) at its first launch,
     into its kernel cache: with an empty cache (POCL_CACHE_DIR, a new process) every such
     file must exist after the constructor (its dummy launches), none may appear in add()."""
-    import os
-    import subprocess
-    import sys
     if not cl_handle.is_pocl:
         pytest.skip("the kernel cache check reads PoCL's cache")
     env = dict(os.environ, POCL_CACHE_DIR=str(tmp_path))

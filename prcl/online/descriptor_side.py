@@ -30,7 +30,7 @@ class DescriptorSide:
         self.bufs = Buffers(h)
         self.side = side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
         self.min = params.method == "min"
-        self.V = V = defines["PRCL_V"]
+        self.V = defines["PRCL_V"]
         self.Acap, self.W = capacity, window
         self.M, self.d_in = X.shape
         # one group holds the rows of a steady-state sweep: [P; P^2] (mul), P (min)

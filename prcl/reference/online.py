@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import DivergenceError, InputError
+from ..errors import DivergenceError
 from ..params import CLIP, DIVERGENCE_THRESHOLD, ROBUST_K, SLOPES_TENTHS, backoff
-from ..seqlines import line_offsets, round_half_away
+from ..seqlines import round_half_away
 from .baselines import window_zscore
-from .icm import icm_step, normalize
 
 
 def online_line_offsets(L: int, causal: bool, lag: int):
