@@ -59,9 +59,9 @@ from .loop import run_icm
 
 KERNEL_FILE = "candidates.cl"
 
-#: Floats per block buffer of the streaming pass (M x block columns; 256 MB: 640 columns at
-#: M = 100,000, wide enough for the accumulating GEMMs).
-BLOCK_FLOATS = 1 << 26
+#: Floats per block buffer of the streaming pass (M x block columns; 128 MB: 320 columns at
+#: M = 100,000; 640 measured no faster there, the top-K scan slower on wider rows).
+BLOCK_FLOATS = 1 << 25
 #: Block columns are laid out on multiples of this many floats (one float8 vector).
 ALIGN = 8
 #: At most this many columns per block.
