@@ -303,17 +303,21 @@ def test_memory_is_checked_up_front(cl_handle, monkeypatch):
 
 
 @pytest.mark.parametrize("causal", [False, True])
-def test_scalar_pass_kernels(cl_handle, monkeypatch, causal):
-    """The pass's one-column-per-work-item form (GPUs), tested on PoCL."""
-    monkeypatch.setattr(cand, "CPU_VEC", 1)
+def test_scalar_pass_kernels(cl_handle, causal):
+    """The pass's one-column-per-work-item form (GPUs: vec=1), tested on PoCL."""
     S, S_db, S_q = random_problem(33, 47, seed=20)
+    Xd, Xq = descriptors(33, 47, 10, seed=1)
+    A = (Xd / np.linalg.norm(Xd, axis=1)[:, None]).astype(np.float32)
+    B = (Xq / np.linalg.norm(Xq, axis=1)[:, None]).astype(np.float32)
     for method in ("mul", "min"):
-        kw = dict(method=method, max_iter=3, tol=0, candidates=3, causal=causal)
-        compare(prcl.optimize(S, S_db, S_q, **kw),
-                prcl.optimize(S, S_db, S_q, backend="numpy", **kw), method)
-        Xd, Xq = descriptors(33, 47, 10, seed=1)
-        compare(prcl.optimize_descriptors(Xd, Xq, **kw),
-                prcl.optimize_descriptors(Xd, Xq, backend="numpy", **kw), method)
+        params = prcl.Params(method=method, max_iter=3, tol=0, causal=causal)
+        prob = cand.build_dense(cl_handle, S, S_db, S_q, "k", 3, params, vec=1)
+        compare(cand.run_problem(cl_handle, prob, params),
+                prcl.optimize(S, S_db, S_q, params, backend="numpy", candidates=3), method)
+        prob = cand.build_descriptors(cl_handle, A, B, "k", 3, params, vec=1)
+        compare(cand.run_problem(cl_handle, prob, params),
+                prcl.optimize(A @ B.T, A @ A.T, B @ B.T, params, backend="numpy", candidates=3),
+                method)
 
 
 def test_gram_range_is_the_min_max_of_the_gram_matrix(cl_handle, monkeypatch):

@@ -381,8 +381,10 @@ class _Pass:
     """Column blocks of T over the device: the candidates, T at them, their raw line sums, the
     min / max of T; from descriptors the accumulated sums (callbacks on each block)."""
 
-    def __init__(self, handle, M, N, params: Params, kind, value, fill, block=None):
+    def __init__(self, handle, M, N, params: Params, kind, value, fill, block=None, vec=None):
         self.h, self.M, self.N, self.p = handle, M, N, params
+        #: columns per work-item of the pass kernels (CPU_VEC on CPUs, 1 on GPUs; tests set it)
+        self.vec = (CPU_VEC if handle.is_cpu else 1) if vec is None else vec
         self.kind, self.value, self.fill = kind, value, fill
         self.L, self.causal = params.L, params.causal
         self.pr, self.pc, self.pos, self.member = line_positions(params.L, params.causal)
@@ -416,7 +418,7 @@ class _Pass:
         cl = h.cl
         bufs = []
         W = self.width
-        vec = CPU_VEC if h.is_cpu else 1
+        vec = self.vec
         lines = dict(line_defines(self.L, self.causal), PRCL_TOPK=1, PRCL_VEC=vec)
         if h.is_cpu and h.is_pocl:     # the top-K scan's rows are a page apart (wide blocks)
             lines["PRCL_PREFETCH"] = TOPK_PREFETCH
@@ -612,7 +614,8 @@ def _range_of(tmin, tmax, normalize, what):
 # ---------------------------------------------------------------------------- dense inputs
 
 
-def build_dense(handle, S, S_db, S_q, kind, value, params: Params, block=None) -> Problem:
+def build_dense(handle, S, S_db, S_q, kind, value, params: Params, block=None,
+                vec=None) -> Problem:
     """The problem from dense S (M x N), S_db (M x M or None), S_q (N x N or None) (checked
     inputs; kind, value: resolve_candidates'; block: columns per block of the pass)."""
     M, N = S.shape
@@ -623,7 +626,7 @@ def build_dense(handle, S, S_db, S_q, kind, value, params: Params, block=None) -
     def fill(c0, c1, out):
         out[...] = S[:, c0:c1]
 
-    ps = _Pass(handle, M, N, params, kind, value, fill, block)
+    ps = _Pass(handle, M, N, params, kind, value, fill, block, vec)
     indptr, rows, traw, lraw = ps.run()
     timings.update(ps.timings)
     prob = Problem(M, N, indptr, rows, ps.K)
@@ -832,7 +835,7 @@ SIDE_KINDS = ("auto", "pairs", "lowrank")
 
 
 def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
-                      sides: str = "auto") -> Problem:
+                      sides: str = "auto", vec=None) -> Problem:
     """The problem from row-normalised float32 descriptors A (M x d) and B (N x d): one pass of
     GEMM blocks X_db X_q[J]^T; the frozen sums low-rank (enhance=None) or accumulated. block:
     columns per block of the pass; sides: SIDE_KINDS.
@@ -861,7 +864,7 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
     def fill(c0, c1, out):
         np.matmul(A, B[c0:c1].T, out=out)
 
-    ps = _Pass(handle, M, N, params, kind, value, fill, block)
+    ps = _Pass(handle, M, N, params, kind, value, fill, block, vec)
     indptr, rows, traw, lraw = ps.run(acc if (need_lin or need_sq) else None)
     acc.finish()
     timings.update(ps.timings)
