@@ -165,3 +165,17 @@ def check_backend(backend, progress=None):
         raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if progress is not None and not callable(progress):
         raise InputError("progress must be a callable (iteration, delta, w_seq) or None")
+
+
+def l2_normalize_rows(X, name: str) -> np.ndarray:
+    """Descriptors X (n x d) as float32 with L2-normalised rows (the norms in float64); NaN /
+    inf and all-zero rows are InputErrors naming ``name``."""
+    X = as_matrix(X, name)
+    min_max_finite(X, name)
+    X = np.asarray(X, dtype=np.float32)
+    norms = np.linalg.norm(X.astype(np.float64), axis=1)
+    zero = np.flatnonzero(norms == 0)
+    if zero.size:
+        raise InputError(f"{name} has {zero.size} all-zero descriptor row(s) (first: row {zero[0]}); "
+                         "they cannot be L2-normalised")
+    return (X / norms[:, None]).astype(np.float32)

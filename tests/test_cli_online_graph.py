@@ -10,7 +10,7 @@ import pytest
 import prcl
 from prcl import io
 from prcl.baselines import OPR, VPR
-from prcl.icm.descriptors import l2_normalize_rows
+from prcl.validate import l2_normalize_rows
 from prcl.cli.online_graph import GraphLine
 
 from conftest import cli_fails, run_cli

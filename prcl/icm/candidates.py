@@ -59,8 +59,8 @@ from ..reference.baselines import enhanced
 from ..reference.candidates import (CandidateReferenceStepper, candidate_mask, lists_mask,
                                     resolve_candidates)
 from ..seqlines import line_offsets
-from ..validate import (AsymmetryWarning, as_matrix, check_backend, check_inputs, min_max_finite,
-                        normalization, warn_if_asymmetric)
+from ..validate import (AsymmetryWarning, as_matrix, check_backend, check_inputs,
+                        l2_normalize_rows, min_max_finite, normalization, warn_if_asymmetric)
 from .loop import run_icm
 
 KERNEL_FILE = "candidates.cl"
@@ -126,7 +126,7 @@ def optimize_descriptors_candidates(X_db, X_q, candidates, params: Params, *, ba
     _check_params(params)
     if mode not in ("lowrank", "dense"):
         raise InputError(f"mode must be one of lowrank, dense, got {mode!r}")
-    A, B = _unit_rows(X_db, "X_db"), _unit_rows(X_q, "X_q")
+    A, B = l2_normalize_rows(X_db, "X_db"), l2_normalize_rows(X_q, "X_q")
     if A.shape[1] != B.shape[1]:
         raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
                          f"and {B.shape[1]}")
@@ -143,20 +143,6 @@ def optimize_descriptors_candidates(X_db, X_q, candidates, params: Params, *, ba
     handle = get_handle(device)
     prob = build_descriptors(handle, A, B, kind, value, params)
     return _device_run(handle, prob, params, progress, t0)
-
-
-def _unit_rows(X, name) -> np.ndarray:
-    """X as float32 with L2-normalised rows (prcl.icm.descriptors' rule; all-zero rows are an
-    InputError)."""
-    X = as_matrix(X, name)
-    min_max_finite(X, name)
-    X = np.asarray(X, dtype=np.float32)
-    norms = np.linalg.norm(X.astype(np.float64), axis=1)
-    zero = np.flatnonzero(norms == 0)
-    if zero.size:
-        raise InputError(f"{name} has {zero.size} all-zero descriptor row(s) (first: row {zero[0]}); "
-                         "they cannot be L2-normalised")
-    return (X / norms[:, None]).astype(np.float32)
 
 
 def _check_params(params: Params):

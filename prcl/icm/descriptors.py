@@ -39,7 +39,8 @@ from ..device import get_handle
 from ..errors import DeviceMemoryError, InputError
 from ..memory import SLACK_FLOATS, available_host_memory, check_memory, device_matrix
 from ..params import Params, resolve
-from ..validate import as_matrix, check_backend, fill_normalized, min_max_finite, normalization
+from ..validate import (as_matrix, check_backend, fill_normalized, l2_normalize_rows,
+                        min_max_finite, normalization)
 from .candidates import optimize_descriptors_candidates
 from .dense import optimize
 from .loop import run_stepper
@@ -55,18 +56,6 @@ GRAM_FLOATS = 1 << 22
 #: elementwise terms fused into the update kernel; what optimize_descriptors runs) or "blocks"
 #: (the earlier layout, kept for the benchmarks' and tests' comparison).
 LAYOUTS = ("panel", "blocks")
-
-
-def l2_normalize_rows(X, name: str) -> np.ndarray:
-    X = as_matrix(X, name)
-    min_max_finite(X, name)
-    X = np.asarray(X, dtype=np.float32)
-    norms = np.linalg.norm(X.astype(np.float64), axis=1)
-    zero = np.flatnonzero(norms == 0)
-    if zero.size:
-        raise InputError(f"{name} has {zero.size} all-zero descriptor row(s) (first: row {zero[0]}); "
-                         "they cannot be L2-normalised")
-    return (X / norms[:, None]).astype(np.float32)
 
 
 def _normalized_pair(X_db, X_q):

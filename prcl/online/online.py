@@ -79,12 +79,11 @@ import numpy as np
 
 from ..device import get_handle
 from ..errors import DivergenceError, InputError
-from ..icm.descriptors import l2_normalize_rows
 from ..icm.loop import Result
 from ..params import Params, Plan, online_run
 from ..reference.icm import normalize as ref_norm
 from ..reference.online import OnlineReference
-from ..validate import (as_matrix, check_backend, check_inputs, normalization,
+from ..validate import (as_matrix, check_backend, check_inputs, l2_normalize_rows, normalization,
                         warn_if_asymmetric)
 from .window import VECTOR_WIDTHS, Window
 
