@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..params import Params
-from .icm import seq_sum, seqconv
+from .icm import ReferenceStepper, seq_sum, seqconv
 
 #: K of candidates=True (chosen from the quality table of benchmarks/candidates_quality.py)
 DEFAULT_K = 25
@@ -150,22 +150,16 @@ def sparse_arrays(mask: np.ndarray, P: np.ndarray):
     return indptr, rows.astype(np.int64), np.asarray(P)[rows, cols].astype(np.float32)
 
 
-class CandidateReferenceStepper:
+class CandidateReferenceStepper(ReferenceStepper):
     """The float64 candidate ICM behind the shared host loop: a full M x N iterate, the
-    non-candidates held at S_hat; delta = max |S - P| over the candidates."""
+    non-candidates held at S_hat; delta = max |S - P| over the candidates (reset / commit /
+    close as the dense reference's)."""
 
     name = "numpy (float64 reference, candidates)"
 
     def __init__(self, S_hat, D, Q, mask, params: Params):
-        self.S_hat = np.asarray(S_hat, dtype=np.float64)
-        self.D, self.Q, self.params = D, Q, params
+        super().__init__(S_hat, D, Q, params)
         self.mask = np.asarray(mask, dtype=bool)
-        self.P = self.S_hat
-        self.S = self.H = None
-
-    def reset(self):
-        self.P = self.S_hat
-        self.H = None
 
     def step(self, w_seq: float) -> float:
         self.S = masked_step(self.P, self.S_hat, self.mask, self.D, self.Q, self.params,
@@ -175,9 +169,6 @@ class CandidateReferenceStepper:
         with np.errstate(invalid="ignore"):
             return float(np.max(np.abs(self.S - self.P)[self.mask]))
 
-    def commit(self):
-        self.H, self.P = self.P, self.S
-
     def extrapolate(self, omega: float):
         """accelerate=True: the candidates' next iterate omega S + (1 - omega) H."""
         nxt = np.where(self.mask, omega * self.S + (1.0 - omega) * self.H, self.S_hat)
@@ -186,6 +177,3 @@ class CandidateReferenceStepper:
     def result(self):
         """(indptr, rows, values) of the candidates' values."""
         return sparse_arrays(self.mask, self.P)
-
-    def close(self):
-        pass
