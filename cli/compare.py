@@ -201,7 +201,7 @@ def load_dataset(path, name=None, gt=None) -> Dataset:
     if gt is not None:
         GThard, GTsoft, gt_label = gt
     else:
-        GThard, GTsoft = io.load_ground_truth(path)
+        GThard, GTsoft = io.load_ground_truth(path, dense=True)     # the metrics' arrays
         gt_label = io.label(path, "GThard")
     M, N = S.shape
     check_shapes(S, io.label(path, "S"), GThard, gt_label)

@@ -10,7 +10,7 @@ import scipy.sparse
 
 from prcl import io, metrics
 from prcl.errors import InputError
-from prcl.eval.ground_truth import ground_truth, load_ground_truth, read_position_pair
+from prcl.eval.ground_truth import DENSE_MAX_CELLS, ground_truth, read_position_pair
 from prcl.eval.plots import plot_matrices, plot_pr_curves, require_matplotlib
 
 from . import options
@@ -128,8 +128,9 @@ position_gt_opts = options.option_group("positions", [
 
 
 def read_gt(gt, positions):
-    """(GThard, GTsoft, label) from --gt FILE (dense or prcl gt's sparse .npz, made dense) or
-    from the positions; exactly one of them is given (a usage error otherwise)."""
+    """(GThard, GTsoft, label) from --gt FILE (dense or prcl gt's sparse .npz, made dense: the
+    metrics take boolean M x N arrays) or from the positions; exactly one of them is given (a
+    usage error otherwise)."""
     if gt is not None and positions.given:
         raise click.UsageError("give the ground truth either as --gt FILE or as --db-pos/--q-pos, "
                                "not both")
@@ -138,10 +139,7 @@ def read_gt(gt, positions):
     if positions.given:
         GThard, GTsoft = positions.load()
         return GThard, GTsoft, positions.label
-    GThard, GTsoft = load_ground_truth(gt)
-    if scipy.sparse.issparse(GThard):               # the metrics work on dense M x N, like S
-        GThard = GThard.toarray()
-        GTsoft = None if GTsoft is None else GTsoft.toarray()
+    GThard, GTsoft = io.load_ground_truth(gt, dense=True)
     return GThard, GTsoft, str(gt)
 
 
@@ -151,6 +149,24 @@ def table(rows: list, name_header="matrix", extra=()) -> str:
     header = [name_header] + keys + list(extra)
     body = [[r["name"]] + [f"{r[k]:.3f}" for k in keys] + [r[e] for e in extra] for r in rows]
     return options.format_table(header, body)
+
+
+def picture(S, lab):
+    """What --matrix-png draws of S: S itself, or a sparse result made dense for the picture
+    only (SPEC 9: entries not stored hold the lowest stored value); InputError above
+    DENSE_MAX_CELLS cells, where such a picture would not fit."""
+    if not scipy.sparse.issparse(S):
+        return S
+    M, N = S.shape
+    if M * N > DENSE_MAX_CELLS:
+        raise InputError(f"{lab}: --matrix-png cannot draw a sparse {M} x {N} result (above "
+                         f"{DENSE_MAX_CELLS:.0e} cells); leave --matrix-png out")
+    C = scipy.sparse.csc_matrix(S, copy=True)
+    C.sum_duplicates()
+    low = float(C.data.min()) if C.nnz else 0.0
+    D = np.full(S.shape, low, dtype=np.float32)
+    D[C.indices, np.repeat(np.arange(N), np.diff(C.indptr))] = C.data
+    return D
 
 
 def check_shapes(S, lab, GThard, gt_label):
@@ -184,33 +200,44 @@ def eval_cmd(sims, gt, positions, recall_at, recall_over, key, as_json, plot, ma
     per matrix (e.g. raw vs. optimised). --recall-over says what R@K divides by: the queries
     with a true match (matched, the default) or all queries (all).
 
+    A SIMS .npz in scipy's sparse layout (prcl optimize --candidates K writes one) is scored
+    as stored, by SPEC 9: the thresholds run over the stored values, an entry not stored is
+    never retrieved (it still counts among GThard's positives); recall@K ranks each query's
+    stored entries only. --gt also reads prcl gt's sparse .npz.
+
     \b
     Examples:
       prcl eval S.npy S_opt.npy --gt gt.npz --plot pr.png
+      prcl eval S.npy S_cand.npz --gt gt.npz --recall-at 1,5,10,20
       prcl eval S_opt.npz --db-pos DB.csv --q-pos Q.csv --recall-at 1,5,10,20 --recall-over all
     """
     if plot or matrix_png:
         require_matplotlib()
     GThard, GTsoft, gt = read_gt(gt, positions)
-    rows, curves, mats = [], {}, {}
+    rows, curves, mats, stored = [], {}, {}, {}
     for path in sims:
-        S, lab = io.load_array(path, key, ("S",), "--key")
+        S, lab = io.load_similarity(path, key, ("S",), "--key")     # scipy.sparse: as stored
         check_shapes(S, lab, GThard, gt)
+        if scipy.sparse.issparse(S):
+            stored[lab] = int(S.nnz)
+            options.info(f"{lab}: sparse, {S.nnz} of {S.shape[0]} x {S.shape[1]} entries stored; "
+                         "scored by SPEC 9 (an entry not stored is never retrieved)", level=0)
+        if matrix_png:
+            mats[lab] = picture(S, lab)
         try:
             row = {"name": lab, **evaluate(S, GThard, GTsoft, recall_at, recall_over)}
             if plot:
                 curves[f"{lab} (AP {row['AP']:.3f})"] = metrics.pr_curve(S, GThard, GTsoft)
         except InputError as e:
             raise options.data_error(e, {"S": lab, "GThard": gt, "GTsoft": gt}) from None
-        if matrix_png:
-            mats[lab] = S
         rows.append(row)
     meaning = recall_meaning(recall_over, GThard)
     if as_json:
         click.echo(json.dumps({"ground_truth": str(gt), "recall_over": recall_over,
                                "recall_meaning": meaning, "queries": int(GThard.shape[1]),
                                "queries_matched": int(np.count_nonzero(GThard.any(axis=0))),
-                               "results": rows}, indent=2))
+                               "results": [dict(r, stored=stored[r["name"]]) if r["name"] in stored
+                                           else r for r in rows]}, indent=2))
     else:
         click.echo(table(rows))
         options.info(meaning)

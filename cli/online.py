@@ -90,7 +90,9 @@ def _plan(warmup, **values) -> dict:
                    "--enhance) and the raw S's; needs ground truth (GThard, optional GTsoft) in "
                    "INPUT or --gt. With --method opr / vpr: beside its batch run and online ICM (mul).")
 @click.option("--gt", "gt", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
-              help="Ground truth for --eval (default: GThard / GTsoft of an .npz/.mat INPUT).")
+              help="Ground truth for --eval (default: GThard / GTsoft of an .npz/.mat INPUT): as "
+                   "prcl eval --gt reads it (prcl gt's .npz, dense or sparse; .npz/.mat with "
+                   "GThard; .npy/.csv).")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
@@ -128,7 +130,7 @@ def online(problem, output, factors, plan, graph, evaluate, gt, device):
     GThard = GTsoft = None
     if evaluate:                    # read and checked before the replay and before any output
         gt_file = gt if gt is not None else input_file
-        GThard, GTsoft = io.load_ground_truth(gt_file)
+        GThard, GTsoft = io.load_ground_truth(gt_file, dense=True)   # also prcl gt's sparse .npz
         files.update(GThard=gt_file, GTsoft=gt_file)
         M, N = problem.shape
         if M is not None and N is not None and GThard.shape != (M, N):

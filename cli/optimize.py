@@ -5,11 +5,11 @@ import json
 
 import click
 import numpy as np
+import scipy.sparse
 
 import prcl
 from prcl import io, pairs
 from prcl.errors import InputError
-from prcl.eval.ground_truth import load_ground_truth
 
 from . import options
 
@@ -50,8 +50,8 @@ class Retrieval:
                                     for_pairs=strict)
         GThard = None
         if self.matches is not None:
-            if self.gt is not None:
-                GThard, _ = load_ground_truth(self.gt)
+            if self.gt is not None:                 # dense, or prcl gt's sparse .npz
+                GThard, _ = io.load_ground_truth(self.gt)
                 label = str(self.gt)
             elif problem.has_gt:
                 GThard, _ = io.load_ground_truth(spec.input)
@@ -62,14 +62,22 @@ class Retrieval:
         return db_names, q_names, GThard
 
     def write(self, S, db_names, q_names, GThard):
+        """S: the dense result, or a candidate run's as scipy.sparse (each query's best
+        stored entries; a query with fewer than --top candidates lists what it has)."""
+        sparse = scipy.sparse.issparse(S)
+        short = pairs.short_queries(S, self.top) if sparse else 0
+        what = "stored candidates" if sparse else "database images"
+        note = (f"; {short} quer{'ies' if short != 1 else 'y'} with fewer than {self.top} "
+                "candidates list what they have" if short else "")
         if self.pairs is not None:
             pairs.write_pairs(self.pairs, S, self.top, db_names, q_names)
-            options.info(f"{self.pairs}: the {self.top} best database images of each of the "
-                         f"{S.shape[1]} queries (query_name db_name)")
+            options.info(f"{self.pairs}: the {self.top} best {what} of each of the "
+                         f"{S.shape[1]} queries (query_name db_name){note}")
         if self.matches is not None:
             pairs.write_matches(self.matches, S, self.top, db_names, q_names, GThard)
             options.info(f"{self.matches}: query,rank,database,score"
-                         + (",correct" if GThard is not None else "") + f" (top {self.top})")
+                         + (",correct" if GThard is not None else "") + f" (top {self.top}"
+                         + (f" of the {what}" if sparse else "") + f"){note}")
 
 
 retrieval_opts = options.option_group("retrieval", [
@@ -81,7 +89,10 @@ retrieval_opts = options.option_group("retrieval", [
                  help="Also write them as a CSV: query,rank,database,score, and correct (1/0) where "
                       "there is ground truth (--gt, or GThard carried by an .npz/.mat INPUT)."),
     click.option("--top", type=click.IntRange(min=1), default=None, metavar="K",
-                 help="How many database images per query for --pairs / --matches. [default: 20]"),
+                 help="How many database images per query for --pairs / --matches (ties: the "
+                      "lower database index). With --candidates: the K best of each query's "
+                      "stored candidates by value; a query with fewer candidates lists all it "
+                      "has. [default: 20]"),
     click.option("--gt", metavar="FILE", type=click.Path(exists=True, dir_okay=False), default=None,
                  help="Ground truth for --matches' correct column (.npz from prcl gt, or GThard "
                       "as prcl eval reads it)."),
@@ -110,7 +121,8 @@ def save_sparse(path, result, facts) -> None:
 @click.option("--candidates", type=click.IntRange(min=1), default=None, metavar="K",
               help="Candidate ICM (SPEC 9): only each query's K best database images by S and by "
                    "SeqConv(S) are optimised, the others stay fixed; no M x N buffer. OUT must be "
-                   ".npz: a scipy sparse matrix (scipy.sparse.load_npz) of the candidates' values.")
+                   ".npz: a scipy sparse matrix (scipy.sparse.load_npz) of the candidates' values "
+                   "(prcl eval reads it). --pairs / --matches rank each query's candidates only.")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
@@ -127,13 +139,12 @@ def optimize(problem, output, params, retrieval, candidates, device):
       prcl optimize --db-desc D_db.npy --q-desc D_q.npy -o S_opt.npz
       prcl optimize --db-desc feats.h5 --db-prefix db/ --q-desc feats.h5 --q-prefix query/ \\
           -o S_opt.npz --pairs pairs.txt --top 20
-      prcl optimize --db-desc D_db.npy --q-desc D_q.npy --candidates 25 -o S_cand.npz
+      prcl optimize --db-desc D_db.npy --q-desc D_q.npy --candidates 25 -o S_cand.npz \\
+          --pairs pairs.txt --top 10
     """
     if candidates is not None:
         if not str(output).lower().endswith(".npz"):
             raise click.UsageError("--candidates writes a scipy sparse matrix: OUT must be .npz")
-        if retrieval.wanted:
-            raise click.UsageError("--pairs / --matches need the dense result; not with --candidates")
     handle = options.resolve_device(device)
     descriptors = problem.descriptors
     spec, problem = problem, problem.load()
@@ -169,5 +180,6 @@ def optimize(problem, output, params, retrieval, candidates, device):
     options.info(f"{output}: {M} x {N}{stored}, {result.iterations} iterations, {state}, "
                  f"w_seq {result.w_seq:g}, {result.backoffs} backoff{'s' if result.backoffs != 1 else ''}, "
                  f"{result.seconds:.2f} s on {result.device}")
-    if retrieval.wanted:
-        retrieval.write(result.S, db_names, q_names, GThard)
+    if retrieval.wanted:                # a candidate run: its stored entries only (SPEC 9)
+        retrieval.write(result.S if candidates is None else result.to_scipy(), db_names, q_names,
+                        GThard)

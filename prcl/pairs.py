@@ -2,6 +2,9 @@
 
 * :func:`top_k` - the K most similar database images (rows) of every query (column), best
   first; equal similarities go to the lower database index.
+* :func:`sparse_top_k` - the same among the stored entries of a scipy.sparse S (a candidate
+  run's result, SPEC 9: an entry not stored is never retrieved); a query with fewer than K
+  stored entries has what it has.
 * :func:`write_pairs` - hloc's pairs file (cvg/Hierarchical-Localization,
   ``pairs_from_retrieval``): one ``query_name db_name`` line per retrieved pair, each query's
   K pairs best first, queries in order.
@@ -10,7 +13,8 @@
 * :func:`read_names` - a list file of image names (hloc's ``parse_image_list``: one name per
   line, the first whitespace-separated field; blank lines and '#' lines skipped).
 
-Names default to the indices ("0", "1", ...). Every output is written atomically
+write_pairs and write_matches take S dense (numpy, memmap) or scipy.sparse (then
+:func:`sparse_top_k`; never densified). Names default to the indices ("0", "1", ...). Every output is written atomically
 (prcl.io.write_atomic): a failed write leaves no half-written file.
 """
 from __future__ import annotations
@@ -86,6 +90,54 @@ def top_k(S, k: int, return_scores: bool = False):
     return (idx, scores) if return_scores else idx
 
 
+def sparse_top_k(S, k: int):
+    """The k best stored entries of every query of a scipy.sparse S (M x N, rows = database):
+    (indptr, rows, scores) in CSC form, query j's database indices ``rows[indptr[j]:indptr[j +
+    1]]`` best first and their scores (float64) beside them; min(k, entries stored in column j)
+    of them, so a query with fewer than k stored entries lists all it has (none: an empty
+    range). Order as :func:`top_k`: score down, equal scores to the lower database index;
+    duplicate entries are summed (as scipy does); stored values must be finite."""
+    k = _k(k)
+    if not scipy.sparse.issparse(S):
+        raise InputError(f"S: sparse_top_k needs a scipy.sparse matrix, got {type(S).__name__}")
+    C = scipy.sparse.csc_matrix(S, copy=True)
+    if C.dtype.kind not in "fiu":
+        raise InputError(f"S must hold real numbers, got dtype {C.dtype}")
+    C.sum_duplicates()
+    vals = np.asarray(C.data, dtype=np.float64)
+    if not np.all(np.isfinite(vals)):
+        bad = int(np.count_nonzero(~np.isfinite(vals)))
+        raise InputError(f"S has {bad} non-finite stored value{'s' if bad > 1 else ''} (NaN/inf)")
+    rows = C.indices.astype(np.int64)
+    counts = np.diff(C.indptr).astype(np.int64)
+    cols = np.repeat(np.arange(C.shape[1], dtype=np.int64), counts)
+    order = np.lexsort((rows, -vals, cols))              # by query, score down, then row up
+    rank = np.arange(order.size, dtype=np.int64) - np.repeat(C.indptr[:-1].astype(np.int64), counts)
+    keep = order[rank < k]
+    indptr = np.concatenate([[0], np.cumsum(np.minimum(counts, k))]).astype(np.int64)
+    return indptr, rows[keep], vals[keep]
+
+
+def _ranked(S, k):
+    """(indptr, rows, scores) of every query's retrieved list: top_k of a dense S (k cut to M),
+    sparse_top_k of a scipy.sparse one."""
+    if scipy.sparse.issparse(S):
+        return sparse_top_k(S, k)
+    idx, scores = top_k(S, k, return_scores=True)
+    N, kk = idx.shape
+    return np.arange(0, N * kk + 1, kk, dtype=np.int64), idx.ravel(), scores.ravel()
+
+
+def short_queries(S, k: int) -> int:
+    """How many queries of a scipy.sparse S store fewer than k entries (0 for a dense S with
+    k <= M): those whose pairs / matches list fewer than k database images."""
+    if not scipy.sparse.issparse(S):
+        return int(_shape(S)[1]) if k > _shape(S)[0] else 0
+    C = scipy.sparse.csc_matrix(S, copy=True)
+    C.sum_duplicates()
+    return int(np.count_nonzero(np.diff(C.indptr) < k))
+
+
 def read_names(path) -> list:
     """Image names from a list file, in its order (hloc's parse_image_list: the first
     whitespace-separated field of each line; blank and '#' lines skipped); InputError if
@@ -134,13 +186,15 @@ def _shape(S):
 def write_pairs(path, S, k: int, db_names=None, q_names=None) -> Path:
     """hloc's retrieval pairs file: for each query in order, its k best database images as
     ``query_name db_name`` lines, best first (hloc's pairs_from_retrieval; names default to
-    the indices). Atomic; returns the path."""
+    the indices). S dense, or scipy.sparse: then only stored entries are listed, so a query
+    with fewer than k lists what it has (:func:`sparse_top_k`). Atomic; returns the path."""
     io.check_output(path, (".txt",))
     M, N = _shape(S)
     db_names = check_names(db_names, M, "database names", for_pairs=True)
     q_names = check_names(q_names, N, "query names", for_pairs=True)
-    idx = top_k(S, k)
-    text = "".join(f"{q_names[j]} {db_names[i]}\n" for j in range(N) for i in idx[j])
+    indptr, idx, _ = _ranked(S, k)
+    text = "".join(f"{q_names[j]} {db_names[i]}\n" for j in range(N)
+                   for i in idx[indptr[j]:indptr[j + 1]])
     return io.write_atomic(path, lambda f: f.write(text.encode("utf-8")))
 
 
@@ -159,7 +213,8 @@ def _score_text(dtype):
 def write_matches(path, S, k: int, db_names=None, q_names=None, GThard=None) -> Path:
     """A CSV of each query's k best database images: ``query,rank,database,score`` (rank 1 =
     best; the score as stored, float32 in 9 digits) and ``correct`` (1 where GThard marks the
-    pair, else 0) when GThard (M x N, dense or scipy.sparse) is given. Atomic."""
+    pair, else 0) when GThard (M x N, dense or scipy.sparse) is given. S dense or
+    scipy.sparse (only stored entries, as :func:`write_pairs`). Atomic."""
     io.check_output(path, (".csv",))
     M, N = _shape(S)
     db_names = check_names(db_names, M, "database names")
@@ -170,24 +225,24 @@ def write_matches(path, S, k: int, db_names=None, q_names=None, GThard=None) -> 
                 raise InputError(f"GThard must have the shape of S {(M, N)}, got {GThard.shape}")
         else:
             GThard = as_ground_truth(GThard, "GThard", (M, N))
-    idx, scores = top_k(S, k, return_scores=True)
+    indptr, idx, scores = _ranked(S, k)
     dtype = getattr(S, "dtype", np.float64)
     text = _score_text(dtype)
-    kk = idx.shape[1]
+    counts = np.diff(indptr)
     correct = None
     if GThard is not None:
-        correct = _lookup(GThard, idx.ravel(), np.repeat(np.arange(N), kk)).reshape(N, kk)
+        correct = _lookup(GThard, idx, np.repeat(np.arange(N), counts))
     buf = _stdio.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["query", "rank", "database", "score"] + (["correct"] if correct is not None else []))
     for j in range(N):
-        for r in range(kk):
-            row = [q_names[j], r + 1, db_names[idx[j, r]], text(scores[j, r])]
+        for r, e in enumerate(range(indptr[j], indptr[j + 1])):
+            row = [q_names[j], r + 1, db_names[idx[e]], text(scores[e])]
             if correct is not None:
-                row.append(int(correct[j, r]))
+                row.append(int(correct[e]))
             w.writerow(row)
     data = buf.getvalue().encode("utf-8")
     return io.write_atomic(path, lambda f: f.write(data))
 
 
-__all__ = ["top_k", "write_pairs", "write_matches", "read_names", "check_names", "BLOCK_COLS"]
+__all__ = ["top_k", "sparse_top_k", "short_queries", "write_pairs", "write_matches", "read_names", "check_names", "BLOCK_COLS"]

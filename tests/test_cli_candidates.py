@@ -51,8 +51,7 @@ def test_optimize_candidates_usage_errors(files, tmp_path):
     path, _ = files
     cli_fails(2, r"OUT must be \.npz", "optimize", path, "--candidates", 3, "-o", tmp_path / "c.npy")
     cli_fails(2, r"--candidates", "optimize", path, "--candidates", 0, "-o", tmp_path / "c.npz")
-    cli_fails(2, r"not with --candidates", "optimize", path, "--candidates", 3, "-o",
-              tmp_path / "c.npz", "--pairs", tmp_path / "p.txt")
+    # --pairs / --matches with --candidates work now (tests/test_cli_sparse.py)
 
 
 def test_compare_adds_the_candidate_columns(cl_handle):

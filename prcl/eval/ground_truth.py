@@ -513,34 +513,12 @@ def save_ground_truth(path, GThard, GTsoft=None, facts=None) -> Path:
     return io.write_atomic(path, lambda f: np.savez_compressed(f, **arrays))
 
 
-def load_ground_truth(path):
-    """(GThard, GTsoft or None) of a ground-truth file: the sparse .npz of
-    :func:`save_ground_truth` as scipy.sparse.csr_matrix, anything else through
-    :func:`prcl.io.load_ground_truth` (dense GThard / GTsoft of .npz, .mat, .npy, .csv)."""
-    if io.check_readable(path) == ".npz":
-        with io.NpzArrays(path) as z:
-            if "format" in z and "indptr" in z and "GThard" not in z:
-                return _load_sparse(path, z)
-    return io.load_ground_truth(path)
-
-
-def _load_sparse(path, z):
-    try:
-        fmt = str(z["format"])
-        if fmt != "csr":
-            raise InputError(f"{path}: sparse ground truth must be CSR, got format {fmt!r}")
-        shape = tuple(int(s) for s in z["shape"])
-        H = scipy.sparse.csr_matrix((z["data"].astype(bool), z["indices"], z["indptr"]), shape=shape)
-        soft = None
-        if "GTsoft_indptr" in z:
-            soft = scipy.sparse.csr_matrix((z["GTsoft_data"].astype(bool), z["GTsoft_indices"],
-                                            z["GTsoft_indptr"]), shape=shape)
-    except InputError:
-        raise
-    except (KeyError, ValueError, TypeError) as e:
-        raise InputError(f"{path}: not a readable sparse ground truth ({type(e).__name__}: {e})"
-                         ) from None
-    return H, soft
+def load_ground_truth(path, dense=False):
+    """(GThard, GTsoft or None) of a ground-truth file: :func:`prcl.io.load_ground_truth`, the
+    one reader of every command (the sparse .npz of :func:`save_ground_truth` as
+    scipy.sparse.csr_matrix booleans, dense GThard / GTsoft of .npz, .mat, .npy, .csv as numpy
+    arrays; ``dense=True``: both as numpy arrays)."""
+    return io.load_ground_truth(path, dense=dense)
 
 
 __all__ = ["ground_truth", "frames_ground_truth", "read_positions", "read_position_pair",
