@@ -12,8 +12,11 @@ from .online import Online, OnlineResult, online_replay
 from . import baselines
 from .eval import metrics
 from .eval.sparse import SparseResult
+from . import ann
+from .ann import CandidateLists
 
 __version__ = "0.1.0"
 
 __all__ = ["Params", "optimize", "optimize_descriptors", "seqconv", "Online", "OnlineResult", "online_replay", "devices", "metrics", "Result", "SparseResult", "PrclError", "InputError",
            "DeviceError", "BuildError", "DeviceMemoryError", "DivergenceError", "__version__"]
+__all__ += ["ann", "CandidateLists"]

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parent.parent
 #: Lowest first. A module may import its own layer and the layers below it.
 LAYERS = [
     ("base", ["prcl.errors", "prcl.params", "prcl.validate", "prcl.seqlines", "prcl.device",
-              "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs"]),
+              "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs", "prcl.ann"]),
     ("eval", ["prcl.eval"]),
     ("reference", ["prcl.reference"]),
     ("baselines", ["prcl.baselines"]),
@@ -21,7 +21,7 @@ LAYERS = [
     ("cli", ["prcl.cli"]),
 ]
 #: What a function may import for itself (optional or heavy, imported on first use).
-LOCAL_OK = ("pyopencl", "matplotlib", "scipy", "h5py")
+LOCAL_OK = ("pyopencl", "matplotlib", "scipy", "h5py", "faiss")
 
 
 def modules():

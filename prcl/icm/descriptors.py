@@ -34,6 +34,7 @@ import time
 
 import numpy as np
 
+from ..ann import CandidateLists
 from ..baselines.contrast import enhance_buffer
 from ..device import get_handle
 from ..errors import DeviceMemoryError, InputError
@@ -43,6 +44,7 @@ from ..validate import (as_matrix, check_backend, fill_normalized, l2_normalize_
                         min_max_finite, normalization)
 from .candidates import optimize_descriptors_candidates
 from .dense import optimize
+from .indexed import optimize_indexed
 from .loop import run_stepper
 from .lowrank import LowRankReducer
 from .update import LowRankStepper, OpenCLStepper, make_stepper
@@ -260,9 +262,15 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
     builds the three similarity matrices and calls prcl.optimize (also what backend="numpy"
     does: the float64 reference). ``params`` / ``overrides``: as in prcl.optimize.
     ``candidates``: candidate ICM (SPEC 9) as in prcl.optimize: one streaming pass of GEMM
-    blocks, no M x N buffer; returns a :class:`prcl.SparseResult`.
+    blocks, no M x N buffer; returns a :class:`prcl.SparseResult`. A
+    :class:`prcl.ann.CandidateLists` (lists with normalisation ranges, e.g. from
+    prcl.ann.candidate_lists' nearest-neighbour index) runs the pass-free path
+    (prcl.icm.indexed): no M x N pass where its ranges are given.
     """
     params = resolve(params, overrides)
+    if isinstance(candidates, CandidateLists):
+        return optimize_indexed(X_db, X_q, candidates, params, backend=backend, device=device,
+                                progress=progress)
     if candidates is not None:
         return optimize_descriptors_candidates(X_db, X_q, candidates, params, backend=backend,
                                                device=device, progress=progress, mode=mode)

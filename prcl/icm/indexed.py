@@ -1,0 +1,531 @@
+"""Pass-free candidate ICM (SPEC.md section 9) from the caller's candidate lists and ranges:
+``prcl.optimize_descriptors(X_db, X_q, candidates=prcl.ann.CandidateLists(rows, s_range, ...))``.
+
+The streaming pass of prcl.icm.candidates (every M x N block of S = X_db X_q^T, 2 M N d GEMM
+flops, 6 M N d for `mul`) exists to find the candidates, S's min / max and the `mul` exclusion
+sums over the frozen nodes. Here the candidates and S's range come with the lists (from a
+nearest-neighbour index: prcl.ann.candidate_lists), and everything else is exact algebra on the
+descriptors, O(nnz d L + d^3 (M + N)):
+
+- **The nodes.** T = x_i . y_j at every node and, per slope, the raw sum of T over the node's
+  SeqConv line (SPEC 3) and the count of its in-range positions: per-node dot products on the
+  device (kernels/indexed.cl, prcl_idx_lines; the border rule of prcl_cand_lines).
+- **The loop sums** are low-rank as in build_descriptors (G = X^T X).
+- **The `mul` exclusion sums** need, for every query j, V2_j = sum_k [x_k, 1] (x_k . y_j - lo)^2
+  over ALL database rows (and U2_i alike over all queries for every database row i). With
+  x' = [x, 1] and y' = [y, -lo], x'_k . y'_j = T_kj - lo, so V2_j = T3(y'_j, y'_j) with the
+  third-moment tensor T3 = sum_k x'_k (x) x'_k (x) x'_k (symmetric: its e(e+1)/2 x e upper-
+  triangle form, e = d + 1): T3 = KR(X')^T X' with the Khatri-Rao rows KR(x')_{pq} = x'_p x'_q,
+  p <= q (float32 GEMMs over row chunks, added in float64), and V2 = KR(Y') T3w (T3w: the rows
+  p < q doubled; float32 GEMMs in row chunks). 2 e^3 (M + N) flops per side instead of 4 M N d.
+  `min` needs none of it (SPEC 9: frozen nodes add nothing to its comparison sums).
+- **The ranges.** SPEC 1 normalises by the global min / max: s_range of S must be given (or it
+  is found with one blocked GEMM pass over S, 2 M N d flops, without the accumulations). A
+  missing db_range / q_range is computed exactly by a blocked pass over X X^T
+  (prcl.icm.candidates.gram_range, O(n^2 d), as the streaming path does); the max alone is
+  max_i |x_i|^2 (Cauchy-Schwarz, diagonal included), which prcl.ann uses, so only the min
+  needs a search (prcl.ann: -X in X's own index) or the caller's value.
+
+The Problem is the class prcl.icm.candidates builds, so CandidateStepper and _device_run run it
+unchanged. Memory (host): the descriptors once (float32, zero-padded to whole float8 vectors
+where d % 8 != 0), per node ~60 bytes (rows, columns, S_hat, nbase, dbase, the line sums in
+float32), one (N or M) x (d + 1) float32 sum matrix at a time, chunks of e(e+1)/2 floats per
+row; the stepper's device buffers ~184 bytes per node (stepper_bytes).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..ann import CandidateLists, _normalized
+from ..device import get_handle
+from ..errors import InputError
+from ..params import Params
+from ..reference.candidates import CandidateReferenceStepper, lists_mask
+from ..validate import check_backend
+from .candidates import (KERNEL_FILE as CAND_KERNELS, PAIR_BYTES, Problem, SideData, _check_params,
+                         _device_run, _lists_rows, _side_used, _sparse_result, _split_side,
+                         gram_range, line_defines, line_positions)
+from .loop import run_icm
+
+KERNEL_FILE = "indexed.cl"
+#: Nodes per launch of prcl_idx_lines / per host chunk of the node arrays.
+NODE_CHUNK = 1 << 21
+#: Rows per chunk of the third-moment GEMMs (their Khatri-Rao chunk is rows x e(e+1)/2 floats).
+KR_FLOATS = 1 << 26
+
+
+# ------------------------------------------------------------------------ the tensor algebra
+
+
+def _kr_offsets(e: int) -> np.ndarray:
+    """Where row p of the upper triangle starts in a Khatri-Rao row (p <= q, row-major)."""
+    return np.concatenate([[0], np.cumsum(np.arange(e, 0, -1))]).astype(np.int64)
+
+
+def khatri_rao(Y: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """n x e(e+1)/2: row t holds Y[t, p] Y[t, q] for p <= q (row-major upper triangle)."""
+    n, e = Y.shape
+    off = _kr_offsets(e)
+    if out is None:
+        out = np.empty((n, int(off[-1])), dtype=Y.dtype)
+    for p in range(e):
+        np.multiply(Y[:, p:p + 1], Y[:, p:], out=out[:, off[p]:off[p + 1]])
+    return out
+
+
+def _chunk_rows(e: int) -> int:
+    return max(1, KR_FLOATS // (e * (e + 1) // 2))
+
+
+def third_moment(X: np.ndarray, col: float | None = 1.0, chunk: int | None = None) -> np.ndarray:
+    """T3w (e(e+1)/2 x e, float64) of the rows x' = [x, col] (col None: x itself): T3w[(p, q), r]
+    = w_pq sum_k x'_kp x'_kq x'_kr, w_pq = 2 for p < q and 1 for p = q, so that for any y,
+    khatri_rao(y) @ T3w = sum_k x'_k (x'_k . y)^2. float32 GEMMs over row chunks, added in
+    float64."""
+    n, d = X.shape
+    e = d + (col is not None)
+    D2 = e * (e + 1) // 2
+    chunk = chunk or _chunk_rows(e)
+    out = np.zeros((D2, e))
+    kr = np.empty((min(chunk, n), D2), dtype=np.float32)
+    x1 = np.empty((min(chunk, n), e), dtype=np.float32)
+    for r0 in range(0, n, chunk):
+        c = min(n, r0 + chunk) - r0
+        x1[:c, :d] = X[r0:r0 + c]
+        if col is not None:
+            x1[:c, d] = col
+        khatri_rao(x1[:c], kr[:c])
+        out += kr[:c].T @ x1[:c]
+    off = _kr_offsets(e)
+    w = np.full(D2, 2.0)
+    w[off[:-1]] = 1.0                       # the diagonal p = q starts each row of the triangle
+    out *= w[:, None]
+    return out
+
+
+def contract(T3w: np.ndarray, Y: np.ndarray, col: float | None, out: np.ndarray | None = None,
+             chunk: int | None = None, dtype=np.float32, last: np.ndarray | None = None) -> np.ndarray:
+    """n x e: row j = sum_k x'_k (x'_k . y'_j)^2 with y'_j = [y_j, col] (T3w: third_moment's),
+    float32 GEMMs in row chunks (dtype: of the GEMMs and of out where out is None). With last
+    (n floats), out gets the first e - 1 columns (its own width may be larger) and last the
+    final one."""
+    n, d = Y.shape
+    e = T3w.shape[1]
+    if e != d + (col is not None):
+        raise ValueError("T3w and Y do not match")
+    chunk = chunk or _chunk_rows(e)
+    if out is None:
+        out = np.empty((n, e), dtype=dtype)
+    T = np.ascontiguousarray(T3w, dtype=dtype)
+    y1 = np.empty((min(chunk, n), e), dtype=dtype)
+    kr = np.empty((min(chunk, n), T.shape[0]), dtype=dtype)
+    for r0 in range(0, n, chunk):
+        c = min(n, r0 + chunk) - r0
+        y1[:c, :d] = Y[r0:r0 + c]
+        if col is not None:
+            y1[:c, d] = col
+        khatri_rao(y1[:c], kr[:c])
+        res = kr[:c] @ T
+        if last is None:
+            out[r0:r0 + c, :e] = res
+        else:
+            out[r0:r0 + c, :e - 1] = res[:, :e - 1]
+            last[r0:r0 + c] = res[:, e - 1]
+    return out
+
+
+def third_moment_flops(n_side: int, n_other: int, d: int) -> int:
+    """GEMM flops of one side's `mul` exclusion sums (T3 over n_side rows, contracted for
+    n_other rows)."""
+    e = d + 1
+    return 2 * e * (e * (e + 1) // 2) * (n_side + n_other)
+
+
+# ------------------------------------------------------------------------------ the problem
+
+
+def _padded(X: np.ndarray) -> np.ndarray:
+    """X itself where its rows are whole float8 vectors (contiguous float32), else a padded copy."""
+    d = X.shape[1]
+    if d % 8 == 0 and X.dtype == np.float32 and X.flags.c_contiguous:
+        return X
+    dv = -(-d // 8)
+    out = np.zeros((X.shape[0], 8 * dv), dtype=np.float32)
+    out[:, :d] = X
+    return out
+
+
+def _sqnorms(X) -> np.ndarray:
+    out = np.empty(X.shape[0])
+    for r0 in range(0, X.shape[0], 1 << 16):
+        c = X[r0:r0 + (1 << 16)].astype(np.float64)
+        out[r0:r0 + c.shape[0]] = np.einsum("ij,ij->i", c, c)
+    return out
+
+
+def _matvec64(X, v) -> np.ndarray:
+    """X @ v in float64, in row chunks (no float64 copy of X)."""
+    out = np.empty(X.shape[0])
+    for r0 in range(0, X.shape[0], 1 << 16):
+        out[r0:r0 + (1 << 16)] = X[r0:r0 + (1 << 16)].astype(np.float64) @ v
+    return out
+
+
+def _colsum64(X) -> np.ndarray:
+    out = np.zeros(X.shape[1])
+    for r0 in range(0, X.shape[0], 1 << 16):
+        out += X[r0:r0 + (1 << 16)].astype(np.float64).sum(axis=0)
+    return out
+
+
+def _gram64(X) -> np.ndarray:
+    """X^T X, float32 GEMMs over row chunks added in float64."""
+    out = np.zeros((X.shape[1], X.shape[1]))
+    for r0 in range(0, X.shape[0], 1 << 16):
+        c = X[r0:r0 + (1 << 16)]
+        out += c.T @ c
+    return out
+
+
+def _similarity_range(A, B):
+    """(min, max) of A B^T in one blocked float32 GEMM pass (2 M N d flops)."""
+    lo, hi = math.inf, -math.inf
+    block = max(1, min(B.shape[0], (1 << 24) // max(A.shape[0], 1)))
+    for j0 in range(0, B.shape[0], block):
+        S = A @ B[j0:j0 + block].T
+        lo, hi = min(lo, float(S.min())), max(hi, float(S.max()))
+    return lo, hi
+
+
+def _tick(timings, name, t):
+    timings[name] = timings.get(name, 0.0) + time.perf_counter() - t
+    return time.perf_counter()
+
+
+class _DeviceRows:
+    """The nodes' rows / columns and both sides' padded descriptors on the device, for the
+    per-node kernels (prcl_idx_lines, prcl_cand_dots)."""
+
+    def __init__(self, handle, rows, cols, Ap, Bp):
+        cl = handle.cl
+        self.h = handle
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        self.n = int(rows.size)
+        self.dv = Ap.shape[1] // 8
+        self.bufs = []
+
+        def up(a, dtype):
+            a = np.ascontiguousarray(a, dtype=dtype)
+            buf = cl.Buffer(handle.context, ro, hostbuf=a if a.size else np.zeros(1, dtype))
+            self.bufs.append(buf)
+            return buf
+
+        try:
+            self.rows, self.cols = up(rows, np.int32), up(cols, np.int32)
+            self.A, self.B = up(Ap, np.float32), up(Bp, np.float32)
+        except BaseException:
+            self.release()
+            raise
+
+    def dots(self, by_col: bool, V: np.ndarray) -> np.ndarray:
+        """x_own . V[seg] per node (by_col: own = the node's database row, seg its column;
+        else the reverse), V float32 padded like the descriptors; float64 out."""
+        h, cl = self.h, self.h.cl
+        if self.n == 0:
+            return np.zeros(0)
+        X, xi, yi = (self.A, self.rows, self.cols) if by_col else (self.B, self.cols, self.rows)
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        bv = cl.Buffer(h.context, ro, hostbuf=np.ascontiguousarray(V, dtype=np.float32))
+        out = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.n)
+        try:
+            k = h.launcher(CAND_KERNELS, "prcl_cand_dots", {"PRCL_SETUP_DV": self.dv}, "ibbbbb")
+            k((self.n,), self.n, xi, yi, X, bv, out)
+            host = np.empty(self.n, dtype=np.float32)
+            cl.enqueue_copy(h.queue, host, out)
+        finally:
+            bv.release()
+            out.release()
+        return host.astype(np.float64)
+
+    def release(self):
+        for b in self.bufs:
+            b.release()
+        self.bufs = []
+
+
+def _lines(handle, dev: _DeviceRows, M, N, params: Params, lo, sc, prob: Problem):
+    """S_hat at the nodes (prob.shat, float64) and the line sums of S_hat (prob.lsum, nnz x
+    slopes float32): prcl_idx_lines in chunks of nodes."""
+    cl = handle.cl
+    nnz = prob.nnz
+    seq = bool(params.seq)
+    defines = {"PRCL_IDX_DV": dev.dv, "PRCL_IDX_SEQ": int(seq)}
+    if seq:
+        pr, pc, pos, _ = line_positions(params.L, params.causal)
+        defines.update({k: v for k, v in line_defines(params.L, params.causal).items()
+                        if k in ("PRCL_CAND_U", "PRCL_CAND_S", "PRCL_CAND_L", "PRCL_CAND_PR",
+                                 "PRCL_CAND_PC", "PRCL_CAND_POS")})
+        defines["PRCL_IDX_U0"] = int(np.flatnonzero((pr == 0) & (pc == 0))[0])
+        S_ = pos.shape[0]
+    else:
+        defines["PRCL_IDX_U0"] = 0
+        S_ = 1
+    prob.shat = np.empty(nnz)
+    prob.lsum = np.empty((nnz, S_), dtype=np.float32) if seq else None
+    if nnz == 0:
+        return
+    k = handle.launcher(KERNEL_FILE, "prcl_idx_lines", defines, "iiiibbbbbbb")
+    step = min(nnz, NODE_CHUNK)
+    outs = [cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4 * step * s) for s in (1, S_, S_)]
+    tv = np.empty(step, dtype=np.float32)
+    ls = np.empty((step, S_), dtype=np.float32)
+    lc = np.empty((step, S_), dtype=np.float32)
+    try:
+        for n0 in range(0, nnz, step):
+            c = min(nnz, n0 + step) - n0
+            k((c,), c, n0, M, N, dev.rows, dev.cols, dev.A, dev.B, *outs)
+            cl.enqueue_copy(handle.queue, tv[:c], outs[0])
+            prob.shat[n0:n0 + c] = (tv[:c].astype(np.float64) - lo) * sc
+            if seq:
+                cl.enqueue_copy(handle.queue, ls[:c], outs[1])
+                cl.enqueue_copy(handle.queue, lc[:c], outs[2])
+                prob.lsum[n0:n0 + c] = (ls[:c].astype(np.float64) - lo * lc[:c]) * sc
+    finally:
+        for b in outs:
+            b.release()
+
+
+def _side_range(given, X, handle, normalize, name, timings):
+    """(lo, s) of SPEC 1 on X X^T: the caller's range, or max = max |x|^2 and the exact min
+    (gram_range); (0, 1) with normalize=False."""
+    if not normalize:
+        return 0.0, 1.0
+    if given is not None:
+        lo, hi = given
+    else:
+        t = time.perf_counter()
+        lo, hi = gram_range(handle, X)
+        _tick(timings, f"ranges: {name} Gram min (exact pass)", t)
+    if not hi > lo:
+        raise InputError(f"{name} {name}^T is constant (every value is {lo:g}): it cannot be "
+                         "min-max normalised (are all descriptors identical?)")
+    return float(lo), float(hi - lo)
+
+
+def _lowrank_side(side: SideData, Xp, d, gself, lo, s, sides="auto"):
+    """prcl.icm.candidates._descriptor_side without its float64 copy of X: the padded float32
+    descriptors shared, gself given."""
+    nnz = int(side.segptr[-1])
+    cheaper = 4 * side.pairs <= PAIR_BYTES and side.pairs <= nnz * d
+    side.kind, side.X, side.dv = "lowrank", Xp, Xp.shape[1] // 8
+    side.lo, side.s, side.gself = float(lo), float(s), gself
+    if sides == "pairs" or (sides == "auto" and cheaper):
+        side.kind = "pairs"
+        n = side.sizes
+        side.wptr = np.zeros(n.size + 1, dtype=np.int64)
+        np.cumsum(n * n, out=side.wptr[1:])
+
+
+def build_indexed(handle, A, B, lists: np.ndarray, ranges, params: Params, sides="auto",
+                  precision="float32") -> Problem:
+    """The Problem from row-normalised float32 descriptors A (M x d), B (N x d), checked N x K'
+    lists and ranges = (s_range, db_range, q_range) (raw similarities; s_range None: one
+    blocked GEMM pass finds it). precision: of the third-moment contractions ("float64" for
+    tests of the float32 error)."""
+    M, d = A.shape
+    N = B.shape[0]
+    timings = {}
+    t = time.perf_counter()
+    mul = params.method == "mul"
+    c_loop_db, c_excl_db = params.w_loop_db / (M - 1), params.w_excl_db / (M - 1)
+    c_loop_q, c_excl_q = params.w_loop_q / (N - 1), params.w_excl_q / (N - 1)
+    s_range, db_range, q_range = ranges
+    if params.normalize:
+        if s_range is None:
+            s_range = _similarity_range(A, B)
+            t = _tick(timings, "ranges: S (exact pass)", t)
+        lo, hi = s_range
+        if not hi > lo:
+            raise InputError(f"S = X_db X_q^T is constant (every value is {lo:g}): it cannot be "
+                             "min-max normalised")
+        sc = 1.0 / (hi - lo)
+    else:
+        lo, sc = 0.0, 1.0
+    lo_d, s_d = _side_range(db_range, A, handle, params.normalize, "X_db", timings)
+    lo_q, s_q = _side_range(q_range, B, handle, params.normalize, "X_q", timings)
+    t = time.perf_counter()
+    rows, cnt = _lists_rows(lists)
+    indptr = np.zeros(N + 1, dtype=np.int64)
+    np.cumsum(cnt, out=indptr[1:])
+    prob = Problem(M, N, indptr, rows, None)
+    del rows, cnt
+    Ap, Bp = _padded(A), _padded(B)
+    t = _tick(timings, "nodes", t)
+    dev = _DeviceRows(handle, prob.rows, prob.cols, Ap, Bp)
+    try:
+        _lines(handle, dev, M, N, params, lo, sc, prob)
+        t = _tick(timings, "T and line sums (device dots)", t)
+        asum, bsum = _colsum64(A), _colsum64(B)
+        n2a, n2b = _sqnorms(A), _sqnorms(B)
+        g_d, g_q = (n2a - lo_d) / s_d, (n2b - lo_q) / s_q
+        rs_d = (_matvec64(A, asum) - M * lo_d) / s_d - g_d
+        rs_q = (_matvec64(B, bsum) - N * lo_q) / s_q - g_q
+        r, c, x = prob.rows, prob.cols, prob.shat
+        prob.nbase = x.copy()
+        prob.dbase = 1.0 + c_loop_db * rs_d[r] + c_loop_q * rs_q[c]
+        t = _tick(timings, "loop row sums", t)
+        for loop_on, sq_on, X, Y, xsum, n_side, lo_s, s_s, gs, cl_, ce_, by_col in (
+                (c_loop_db > 0, mul and c_excl_db > 0, A, B, asum, M, lo_d, s_d, g_d,
+                 c_loop_db, c_excl_db, True),
+                (c_loop_q > 0, mul and c_excl_q > 0, B, A, bsum, N, lo_q, s_q, g_q,
+                 c_loop_q, c_excl_q, False)):
+            own = r if by_col else c
+            seg = c if by_col else r
+            name = "database" if by_col else "query"
+            if loop_on:
+                # V1[k] = sum over the side of x_m (T_mk - lo) (padded float32) and its count
+                Gm = _gram64(X)
+                V = np.zeros((Y.shape[0], Ap.shape[1]), dtype=np.float32)
+                cnt1 = np.empty(Y.shape[0])
+                for r0 in range(0, Y.shape[0], 1 << 16):
+                    y = Y[r0:r0 + (1 << 16)].astype(np.float64)
+                    V[r0:r0 + y.shape[0], :d] = y @ Gm - lo * xsum[None, :]
+                    cnt1[r0:r0 + y.shape[0]] = y @ xsum - n_side * lo
+                dv = dev.dots(by_col, V)
+                del V
+                F = (sc * dv - lo_s * sc * cnt1[seg]) / s_s - gs[own] * x
+                prob.nbase += cl_ * F
+                del F, dv
+                t = _tick(timings, f"loop sums, {name} side", t)
+            if sq_on:
+                T3w = third_moment(X, 1.0)
+                t = _tick(timings, f"mul: third moment, {name} side", t)
+                dt = np.float64 if precision == "float64" else np.float32
+                V2 = np.zeros((Y.shape[0], Ap.shape[1]), dtype=np.float32)
+                c2raw = np.empty(Y.shape[0])
+                contract(T3w, Y, -lo, out=V2, dtype=dt, last=c2raw)
+                t = _tick(timings, f"mul: contraction, {name} side", t)
+                dv2 = dev.dots(by_col, V2)
+                del V2
+                c2 = sc * sc * c2raw[seg]
+                E = (c2 - x * x) - ((sc * sc * dv2 - lo_s * c2) / s_s - gs[own] * x * x)
+                prob.dbase += ce_ * E
+                del E, dv2, c2
+                t = _tick(timings, f"mul: exclusion sums, {name} side", t)
+    finally:
+        dev.release()
+    side = SideData("db", prob.indptr, None, prob.rows, c_loop_db, c_excl_db)
+    if _side_used(side):
+        _lowrank_side(side, Ap, d, g_d.astype(np.float32), lo_d, s_d, sides)
+        prob.db = side
+    segptr, order, ucols = prob.row_side_order()
+    side = SideData("query", segptr, order, ucols, c_loop_q, c_excl_q)
+    if _side_used(side):
+        prob.q = side
+        gq32 = g_q.astype(np.float32)
+        parts = _split_side(side, d) if sides == "auto" else None
+        if parts is None:
+            _lowrank_side(side, Bp, d, gq32, lo_q, s_q, sides)
+        else:
+            prob.q_parts = parts
+            _lowrank_side(parts[0], Bp, d, gq32, lo_q, s_q, "pairs")
+            _lowrank_side(parts[1], Bp, d, gq32, lo_q, s_q, "lowrank")
+    _tick(timings, "sides", t)
+    prob.timings = {"indexed: " + k: v for k, v in timings.items()}
+    return prob
+
+
+# ---------------------------------------------------------------------------- entry point
+
+
+def _pair(X_db, X_q):
+    A, B = _normalized(X_db, "X_db"), _normalized(X_q, "X_q")
+    if A.shape[1] != B.shape[1]:
+        raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
+                         f"and {B.shape[1]}")
+    M, N = A.shape[0], B.shape[0]
+    for n, name, letter in ((M, "X_db", "M"), (N, "X_q", "N")):
+        if n < 2:
+            raise InputError(f"{name} needs {letter} >= 2 descriptors (its factors divide by "
+                             f"{letter} - 1), got {n}")
+    return A, B
+
+
+def optimize_indexed(X_db, X_q, candidates: CandidateLists, params: Params, *, backend="opencl",
+                     device=None, progress=None, sides="auto"):
+    """SPEC 9 from descriptors and a CandidateLists (prcl.optimize_descriptors dispatches here):
+    the lists are the candidates C; S, S_db, S_q are normalised by the lists' ranges (raw
+    similarities); a missing s_range is found by one blocked GEMM pass over S (2 M N d flops),
+    a missing db_range / q_range has max = max |x|^2 and its min from an exact blocked pass over
+    X X^T. No other M x N work. enhance= is not supported here. backend="numpy": the float64
+    reference (masked dense) normalised by the same ranges."""
+    check_backend(backend, progress)
+    _check_params(params)
+    if not isinstance(candidates, CandidateLists):
+        raise InputError(f"optimize_indexed needs a prcl.ann.CandidateLists, got {type(candidates)}")
+    if params.enhance is not None:
+        raise InputError("enhance= is not supported with CandidateLists (the pass-free path "
+                         "normalises S itself by the given range): pass plain candidate lists "
+                         "(an array) for the streaming pass, or enhance=None")
+    t0 = time.perf_counter()
+    A, B = _pair(X_db, X_q)
+    M, N = A.shape[0], B.shape[0]
+    lists = candidates.checked(M, N)
+    ranges = (candidates.s_range, candidates.db_range, candidates.q_range)
+    if backend == "numpy":
+        return reference_indexed(A, B, lists, ranges, params, progress, t0)
+    handle = get_handle(device)
+    prob = build_indexed(handle, A, B, lists, ranges, params, sides=sides)
+    del A, B
+    return _device_run(handle, prob, params, progress, t0)
+
+
+def reference_indexed(A, B, lists, ranges, params: Params, progress=None, t0=None):
+    """The float64 reference (prcl.reference.candidates) on S, S_db, S_q normalised by the given
+    ranges (exact min / max where a range is None)."""
+    t0 = time.perf_counter() if t0 is None else t0
+    A64, B64 = A.astype(np.float64), B.astype(np.float64)
+
+    def norm(X, r):
+        if not params.normalize:
+            return X
+        lo, hi = (float(X.min()), float(X.max())) if r is None else r
+        if not hi > lo:
+            raise InputError("a similarity matrix is constant: it cannot be min-max normalised")
+        return (X - lo) / (hi - lo)
+
+    s_range, db_range, q_range = ranges
+    S_hat = norm(A64 @ B64.T, s_range)
+    D = norm(A64 @ A64.T, db_range)
+    Q = norm(B64 @ B64.T, q_range)
+    mask = lists_mask(lists, A.shape[0])
+    stepper = CandidateReferenceStepper(S_hat, D, Q, mask, params)
+    try:
+        run = run_icm(stepper, params, progress)
+        arrays = stepper.result()
+    finally:
+        stepper.close()
+    return _sparse_result(S_hat.shape, arrays, run, "numpy", stepper.name + ", indexed", params,
+                          t0, None)
+
+
+def work(M: int, N: int, d: int, nnz: int, method: str, L: int = 11, causal: bool = False,
+         seq: bool = True) -> dict:
+    """Flops and bytes of each phase of build_indexed (what a GPU would need): {phase: (flops,
+    bytes)}."""
+    e = d + 1
+    D2 = e * (e + 1) // 2
+    pr, _, pos, _ = line_positions(L, causal)
+    U = pr.size if seq else 1
+    out = {"T and line sums (device dots)": (2 * nnz * U * d, 4 * nnz * (2 + 1 + 2 * pos.shape[0])
+                                            + 4 * (M + N) * d),
+           "loop sums (Gram + dots)": (2 * 2 * (M + N) * d * d + 2 * 2 * nnz * d,
+                                       8 * (M + N) * d + 16 * nnz)}
+    if method == "mul":
+        out["mul: third moments"] = (2 * D2 * e * (M + N), 4 * (M + N) * (d + D2))
+        out["mul: contractions"] = (2 * D2 * e * (M + N), 4 * (M + N) * (d + D2))
+        out["mul: exclusion dots"] = (2 * 2 * nnz * d, 8 * (M + N) * d + 16 * nnz)
+    return out
