@@ -79,12 +79,15 @@ import numpy as np
 
 from ..device import get_handle
 from ..errors import DivergenceError, InputError
+from ..eval.sparse import SparseResult
 from ..icm.loop import Result
 from ..params import Params, Plan, online_run
 from ..reference.icm import normalize as ref_norm
 from ..reference.online import OnlineReference
+from ..reference.online_candidates import OnlineCandidateReference
 from ..validate import (as_matrix, check_backend, check_inputs, l2_normalize_rows, normalization,
                         warn_if_asymmetric)
+from .candidates import CandidateWindow, resolve_k
 from .window import VECTOR_WIDTHS, Window
 
 #: The largest magnitude a raw value may have on the device.
@@ -122,12 +125,21 @@ class Online:
     None: make_plan's defaults) with ``overrides`` split between them by name (module
     docstring). ``vector_width``: the float vector width of the row kernels (1, 2, 4, 8 or
     16; None: 16 on CPU devices, 4 on others).
+
+    ``candidates=K`` (or True: K = 25): SPEC 9 per arriving query, only each window column's
+    K..2K candidate rows are variables (prcl/online/candidates.py; the rule and its float64
+    reference: prcl/reference/online_candidates.py). The answer is then the dense column with
+    the non-candidates at the column's lowest candidate value, and ``answer_rows`` holds the
+    candidate rows of the answers last returned. It runs on the host (numpy + BLAS: no OpenCL
+    device is used; ``device`` names it), with S_db, X_db or neither.
     """
 
     def __init__(self, S_db=None, *, X_db=None, params: Params | None = None,
                  plan: Plan | None = None, backend="opencl", device=None, vector_width=None,
-                 **overrides):
+                 candidates=None, **overrides):
         self._dev = None
+        self._cand = None
+        self.candidates = None if candidates is None else resolve_k(candidates)
         self.closed = False
         self.ended = False          # flush() was called: the stream is over
         self.failed = None          # the message of a DivergenceError: the object refuses work
@@ -178,6 +190,22 @@ class Online:
                 self._X = X
                 self._xq = []
             self.device = "numpy (float64 reference)"
+            if self.candidates is not None:
+                self.device += f", candidates K = {self.candidates}"
+            return
+        if self.candidates is not None:
+            Dn = None
+            if D is not None:
+                S_db, lo, scale = D
+                Dn = np.asarray(S_db, dtype=np.float64)
+                if scale is not None:
+                    Dn = (Dn - lo) * scale
+                Dn = Dn.astype(np.float32)
+            self._cand_args = (Dn, X)
+            if self.M is not None:
+                self._cand = CandidateWindow(self.params, self.plan, self.candidates, self.M,
+                                             D=Dn, X=X)
+            self.device = f"host (numpy + BLAS), candidates K = {self.candidates}"
             return
         self.handle = get_handle(device)
         self.device = self.handle.description
@@ -254,7 +282,9 @@ class Online:
                                      "on or off for the whole run")
             if self.M is None:
                 self.M = sv.shape[0]
-                if self.backend == "opencl":
+                if self.backend == "opencl" and self.candidates is not None:
+                    self._cand = CandidateWindow(self.params, self.plan, self.candidates, self.M)
+                elif self.backend == "opencl":
                     self._dev.allocate(self.M)
             self._off = off
         if self.descriptors and t > 0:
@@ -263,6 +293,11 @@ class Online:
         try:
             if self.backend == "numpy":
                 out = self._add_numpy(sv, s_q, xn)
+            elif self._cand is not None:
+                if xn is not None:
+                    out = self._cand.add_x(xn)
+                else:
+                    out = self._cand.add(sv, s_q if self.use_q else None)
             else:
                 out = self._dev.add(sv, s_q, xn, bool(self.use_q), self._off)
         except DivergenceError as e:
@@ -273,7 +308,11 @@ class Online:
 
     def _add_numpy(self, s, s_q, x):
         if self._ref is None:
-            self._ref = OnlineReference(self._ref_D, self.params, self.plan, M=self.M)
+            if self.candidates is not None:
+                self._ref = OnlineCandidateReference(self._ref_D, self.params, self.plan,
+                                                     self.candidates, M=self.M)
+            else:
+                self._ref = OnlineReference(self._ref_D, self.params, self.plan, M=self.M)
         if x is not None:
             x64 = x.astype(np.float64)
             s = self._X.astype(np.float64) @ x64
@@ -293,11 +332,20 @@ class Online:
             return []
         if self.backend == "numpy":
             return self._ref.flush()
+        if self._cand is not None:
+            return self._cand.flush()
         return self._dev.flush(min(self.plan.lag, self.t + 1))
 
     def _state(self, name, default):
-        src = self._ref if self.backend == "numpy" else self._dev
+        src = self._ref if self.backend == "numpy" else (
+            self._cand if self.candidates is not None else self._dev)
         return getattr(src, name) if src is not None else default
+
+    @property
+    def answer_rows(self) -> list:
+        """With candidates: the candidate rows (ascending) of each answer the last add() or
+        flush() returned (oldest first); [] without candidates or while nothing was answered."""
+        return list(self._state("answer_rows", [])) if self.candidates is not None else []
 
     @property
     def w_seq(self) -> float:
@@ -327,6 +375,7 @@ class Online:
         if self._dev is not None:
             self._dev.release()
             self._dev = None
+        self._cand = None
         self.closed = True
 
     def __enter__(self):
@@ -361,6 +410,24 @@ class OnlineResult(Result):
     latency: np.ndarray = field(default_factory=lambda: np.zeros(0))
     sweeps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     converged_queries: int = 0
+    #: with candidates=K: per query, the candidate rows of its answer (ascending)
+    candidate_rows: list | None = None
+
+    def to_sparse(self):
+        """With candidates: the online matrix as a prcl SparseResult (SPEC 9's metric: an entry
+        that is not a candidate is never retrieved)."""
+        if self.candidate_rows is None:
+            raise InputError("to_sparse() needs a run with candidates=K")
+        M, N = self.S.shape
+        indptr = np.zeros(N + 1, dtype=np.int64)
+        np.cumsum([r.size for r in self.candidate_rows], out=indptr[1:])
+        rows = np.concatenate(self.candidate_rows).astype(np.int64)
+        cols = np.repeat(np.arange(N), np.diff(indptr))
+        return SparseResult(shape=(M, N), indptr=indptr, rows=rows,
+                            values=self.S[rows, cols].astype(np.float32),
+                            iterations=self.iterations, converged=self.converged,
+                            w_seq=self.w_seq, backoffs=self.backoffs, backend=self.backend,
+                            device=self.device)
 
     def __repr__(self):
         lat = self.latency
@@ -392,7 +459,8 @@ def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None,
 
     S (M x N, rows = database) with optional S_db (M x M) and S_q (N x N), or descriptors
     X_db (M x d) and X_q (N x d). ``progress(t, answer_column_index, answer, seconds)`` is
-    called after each query (answer None while t < lag). Returns an :class:`OnlineResult`.
+    called after each query (answer None while t < lag). Returns an :class:`OnlineResult`
+    (with ``candidates=K``: its ``candidate_rows`` and ``to_sparse()``).
     """
     kwargs = dict(params=params, plan=plan, backend=backend, device=device,
                   vector_width=vector_width, **overrides)
@@ -419,15 +487,20 @@ def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None,
                           "s_q": None if S_q is None else S_q[t, max(0, t - W + 1):t]}
     out = np.empty((M, N), dtype=np.float32)
     lag = on.plan.lag
+    crow = [None] * N if on.candidates is not None else None
     try:
         for t in range(N):
             a = on.add(**feed(t))
             if a is not None:
                 out[:, t - lag] = a
+                if crow is not None:
+                    crow[t - lag] = on.answer_rows[0]
             if progress is not None:
                 progress(t, t - lag if a is not None else None, a, on.latency[-1])
         for k, col in enumerate(on.flush()):
             out[:, N - min(lag, N) + k] = col
+            if crow is not None:
+                crow[N - min(lag, N) + k] = on.answer_rows[k]
         stopped = np.asarray(on.stopped, dtype=bool)
         params = dict(on.params.as_dict(), **on.plan.as_dict())
         return OnlineResult(S=out, iterations=int(np.sum(on.sweeps_total)),
@@ -436,6 +509,6 @@ def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None,
                             device=on.device, seconds=time.perf_counter() - t0, params=params,
                             latency=np.asarray(on.latency, dtype=np.float64),
                             sweeps=np.asarray(on.sweeps_done, dtype=np.int64),
-                            converged_queries=int(stopped.sum()))
+                            converged_queries=int(stopped.sum()), candidate_rows=crow)
     finally:
         on.close()

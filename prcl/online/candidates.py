@@ -1,0 +1,336 @@
+"""Online candidate ICM (SPEC 8 + SPEC 9): ``prcl.Online(X_db=..., candidates=K)`` (or with S_db).
+
+The rule is prcl/reference/online_candidates.py's docstring (float64 reference:
+:class:`prcl.reference.online_candidates.OnlineCandidateReference`); this module computes the
+same with per-column sums that never touch M x M or M x W:
+
+- **Per arrival, O(M d)**: s = X_db x (one float32 BLAS GEMV), S_hat_t (the online mode's
+  s_adapt rules, shared with the dense reference's protocol), C_t = top-K rows of S_hat_t and
+  of the column's online SeqConv(S_hat) (O(M) partitions; the lines on the window's S_hat
+  columns, O(55 M)), and the frozen database sums of the column at S_hat through
+  G-free low-rank identities: u = X_db^T S_hat_t and v = X_db^T S_hat_t^2 (one float32 GEMM,
+  M x d x 2), then for the candidates i: sum_{k != i} D_ik s_k = (x_i . u - lo sum s) / s_D -
+  g_i s_i and sum_{k != i} (1 - D_ik) s_k^2 likewise (D = (X X^T - lo) / s_D, g = diag D).
+  With S_db: D[C] @ [S_hat, S_hat^2] (O(|C| M)).
+- **Per sweep, O(sum over active columns of |C|^2 + |C| (W + 55))**: the database side is the
+  frozen sum plus the candidates' deviations y = p - S_hat through the |C| x |C| block of D
+  (`min`: the comparison sums over the candidates alone), the query side gathers the window
+  columns at the candidate rows, the lines gather their 55 samples per node.
+
+Everything runs on the host (numpy, float64 for the per-node sums; float32 BLAS for the O(M d)
+products). Why not kernels: an arrival has at most active x 2K nodes (6 x 100 at K = 50), a
+sweep ~10^5 flops; OpenCL launches (tens of microseconds each on PoCL) and the transfers of
+the candidate arrays would cost more than the work. The O(M) passes (normalisation, top-K,
+one SeqConv column) and the O(M d) products are memory-bound single passes that numpy / BLAS
+do at memory speed (benchmarks/README-online.md: measured stage times).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import DivergenceError, InputError
+from ..icm.descriptors import Side
+from ..params import DIVERGENCE_THRESHOLD, backoff
+from ..reference.candidates import DEFAULT_K
+from ..reference.online_candidates import OnlineCandidateReference
+
+
+def resolve_k(candidates) -> int:
+    """K of ``candidates=`` online: a count >= 1, or True (DEFAULT_K). Own lists are batch-only."""
+    if candidates is True:
+        return DEFAULT_K
+    if isinstance(candidates, (bool, np.bool_)) or not isinstance(candidates, (int, np.integer)):
+        raise InputError(f"candidates must be a count K >= 1 or True (K = {DEFAULT_K}) online, "
+                         f"got {candidates!r} (candidate lists are for batch prcl.optimize only: "
+                         "online, each column's candidates are chosen at its arrival)")
+    K = int(candidates)
+    if K < 1:
+        raise InputError(f"candidates must be a count K >= 1 (or True), got {K}")
+    return K
+
+
+def top_k_fast(v: np.ndarray, K: int) -> np.ndarray:
+    """The K rows of largest v, ties to the lower row, ascending (O(M))."""
+    M = v.shape[0]
+    if K >= M:
+        return np.arange(M)
+    kth = np.partition(v, M - K)[M - K]
+    gt = np.flatnonzero(v > kth)
+    eq = np.flatnonzero(v == kth)[:K - gt.size]
+    return np.sort(np.concatenate([gt, eq]))
+
+
+def seqconv_fast(cols, j: int, dcol, drow) -> np.ndarray:
+    """prcl.reference.online_candidates.online_seqconv by slices (the same additions in the same
+    order: bit-identical)."""
+    n = len(cols)
+    M = cols[0].shape[0]
+    best = None
+    for srow in drow:
+        total = np.zeros(M)
+        count = np.zeros(M)
+        for d, o in zip(dcol, srow):
+            col = j + int(d)
+            if col < 0 or col >= n:
+                continue
+            o = int(o)
+            i0, i1 = max(0, -o), M - max(0, o)
+            if i1 <= i0:
+                continue
+            total[i0:i1] += cols[col][i0 + o:i1 + o]
+            count[i0:i1] += 1.0
+        v = total / np.maximum(count, 1.0)
+        best = v if best is None else np.maximum(best, v)
+    return best
+
+
+class _XSide:
+    """Database sums from descriptors (prcl.icm.descriptors.Side: lo, s, g, rowsum)."""
+
+    def __init__(self, X, params):
+        self.side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+        self.X32 = np.ascontiguousarray(self.side.X, dtype=np.float32)
+        self.c_loop, self.c_excl = self.side.c_loop, self.side.c_excl
+        self.rowsum = self.side.rowsum
+
+    def column(self, shat):
+        """The O(M d) part of a column: X^T [s, s^2] and the sums of s, s^2."""
+        Y = np.empty((shat.shape[0], 2), dtype=np.float32)
+        Y[:, 0] = shat
+        Y[:, 1] = shat * shat
+        UV = (self.X32.T @ Y).astype(np.float64)
+        return UV, float(shat.sum()), float((shat * shat).sum())
+
+    def rows(self, col, C, shat):
+        """(sum_{k != i} D_ik s_k, sum_{k != i} (1 - D_ik) s_k^2, D_CC with a zero diagonal)."""
+        sd = self.side
+        UV, su, sv = col
+        XC = sd.X[C].astype(np.float64)
+        sC = shat[C]
+        gC = sd.g[C]
+        z = XC @ UV
+        loop = (z[:, 0] - sd.lo * su) / sd.s - gC * sC
+        dsq = (z[:, 1] - sd.lo * sv) / sd.s - gC * sC * sC
+        excl = (sv - sC * sC) - dsq
+        DC = (XC @ XC.T - sd.lo) / sd.s
+        np.fill_diagonal(DC, 0.0)
+        return loop, excl, DC
+
+
+class _DenseSide:
+    """Database sums from the normalised S_db (rows of D at the candidates: O(|C| M))."""
+
+    def __init__(self, D, params):
+        M = D.shape[0]
+        self.D = D
+        self.diag = np.diagonal(D).astype(np.float64)
+        self.c_loop = params.w_loop_db / (M - 1)
+        self.c_excl = params.w_excl_db / (M - 1)
+        self.rowsum = D.sum(axis=1, dtype=np.float64) - self.diag
+
+    def column(self, shat):
+        return None, float((shat * shat).sum())
+
+    def rows(self, col, C, shat):
+        _, sv = col
+        DC = self.D[C].astype(np.float64)
+        sC = shat[C]
+        z = DC @ np.stack([shat, shat * shat], axis=1)
+        loop = z[:, 0] - self.diag[C] * sC
+        excl = (sv - sC * sC) - (z[:, 1] - self.diag[C] * sC * sC)
+        DCC = DC[:, C]
+        np.fill_diagonal(DCC, 0.0)
+        return loop, excl, np.ascontiguousarray(DCC)
+
+
+class CandidateWindow(OnlineCandidateReference):
+    """The host implementation: the protocol of the reference with cached S_hat columns,
+    per-column database sums and vectorised sweeps over the candidates. ``D``: the normalised
+    S_db (float32 or float64, M x M) or None; ``X``: the L2-normalised X_db (float32) or None."""
+
+    def __init__(self, params, plan, K, M, D=None, X=None):
+        super().__init__(None, params, plan, K, M=M)
+        self.side = _XSide(X, params) if X is not None else (
+            _DenseSide(D, params) if D is not None else None)
+        self.X_in = None if X is None else np.ascontiguousarray(X, dtype=np.float32)
+        self.shat = []              # S_hat of the window columns (oldest first)
+        self.cols = []              # per column: the side's O(M d) part (None: not yet)
+        self.rowsets = []           # per column: its candidate rows (ascending)
+        self.cache = []             # per column: the frozen sums at its candidates (None: not yet)
+        self.ver = None
+        self._xq = []               # the window's query descriptors (X_db mode)
+
+    # -- descriptors ---------------------------------------------------------------------------
+    def add_x(self, x):
+        """Query t from its L2-normalised descriptor (float32): s = X_db x, s_q to the window."""
+        s = (self.X_in @ x).astype(np.float64)
+        t = self.t + 1
+        prev = min(t, self.W - 1)
+        s_q = None
+        if t:
+            Q = np.stack(self._xq[len(self._xq) - prev:])
+            s_q = (Q.astype(np.float64) @ x.astype(np.float64))
+        self._xq.append(x)
+        if len(self._xq) > self.W:
+            self._xq.pop(0)
+        return self.add(s, s_q)
+
+    # -- one arrival ---------------------------------------------------------------------------
+    def _optimise(self):
+        n = len(self.P)
+        M = self.P[0].shape[0]
+        for lst, v in ((self.masks, np.zeros(M, dtype=bool)), (self.shat, None),
+                       (self.cols, None), (self.rowsets, None), (self.cache, None)):
+            lst.append(v)
+            if len(lst) > n:
+                lst.pop(0)
+        ver = (self.s_norm.lo, self.s_norm.hi)
+        if ver != self.ver:                 # the range changed: every S_hat (and its sums) again
+            self.ver = ver
+            for c in range(n):
+                self.shat[c] = self.s_norm(self.raw[c])
+                self.cols[c] = None
+                self.cache[c] = None
+                m = self.masks[c]
+                self.P[c] = np.where(m, self.P[c], self.shat[c])
+        else:
+            self.shat[n - 1] = self.P[n - 1].copy()     # the base add() set P = S_hat
+        for c in range(max(0, n - 1 - self.g), n):
+            sc = seqconv_fast(self.shat, c, self.dcol, self.drow)
+            rows = np.union1d(top_k_fast(self.shat[c], self.Kc), top_k_fast(sc, self.Kc))
+            old = self.rowsets[c]
+            if old is not None and old.shape == rows.shape and np.array_equal(old, rows):
+                continue
+            m = np.zeros(M, dtype=bool)
+            m[rows] = True
+            keep = m & self.masks[c]
+            P = self.shat[c].copy()
+            P[keep] = self.P[c][keep]
+            self.P[c] = P
+            self.masks[c] = m
+            self.rowsets[c] = rows
+            self.cache[c] = None
+        self._loop()
+
+    def _column_terms(self, c):
+        """(rows, (loop, excl, DC, WC)) of window column c: the frozen database sums at S_hat and
+        the candidates' block of D (and 1 - D), zero on the diagonal."""
+        rows, terms = self.rowsets[c], self.cache[c]
+        if terms is None:
+            shat = self.shat[c]
+            side = self.side
+            if side is None:
+                terms = (None, None, None, None)
+            else:
+                if self.cols[c] is None:
+                    self.cols[c] = side.column(shat)
+                loop, excl, DC = side.rows(self.cols[c], rows, shat)
+                WC = 1.0 - DC
+                np.fill_diagonal(WC, 0.0)
+                terms = (loop, excl, DC, WC)
+            self.cache[c] = terms
+        return rows, terms
+
+    def _loop(self):
+        p = self.params
+        n = len(self.P)
+        warm = self.t < self.warmup
+        A = n if warm else min(self.A, n)
+        act = list(range(n - A, n))
+        Q = self._Q()
+        budget = p.max_iter if warm else self.K
+        done = total = 0
+        delta = np.inf
+        while done < budget:
+            new = self._fast_sweep(Q, act)
+            delta = 0.0
+            for c, (rows, v) in zip(act, new):
+                if rows.size:
+                    delta = max(delta, float(np.max(np.abs(v - self.P[c][rows]))))
+            if not np.isfinite(delta):
+                delta = math.inf
+            done += 1
+            total += 1
+            if not delta <= DIVERGENCE_THRESHOLD and self.w > 0:
+                self.w = backoff(self.w)
+                self.backoffs += 1
+                self.P = [x.copy() for x in self.shat]
+                done = 0
+                continue
+            if not math.isfinite(delta):
+                raise DivergenceError(f"the online iterate became non-finite at query {self.t} "
+                                      f"with w_seq = {self.w} and nothing left to back off")
+            for c, (rows, v) in zip(act, new):
+                self.P[c][rows] = v
+            if delta < p.tol:
+                break
+        self.sweeps_done.append(done)
+        self.sweeps_total.append(total)
+        self.stopped.append(bool(delta < p.tol))
+
+    def _fast_sweep(self, Q, act):
+        p = self.params
+        n = len(self.P)
+        M = self.P[0].shape[0]
+        mul = p.method == "mul"
+        use_q = Q is not None and n > 1
+        if use_q:
+            nq = max(self.t + 1, self.q_count, 2) if self.q_far else max(self.q_count, 2)
+            c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
+            qbar = float(self.q_norm(self.q_sum / self.q_n)) if self.q_n else 0.0
+            far = self.q_far and self.n_out
+        w = self.w
+        out = []
+        for j in act:
+            rows, terms = self._column_terms(j)
+            pC = self.P[j][rows]
+            sC = self.shat[j][rows]
+            a = np.ones(rows.size)
+            b = -2.0 * sC
+            if self.side is not None:
+                loop, excl, DC, WC = terms
+                y = pC - sC
+                cl, ce = self.side.c_loop, self.side.c_excl
+                a += cl * self.side.rowsum[rows]
+                b += -2.0 * cl * (loop + DC @ y)
+                if mul:
+                    a += ce * (excl + WC @ (pC * pC - sC * sC))
+                else:
+                    a += ce * (WC * (pC[:, None] < pC[None, :])).sum(axis=1)
+            if use_q:
+                others = [l for l in range(n) if l != j]
+                ql = Q[j, others]
+                Pl = np.stack([self.P[l][rows] for l in others])        # (n - 1) x |C|
+                a += c_lq * ql.sum()
+                b += -2.0 * c_lq * (ql @ Pl)
+                if mul:
+                    a += c_eq * ((1.0 - ql) @ (Pl * Pl))
+                else:
+                    Ml = np.stack([self.masks[l][rows] for l in others])
+                    a += c_eq * ((1.0 - ql) @ ((pC[None, :] < Pl) & Ml))
+                if far:
+                    a += c_lq * qbar * self.n_out
+                    b += -2.0 * c_lq * qbar * self.acc1[rows]
+                    if mul:
+                        a += c_eq * (1.0 - qbar) * self.acc2[rows]
+            if w > 0:
+                S = len(self.drow)
+                tot = np.zeros((rows.size, S))
+                cnt = np.zeros((rows.size, S))
+                for k, d in enumerate(self.dcol):
+                    col = j + int(d)
+                    if col < 0 or col >= n:
+                        continue
+                    R = rows[:, None] + self.drow[:, k][None, :]
+                    ok = (R >= 0) & (R < M)
+                    vals = self.P[col][np.clip(R, 0, M - 1)]
+                    tot += np.where(ok, vals, 0.0)
+                    cnt += ok
+                if p.seq_target == "mean":
+                    tot = tot / np.maximum(cnt, 1.0)
+                a += w
+                b += -2.0 * w * tot.max(axis=1)
+            out.append((rows, -b / (2.0 * a)))
+        return out

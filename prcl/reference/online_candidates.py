@@ -1,0 +1,192 @@
+"""The float64 reference of online candidate ICM (SPEC.md sections 8 and 9 together): the
+protocol of :class:`prcl.reference.OnlineReference` (normalisation, window, active columns,
+sweeps, warm-up, divergence, the query factors and their far field, flush) in which only each
+window column's candidates are variables. Written for clarity: masked dense columns of M values
+whose non-candidates hold S_hat, as prcl/reference/candidates.py does for batch.
+
+The rule, exactly (prcl.online.candidates computes the same with low-rank sums):
+
+- **Candidates of a column.** C_j = the K rows of largest S_hat_j united with the K rows of
+  largest SeqConv(S_hat)_j (SPEC 3: the max over slopes of the *mean* of the in-range samples;
+  ties to the lower row), K..2K rows. The lines are the online lines of the run
+  (:func:`prcl.reference.online.online_line_offsets`: trailing with ``causal=True``, reaching
+  g = min(lag, L // 2) queries ahead with ``causal=False``), on S_hat of the window columns,
+  samples outside the window (older than its first column or newer than the last arrival) or
+  outside 0..M-1 dropped.
+- **When it is fixed.** C_j is chosen at the arrival of query j and chosen again at every
+  arrival up to j + g (its lines then gain their later samples); from the arrival of j + g on
+  it never changes (with trailing lines, g = 0: fixed at its arrival). A node that leaves C_j
+  returns to S_hat; a node that joins starts from S_hat. g <= lag, so an answered column's set
+  is fixed.
+- **Frozen nodes.** Every non-candidate node of a window column holds S_hat_ij (in the current
+  units: after the range widens it is S_hat again, not the mapped value) and enters every sum
+  and every line with it; the candidates of the columns that are not active hold their last
+  iterate, as in the dense online mode.
+- **Update.** A candidate node of an active column follows the dense online update (SPEC 2
+  database side, the window query side with its far field, the online lines), except for
+  `min` (SPEC 9): a non-candidate node k of column j, or a non-candidate (i, l) of another
+  window column, adds nothing to the comparison sums. delta = max over the candidates.
+- **Answer.** Column j at the arrival of j + lag: its candidates' values; where the dense
+  column is returned the non-candidates hold the lowest candidate value of that column
+  (SPEC 9's dense form, column-local: the lowest stored value of the whole online matrix is
+  not known when a column is answered). With K >= M every node is a candidate: the dense
+  online mode exactly.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .online import OnlineReference
+
+
+def top_k(v: np.ndarray, K: int) -> np.ndarray:
+    """The K rows of largest v (ties to the lower row), ascending."""
+    v = np.asarray(v, dtype=np.float64)
+    order = np.argsort(-v, kind="stable")
+    return np.sort(order[:min(K, v.size)])
+
+
+def online_seqconv(shat_cols, j: int, dcol, drow) -> np.ndarray:
+    """SeqConv (line means, max over slopes) of window column j from the window's S_hat columns
+    (oldest first), with the online line offsets dcol (query offsets) and drow (slopes x
+    offsets); samples outside the window or 0..M-1 are dropped."""
+    n = len(shat_cols)
+    M = shat_cols[0].shape[0]
+    best = np.full(M, -np.inf)
+    for srow in drow:
+        total, count = np.zeros(M), np.zeros(M)
+        for d, o in zip(dcol, srow):
+            col = j + int(d)
+            if col < 0 or col >= n:
+                continue
+            rows = np.arange(M) + int(o)
+            inside = (rows >= 0) & (rows < M)
+            total[inside] += shat_cols[col][rows[inside]]
+            count += inside
+        best = np.maximum(best, total / np.maximum(count, 1.0))
+    return best
+
+
+def select(shat_cols, j: int, K: int, dcol, drow) -> np.ndarray:
+    """C_j: the union of the top-K rows of S_hat_j and of SeqConv(S_hat)_j, ascending."""
+    a = top_k(shat_cols[j], K)
+    b = top_k(online_seqconv(shat_cols, j, dcol, drow), K)
+    return np.union1d(a, b)
+
+
+def fill_answer(col: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The dense answer of a column: candidates' values, the lowest of them elsewhere."""
+    out = np.array(col, dtype=np.float64)
+    if not mask.all():
+        out[~mask] = out[mask].min()
+    return out
+
+
+class OnlineCandidateReference(OnlineReference):
+    """The rule of the module docstring in float64: ``OnlineCandidateReference(D, params,
+    plan, K)`` (D the normalised S_db, M x M, or None). ``masks`` holds each window column's
+    candidate mask (oldest first); ``answer_rows`` the candidate rows of the answers given by
+    the last add() / flush()."""
+
+    def __init__(self, D, params, plan, K: int, **kw):
+        super().__init__(D, params, plan, **kw)
+        self.Kc = int(K)
+        self.g = 0 if params.causal else min(plan.lag, params.L // 2)
+        self.masks = []
+        self.answer_rows = []
+
+    # the window's bookkeeping around the base protocol
+    def add(self, s, s_q=None):
+        out = super().add(s, s_q)
+        if out is not None:
+            j = len(self.P) - 1 - self.lag
+            m = self.masks[j]
+            self.answer_rows = [np.flatnonzero(m)]
+            return fill_answer(self.P[j], m).astype(np.float32)
+        self.answer_rows = []
+        return None
+
+    def flush(self):
+        k = min(self.lag, self.t + 1)
+        cols = range(len(self.P) - k, len(self.P))
+        self.answer_rows = [np.flatnonzero(self.masks[c]) for c in cols]
+        return [fill_answer(self.P[c], self.masks[c]).astype(np.float32) for c in cols]
+
+    def _optimise(self):
+        n = len(self.P)
+        M = self.P[0].shape[0]
+        # the window moved: the new column joined (and the oldest left) in the base add()
+        self.masks.append(np.zeros(M, dtype=bool))
+        if len(self.masks) > n:
+            self.masks.pop(0)
+        S_hat = [self.s_norm(r) for r in self.raw]
+        for c in range(n):                          # non-candidates hold S_hat (current units)
+            m = self.masks[c]
+            self.P[c] = np.where(m, self.P[c], S_hat[c])
+        for c in range(max(0, n - 1 - self.g), n):  # columns whose set is still chosen
+            rows = select(S_hat, c, self.Kc, self.dcol, self.drow)
+            m = np.zeros(M, dtype=bool)
+            m[rows] = True
+            self.P[c] = np.where(m & self.masks[c], self.P[c], S_hat[c])
+            self.masks[c] = m
+        super()._optimise()
+
+    def _sweep(self, Pw, Q, act, w, S_hat):
+        """The dense online update of the active columns with SPEC 9's `min` exception; the
+        non-candidates keep S_hat."""
+        p = self.params
+        n, M = Pw.shape
+        out = np.empty((len(act), M))
+        if Q is not None and n > 1:
+            nq = max(self.t + 1, self.q_count, 2) if self.q_far else max(self.q_count, 2)
+            c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
+            qbar = float(self.q_norm(self.q_sum / self.q_n)) if self.q_n else 0.0
+        for k, j in enumerate(act):
+            pj = Pw[j]
+            mj = self.masks[j]
+            a = np.ones(M)
+            b = -2.0 * S_hat[j]
+            if self.D is not None:
+                c = p.w_loop_db / (M - 1)
+                a += c * self.D0.sum(axis=1)
+                b += -2.0 * c * (self.D0 @ pj)
+                e = p.w_excl_db / (M - 1)
+                if p.method == "mul":
+                    a += e * (self.W_db @ pj ** 2)
+                else:
+                    greater = (pj[:, None] < pj[None, :]) & mj[None, :]   # candidates k only
+                    a += e * (self.W_db * greater).sum(axis=1)
+            if Q is not None and n > 1:
+                for l in range(n):
+                    if l == j:
+                        continue
+                    a += c_lq * Q[j, l]
+                    b += -2.0 * c_lq * Q[j, l] * Pw[l]
+                    if p.method == "mul":
+                        a += c_eq * (1.0 - Q[j, l]) * Pw[l] ** 2
+                    else:
+                        a += c_eq * (1.0 - Q[j, l]) * ((pj < Pw[l]) & self.masks[l])
+                if self.q_far and self.n_out:
+                    a += c_lq * qbar * self.n_out
+                    b += -2.0 * c_lq * qbar * self.acc1
+                    if p.method == "mul":
+                        a += c_eq * (1.0 - qbar) * self.acc2
+            if w > 0:
+                best = np.full(M, -np.inf)
+                for srow in self.drow:
+                    total, count = np.zeros(M), np.zeros(M)
+                    for d, o in zip(self.dcol, srow):
+                        col = j + int(d)
+                        if col < 0 or col >= n:
+                            continue
+                        rows = np.arange(M) + int(o)
+                        inside = (rows >= 0) & (rows < M)
+                        total[inside] += Pw[col][rows[inside]]
+                        count += inside
+                    if p.seq_target == "mean":
+                        total = total / np.maximum(count, 1.0)
+                    best = np.maximum(best, total)
+                a += w
+                b += -2.0 * w * best
+            out[k] = np.where(mj, -b / (2.0 * a), S_hat[j])
+        return out
