@@ -179,7 +179,8 @@ def check_shapes(S, lab, GThard, gt_label):
 @click.command("eval", short_help="Average precision, R@100P, recall@K of matrices.")
 @options.input_path("sims", nargs=-1, required=True)
 @click.option("--gt", "gt", metavar="FILE", type=click.Path(exists=True, dir_okay=False),
-              help="Ground truth: .npz/.mat with GThard (and optional GTsoft; prcl gt writes one), "
+              help="Ground truth: .npz/.mat with GThard (and optional GTsoft; prcl gt writes one, "
+                   "dense or sparse), "
                    "or a .npy / .csv holding GThard (boolean or 0/1, M x N like the matrices). "
                    "Or give positions: --db-pos / --q-pos.")
 @position_gt_opts
@@ -190,7 +191,8 @@ def check_shapes(S, lab, GThard, gt_label):
               help="Draw the precision-recall curves to this PNG (needs matplotlib).")
 @click.option("--matrix-png", "matrix_png", metavar="PNG", default=None,
               callback=options.check_output_callback((".png",)),
-              help="Draw the matrices side by side (and the ground truth) to this PNG.")
+              help="Draw the matrices side by side (and the ground truth) to this PNG (a sparse "
+                   "result with its unstored entries at the lowest stored value, up to 1e8 cells).")
 @options.verbosity_opts
 @options.handle_errors
 def eval_cmd(sims, gt, positions, recall_at, recall_over, key, as_json, plot, matrix_png):

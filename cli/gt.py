@@ -99,8 +99,8 @@ def gt(db_pos, q_pos, radius, soft_radius, utm_zone, frames, offset, soft_frames
     KD-tree. From frame indices (--frames K): database frame i matches query frame j where
     |i - (j + offset)| <= K.
 
-    A large M x N (above 1e8 cells) is stored sparse: scipy.sparse.load_npz reads GThard,
-    prcl.eval.ground_truth.load_ground_truth both.
+    A large M x N (above 1e8 cells) is stored sparse: scipy.sparse.load_npz reads GThard;
+    prcl eval --gt, prcl online --gt and prcl optimize --gt read both (prcl.io.load_ground_truth).
 
     \b
     Examples:

@@ -90,9 +90,9 @@ retrieval_opts = options.option_group("retrieval", [
                       "there is ground truth (--gt, or GThard carried by an .npz/.mat INPUT)."),
     click.option("--top", type=click.IntRange(min=1), default=None, metavar="K",
                  help="How many database images per query for --pairs / --matches (ties: the "
-                      "lower database index). With --candidates: the K best of each query's "
-                      "stored candidates by value; a query with fewer candidates lists all it "
-                      "has. [default: 20]"),
+                      "lower database index). With --candidates: that many of each query's stored "
+                      "candidates, best value first; a query with fewer candidates lists all it "
+                      "has (stderr says how many queries). [default: 20]"),
     click.option("--gt", metavar="FILE", type=click.Path(exists=True, dir_okay=False), default=None,
                  help="Ground truth for --matches' correct column (.npz from prcl gt, or GThard "
                       "as prcl eval reads it)."),
