@@ -9,6 +9,7 @@ import os
 
 import numpy as np
 import pytest
+import scipy.io
 import scipy.sparse
 
 import prcl
@@ -330,6 +331,14 @@ def test_one_reader_gives_the_same_ground_truth(gt_files):
     Hd2, Sd2 = load_ground_truth(dense)
     np.testing.assert_array_equal(Hd2, H)
     np.testing.assert_array_equal(Sd2, soft)
+    # a MATLAB sparse GThard (scipy.io.loadmat gives scipy.sparse), 0/1 doubles
+    mat = dense.with_suffix(".mat")
+    scipy.io.savemat(mat, {"GThard": scipy.sparse.csc_matrix(H.astype(float)),
+                           "GTsoft": scipy.sparse.csc_matrix(soft.astype(float))})
+    Hm, Sm = io.load_ground_truth(mat, dense=True)
+    np.testing.assert_array_equal(Hm, H)
+    np.testing.assert_array_equal(Sm, soft)
+    assert Hm.dtype == bool
 
 
 def test_eval_and_optimize_read_sparse_ground_truth(cl_handle, gt_files, tmp_path):
