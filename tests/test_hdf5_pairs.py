@@ -136,7 +136,7 @@ def test_missing_h5py_says_how_to_install(h5, monkeypatch):
 
 def test_pyproject_extras_carry_h5py():
     text = (Path(__file__).parents[1] / "pyproject.toml").read_text()
-    extras = {m.group(1): m.group(2) for m in re.finditer(r"^(\w+) = \[(.*)\]", text, re.M)}
+    extras = {m.group(1): m.group(2) for m in re.finditer(r"^(\w+) = \[(.*?)\]", text, re.M | re.S)}
     assert '"h5py' in extras["h5"]                                     # pip install 'prcl[h5]'
     assert '"h5py' in extras["test"]                                   # CI runs these tests
     assert hdf5.H5_INSTALL == "pip install 'prcl[h5]'"
