@@ -186,19 +186,20 @@ def _faiss():
 def build_index(X, index: str, nlist: int | None = None, nprobe: int | None = None,
                 hnsw_m: int = 32, ef_search: int | None = None, train_max: int = 1 << 17,
                 seed: int = 0):
-    """A faiss inner-product index on the float32 rows X ("ivf": IndexIVFFlat, nlist ~ 4
-    sqrt(n) lists, nprobe 32 by default; "hnsw": IndexHNSWFlat)."""
+    """A faiss inner-product index on the float32 rows X ("ivf": IndexIVFFlat, nlist ~ 2
+    sqrt(n) lists (at most n / 39: faiss' training rule), nprobe 16 by default, trained on at
+    most train_max rows; "hnsw": IndexHNSWFlat)."""
     faiss = _faiss()
     n, d = X.shape
     if index == "ivf":
-        nlist = int(nlist or max(1, min(n // 39, int(4 * math.sqrt(n)))))
+        nlist = int(nlist or max(1, min(n // 39, int(2 * math.sqrt(n)))))
         quant = faiss.IndexFlatIP(d)
         idx = faiss.IndexIVFFlat(quant, d, nlist, faiss.METRIC_INNER_PRODUCT)
         rng = np.random.default_rng(seed)
         train = X if n <= train_max else X[np.sort(rng.choice(n, train_max, replace=False))]
         idx.train(np.ascontiguousarray(train))
         idx.add(X)
-        idx.nprobe = int(min(nlist, nprobe or 32))
+        idx.nprobe = int(min(nlist, nprobe or 16))
         return idx
     if index == "hnsw":
         idx = faiss.IndexHNSWFlat(d, int(hnsw_m), faiss.METRIC_INNER_PRODUCT)
@@ -230,13 +231,14 @@ def _top1_max(D, I) -> float:
 def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = True,
                     gram: bool = True, nlist: int | None = None, nprobe: int | None = None,
                     hnsw_m: int = 32, ef_search: int | None = None, timings: dict | None = None,
-                    seed: int = 0) -> CandidateLists:
+                    seed: int = 0, range_nprobe: int | None = 4) -> CandidateLists:
     """CandidateLists for prcl.optimize_descriptors: the K database rows of largest cosine
     similarity for each query (rows ascending are not required: each list is best first, ties
     to the lower row in the exact mode) and, with ``ranges``, s_range from two searches (the
     queries and their negatives); with ``gram`` also db_range and q_range (a search of -X_db in
     the database index, an index on X_q searched with -X_q; max = max |x|^2). timings: a dict
-    that receives each phase's seconds."""
+    that receives each phase's seconds. range_nprobe: the ivf index's nprobe for the range
+    searches (top-1 of -X_q, -X_db, -X_q; None: as the lists' search)."""
     if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
         raise InputError(f"K must be a count >= 1, got {K!r}")
     if index not in INDEXES:
@@ -276,6 +278,14 @@ def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = 
     if K > M:
         rows = np.hstack([rows, np.full((N, K - M), -1, dtype=np.int64)])
     tick("ann: search")
+
+    def narrow(ix):
+        if index == "ivf" and range_nprobe:
+            ix.nprobe = int(min(ix.nlist, range_nprobe))
+        return ix
+
+    if ranges or gram:
+        narrow(idx)
     if ranges:
         hi = _top1_max(Dq, rows)
         D_, I_ = _search(idx, -B, 1)
@@ -285,7 +295,7 @@ def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = 
         D_, I_ = _search(idx, -A, 1)
         db_range = (-_top1_max(D_, I_), float(np.max(np.einsum("ij,ij->i", A, A))))
         del idx
-        qidx = build_index(B, index, **kw)
+        qidx = narrow(build_index(B, index, **kw))
         D_, I_ = _search(qidx, -B, 1)
         q_range = (-_top1_max(D_, I_), float(np.max(np.einsum("ij,ij->i", B, B))))
         tick("ann: Gram ranges")

@@ -1,0 +1,208 @@
+"""Pass-free candidate ICM (prcl.icm.indexed) from an approximate nearest-neighbour index
+(prcl.ann.candidate_lists) on route-like descriptors (bench_descriptors.make_descriptors, d = 256).
+
+    python benchmarks/bench_million.py --sizes 100000 --index exact --compare   # + the pass path
+    python benchmarks/bench_million.py --sizes 1000000 --index ivf               # 10^6 x 10^6
+    python benchmarks/bench_million.py --sizes 3000 --quick                      # a smoke run
+
+Every case runs in its own subprocess (its peak RSS is its own), one at a time. The candidate
+lists and ranges of a size are made once (the first case) and kept in --cache (an .npz per
+size, index and K), so both methods run on the same lists. Each case prints: the machine,
+numpy's 4096^3 sgemm rate in the same process before and after, the index's phases (from the
+run that built the lists), the pass-free build's phases, the iterations, nnz, peak RSS, and
+per phase its flops and bytes (prcl.icm.indexed.work) with the time a GPU would need at the
+rates given (--gpu-tflops, --gpu-tbs: an H100 SXM's fp32 non-tensor rate and HBM bandwidth by
+default; an estimate, not a measurement). --compare also runs the streaming pass path
+(candidates=K) on the same descriptors and reports the index lists' recall of its candidates.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from bench_descriptors import make_descriptors, sgemm_rate  # noqa: E402
+from common import cpu_seconds, load, machine_line, peak_rss_mb  # noqa: E402
+
+
+def lists_for(args, X_db, X_q):
+    """(CandidateLists, index timings): from the cache, or built and cached."""
+    import prcl
+    path = Path(args.cache) / f"lists-{args.size}-{args.index}-K{args.K}-s{args.seed}.npz"
+    if path.exists():
+        z = np.load(path, allow_pickle=False)
+        tm = json.loads(str(z["timings"]))
+        cl = prcl.CandidateLists(z["rows"], tuple(z["s_range"]), tuple(z["db_range"]),
+                                 tuple(z["q_range"]), M=X_db.shape[0])
+        return cl, tm, True
+    tm = {}
+    t = time.perf_counter()
+    cl = prcl.ann.candidate_lists(X_db, X_q, args.K, index=args.index, nprobe=args.nprobe,
+                                  timings=tm)
+    tm["ann: total"] = time.perf_counter() - t
+    tm["ann: peak RSS MB"] = peak_rss_mb()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, rows=cl.rows.astype(np.int32), s_range=cl.s_range, db_range=cl.db_range,
+             q_range=cl.q_range, timings=json.dumps(tm))
+    return cl, tm, False
+
+
+def child(args):
+    import prcl
+    from prcl.icm.indexed import work
+    M = N = args.size
+    d = args.d
+    t = time.perf_counter()
+    X_db, X_q, (db, q) = make_descriptors(M, N, d, seed=args.seed)
+    t_gen = time.perf_counter() - t
+    rate0 = sgemm_rate()
+    cl, ann_t, cached = lists_for(args, X_db, X_q)
+    rate_mid = sgemm_rate()
+    kw = dict(method=args.method, max_iter=args.max_iter)
+    trace = []
+    cpu0, t0 = cpu_seconds(), time.perf_counter()
+    r = prcl.optimize_descriptors(X_db, X_q, candidates=cl,
+                                  progress=lambda i, delta, w: trace.append(delta), **kw)
+    wall, cpu = time.perf_counter() - t0, cpu_seconds() - cpu0
+    rate1 = sgemm_rate()
+    out = dict(size=M, d=d, method=args.method, K=args.K, index=args.index, wall=wall, cpu=cpu,
+               generate=t_gen, ann=ann_t, ann_cached=cached, iterations=r.iterations,
+               converged=r.converged, backoffs=r.backoffs, w_seq=r.w_seq, delta=r.delta,
+               nnz=r.nnz, device=r.device, timings=r.timings, sgemm=[rate0, rate_mid, rate1],
+               peak_rss_mb=peak_rss_mb(), max_iter=args.max_iter, ranges=[cl.s_range, cl.db_range,
+                                                                          cl.q_range],
+               work={k: list(v) for k, v in work(M, N, d, r.nnz, args.method).items()},
+               trace=[float(x) for x in trace[:: max(1, len(trace) // 20)]])
+    if args.compare:
+        from prcl.ann import candidate_recall
+        t = time.perf_counter()
+        rp = prcl.optimize_descriptors(X_db, X_q, candidates=args.K, **kw)
+        out["pass"] = dict(wall=time.perf_counter() - t, iterations=rp.iterations, nnz=rp.nnz,
+                           timings=rp.timings, sgemm=sgemm_rate(),
+                           recall=candidate_recall(cl, rp))
+        S = None
+        if M * N <= 4e8:
+            # the lists' recall of the exact top-K of S (the pass path's first half)
+            from prcl.ann import exact_topk
+            from prcl.ann import _normalized
+            _, top = exact_topk(_normalized(X_db, "X_db"), _normalized(X_q, "X_q"), args.K)
+            out["pass"]["recall of exact top-K"] = candidate_recall(cl, top)
+        del S
+    if M * N <= 4e8:
+        from prcl import metrics
+        from prcl.eval.sparse import candidate_recall as gt_recall
+        GT = db[:, None] == q[None, :]
+        out["AP"] = metrics.average_precision(r, GT)
+        out["recall@1"] = metrics.recall_at_k(r, GT, 1)
+        out["GT candidate recall"] = gt_recall(r, GT)
+    print("RESULT " + json.dumps(out), flush=True)
+
+
+def report(res, gpu_flops, gpu_bytes, gpu_mem):
+    M, d, method = res["size"], res["d"], res["method"]
+    t = res["timings"]
+    print(f"\n## {M:,} x {M:,}, d = {d}, {method}, K = {res['K']} from index={res['index']}, "
+          f"max_iter {res['max_iter']}")
+    print(f"- device: {res['device']}")
+    print(f"- sgemm 4096^3 before / after the index / after the run: "
+          + " / ".join(f"{x:.0f}" for x in res["sgemm"]) + " GFLOP/s")
+    a = res["ann"]
+    print(f"- candidate lists: {'cached, built by an earlier case: ' if res['ann_cached'] else ''}"
+          + ", ".join(f"{k[5:]} {v:.1f} s" for k, v in a.items() if k.startswith("ann: ") and "RSS" not in k)
+          + (f"; peak RSS then {a['ann: peak RSS MB'] / 1024:.2f} GiB" if "ann: peak RSS MB" in a else ""))
+    rg = res["ranges"]
+    print(f"- ranges (raw cosine): S {rg[0][0]:.4f}..{rg[0][1]:.4f}, X_db X_db^T {rg[1][0]:.4f}..{rg[1][1]:.4f}, "
+          f"X_q X_q^T {rg[2][0]:.4f}..{rg[2][1]:.4f}")
+    print(f"- optimize_descriptors: wall {res['wall']:.1f} s (CPU {res['cpu']:.1f} s), peak RSS "
+          f"{res['peak_rss_mb'] / 1024:.2f} GiB (descriptors generated in {res['generate']:.1f} s), "
+          f"nnz {res['nnz']:,} ({res['nnz'] / M:.1f} per query)")
+    print(f"- iterations {res['iterations']}, converged {res['converged']}, backoffs {res['backoffs']}, "
+          f"final w_seq {res['w_seq']}, last delta {res['delta']:.3g}; "
+          f"{t.get('iterations', 0) / max(1, res['iterations']):.3f} s per iteration")
+    print("- phases (measured; then the work and what a GPU at "
+          f"{gpu_flops / 1e12:.0f} TFLOP/s fp32, {gpu_bytes / 1e12:.2f} TB/s would need, the larger of the two):")
+    for k, v in t.items():
+        print(f"    {k:<52} {v:8.2f} s")
+    total_f = total_b = 0
+    for k, (f, b) in res["work"].items():
+        total_f += f
+        total_b += b
+        print(f"    work {k:<40} {f / 1e12:8.3f} TFLOP {b / 1e9:8.2f} GB -> GPU "
+              f"{max(f / gpu_flops, b / gpu_bytes):7.3f} s")
+    it_bytes = 4 * res["nnz"] * 60   # per iteration: ~60 floats touched per node (stepper)
+    print(f"    work per iteration (~60 words per node read / written) {it_bytes / 1e9:.2f} GB -> GPU "
+          f"{it_bytes / gpu_bytes:.4f} s per iteration")
+    stepper = 184 * res["nnz"] + 8 * M * d
+    print(f"- device memory a GPU would need: the stepper ~184 bytes per node + both sides' descriptors "
+          f"= {stepper / 2**30:.1f} GiB (fits {gpu_mem / 2**30:.0f} GiB: {stepper < gpu_mem}); the build "
+          f"also the nodes' line outputs in chunks")
+    for k in ("AP", "recall@1", "GT candidate recall"):
+        if k in res:
+            print(f"- {k}: {res[k]:.3f}")
+    if "pass" in res:
+        p = res["pass"]
+        print(f"- the streaming pass path (candidates={res['K']}): wall {p['wall']:.1f} s, "
+              f"{p['iterations']} iterations, nnz {p['nnz']:,}; sgemm after {p['sgemm']:.0f} GFLOP/s; "
+              f"the index lists hold {p['recall']:.3f} of its candidates"
+              + (f", {p['recall of exact top-K']:.3f} of the exact top-{res['K']} of S"
+                 if "recall of exact top-K" in p else ""))
+        for k, v in p["timings"].items():
+            print(f"    pass path: {k:<41} {v:8.2f} s")
+    print(f"- delta trace: {' '.join(f'{x:.2g}' for x in res['trace'])}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1000000])
+    ap.add_argument("--methods", nargs="+", default=["mul", "min"])
+    ap.add_argument("--K", type=int, default=25)
+    ap.add_argument("--d", type=int, default=256)
+    ap.add_argument("--index", default="auto", choices=["auto", "exact", "ivf", "hnsw"])
+    ap.add_argument("--nprobe", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-iter", type=int, default=200)
+    ap.add_argument("--compare", action="store_true", help="also the streaming pass path")
+    ap.add_argument("--cache", default=str(HERE / ".cache-million"))
+    ap.add_argument("--gpu-tflops", type=float, default=67.0)
+    ap.add_argument("--gpu-tbs", type=float, default=3.35)
+    ap.add_argument("--gpu-gib", type=float, default=80.0)
+    ap.add_argument("--quick", action="store_true", help="a small size, a smoke run")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--size", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--method", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child(args)
+    if args.quick:
+        args.sizes = [3000]
+    print(f"# pass-free candidate ICM from an index; {machine_line()}; {load()}")
+    for size in args.sizes:
+        for method in args.methods:
+            cmd = [sys.executable, __file__, "--child", "--size", str(size), "--method", method,
+                   "--K", str(args.K), "--d", str(args.d), "--seed", str(args.seed),
+                   "--max-iter", str(args.max_iter), "--index", args.index, "--cache", args.cache]
+            if args.nprobe:
+                cmd += ["--nprobe", str(args.nprobe)]
+            if args.compare:
+                cmd.append("--compare")
+            before = load()
+            p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+            line = next((ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")), None)
+            if p.returncode != 0 or line is None:
+                print(f"\n## {size:,} {method}: failed (exit {p.returncode})\n{p.stderr[-2000:]}")
+                continue
+            report(json.loads(line[len("RESULT "):]), args.gpu_tflops * 1e12, args.gpu_tbs * 1e12,
+                   args.gpu_gib * 2**30)
+            print(f"- {before} before, {load()} after", flush=True)
+
+
+if __name__ == "__main__":
+    main()
