@@ -245,3 +245,19 @@ def test_memory_at_a_million():
     assert stepper + host < 20 * 2 ** 30
     w = indexed.work(M, M, d, nnz, "mul")
     assert w["mul: third moments"][0] < 1e14            # O(d^3 (M + N)), not O(M N d) = 5e14
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_seqconv_candidates_from_exact_lists(cl_handle, causal):
+    """The exact index's top-K united with the pooled SeqConv top-K is SPEC 9's candidate set
+    (the pass path's union) on route-like data; the top-K alone is not."""
+    from prcl.ann import candidate_lists, candidate_recall
+    M, N, d, K = 120, 90, 16, 4
+    X_db, X_q = descriptors(M, N, d, seed=11)
+    cl = candidate_lists(X_db, X_q, K, index="exact")
+    both = indexed.add_seqconv_candidates(X_db, X_q, cl, K, causal=causal)
+    assert both.s_range == cl.s_range
+    passed = prcl.optimize_descriptors(X_db, X_q, candidates=K, causal=causal, max_iter=1)
+    assert candidate_recall(cl, passed) < 0.99
+    assert candidate_recall(both, passed) == 1.0
+    assert int((both.rows >= 0).sum()) == passed.nnz

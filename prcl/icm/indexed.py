@@ -554,3 +554,70 @@ def work(M: int, N: int, d: int, nnz: int, method: str, L: int = 11, causal: boo
         out["mul: contractions"] = (2 * D2 * e * (M + N), 4 * (M + N) * (d + D2))
         out["mul: exclusion dots"] = (2 * 2 * nnz * d, 8 * (M + N) * d + 16 * nnz)
     return out
+
+
+# ------------------------------------------------------------- SeqConv candidates from a pool
+
+
+def seqconv_pool(lists: np.ndarray, M: int, L: int = 11, causal: bool = False):
+    """(indptr, rows) per query j: the rows i with i + o in the list of query j + c for some
+    position (o, c) of SeqConv's lines (the rows whose lines pass through a neighbouring
+    query's listed rows), sorted, in 0..M-1."""
+    pr, pc, _, _ = line_positions(L, causal)
+    N = lists.shape[0]
+    parts_j, parts_i = [], []
+    for o, c in zip(pr, pc):
+        src = np.arange(N) + c                      # query j takes query j + c's list
+        ok = (src >= 0) & (src < N)
+        j = np.repeat(np.flatnonzero(ok), lists.shape[1])
+        i = lists[src[ok]].ravel() - o
+        keep = (lists[src[ok]].ravel() >= 0) & (i >= 0) & (i < M)
+        parts_j.append(j[keep])
+        parts_i.append(i[keep])
+    key = np.unique(np.concatenate(parts_j).astype(np.int64) * M + np.concatenate(parts_i))
+    cols, rows = np.divmod(key, M)
+    indptr = np.zeros(N + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cols, minlength=N), out=indptr[1:])
+    return indptr, rows
+
+
+def add_seqconv_candidates(X_db, X_q, candidates: CandidateLists, K: int, L: int = 11,
+                           causal: bool = False, device=None) -> CandidateLists:
+    """SPEC 9's candidate rule from an index's lists: each query's listed rows united with the
+    K rows of largest SeqConv(S_hat) (SPEC 3's line means; ties to the lower row) among the
+    pool of seqconv_pool, SeqConv computed from the descriptors on the pool only
+    (prcl_idx_lines: 23 dots per pooled node for L = 11). SeqConv's ranking needs no range (the
+    normalisation is affine with a positive scale). The ranges are kept."""
+    A, B = _pair(X_db, X_q)
+    M, N = A.shape[0], B.shape[0]
+    lists = candidates.checked(M, N)
+    handle = get_handle(device)
+    indptr, rows = seqconv_pool(lists, M, L, causal)
+    prob = Problem(M, N, indptr, rows, None)
+    dev = _DeviceRows(handle, prob.rows, prob.cols, _padded(A), _padded(B))
+    try:
+        _lines(handle, dev, M, N, Params(L=L, causal=causal, seq=True), 0.0, 1.0, prob)
+    finally:
+        dev.release()
+    # SeqConv = max over slopes of sum / count (lsum holds raw sums: lo = 0, sc = 1; counts
+    # again from the geometry)
+    pr, pc, pos, _ = line_positions(L, causal)
+    r_, c_ = prob.rows, prob.cols
+    cnt = np.zeros((prob.nnz, pos.shape[0]), dtype=np.float32)
+    for s in range(pos.shape[0]):
+        for u in pos[s]:
+            rr, cc = r_ + pr[u], c_ + pc[u]
+            cnt[:, s] += (rr >= 0) & (rr < M) & (cc >= 0) & (cc < N)
+    sc = (prob.lsum / cnt).max(axis=1)
+    # per query: the K best of the pool (ties to the lower row: rows ascending within a query)
+    order = np.lexsort((r_, -sc.astype(np.float64), c_))
+    rank = np.arange(prob.nnz) - indptr[c_[order]]
+    best = order[rank < K]
+    extra = np.full((N, K), -1, dtype=np.int64)
+    extra[c_[best], rank[rank < K]] = r_[best]
+    both = np.hstack([lists, extra])
+    srt = np.sort(both, axis=1)
+    srt[:, 1:][srt[:, 1:] == srt[:, :-1]] = -1
+    width = int((srt >= 0).sum(axis=1).max(initial=0))
+    out = -np.sort(-srt, axis=1)[:, :max(1, width)]
+    return CandidateLists(out, candidates.s_range, candidates.db_range, candidates.q_range, M=M)
