@@ -65,6 +65,12 @@ def child(args):
     t_gen = time.perf_counter() - t
     rate0 = sgemm_rate()
     cl, ann_t, cached = lists_for(args, X_db, X_q)
+    cl_ann = cl
+    if args.seqconv:
+        from prcl.icm.indexed import add_seqconv_candidates
+        t = time.perf_counter()
+        cl = add_seqconv_candidates(X_db, X_q, cl, args.K)
+        ann_t = dict(ann_t, **{"ann: SeqConv pool (this run)": time.perf_counter() - t})
     rate_mid = sgemm_rate()
     kw = dict(method=args.method, max_iter=args.max_iter)
     trace = []
@@ -73,7 +79,8 @@ def child(args):
                                   progress=lambda i, delta, w: trace.append(delta), **kw)
     wall, cpu = time.perf_counter() - t0, cpu_seconds() - cpu0
     rate1 = sgemm_rate()
-    out = dict(size=M, d=d, method=args.method, K=args.K, index=args.index, wall=wall, cpu=cpu,
+    out = dict(size=M, d=d, method=args.method, K=args.K, index=args.index, seqconv=args.seqconv,
+               wall=wall, cpu=cpu,
                generate=t_gen, ann=ann_t, ann_cached=cached, iterations=r.iterations,
                converged=r.converged, backoffs=r.backoffs, w_seq=r.w_seq, delta=r.delta,
                nnz=r.nnz, device=r.device, timings=r.timings, sgemm=[rate0, rate_mid, rate1],
@@ -87,7 +94,8 @@ def child(args):
         rp = prcl.optimize_descriptors(X_db, X_q, candidates=args.K, **kw)
         out["pass"] = dict(wall=time.perf_counter() - t, iterations=rp.iterations, nnz=rp.nnz,
                            timings=rp.timings, sgemm=sgemm_rate(),
-                           recall=candidate_recall(cl, rp))
+                           recall=candidate_recall(cl, rp),
+                           recall_ann=candidate_recall(cl_ann, rp))
         S = None
         if M * N <= 4e8:
             # the lists' recall of the exact top-K of S (the pass path's first half)
@@ -109,7 +117,8 @@ def child(args):
 def report(res, gpu_flops, gpu_bytes, gpu_mem):
     M, d, method = res["size"], res["d"], res["method"]
     t = res["timings"]
-    print(f"\n## {M:,} x {M:,}, d = {d}, {method}, K = {res['K']} from index={res['index']}, "
+    print(f"\n## {M:,} x {M:,}, d = {d}, {method}, K = {res['K']} from index={res['index']}"
+          f"{' + SeqConv pool' if res.get('seqconv') else ''}, "
           f"max_iter {res['max_iter']}")
     print(f"- device: {res['device']}")
     print(f"- sgemm 4096^3 before / after the index / after the run: "
@@ -151,7 +160,8 @@ def report(res, gpu_flops, gpu_bytes, gpu_mem):
         p = res["pass"]
         print(f"- the streaming pass path (candidates={res['K']}): wall {p['wall']:.1f} s, "
               f"{p['iterations']} iterations, nnz {p['nnz']:,}; sgemm after {p['sgemm']:.0f} GFLOP/s; "
-              f"the index lists hold {p['recall']:.3f} of its candidates"
+              f"the lists hold {p['recall']:.3f} of its candidates (the index's top-K alone "
+              f"{p['recall_ann']:.3f})"
               + (f", {p['recall of exact top-K']:.3f} of the exact top-{res['K']} of S"
                  if "recall of exact top-K" in p else ""))
         for k, v in p["timings"].items():
@@ -170,6 +180,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-iter", type=int, default=200)
     ap.add_argument("--compare", action="store_true", help="also the streaming pass path")
+    ap.add_argument("--seqconv", action="store_true",
+                    help="add SPEC 9's SeqConv top-K from the pool (prcl.icm.indexed.add_seqconv_candidates)")
     ap.add_argument("--cache", default=str(HERE / ".cache-million"))
     ap.add_argument("--gpu-tflops", type=float, default=67.0)
     ap.add_argument("--gpu-tbs", type=float, default=3.35)
@@ -193,6 +205,8 @@ def main():
                 cmd += ["--nprobe", str(args.nprobe)]
             if args.compare:
                 cmd.append("--compare")
+            if args.seqconv:
+                cmd.append("--seqconv")
             before = load()
             p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
             line = next((ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")), None)
