@@ -255,7 +255,11 @@ def test_seqconv_candidates_from_exact_lists(cl_handle, causal):
     M, N, d, K = 120, 90, 16, 4
     X_db, X_q = descriptors(M, N, d, seed=11)
     cl = candidate_lists(X_db, X_q, K, index="exact")
-    both = indexed.add_seqconv_candidates(X_db, X_q, cl, K, causal=causal)
+    indexed.POOL_QUERIES, old = 13, indexed.POOL_QUERIES        # several chunks
+    try:
+        both = indexed.add_seqconv_candidates(X_db, X_q, cl, K, causal=causal)
+    finally:
+        indexed.POOL_QUERIES = old
     assert both.s_range == cl.s_range
     passed = prcl.optimize_descriptors(X_db, X_q, candidates=K, causal=causal, max_iter=1)
     assert candidate_recall(cl, passed) < 0.99

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import time
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -559,25 +560,32 @@ def work(M: int, N: int, d: int, nnz: int, method: str, L: int = 11, causal: boo
 # ------------------------------------------------------------- SeqConv candidates from a pool
 
 
-def seqconv_pool(lists: np.ndarray, M: int, L: int = 11, causal: bool = False):
-    """(indptr, rows) per query j: the rows i with i + o in the list of query j + c for some
-    position (o, c) of SeqConv's lines (the rows whose lines pass through a neighbouring
-    query's listed rows), sorted, in 0..M-1."""
+#: Queries per chunk of add_seqconv_candidates (bounds the pool's node arrays).
+POOL_QUERIES = 1 << 14
+
+
+def seqconv_pool(lists: np.ndarray, M: int, L: int = 11, causal: bool = False, j0: int = 0,
+                 j1: int | None = None):
+    """(indptr, rows) per query j of j0..j1 - 1: the rows i with i + o in the list of query
+    j + c for some position (o, c) of SeqConv's lines (the rows whose lines pass through a
+    neighbouring query's listed rows), sorted, in 0..M-1."""
     pr, pc, _, _ = line_positions(L, causal)
     N = lists.shape[0]
+    j1 = N if j1 is None else j1
     parts_j, parts_i = [], []
     for o, c in zip(pr, pc):
-        src = np.arange(N) + c                      # query j takes query j + c's list
+        src = np.arange(j0, j1) + c                 # query j takes query j + c's list
         ok = (src >= 0) & (src < N)
-        j = np.repeat(np.flatnonzero(ok), lists.shape[1])
-        i = lists[src[ok]].ravel() - o
-        keep = (lists[src[ok]].ravel() >= 0) & (i >= 0) & (i < M)
+        j = np.repeat(np.flatnonzero(ok) + j0, lists.shape[1])
+        got = lists[src[ok]].ravel()
+        i = got - o
+        keep = (got >= 0) & (i >= 0) & (i < M)
         parts_j.append(j[keep])
         parts_i.append(i[keep])
     key = np.unique(np.concatenate(parts_j).astype(np.int64) * M + np.concatenate(parts_i))
     cols, rows = np.divmod(key, M)
-    indptr = np.zeros(N + 1, dtype=np.int64)
-    np.cumsum(np.bincount(cols, minlength=N), out=indptr[1:])
+    indptr = np.zeros(j1 - j0 + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cols - j0, minlength=j1 - j0), out=indptr[1:])
     return indptr, rows
 
 
@@ -586,35 +594,38 @@ def add_seqconv_candidates(X_db, X_q, candidates: CandidateLists, K: int, L: int
     """SPEC 9's candidate rule from an index's lists: each query's listed rows united with the
     K rows of largest SeqConv(S_hat) (SPEC 3's line means; ties to the lower row) among the
     pool of seqconv_pool, SeqConv computed from the descriptors on the pool only
-    (prcl_idx_lines: 23 dots per pooled node for L = 11). SeqConv's ranking needs no range (the
-    normalisation is affine with a positive scale). The ranges are kept."""
+    (prcl_idx_lines: 23 dots per pooled node for L = 11; up to 23 K' pooled rows per query), in
+    chunks of POOL_QUERIES queries. SeqConv's ranking needs no range (the normalisation is
+    affine with a positive scale). The ranges are kept."""
     A, B = _pair(X_db, X_q)
     M, N = A.shape[0], B.shape[0]
     lists = candidates.checked(M, N)
     handle = get_handle(device)
-    indptr, rows = seqconv_pool(lists, M, L, causal)
-    prob = Problem(M, N, indptr, rows, None)
-    dev = _DeviceRows(handle, prob.rows, prob.cols, _padded(A), _padded(B))
-    try:
-        _lines(handle, dev, M, N, Params(L=L, causal=causal, seq=True), 0.0, 1.0, prob)
-    finally:
-        dev.release()
-    # SeqConv = max over slopes of sum / count (lsum holds raw sums: lo = 0, sc = 1; counts
-    # again from the geometry)
     pr, pc, pos, _ = line_positions(L, causal)
-    r_, c_ = prob.rows, prob.cols
-    cnt = np.zeros((prob.nnz, pos.shape[0]), dtype=np.float32)
-    for s in range(pos.shape[0]):
-        for u in pos[s]:
-            rr, cc = r_ + pr[u], c_ + pc[u]
-            cnt[:, s] += (rr >= 0) & (rr < M) & (cc >= 0) & (cc < N)
-    sc = (prob.lsum / cnt).max(axis=1)
-    # per query: the K best of the pool (ties to the lower row: rows ascending within a query)
-    order = np.lexsort((r_, -sc.astype(np.float64), c_))
-    rank = np.arange(prob.nnz) - indptr[c_[order]]
-    best = order[rank < K]
+    params = Params(L=L, causal=causal, seq=True)
+    Ap, Bp = _padded(A), _padded(B)
     extra = np.full((N, K), -1, dtype=np.int64)
-    extra[c_[best], rank[rank < K]] = r_[best]
+    for j0 in range(0, N, POOL_QUERIES):
+        j1 = min(N, j0 + POOL_QUERIES)
+        indptr, r_ = seqconv_pool(lists, M, L, causal, j0, j1)
+        c_ = np.repeat(np.arange(j0, j1), np.diff(indptr))
+        node = SimpleNamespace(nnz=int(r_.size))
+        dev = _DeviceRows(handle, r_, c_, Ap, Bp)
+        try:
+            _lines(handle, dev, M, N, params, 0.0, 1.0, node)   # raw line sums
+        finally:
+            dev.release()
+        cnt = np.zeros((node.nnz, pos.shape[0]), dtype=np.float32)
+        for s in range(pos.shape[0]):
+            for u in pos[s]:
+                rr, cc = r_ + pr[u], c_ + pc[u]
+                cnt[:, s] += (rr >= 0) & (rr < M) & (cc >= 0) & (cc < N)
+        sc = (node.lsum / cnt).max(axis=1).astype(np.float64)
+        # per query the K best of the pool, ties to the lower row
+        order = np.lexsort((r_, -sc, c_))
+        rank = np.arange(node.nnz) - indptr[c_[order] - j0]
+        best = order[rank < K]
+        extra[c_[best], rank[rank < K]] = r_[best]
     both = np.hstack([lists, extra])
     srt = np.sort(both, axis=1)
     srt[:, 1:][srt[:, 1:] == srt[:, :-1]] = -1
