@@ -37,6 +37,7 @@ from ..reference.candidates import DEFAULT_K
 from ..reference.online_candidates import OnlineCandidateReference
 
 
+
 def resolve_k(candidates) -> int:
     """K of ``candidates=`` online: a count >= 1, or True (DEFAULT_K). Own lists are batch-only."""
     if candidates is True:
@@ -64,56 +65,112 @@ def top_k_fast(v: np.ndarray, K: int) -> np.ndarray:
 
 def seqconv_fast(cols, j: int, dcol, drow) -> np.ndarray:
     """prcl.reference.online_candidates.online_seqconv by slices (the same additions in the same
-    order: bit-identical)."""
+    order: bit-identical). Rows farther than the largest row offset B from both ends have every
+    sample of an in-window column, so their count is one scalar and the max over slopes is
+    taken before the division (exact: rounding is monotonic); the 2 B border rows are counted."""
     n = len(cols)
     M = cols[0].shape[0]
+    B = int(np.abs(drow).max())
+    if M <= 2 * B + 1:
+        B = M                               # small M: count every row
     best = None
+    nc = 0
+    borders = []
     for srow in drow:
         total = np.zeros(M)
-        count = np.zeros(M)
+        cnt = np.zeros(2 * B)
+        rlo = np.arange(B)
+        rhi = np.arange(M - B, M)
+        nc = 0
         for d, o in zip(dcol, srow):
             col = j + int(d)
             if col < 0 or col >= n:
                 continue
+            nc += 1
             o = int(o)
             i0, i1 = max(0, -o), M - max(0, o)
             if i1 <= i0:
                 continue
             total[i0:i1] += cols[col][i0 + o:i1 + o]
-            count[i0:i1] += 1.0
-        v = total / np.maximum(count, 1.0)
-        best = v if best is None else np.maximum(best, v)
-    return best
+            cnt[:B] += (rlo >= i0) & (rlo < i1)
+            cnt[B:] += (rhi >= i0) & (rhi < i1)
+        borders.append(np.concatenate([total[:B], total[M - B:]]) / np.maximum(cnt, 1.0))
+        best = total if best is None else np.maximum(best, total)
+    out = best / float(max(nc, 1))
+    bb = np.max(np.stack(borders), axis=0)
+    out[:B] = bb[:B]
+    out[M - B:] = bb[B:]
+    return out
 
 
 class _XSide:
-    """Database sums from descriptors (prcl.icm.descriptors.Side: lo, s, g, rowsum)."""
+    """Database sums from descriptors: D = (X X^T - lo) / s_D (prcl.icm.descriptors.Side's lo,
+    s_D, g = diag D and the row sums), in the space of the L2-normalised X itself.
+
+    A column's part is u = X^T S_hat and (`mul`) v = X^T S_hat^2. S_hat = clip(a s + b) with
+    s = X x, so X^T S_hat = a G x + b X^T 1 + the clipped rows' corrections (G = X^T X, d x d,
+    once per map: O(d^2) per column, no pass over X); X^T S_hat^2 = a^2 X^T s^2 + 2 a b G x +
+    b^2 X^T 1 + corrections, where X^T s^2 is one more GEMV at the arrival (`mul` only)."""
 
     def __init__(self, X, params):
         self.side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
-        self.X32 = np.ascontiguousarray(self.side.X, dtype=np.float32)
+        self.X32 = np.ascontiguousarray(X, dtype=np.float32)
+        X64 = self.X32.astype(np.float64)
+        self.G = X64.T @ X64
+        self.xsum = X64.sum(axis=0)
+        del X64
+        self.mul = params.method == "mul"
         self.c_loop, self.c_excl = self.side.c_loop, self.side.c_excl
         self.rowsum = self.side.rowsum
 
-    def column(self, shat):
-        """The O(M d) part of a column: X^T [s, s^2] and the sums of s, s^2."""
+    def similarities(self, x):
+        """s = X x (float64) and, for `mul`, X^T s^2 (float64, d): two GEMVs over X (a blocked
+        single pass measured 2-4x slower with numpy's BLAS on the 2-core machine)."""
+        s32 = self.X32 @ x
+        if not self.mul:
+            return s32.astype(np.float64), None
+        return s32.astype(np.float64), ((s32 * s32) @ self.X32).astype(np.float64)
+
+    def column(self, shat, raw, norm, x, w2):
+        """(u, v, sum S_hat, sum S_hat^2) of a column: S_hat = norm(raw), raw = s = X x (the
+        float64 x), w2 = X^T s^2 (`mul`)."""
+        a = norm.scale
+        b = -norm.lo * norm.scale
+        Gx = self.G @ x
+        aff = (raw - norm.lo) * norm.scale          # S_hat before clipping
+        cl = np.flatnonzero(aff != shat)
+        u = a * Gx + b * self.xsum
+        v = None
+        if cl.size:
+            Xc = self.X32[cl].astype(np.float64)
+            u += (shat[cl] - aff[cl]) @ Xc
+        if self.mul:
+            v = a * a * w2 + 2.0 * a * b * Gx + b * b * self.xsum
+            if cl.size:
+                v += (shat[cl] ** 2 - aff[cl] ** 2) @ Xc
+        return u, v, float(shat.sum()), float((shat * shat).sum())
+
+    def column_dense(self, shat):
+        """The same by products with X (where S_hat is not an affine map of X x: contrast)."""
         Y = np.empty((shat.shape[0], 2), dtype=np.float32)
         Y[:, 0] = shat
         Y[:, 1] = shat * shat
-        UV = (self.X32.T @ Y).astype(np.float64)
-        return UV, float(shat.sum()), float((shat * shat).sum())
+        UV = (Y.T @ self.X32).astype(np.float64)
+        return UV[0], UV[1], float(shat.sum()), float((shat * shat).sum())
 
     def rows(self, col, C, shat):
-        """(sum_{k != i} D_ik s_k, sum_{k != i} (1 - D_ik) s_k^2, D_CC with a zero diagonal)."""
+        """(sum_{k != i} D_ik s_k, sum_{k != i} (1 - D_ik) s_k^2 (`mul`), D_CC with a zero
+        diagonal) for the candidate rows C."""
         sd = self.side
-        UV, su, sv = col
-        XC = sd.X[C].astype(np.float64)
+        u, v, su, sv = col
+        XC = self.X32[C].astype(np.float64)
         sC = shat[C]
         gC = sd.g[C]
-        z = XC @ UV
-        loop = (z[:, 0] - sd.lo * su) / sd.s - gC * sC
-        dsq = (z[:, 1] - sd.lo * sv) / sd.s - gC * sC * sC
-        excl = (sv - sC * sC) - dsq
+        loop = (XC @ u - sd.lo * su) / sd.s - gC * sC
+        excl = None
+        if self.mul:
+            dsq = (XC @ v - sd.lo * sv) / sd.s - gC * sC * sC
+            excl = (sv - sC * sC) - dsq
         DC = (XC @ XC.T - sd.lo) / sd.s
         np.fill_diagonal(DC, 0.0)
         return loop, excl, DC
@@ -154,18 +211,19 @@ class CandidateWindow(OnlineCandidateReference):
         super().__init__(None, params, plan, K, M=M)
         self.side = _XSide(X, params) if X is not None else (
             _DenseSide(D, params) if D is not None else None)
-        self.X_in = None if X is None else np.ascontiguousarray(X, dtype=np.float32)
         self.shat = []              # S_hat of the window columns (oldest first)
         self.cols = []              # per column: the side's O(M d) part (None: not yet)
         self.rowsets = []           # per column: its candidate rows (ascending)
         self.cache = []             # per column: the frozen sums at its candidates (None: not yet)
         self.ver = None
         self._xq = []               # the window's query descriptors (X_db mode)
+        self._w2 = []               # per window column (X_db, `mul`): X^T s^2
 
     # -- descriptors ---------------------------------------------------------------------------
     def add_x(self, x):
         """Query t from its L2-normalised descriptor (float32): s = X_db x, s_q to the window."""
-        s = (self.X_in @ x).astype(np.float64)
+        s, w2 = self.side.similarities(x)
+        self._w2.append(w2)
         t = self.t + 1
         prev = min(t, self.W - 1)
         s_q = None
@@ -175,6 +233,7 @@ class CandidateWindow(OnlineCandidateReference):
         self._xq.append(x)
         if len(self._xq) > self.W:
             self._xq.pop(0)
+            self._w2.pop(0)
         return self.add(s, s_q)
 
     # -- one arrival ---------------------------------------------------------------------------
@@ -225,11 +284,24 @@ class CandidateWindow(OnlineCandidateReference):
                 terms = (None, None, None, None)
             else:
                 if self.cols[c] is None:
-                    self.cols[c] = side.column(shat)
+                    if isinstance(side, _XSide) and self.enhance is None:
+                        self.cols[c] = side.column(shat, self.raw[c], self.s_norm,
+                                                   self._xq[c].astype(np.float64), self._w2[c])
+                    elif isinstance(side, _XSide):
+                        self.cols[c] = side.column_dense(shat)
+                    else:
+                        self.cols[c] = side.column(shat)
                 loop, excl, DC = side.rows(self.cols[c], rows, shat)
                 WC = 1.0 - DC
                 np.fill_diagonal(WC, 0.0)
                 terms = (loop, excl, DC, WC)
+            M = shat.shape[0]
+            lines = []                      # per query offset: row indices, in-range mask
+            for k in range(len(self.dcol)):
+                R = rows[:, None] + self.drow[:, k][None, :]
+                ok = (R >= 0) & (R < M)
+                lines.append((np.where(ok, R, 0), ok.astype(np.float64)))
+            terms = terms + (lines,)
             self.cache[c] = terms
         return rows, terms
 
@@ -290,7 +362,7 @@ class CandidateWindow(OnlineCandidateReference):
             a = np.ones(rows.size)
             b = -2.0 * sC
             if self.side is not None:
-                loop, excl, DC, WC = terms
+                loop, excl, DC, WC, _ = terms
                 y = pC - sC
                 cl, ce = self.side.c_loop, self.side.c_excl
                 a += cl * self.side.rowsum[rows]
@@ -319,14 +391,13 @@ class CandidateWindow(OnlineCandidateReference):
                 S = len(self.drow)
                 tot = np.zeros((rows.size, S))
                 cnt = np.zeros((rows.size, S))
+                lines = terms[4]
                 for k, d in enumerate(self.dcol):
                     col = j + int(d)
                     if col < 0 or col >= n:
                         continue
-                    R = rows[:, None] + self.drow[:, k][None, :]
-                    ok = (R >= 0) & (R < M)
-                    vals = self.P[col][np.clip(R, 0, M - 1)]
-                    tot += np.where(ok, vals, 0.0)
+                    R, ok = lines[k]
+                    tot += self.P[col][R] * ok
                     cnt += ok
                 if p.seq_target == "mean":
                     tot = tot / np.maximum(cnt, 1.0)
