@@ -96,14 +96,12 @@ def child(args):
                            timings=rp.timings, sgemm=sgemm_rate(),
                            recall=candidate_recall(cl, rp),
                            recall_ann=candidate_recall(cl_ann, rp))
-        S = None
         if M * N <= 4e8:
             # the lists' recall of the exact top-K of S (the pass path's first half)
             from prcl.ann import exact_topk
             from prcl.ann import _normalized
             _, top = exact_topk(_normalized(X_db, "X_db"), _normalized(X_q, "X_q"), args.K)
             out["pass"]["recall of exact top-K"] = candidate_recall(cl, top)
-        del S
     if M * N <= 4e8:
         from prcl import metrics
         from prcl.eval.sparse import candidate_recall as gt_recall
@@ -121,7 +119,7 @@ def report(res, gpu_flops, gpu_bytes, gpu_mem):
           f"{' + SeqConv pool' if res.get('seqconv') else ''}, "
           f"max_iter {res['max_iter']}")
     print(f"- device: {res['device']}")
-    print(f"- sgemm 4096^3 before / after the index / after the run: "
+    print("- sgemm 4096^3 before / after the index / after the run: "
           + " / ".join(f"{x:.0f}" for x in res["sgemm"]) + " GFLOP/s")
     a = res["ann"]
     print(f"- candidate lists: {'cached, built by an earlier case: ' if res['ann_cached'] else ''}"
