@@ -4,7 +4,7 @@ The rule is prcl/reference/online_candidates.py's docstring (float64 reference:
 :class:`prcl.reference.online_candidates.OnlineCandidateReference`); this module computes the
 same with per-column sums that never touch M x M or M x W:
 
-- **Per arrival, O(M d)**: s = X_db x (one float32 BLAS GEMV), S_hat_t (the online mode's
+- **Per arrival, O(M d)**: s = X_db x (one float32 GEMV), S_hat_t (the online mode's
   s_adapt rules, shared with the dense reference's protocol), C_t = top-K rows of S_hat_t and
   of the column's online SeqConv(S_hat) (O(M) partitions; the lines on the window's S_hat
   columns, O(55 M)), and the frozen database sums of the column at S_hat through
@@ -17,8 +17,8 @@ same with per-column sums that never touch M x M or M x W:
   (`min`: the comparison sums over the candidates alone), the query side gathers the window
   columns at the candidate rows, the lines gather their 55 samples per node.
 
-Everything runs on the host (numpy, float64 for the per-node sums; float32 BLAS for the O(M d)
-products). Why not kernels: an arrival has at most active x 2K nodes (6 x 100 at K = 50), a
+Everything runs on the host (numpy, float64 for the per-node sums; float32 np.einsum for the
+O(M d) products: see _XSide.similarities for why not BLAS). Why not kernels: an arrival has at most active x 2K nodes (6 x 100 at K = 50), a
 sweep ~10^5 flops; OpenCL launches (tens of microseconds each on PoCL) and the transfers of
 the candidate arrays would cost more than the work. The O(M) passes (normalisation, top-K,
 one SeqConv column) and the O(M d) products are memory-bound single passes that numpy / BLAS
@@ -124,12 +124,16 @@ class _XSide:
         self.rowsum = self.side.rowsum
 
     def similarities(self, x):
-        """s = X x (float64) and, for `mul`, X^T s^2 (float64, d): two GEMVs over X (a blocked
-        single pass measured 2-4x slower with numpy's BLAS on the 2-core machine)."""
-        s32 = self.X32 @ x
+        """s = X x (float64) and, for `mul`, X^T s^2 (float64, d): two GEMVs over X, by
+        np.einsum (single-threaded SIMD loops). Not BLAS: numpy's OpenBLAS splits a GEMV of this
+        size over its threads, and on the loaded 2-core machine each such call then waited for a
+        descheduled thread (12 ms for a 3000 x 256 GEMV that takes 0.2 ms, measured); einsum is
+        as fast at 100k (memory-bound) and never waits. A blocked single pass (s then X^T s^2
+        of the same rows) measured slower."""
+        s32 = np.einsum("ij,j->i", self.X32, x)
         if not self.mul:
             return s32.astype(np.float64), None
-        return s32.astype(np.float64), ((s32 * s32) @ self.X32).astype(np.float64)
+        return s32.astype(np.float64), np.einsum("i,ij->j", s32 * s32, self.X32).astype(np.float64)
 
     def column(self, shat, raw, norm, x, w2):
         """(u, v, sum S_hat, sum S_hat^2) of a column: S_hat = norm(raw), raw = s = X x (the
@@ -155,7 +159,7 @@ class _XSide:
         Y = np.empty((shat.shape[0], 2), dtype=np.float32)
         Y[:, 0] = shat
         Y[:, 1] = shat * shat
-        UV = (Y.T @ self.X32).astype(np.float64)
+        UV = np.einsum("ik,ij->kj", Y, self.X32).astype(np.float64)
         return UV[0], UV[1], float(shat.sum()), float((shat * shat).sum())
 
     def rows(self, col, C, shat):
