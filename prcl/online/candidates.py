@@ -299,13 +299,6 @@ class CandidateWindow(OnlineCandidateReference):
                 WC = 1.0 - DC
                 np.fill_diagonal(WC, 0.0)
                 terms = (loop, excl, DC, WC)
-            M = shat.shape[0]
-            lines = []                      # per query offset: row indices, in-range mask
-            for k in range(len(self.dcol)):
-                R = rows[:, None] + self.drow[:, k][None, :]
-                ok = (R >= 0) & (R < M)
-                lines.append((np.where(ok, R, 0), ok.astype(np.float64)))
-            terms = terms + (lines,)
             self.cache[c] = terms
         return rows, terms
 
@@ -315,16 +308,14 @@ class CandidateWindow(OnlineCandidateReference):
         warm = self.t < self.warmup
         A = n if warm else min(self.A, n)
         act = list(range(n - A, n))
-        Q = self._Q()
+        st = self._prepare(self._Q(), act)
         budget = p.max_iter if warm else self.K
         done = total = 0
         delta = np.inf
         while done < budget:
-            new = self._fast_sweep(Q, act)
-            delta = 0.0
-            for c, (rows, v) in zip(act, new):
-                if rows.size:
-                    delta = max(delta, float(np.max(np.abs(v - self.P[c][rows]))))
+            v = self._fast_sweep(st)
+            old = st["PU"][st["col"], st["loc"]]
+            delta = float(np.max(np.abs(v - old))) if v.size else 0.0
             if not np.isfinite(delta):
                 delta = math.inf
             done += 1
@@ -333,79 +324,115 @@ class CandidateWindow(OnlineCandidateReference):
                 self.w = backoff(self.w)
                 self.backoffs += 1
                 self.P = [x.copy() for x in self.shat]
+                st["PU"] = self._gather(st["U"])
                 done = 0
                 continue
             if not math.isfinite(delta):
                 raise DivergenceError(f"the online iterate became non-finite at query {self.t} "
                                       f"with w_seq = {self.w} and nothing left to back off")
-            for c, (rows, v) in zip(act, new):
-                self.P[c][rows] = v
+            st["PU"][st["col"], st["loc"]] = v
+            for c, rows, sl in st["cols"]:
+                self.P[c][rows] = v[sl]
             if delta < p.tol:
                 break
         self.sweeps_done.append(done)
         self.sweeps_total.append(total)
         self.stopped.append(bool(delta < p.tol))
 
-    def _fast_sweep(self, Q, act):
+    def _gather(self, U):
+        """PU[l, u] = P[l][U[u]]: the window columns at every row an arrival's sweeps read."""
+        return np.stack([x[U] for x in self.P])
+
+    def _prepare(self, Q, act):
+        """The arrival's fixed structures: the active candidates (rows, columns), the rows U
+        their sums read, gather indices of the query side and of the lines into PU (n x |U|),
+        the query weights, and per column the database blocks."""
         p = self.params
         n = len(self.P)
         M = self.P[0].shape[0]
-        mul = p.method == "mul"
-        use_q = Q is not None and n > 1
+        cols, rows_all, col_all, parts = [], [], [], []
+        o = 0
+        for j in act:
+            rows, terms = self._column_terms(j)
+            cols.append((j, rows, slice(o, o + rows.size)))
+            parts.append(terms)
+            rows_all.append(rows)
+            col_all.append(np.full(rows.size, j))
+            o += rows.size
+        rows = np.concatenate(rows_all)
+        col = np.concatenate(col_all)
+        offs = np.unique(self.drow)
+        R = rows[:, None] + offs[None, :]
+        U = np.unique(np.concatenate([rows, R[(R >= 0) & (R < M)]]))
+        loc = np.searchsorted(U, rows)
+        st = {"cols": cols, "parts": parts, "rows": rows, "col": col, "loc": loc, "U": U,
+              "PU": self._gather(U), "shat": np.concatenate([self.shat[j][r] for j, r, _ in cols])}
+        w = self.w
+        if w > 0:                           # lines: flat indices into PU, in-range weights
+            nU = U.size
+            S, L = self.drow.shape
+            cc = col[:, None] + self.dcol[None, :]                      # nodes x L
+            okc = (cc >= 0) & (cc < n)
+            RR = rows[:, None, None] + self.drow.T[None, :, :]          # nodes x L x S
+            ok = okc[:, :, None] & (RR >= 0) & (RR < M)
+            li = np.searchsorted(U, np.clip(RR, 0, M - 1))
+            li = np.minimum(li, nU - 1)
+            st["lidx"] = np.where(ok, np.clip(cc, 0, n - 1)[:, :, None] * nU + li, 0)
+            st["lok"] = ok.astype(np.float64)
+            st["lcnt"] = ok.sum(axis=1).astype(np.float64)             # nodes x S
+        st["use_q"] = use_q = Q is not None and n > 1
         if use_q:
             nq = max(self.t + 1, self.q_count, 2) if self.q_far else max(self.q_count, 2)
             c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
             qbar = float(self.q_norm(self.q_sum / self.q_n)) if self.q_n else 0.0
-            far = self.q_far and self.n_out
-        w = self.w
-        out = []
-        for j in act:
-            rows, terms = self._column_terms(j)
-            pC = self.P[j][rows]
-            sC = self.shat[j][rows]
-            a = np.ones(rows.size)
-            b = -2.0 * sC
-            if self.side is not None:
-                loop, excl, DC, WC, _ = terms
-                y = pC - sC
-                cl, ce = self.side.c_loop, self.side.c_excl
-                a += cl * self.side.rowsum[rows]
-                b += -2.0 * cl * (loop + DC @ y)
+            other = np.arange(n)[:, None] != col[None, :]               # n x nodes
+            QL = Q[col].T * other
+            QE = (1.0 - Q[col].T) * other
+            base_a = c_lq * QL.sum(axis=0)
+            base_b = np.zeros(rows.size)
+            if self.q_far and self.n_out:
+                base_a = base_a + c_lq * qbar * self.n_out
+                base_b = -2.0 * c_lq * qbar * self.acc1[rows]
+                if p.method == "mul":
+                    base_a = base_a + c_eq * (1.0 - qbar) * self.acc2[rows]
+            st.update(QL=c_lq * QL, QE=c_eq * QE, qa=base_a, qb=base_b)
+            if p.method == "min":
+                st["Mq"] = np.stack([m[rows] for m in self.masks])      # n x nodes
+        return st
+
+    def _fast_sweep(self, st):
+        """One synchronous update of every active candidate from the current iterate (PU)."""
+        p = self.params
+        mul = p.method == "mul"
+        PU = st["PU"]
+        pC = PU[st["col"], st["loc"]]
+        sC = st["shat"]
+        a = np.ones(pC.size)
+        b = -2.0 * sC
+        if self.side is not None:
+            cl, ce = self.side.c_loop, self.side.c_excl
+            for (j, rows, sl), terms in zip(st["cols"], st["parts"]):
+                loop, excl, DC, WC = terms[:4]
+                pj, sj = pC[sl], sC[sl]
+                a[sl] += cl * self.side.rowsum[rows]
+                b[sl] += -2.0 * cl * (loop + DC @ (pj - sj))
                 if mul:
-                    a += ce * (excl + WC @ (pC * pC - sC * sC))
+                    a[sl] += ce * (excl + WC @ (pj * pj - sj * sj))
                 else:
-                    a += ce * (WC * (pC[:, None] < pC[None, :])).sum(axis=1)
-            if use_q:
-                others = [l for l in range(n) if l != j]
-                ql = Q[j, others]
-                Pl = np.stack([self.P[l][rows] for l in others])        # (n - 1) x |C|
-                a += c_lq * ql.sum()
-                b += -2.0 * c_lq * (ql @ Pl)
-                if mul:
-                    a += c_eq * ((1.0 - ql) @ (Pl * Pl))
-                else:
-                    Ml = np.stack([self.masks[l][rows] for l in others])
-                    a += c_eq * ((1.0 - ql) @ ((pC[None, :] < Pl) & Ml))
-                if far:
-                    a += c_lq * qbar * self.n_out
-                    b += -2.0 * c_lq * qbar * self.acc1[rows]
-                    if mul:
-                        a += c_eq * (1.0 - qbar) * self.acc2[rows]
-            if w > 0:
-                S = len(self.drow)
-                tot = np.zeros((rows.size, S))
-                cnt = np.zeros((rows.size, S))
-                lines = terms[4]
-                for k, d in enumerate(self.dcol):
-                    col = j + int(d)
-                    if col < 0 or col >= n:
-                        continue
-                    R, ok = lines[k]
-                    tot += self.P[col][R] * ok
-                    cnt += ok
-                if p.seq_target == "mean":
-                    tot = tot / np.maximum(cnt, 1.0)
-                a += w
-                b += -2.0 * w * tot.max(axis=1)
-            out.append((rows, -b / (2.0 * a)))
-        return out
+                    a[sl] += ce * (WC * (pj[:, None] < pj[None, :])).sum(axis=1)
+        if st["use_q"]:
+            Pq = PU[:, st["loc"]]                                         # n x nodes
+            a += st["qa"]
+            b += st["qb"] - 2.0 * (st["QL"] * Pq).sum(axis=0)
+            if mul:
+                a += (st["QE"] * (Pq * Pq)).sum(axis=0)
+            else:
+                a += (st["QE"] * ((pC[None, :] < Pq) & st["Mq"])).sum(axis=0)
+        if self.w > 0:
+            vals = PU.ravel()[st["lidx"]] * st["lok"]                     # nodes x L x S
+            tot = vals.sum(axis=1)
+            if p.seq_target == "mean":
+                tot = tot / np.maximum(st["lcnt"], 1.0)
+            a += self.w
+            b += -2.0 * self.w * tot.max(axis=1)
+        return -b / (2.0 * a)
