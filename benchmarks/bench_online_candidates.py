@@ -154,6 +154,11 @@ def ap(S, d):
     return metrics.average_precision(S, d["GThard"], d["GTsoft"])
 
 
+#: Plan variants of the online candidate mode measured beside its default (mul: the query
+#: factors of the window alone with fixed weights, as the dense mode's `min` default).
+VARIANTS = {"mul": [("q_far=False, q_count=1000", dict(q_far=False, q_count=1000))], "min": []}
+
+
 def quality(methods=("mul", "min"), K=(25,), lag=5):
     print(f"## AP at lag {lag} on the packaged data (S, S_db, S_q; default parameters)\n")
     print(machine(), "|", load(), "\n")
@@ -167,21 +172,23 @@ def quality(methods=("mul", "min"), K=(25,), lag=5):
             od = ap(prcl.online_replay(S, S_db, S_q, method=m, lag=lag).S, d)
             for k in K:
                 bcc = ap(prcl.optimize(S, S_db, S_q, method=m, candidates=k), d)
-                t0 = time.perf_counter()
-                r = prcl.online_replay(S, S_db, S_q, method=m, lag=lag, candidates=k)
-                secs = time.perf_counter() - t0
-                osp = ap(r.to_sparse(), d)
-                ode = ap(r.S, d)
-                rows.append([short(name), m, f"{k}", f"{bc:.3f}", f"{bcc:.3f}", f"{bk:.3f}",
-                             f"{od:.3f}", f"{osp:.3f}", f"{ode:.3f}", f"{osp - bc:+.3f}",
-                             f"{osp - bcc:+.3f}", f"{np.median(r.latency) * 1e3:.2f}",
-                             f"{secs:.1f}"])
-                print("  ", " | ".join(rows[-1]), flush=True)
+                bkc = ap(prcl.optimize(S, S_db, S_q, method=m, candidates=k, causal=True), d)
+                for label, kw in [("default", {})] + VARIANTS[m]:
+                    t0 = time.perf_counter()
+                    r = prcl.online_replay(S, S_db, S_q, method=m, lag=lag, candidates=k, **kw)
+                    secs = time.perf_counter() - t0
+                    osp = ap(r.to_sparse(), d)
+                    ode = ap(r.S, d)
+                    rows.append([short(name), m, f"{k}", f"{bc:.3f}", f"{bcc:.3f}", f"{bk:.3f}",
+                                 f"{bkc:.3f}", f"{od:.3f}", label, f"{osp:.3f}", f"{ode:.3f}",
+                                 f"{osp - bc:+.3f}", f"{osp - bcc:+.3f}", f"{osp - od:+.3f}",
+                                 f"{np.median(r.latency) * 1e3:.2f}"])
+                    print("  ", " | ".join(rows[-1]), flush=True)
     print()
-    table(["dataset", "method", "K", "batch centred (dense)", "batch centred (candidates K)",
-           "batch causal", "online dense (default)", "online candidates (sparse AP)",
-           "online candidates (dense answers)", "online cand. - batch centred",
-           "online cand. - batch cand.", "median ms / query", "replay s"], rows)
+    table(["dataset", "method", "K", "batch centred", "batch centred cand.", "batch causal",
+           "batch causal cand.", "online dense", "online cand. plan", "online cand. (sparse AP)",
+           "(dense answers)", "- batch centred", "- batch centred cand.", "- online dense",
+           "median ms / query"], rows)
 
 
 def main(argv=None):
