@@ -154,9 +154,12 @@ def ap(S, d):
     return metrics.average_precision(S, d["GThard"], d["GTsoft"])
 
 
-#: Plan variants of the online candidate mode measured beside its default (mul: the query
-#: factors of the window alone with fixed weights, as the dense mode's `min` default).
-VARIANTS = {"mul": [("q_far=False, q_count=1000", dict(q_far=False, q_count=1000))], "min": []}
+#: Plan variants of the online candidate mode measured beside its defaults (prcl.online.online.
+#: CANDIDATE_DEFAULTS: `mul` causal=False, q_far=False, q_count=1000; `min` the dense mode's).
+VARIANTS = {"mul": [("dense mode's (causal, q_far, q_count 1)",
+                     dict(causal=True, q_far=True, q_count=1)),
+                    ("causal, q_far=False, q_count=1000", dict(causal=True))],
+            "min": [("causal=False, q_count=1000", dict(causal=False, q_count=1000))]}
 
 
 def quality(methods=("mul", "min"), K=(25,), lag=5):

@@ -76,12 +76,14 @@ def test_descriptor_mode_wider_than_tall():
 def test_all_candidates_is_the_dense_online_mode(method):
     M, N = 29, 30
     S, S_db, S_q = random_problem(M, N, seed=11)[:3]
-    dense = online_replay(S, S_db, S_q, method=method, lag=5, backend="numpy")
-    ref = online_replay(S, S_db, S_q, method=method, lag=5, backend="numpy", candidates=M)
+    kw = dict(method=method, lag=5, causal=True, q_far=method == "mul",
+              q_count=1 if method == "mul" else 200)          # the dense mode's defaults
+    dense = online_replay(S, S_db, S_q, backend="numpy", **kw)
+    ref = online_replay(S, S_db, S_q, backend="numpy", candidates=M, **kw)
     np.testing.assert_allclose(ref.S, dense.S, rtol=0, atol=1e-6)
-    fast = online_replay(S, S_db, S_q, method=method, lag=5, candidates=10 * M)
+    fast = online_replay(S, S_db, S_q, candidates=10 * M, **kw)
     np.testing.assert_allclose(fast.S, dense.S, rtol=0, atol=TOL)
-    cl = online_replay(S, S_db, S_q, method=method, lag=5)          # the OpenCL window
+    cl = online_replay(S, S_db, S_q, **kw)                    # the OpenCL window
     err = np.abs(fast.S - cl.S)
     if method == "mul":
         assert err.max() < TOL
@@ -89,11 +91,27 @@ def test_all_candidates_is_the_dense_online_mode(method):
         assert np.mean(err > TOL) < 2e-3
 
 
+def test_candidate_defaults():
+    """`mul` with candidates: centred lines and the window's query factors, unless the caller
+    sets them; `min` and the dense mode keep their defaults."""
+    X, _ = _descriptors(20, 2, 4, seed=0)
+    on = Online(X_db=X, candidates=3)
+    assert (on.params.causal, on.plan.q_far, on.plan.q_count) == (False, False, 1000)
+    on = Online(X_db=X, candidates=3, causal=True, q_count=7)
+    assert (on.params.causal, on.plan.q_far, on.plan.q_count) == (True, False, 7)
+    dense, cmin = Online(X_db=X), Online(X_db=X, candidates=3, method="min")
+    assert dense.params.causal and dense.plan.q_far and dense.plan.q_count == 1
+    assert cmin.params.causal and not cmin.plan.q_far and cmin.plan.q_count == 200
+    for o in (on, dense, cmin):
+        o.close()
+
+
 def test_candidates_change_the_result():
     """K < M is not the dense mode (the tests above could not pass by ignoring K)."""
     S, S_db, S_q = random_problem(40, 25, seed=2)[:3]
-    dense = online_replay(S, S_db, S_q, method="mul", lag=2)
-    few = online_replay(S, S_db, S_q, method="mul", lag=2, candidates=3)
+    kw = dict(method="mul", lag=2, causal=False, q_far=False, q_count=1000)
+    dense = online_replay(S, S_db, S_q, **kw)
+    few = online_replay(S, S_db, S_q, candidates=3, **kw)
     assert np.abs(few.S - dense.S).max() > 1e-2
 
 

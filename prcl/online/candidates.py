@@ -34,7 +34,7 @@ from ..errors import DivergenceError, InputError
 from ..icm.descriptors import Side
 from ..params import DIVERGENCE_THRESHOLD, backoff
 from ..reference.candidates import DEFAULT_K
-from ..reference.online_candidates import OnlineCandidateReference
+from ..reference.online_candidates import OnlineCandidateReference, chosen_now
 
 
 
@@ -260,7 +260,7 @@ class CandidateWindow(OnlineCandidateReference):
                 self.P[c] = np.where(m, self.P[c], self.shat[c])
         else:
             self.shat[n - 1] = self.P[n - 1].copy()     # the base add() set P = S_hat
-        for c in range(max(0, n - 1 - self.g), n):
+        for c in chosen_now(n, self.g):
             sc = seqconv_fast(self.shat, c, self.dcol, self.drow)
             rows = np.union1d(top_k_fast(self.shat[c], self.Kc), top_k_fast(sc, self.Kc))
             old = self.rowsets[c]

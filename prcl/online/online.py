@@ -108,6 +108,27 @@ def _vector(v, name, n=None):
     return a
 
 
+#: The online candidate mode's own defaults, where the caller sets none of them (measured on
+#: the packaged data, benchmarks/README-online.md): `mul` with lines reaching min(lag, L // 2)
+#: queries ahead and the query factors of the window alone, weakly weighted (with the dense
+#: mode's defaults the frozen S_hat of the non-candidates in the query sums and lines
+#: outweighs the shrunk candidates: AP 0.48 / 0.81 / 0.89 / 0.01 against 0.97 / 0.91 / 1.00 /
+#: 0.58). `min`: the dense mode's defaults (measured best).
+CANDIDATE_DEFAULTS = {"mul": {"causal": False, "q_far": False, "q_count": 1000}, "min": {}}
+
+
+def candidate_defaults(method, params, plan, overrides) -> dict:
+    """CANDIDATE_DEFAULTS of the method for the knobs the caller left open (causal only where
+    no Params was given: a given Params is used as it is)."""
+    given = set(overrides) | (set(dict(plan.knobs)) if plan is not None else set())
+    out = {}
+    for k, v in CANDIDATE_DEFAULTS[method].items():
+        if k in given or (k == "causal" and params is not None):
+            continue
+        out[k] = v
+    return out
+
+
 class Online:
     """ICM one query at a time (SPEC 8). See the module docstring for the protocol.
 
@@ -127,7 +148,8 @@ class Online:
     16; None: 16 on CPU devices, 4 on others).
 
     ``candidates=K`` (or True: K = 25): SPEC 9 per arriving query, only each window column's
-    K..2K candidate rows are variables (prcl/online/candidates.py; the rule and its float64
+    K..2K candidate rows are variables (`mul` then defaults to causal=False, q_far=False,
+    q_count=1000: CANDIDATE_DEFAULTS) (prcl/online/candidates.py; the rule and its float64
     reference: prcl/reference/online_candidates.py). The answer is then the dense column with
     the non-candidates at the column's lowest candidate value, and ``answer_rows`` holds the
     candidate rows of the answers last returned. It runs on the host (numpy + BLAS: no OpenCL
@@ -144,6 +166,10 @@ class Online:
         self.ended = False          # flush() was called: the stream is over
         self.failed = None          # the message of a DivergenceError: the object refuses work
         self.params, self.plan = online_run(params, plan, overrides)
+        if self.candidates is not None:
+            extra = candidate_defaults(self.params.method, params, plan, overrides)
+            if extra:
+                self.params, self.plan = online_run(params, plan, {**overrides, **extra})
         check_backend(backend)
         if vector_width is not None and vector_width not in VECTOR_WIDTHS:
             raise InputError(f"vector_width must be one of {', '.join(map(str, VECTOR_WIDTHS))} "

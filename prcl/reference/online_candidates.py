@@ -13,11 +13,12 @@ The rule, exactly (prcl.online.candidates computes the same with low-rank sums):
   g = min(lag, L // 2) queries ahead with ``causal=False``), on S_hat of the window columns,
   samples outside the window (older than its first column or newer than the last arrival) or
   outside 0..M-1 dropped.
-- **When it is fixed.** C_j is chosen at the arrival of query j and chosen again at every
-  arrival up to j + g (its lines then gain their later samples); from the arrival of j + g on
-  it never changes (with trailing lines, g = 0: fixed at its arrival). A node that leaves C_j
-  returns to S_hat; a node that joins starts from S_hat. g <= lag, so an answered column's set
-  is fixed.
+- **When it is fixed.** C_j is chosen at the arrival of query j (its lines truncated at query
+  j) and, with lines reaching g > 0 queries ahead, chosen once more at the arrival of j + g
+  (its lines complete); then it never changes (trailing lines, g = 0: fixed at its arrival).
+  Two choices per arrival at most (each one O(55 M) SeqConv column), not g + 1. A node that
+  leaves C_j returns to S_hat; a node that joins starts from S_hat. g <= lag, so an answered
+  column's set is fixed.
 - **Frozen nodes.** Every non-candidate node of a window column holds S_hat_ij (in the current
   units: after the range widens it is S_hat again, not the mapped value) and enters every sum
   and every line with it; the candidates of the columns that are not active hold their last
@@ -74,6 +75,12 @@ def select(shat_cols, j: int, K: int, dcol, drow) -> np.ndarray:
     return np.union1d(a, b)
 
 
+def chosen_now(n: int, g: int) -> list:
+    """The window columns (of n) whose candidate set is chosen at this arrival: the newest, and
+    the one g queries older (its lines complete) where g > 0."""
+    return sorted({n - 1} | ({n - 1 - g} if 0 < g <= n - 1 else set()))
+
+
 def fill_answer(col: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """The dense answer of a column: candidates' values, the lowest of them elsewhere."""
     out = np.array(col, dtype=np.float64)
@@ -123,7 +130,7 @@ class OnlineCandidateReference(OnlineReference):
         for c in range(n):                          # non-candidates hold S_hat (current units)
             m = self.masks[c]
             self.P[c] = np.where(m, self.P[c], S_hat[c])
-        for c in range(max(0, n - 1 - self.g), n):  # columns whose set is still chosen
+        for c in chosen_now(n, self.g):             # columns whose set is chosen now
             rows = select(S_hat, c, self.Kc, self.dcol, self.drow)
             m = np.zeros(M, dtype=bool)
             m[rows] = True
