@@ -7,7 +7,7 @@
 --large: X_db M x 256 route-like descriptors (bench_descriptors.make_descriptors), lag 5: per
 query latency (median / p95 / p99 after the first ``skip`` queries), process CPU per query, RSS
 at three points of the stream, for the dense online window (OpenCL, the device of PRCL_DEVICE)
-and the candidate mode (host numpy + BLAS; it uses no OpenCL device, so its rows do not depend
+and the candidate mode (host numpy; it uses no OpenCL device, so its rows do not depend
 on PRCL_DEVICE). SPEC 1's normalisation of D needs min / max of X_db X_db^T (O(M^2 d), ~100 s
 at 100k on the loaded 2-core machine): both modes compute it in their constructor; here it is
 computed once and cached in a file (GRAM_CACHE) so that the rows share it; the constructor
@@ -70,6 +70,40 @@ def cached_gram_range():
     _desc.gram_range = gram_range
 
 
+def stage_times(on, x, repeats=5) -> dict:
+    """Best-of-repeats ms of the candidate mode's stages on its current window: the GEMVs of a
+    new descriptor (s = X x, `mul`: X^T s^2), one SeqConv column over M rows with its two top-K,
+    the column's frozen sums (G x and the candidates' rows), one arrival's sweep structures and
+    one sweep."""
+    from prcl.online.candidates import seqconv_fast, top_k_fast
+    c = on._cand
+    n = len(c.P)
+    xn = (x / np.linalg.norm(x)).astype(np.float32)
+
+    def best(f):
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            f()
+            ts.append(time.perf_counter() - t)
+        return min(ts) * 1e3
+
+    def sel():
+        v = seqconv_fast(c.shat, n - 1, c.dcol, c.drow)
+        top_k_fast(v, c.Kc)
+        top_k_fast(c.shat[n - 1], c.Kc)
+
+    def terms():
+        c.cols[n - 1] = None
+        c.cache[n - 1] = None
+        c._column_terms(n - 1)
+    act = list(range(n - min(c.A, n), n))
+    st = c._prepare(c._Q(), act)
+    return {"gemv": best(lambda: c.side.similarities(xn)), "select": best(sel),
+            "terms": best(terms), "prepare": best(lambda: c._prepare(c._Q(), act)),
+            "sweep": best(lambda: c._fast_sweep(st)), "sweeps": c.K}
+
+
 def run_stream(Xdb, Xq, skip, **kw):
     t0 = time.perf_counter()
     on = prcl.Online(X_db=Xdb, lag=5, **kw)
@@ -84,8 +118,9 @@ def run_stream(Xdb, Xq, skip, **kw):
     cpu = cpu_seconds() - c0
     lat = np.asarray(on.latency[skip:]) * 1e3
     dev = on.device
+    stages = stage_times(on, Xq[-1]) if on.candidates is not None else {}
     on.close()
-    return setup, lat, cpu / N * 1e3, marks, dev
+    return setup, lat, cpu / N * 1e3, marks, dev, stages
 
 
 def one(M, n, d, m, label, k):
@@ -98,9 +133,10 @@ def one(M, n, d, m, label, k):
     Xdb, Xq, _ = make_descriptors(M, n, d)
     kw = dict(candidates=k) if label == "cand" else (dict(warmup=0) if m == "min" else {})
     skip = 5 if label == "dense" else 25              # after min's 22-query warm-up
-    setup, lat, cpu, marks, dev = run_stream(Xdb, Xq, skip, method=m, **kw)
+    setup, lat, cpu, marks, dev, stages = run_stream(Xdb, Xq, skip, method=m, **kw)
     print("RESULT " + json.dumps({"setup": setup, "lat": lat.tolist(), "cpu": cpu,
-                                  "marks": marks, "dev": dev, "load": load()}), flush=True)
+                                  "marks": marks, "dev": dev, "load": load(),
+                                  "stages": stages}), flush=True)
 
 
 def large(M=100000, N=300, N_dense=80, d=256, K=(25,), methods=("mul", "min")):
@@ -108,7 +144,7 @@ def large(M=100000, N=300, N_dense=80, d=256, K=(25,), methods=("mul", "min")):
     import subprocess
     print(f"## X_db mode on a large map: M = {M}, d = {d}, lag 5, route-like descriptors\n")
     print(machine(), "|", load(), "| PRCL_DEVICE =", os.environ.get("PRCL_DEVICE", "(default)"), "\n")
-    rows = []
+    rows, stage_rows = [], []
     for m in methods:
         confs = [(f"candidates K={k}", "cand", k, N) for k in K]
         confs.append(("dense window" + (" (warmup=0)" if m == "min" else ""), "dense", 0, N_dense))
@@ -130,7 +166,17 @@ def large(M=100000, N=300, N_dense=80, d=256, K=(25,), methods=("mul", "min")):
                          " / ".join(f"{v:.0f}" for v in marks), f"{marks[-1] - marks[0]:+.1f}",
                          res["load"]])
             print("  ", " | ".join(rows[-1]), flush=True)
+            st = res.get("stages") or {}
+            if st:
+                stage_rows.append([m, title] + [f"{st[k]:.1f}" for k in
+                                                ("gemv", "select", "terms", "prepare", "sweep")]
+                                  + [f"{st['sweeps']}"])
+                print("  ", " | ".join(stage_rows[-1]), flush=True)
     print()
+    if stage_rows:
+        table(["method", "mode", "GEMVs (s = X x, mul: X^T s^2) ms", "SeqConv column + top-K",
+               "column sums (G x, candidate rows)", "sweep structures", "one sweep", "sweeps"],
+              stage_rows)
     table(["method", "mode", "device", "queries", "constructor s (gram range cached)",
            "median ms", "p95", "p99", "p99 / median", "CPU ms / query",
            "RSS MB (skip+10 / N/2 / N)", "RSS growth MB", "load"], rows)

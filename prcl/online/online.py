@@ -152,7 +152,7 @@ class Online:
     q_count=1000: CANDIDATE_DEFAULTS) (prcl/online/candidates.py; the rule and its float64
     reference: prcl/reference/online_candidates.py). The answer is then the dense column with
     the non-candidates at the column's lowest candidate value, and ``answer_rows`` holds the
-    candidate rows of the answers last returned. It runs on the host (numpy + BLAS: no OpenCL
+    candidate rows of the answers last returned. It runs on the host (numpy: no OpenCL
     device is used; ``device`` names it), with S_db, X_db or neither.
     """
 
@@ -231,7 +231,7 @@ class Online:
             if self.M is not None:
                 self._cand = CandidateWindow(self.params, self.plan, self.candidates, self.M,
                                              D=Dn, X=X)
-            self.device = f"host (numpy + BLAS), candidates K = {self.candidates}"
+            self.device = f"host (numpy), candidates K = {self.candidates}"
             return
         self.handle = get_handle(device)
         self.device = self.handle.description
