@@ -139,15 +139,18 @@ def one(M, n, d, m, label, k):
                                   "stages": stages}), flush=True)
 
 
-def large(M=100000, N=300, N_dense=80, d=256, K=(25,), methods=("mul", "min")):
+def large(M=100000, N=300, N_dense=80, d=256, K=(25,), methods=("mul", "min"),
+          modes=("cand", "dense")):
     import os
     import subprocess
     print(f"## X_db mode on a large map: M = {M}, d = {d}, lag 5, route-like descriptors\n")
     print(machine(), "|", load(), "| PRCL_DEVICE =", os.environ.get("PRCL_DEVICE", "(default)"), "\n")
     rows, stage_rows = [], []
     for m in methods:
-        confs = [(f"candidates K={k}", "cand", k, N) for k in K]
-        confs.append(("dense window" + (" (warmup=0)" if m == "min" else ""), "dense", 0, N_dense))
+        confs = [(f"candidates K={k}", "cand", k, N) for k in K] if "cand" in modes else []
+        if "dense" in modes:
+            confs.append(("dense window" + (" (warmup=0)" if m == "min" else ""), "dense", 0,
+                          N_dense))
         for title, label, k, n in confs:
             r = subprocess.run([sys.executable, __file__, "--one", str(M), str(n), str(d), m, label,
                                 str(k)], capture_output=True, text=True)
@@ -249,6 +252,7 @@ def main(argv=None):
     a.add_argument("--N-dense", type=int, default=80)
     a.add_argument("--K", type=int, nargs="+", default=[25])
     a.add_argument("--methods", nargs="+", default=["mul", "min"])
+    a.add_argument("--modes", nargs="+", default=["cand", "dense"], choices=["cand", "dense"])
     a.add_argument("--one", nargs=6, help=argparse.SUPPRESS)
     args = a.parse_args(argv)
     if args.one:
@@ -256,7 +260,8 @@ def main(argv=None):
         one(int(M), int(n), int(d), m, label, int(k))
         return
     if args.large:
-        large(args.M, args.N, args.N_dense, K=tuple(args.K), methods=tuple(args.methods))
+        large(args.M, args.N, args.N_dense, K=tuple(args.K), methods=tuple(args.methods),
+              modes=tuple(args.modes))
     if args.ap:
         quality(tuple(args.methods), K=tuple(args.K))
     if not (args.large or args.ap):
