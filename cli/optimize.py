@@ -10,6 +10,7 @@ import scipy.sparse
 import prcl
 from prcl import io, pairs
 from prcl.errors import InputError
+from prcl.icm.indexed import add_seqconv_candidates
 
 from . import options
 
@@ -113,6 +114,20 @@ def save_sparse(path, result, facts) -> None:
     io.write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
+def index_candidates(inputs, K, index, params, device):
+    """--index: prcl.ann's lists and ranges, with SeqConv's K best rows of the pool (seq)."""
+    timings = {}
+    lists = prcl.ann.candidate_lists(inputs["X_db"], inputs["X_q"], K, index=index,
+                                     timings=timings)
+    if params.seq:
+        lists = add_seqconv_candidates(inputs["X_db"], inputs["X_q"], lists, K, L=params.L,
+                                       causal=params.causal, device=device)
+    options.info(f"candidates from the {index} index: {lists.N} x {lists.K} rows, S in "
+                 f"[{lists.s_range[0]:.4g}, {lists.s_range[1]:.4g}] "
+                 f"({sum(timings.values()):.1f} s)")
+    return lists
+
+
 @click.command(short_help="Optimise a similarity matrix with ICM.")
 @options.problem_opts()
 @options.output_opt()
@@ -123,10 +138,17 @@ def save_sparse(path, result, facts) -> None:
                    "SeqConv(S) are optimised, the others stay fixed; no M x N buffer. OUT must be "
                    ".npz: a scipy sparse matrix (scipy.sparse.load_npz) of the candidates' values "
                    "(prcl eval reads it). --pairs / --matches rank each query's candidates only.")
+@click.option("--index", "index", type=click.Choice(["exact", "ivf", "hnsw", "auto"]), default=None,
+              help="With --candidates and descriptors: take each query's K candidates from a "
+                   "nearest-neighbour index (prcl.ann: exact = blocked GEMM; ivf / hnsw = faiss, "
+                   "pip install 'prcl[ann]'; auto = exact up to 4e9 pairs) together with the "
+                   "normalisation ranges it finds, add SeqConv's K best rows from the pool its "
+                   "lists span (with seq), and run the pass-free path: no M x N pass (10^6 images). "
+                   "An approximate index may miss neighbours and narrow the ranges.")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
-def optimize(problem, output, params, retrieval, candidates, device):
+def optimize(problem, output, params, retrieval, candidates, index, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -145,13 +167,24 @@ def optimize(problem, output, params, retrieval, candidates, device):
     if candidates is not None:
         if not str(output).lower().endswith(".npz"):
             raise click.UsageError("--candidates writes a scipy sparse matrix: OUT must be .npz")
+    if index is not None and candidates is None:
+        raise click.UsageError("--index picks the candidates of candidate ICM: give --candidates K")
     handle = options.resolve_device(device)
     descriptors = problem.descriptors
+    if index is not None and not descriptors:
+        raise click.UsageError("--index searches descriptors: give --db-desc / --q-desc (with a "
+                               "similarity matrix, --candidates K alone finds the candidates exactly)")
     spec, problem = problem, problem.load()
     if retrieval.wanted:
         db_names, q_names, GThard = retrieval.prepare(problem, spec)
     call = prcl.optimize_descriptors if descriptors else prcl.optimize
     extra = {} if candidates is None else {"candidates": candidates}
+    if index is not None:
+        try:
+            extra["candidates"] = index_candidates(problem.inputs, candidates, index, params,
+                                                   handle.device)
+        except InputError as e:
+            raise options.data_error(e, problem.files) from None
     run = lambda progress: call(**problem.inputs, params=params, device=handle.device,  # noqa: E731
                                 progress=progress, **extra)
     files, sources = problem.files, problem.sources
