@@ -3,7 +3,8 @@
 online.py: the public Online object, online_replay, OnlineResult, latency_stats; window.py: the
 device state of the window (kernels/window.cl); dense_side.py / descriptor_side.py: the
 database factors from S_db / X_db; ranges.py: the normalisation ranges; kernels.py: keyword
-launches and buffers. The Plan (make_plan) lives in prcl.params beside Params."""
+launches and buffers; candidates.py: ``Online(..., candidates=K)``, SPEC 9 per arriving query
+(host numpy; its float64 reference prcl/reference/online_candidates.py). The Plan (make_plan) lives in prcl.params beside Params."""
 from ..params import Plan, make_plan
 from .online import Online, OnlineResult, latency_stats, online_replay
 

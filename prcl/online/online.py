@@ -67,6 +67,12 @@ per-column sort (host, on the mapped keys) and a scan (kernels/lowrank.cl); s an
 descriptor are dot products on the device (X_db and a ring of the window's query descriptors).
 ``enhance="contrast"`` (SPEC 7, column-local) runs kernels/contrast.cl's z-score kernel on
 each new column, normalised with the fixed range of the z-score bound.
+
+``candidates=K`` (SPEC 9 per arriving query; prcl/online/candidates.py, the rule in
+prcl/reference/online_candidates.py): the same protocol with only each window column's
+top-K rows of S_hat and of its online SeqConv(S_hat) as variables, every other node at S_hat;
+per arrival O(M d) (s = X_db x; `mul`: X_db^T s^2) + O(55 M) (one or two SeqConv columns) +
+small work on the candidates, on the host (numpy), no OpenCL device.
 """
 from __future__ import annotations
 
