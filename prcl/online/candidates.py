@@ -114,6 +114,9 @@ class _XSide:
 
     def __init__(self, X, params):
         self.side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+        # the low-rank panels of the dense modes (M x (d + 1), float32 and 2 x float64: ~500 MB
+        # at 100k x 256) are not used here
+        self.side.Xa = self.side.Lb = self.side.Le = None
         self.X32 = np.ascontiguousarray(X, dtype=np.float32)
         X64 = self.X32.astype(np.float64)
         self.G = X64.T @ X64
