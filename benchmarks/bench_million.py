@@ -64,6 +64,8 @@ def child(args):
     X_db, X_q, (db, q) = make_descriptors(M, N, d, seed=args.seed)
     t_gen = time.perf_counter() - t
     rate0 = sgemm_rate()
+    print(f"  [{args.size} {args.method}] descriptors in {t_gen:.0f} s; lists ...", file=sys.stderr,
+          flush=True)
     cl, ann_t, cached = lists_for(args, X_db, X_q)
     cl_ann = cl
     if args.seqconv:
@@ -75,8 +77,13 @@ def child(args):
     kw = dict(method=args.method, max_iter=args.max_iter)
     trace = []
     cpu0, t0 = cpu_seconds(), time.perf_counter()
-    r = prcl.optimize_descriptors(X_db, X_q, candidates=cl,
-                                  progress=lambda i, delta, w: trace.append(delta), **kw)
+    def progress(i, delta, w):
+        trace.append(delta)
+        if i % 10 == 0:              # to the terminal (the parent passes stderr through)
+            print(f"  [{args.size} {args.method}] iteration {i}, delta {delta:.3g}, "
+                  f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+
+    r = prcl.optimize_descriptors(X_db, X_q, candidates=cl, progress=progress, **kw)
     wall, cpu = time.perf_counter() - t0, cpu_seconds() - cpu0
     rate1 = sgemm_rate()
     out = dict(size=M, d=d, method=args.method, K=args.K, index=args.index, seqconv=args.seqconv,
@@ -206,10 +213,10 @@ def main():
             if args.seqconv:
                 cmd.append("--seqconv")
             before = load()
-            p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+            p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=dict(os.environ))
             line = next((ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")), None)
             if p.returncode != 0 or line is None:
-                print(f"\n## {size:,} {method}: failed (exit {p.returncode})\n{p.stderr[-2000:]}")
+                print(f"\n## {size:,} {method}: failed (exit {p.returncode}; its stderr above)")
                 continue
             report(json.loads(line[len("RESULT "):]), args.gpu_tflops * 1e12, args.gpu_tbs * 1e12,
                    args.gpu_gib * 2**30)
