@@ -10,6 +10,7 @@ import numpy as np
 import prcl
 from prcl import io
 from prcl.errors import InputError
+from prcl.online.online import CANDIDATE_DEFAULTS
 
 from . import online_graph, options
 from .eval import evaluate as evaluate_matrix, table
@@ -63,15 +64,18 @@ RUN_OPTIONS = [
                  help="Sweep budget of a warm-up arrival (restarts after a divergence backoff)."),
     click.option("--tol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True, metavar="X",
                  help="An arrival stops when max |S - P| < tol."),
-    click.option("--centred", is_flag=True,
-                 help="Centred sequence lines once L // 2 later queries are in (default: trailing)."),
+    click.option("--centred/--causal", "centred", default=None,
+                 help="Centred sequence lines once L // 2 later queries are in, or trailing ones "
+                      "(default: trailing; with --candidates and --method mul: centred, "
+                      "prcl.online.CANDIDATE_DEFAULTS)."),
     click.option("--enhance", type=click.Choice(["contrast"]), default=None,
                  help="ICM on SeqSLAM's local contrast enhancement of each query column (SPEC 7)."),
 ]
 
 
 def _factors(centred, **values) -> dict:
-    return options.factor_values(causal=not centred, **values)
+    # causal None: not given (the mode's default, decided in online())
+    return options.factor_values(causal=None if centred is None else not centred, **values)
 
 
 def _plan(warmup, **values) -> dict:
@@ -93,10 +97,17 @@ def _plan(warmup, **values) -> dict:
               help="Ground truth for --eval (default: GThard / GTsoft of an .npz/.mat INPUT): as "
                    "prcl eval --gt reads it (prcl gt's .npz, dense or sparse; .npz/.mat with "
                    "GThard; .npy/.csv).")
+@click.option("--candidates", type=click.IntRange(min=1), default=None, metavar="K",
+              help="Candidate ICM (SPEC 9) per arriving query: only each window column's K best "
+                   "rows by S_hat and by its online SeqConv are optimised, every other node stays "
+                   "at S_hat (prcl.Online(candidates=K): one or two passes over the database per "
+                   "query, on the host). OUT's columns hold the non-candidates at the column's "
+                   "lowest candidate value; --eval scores the candidates only (SPEC 9) beside "
+                   "batch candidate ICM.")
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
-def online(problem, output, factors, plan, graph, evaluate, gt, device):
+def online(problem, output, factors, plan, graph, evaluate, gt, candidates, device):
     """Replay the recorded run INPUT (rows = database, columns = queries) query by query
     through online ICM (SPEC 8): query t sees only queries 0..t, the answer for query j is
     given at the arrival of query j + lag and never changes. Writes the online matrix (the
@@ -138,17 +149,25 @@ def online(problem, output, factors, plan, graph, evaluate, gt, device):
             raise InputError(f"the ground truth {gt_file} is {GThard.shape[0]} x {GThard.shape[1]} "
                              f"but the run is {M} x {N} (database x queries){hint}")
     if graph_search:
+        if candidates is not None:
+            raise click.UsageError(f"--candidates is online ICM's (SPEC 9); --method "
+                                   f"{factors['method']} answers one match per query")
         return online_graph.run(problem, input_file, output, factors["method"], graph, GThard,
                                 GTsoft, handle, files)
 
     params = {k: v for k, v in factors.items() if k != "causal"}
-    plan = dict(plan, causal=factors["causal"])
+    causal = factors["causal"]
+    if causal is None:              # not given: trailing lines, or the candidate mode's default
+        causal = (CANDIDATE_DEFAULTS[params["method"]].get("causal", True)
+                  if candidates is not None else True)
+    plan = dict(plan, causal=causal)
 
     live = LiveLine(problem.shape[1] or 0)
     try:
         with options.reported_warnings(files):
+            extra = {} if candidates is None else {"candidates": candidates}
             result = prcl.online_replay(**problem.inputs, device=handle.device, progress=live,
-                                        **params, **plan)
+                                        **params, **plan, **extra)
     except InputError as e:
         raise options.data_error(e, files) from None
     finally:
@@ -158,9 +177,12 @@ def online(problem, output, factors, plan, graph, evaluate, gt, device):
     facts = options.result_facts(result, problem.sources)
     facts.update({f"latency_{k}": v for k, v in stats.items()})
     facts["queries"] = int(result.S.shape[1])
+    if candidates is not None:
+        facts.update(candidates=int(candidates), nnz=int(result.to_sparse().nnz))
     io.save_matrix(output, result.S, facts)
     M, N = result.S.shape
-    options.info(f"{output}: {M} x {N} online matrix (lag {result.params['lag']}), "
+    stored = "" if candidates is None else f" ({facts['nnz']} candidates, K = {candidates})"
+    options.info(f"{output}: {M} x {N} online matrix (lag {result.params['lag']}){stored}, "
                  f"latency median {stats['median'] * 1e3:.2f} ms, p95 {stats['p95'] * 1e3:.2f}, "
                  f"p99 {stats['p99'] * 1e3:.2f}, max {stats['max'] * 1e3:.2f} ms"
                  + ("" if math.isnan(stats["warmup_max"]) else
@@ -168,10 +190,10 @@ def online(problem, output, factors, plan, graph, evaluate, gt, device):
                  f"w_seq {result.w_seq:g}, {result.backoffs} backoff"
                  f"{'s' if result.backoffs != 1 else ''}, on {result.device}")
     if evaluate:
-        _evaluate(result, problem, params, GThard, GTsoft, handle, files)
+        _evaluate(result, problem, params, GThard, GTsoft, handle, files, candidates)
 
 
-def _evaluate(result, problem, params, GThard, GTsoft, handle, files):
+def _evaluate(result, problem, params, GThard, GTsoft, handle, files, candidates=None):
     """Online AP beside batch ICM (centred, causal; the same factors and enhancement) and the
     raw S (cli/eval.py's table)."""
     # batch ICM with its own iteration budget (the online --max-iter is the warm-up's)
@@ -185,8 +207,15 @@ def _evaluate(result, problem, params, GThard, GTsoft, handle, files):
             for causal, name in ((False, "centred"), (True, "causal")):
                 batch = call(**problem.inputs, device=handle.device, causal=causal, **params)
                 rows.append({"name": f"batch ICM ({name})", **evaluate_matrix(batch.S, GThard, GTsoft)})
-        rows.append({"name": f"online ICM (lag {result.params['lag']})",
-                     **evaluate_matrix(result.S, GThard, GTsoft)})
+            if candidates is not None:
+                batch = call(**problem.inputs, device=handle.device, causal=False,
+                             candidates=candidates, **params)
+                rows.append({"name": f"batch candidate ICM (centred, K = {candidates})",
+                             **evaluate_matrix(batch, GThard, GTsoft)})
+        online_S = result.S if candidates is None else result.to_sparse()
+        rows.append({"name": f"online {'candidate ' if candidates is not None else ''}ICM "
+                             f"(lag {result.params['lag']})",
+                     **evaluate_matrix(online_S, GThard, GTsoft)})
     except InputError as e:
         raise options.data_error(e, files) from None
     click.echo(table(rows))
