@@ -265,3 +265,49 @@ def test_seqconv_candidates_from_exact_lists(cl_handle, causal):
     assert candidate_recall(cl, passed) < 0.99
     assert candidate_recall(both, passed) == 1.0
     assert int((both.rows >= 0).sum()) == passed.nnz
+
+
+@pytest.mark.parametrize("n,m,d", [(37, 29, 5), (70, 13, 24)])
+def test_direct_moment_equals_the_sums_and_the_tensor(n, m, d):
+    rng = np.random.default_rng(n)
+    X = rng.standard_normal((n, d)).astype(np.float32)
+    Y = rng.standard_normal((m, d)).astype(np.float32)
+    lo = -0.37
+    T = X.astype(np.float64) @ Y.astype(np.float64).T - lo          # n x m
+    want = (T * T).T @ np.hstack([X.astype(np.float64), np.ones((n, 1))])
+    out, last = np.zeros((m, d + 3), dtype=np.float32), np.empty(m)
+    old = indexed.DIRECT_ROW_CHUNK
+    try:
+        indexed.DIRECT_ROW_CHUNK = 8                                  # several row chunks
+        indexed.direct_moment(X, Y, lo, out, last)
+    finally:
+        indexed.DIRECT_ROW_CHUNK = old
+    np.testing.assert_allclose(out[:, :d], want[:, :d], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(last, want[:, d], rtol=1e-5)
+    assert not out[:, d:].any()
+    out2, last2 = np.zeros_like(out), np.empty(m)
+    indexed.contract(indexed.third_moment(X, 1.0), Y, -lo, out=out2, last=last2)
+    np.testing.assert_allclose(out2[:, :d], out[:, :d], rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("direct", [True, False])
+@pytest.mark.parametrize("seq", [True, False])
+def test_mul_both_moment_routes_equal_the_pass_path(cl_handle, monkeypatch, direct, seq):
+    M, N, d = 53, 41, 19
+    X_db, X_q = descriptors(M, N, d, seed=5)
+    lists = some_lists(M, N, 6, seed=2)
+    kw = dict(method="mul", max_iter=25, seq=seq)
+    calls = []
+    monkeypatch.setattr(indexed, "use_direct", lambda *a: calls.append(a) or direct)
+    got = prcl.optimize_descriptors(X_db, X_q, candidates=CandidateLists(lists, *exact_ranges(X_db, X_q)), **kw)
+    assert calls and any(("direct sums" in k) == direct for k in got.timings if "mul:" in k)
+    compare(got, prcl.optimize_descriptors(X_db, X_q, candidates=lists, **kw), "mul")
+
+
+def test_use_direct_picks_the_cheaper_and_fitting_route():
+    assert indexed.use_direct(500, 400, 256)                 # M N d << d^3 (M + N)
+    assert not indexed.use_direct(10 ** 6, 10 ** 6, 256)     # 10^6: the tensor
+    assert indexed.use_direct(10 ** 6, 10 ** 6, 2048)        # the tensor would be 34 GB
+    with pytest.raises(InputError, match="moment must be one of"):
+        indexed.build_indexed(None, np.zeros((3, 2), np.float32), np.zeros((3, 2), np.float32),
+                              np.zeros((3, 1), np.int64), (None, None, None), Params(), moment="x")

@@ -170,6 +170,50 @@ def third_moment_flops(n_side: int, n_other: int, d: int) -> int:
     return 2 * e * (e * (e + 1) // 2) * (n_side + n_other)
 
 
+#: The third-moment route's float64 tensor may take at most this many bytes; above it (large d:
+#: e(e+1)/2 x e doubles, 34 GB at d = 2048) or where the direct sums cost fewer flops, `mul`'s
+#: exclusion sums are formed directly (direct_moment).
+T3_BYTES = 1 << 30
+#: Floats per block of direct_moment's GEMM blocks.
+DIRECT_BLOCK_FLOATS = 1 << 24
+#: Rows of X per float32 GEMM of direct_moment (each added in float64).
+DIRECT_ROW_CHUNK = 1 << 14
+
+
+def direct_moment_flops(n_side: int, n_other: int, d: int) -> int:
+    """GEMM flops of direct_moment (T blocks and the squared blocks against [X, 1])."""
+    return 2 * n_side * n_other * d + 2 * n_side * n_other * (d + 1)
+
+
+def use_direct(n_side: int, n_other: int, d: int) -> bool:
+    """The direct sums where the tensor would not fit T3_BYTES or costs more flops."""
+    e = d + 1
+    return (8 * e * (e * (e + 1) // 2) > T3_BYTES
+            or direct_moment_flops(n_side, n_other, d) < third_moment_flops(n_side, n_other, d))
+
+
+def direct_moment(X: np.ndarray, Y: np.ndarray, lo: float, out: np.ndarray, last: np.ndarray):
+    """What contract(third_moment(X, 1.0), Y, -lo, out=out, last=last) gives, summed directly
+    in O(n_side n_other d): out[j, :d] = sum_k x_k (x_k . y_j - lo)^2 and last[j] = sum_k
+    (x_k . y_j - lo)^2, float32 GEMM blocks over Y's rows and X's row chunks, added in float64."""
+    n, d = X.shape
+    m = Y.shape[0]
+    X1 = np.hstack([X, np.ones((n, 1), dtype=np.float32)])
+    step = max(1, min(m, DIRECT_BLOCK_FLOATS // max(1, min(n, DIRECT_ROW_CHUNK))))
+    for j0 in range(0, m, step):
+        j1 = min(m, j0 + step)
+        acc = np.zeros((j1 - j0, d + 1))
+        for r0 in range(0, n, DIRECT_ROW_CHUNK):
+            r1 = min(n, r0 + DIRECT_ROW_CHUNK)
+            T = X[r0:r1] @ Y[j0:j1].T
+            T -= np.float32(lo)
+            np.square(T, out=T)
+            acc += T.T @ X1[r0:r1]
+        out[j0:j1, :d] = acc[:, :d]
+        last[j0:j1] = acc[:, d]
+    return out
+
+
 # ------------------------------------------------------------------------------ the problem
 
 
@@ -355,12 +399,19 @@ def _lowrank_side(side: SideData, Xp, d, gself, lo, s, sides="auto"):
         np.cumsum(n * n, out=side.wptr[1:])
 
 
+MOMENTS = ("auto", "tensor", "direct")
+
+
 def build_indexed(handle, A, B, lists: np.ndarray, ranges, params: Params, sides="auto",
-                  precision="float32") -> Problem:
+                  precision="float32", moment="auto") -> Problem:
     """The Problem from row-normalised float32 descriptors A (M x d), B (N x d), checked N x K'
     lists and ranges = (s_range, db_range, q_range) (raw similarities; s_range None: one
     blocked GEMM pass finds it). precision: of the third-moment contractions ("float64" for
-    tests of the float32 error)."""
+    tests of the float32 error). moment: how `mul`'s exclusion sums over the frozen nodes are
+    formed: "tensor" (third moments, O(d^3 (M + N))), "direct" (GEMM blocks, O(M N d)), "auto"
+    (use_direct: the direct sums where the tensor exceeds T3_BYTES or costs more)."""
+    if moment not in MOMENTS:
+        raise InputError(f"moment must be one of {', '.join(MOMENTS)}, got {moment!r}")
     M, d = A.shape
     N = B.shape[0]
     timings = {}
@@ -427,13 +478,18 @@ def build_indexed(handle, A, B, lists: np.ndarray, ranges, params: Params, sides
                 del F, dv
                 t = _tick(timings, f"loop sums, {name} side", t)
             if sq_on:
-                T3w = third_moment(X, 1.0)
-                t = _tick(timings, f"mul: third moment, {name} side", t)
-                dt = np.float64 if precision == "float64" else np.float32
                 V2 = np.zeros((Y.shape[0], Ap.shape[1]), dtype=np.float32)
                 c2raw = np.empty(Y.shape[0])
-                contract(T3w, Y, -lo, out=V2, dtype=dt, last=c2raw)
-                t = _tick(timings, f"mul: contraction, {name} side", t)
+                if moment == "direct" or (moment == "auto" and use_direct(X.shape[0], Y.shape[0], d)):
+                    direct_moment(X, Y, lo, V2, c2raw)
+                    t = _tick(timings, f"mul: direct sums, {name} side", t)
+                else:
+                    T3w = third_moment(X, 1.0)
+                    t = _tick(timings, f"mul: third moment, {name} side", t)
+                    dt = np.float64 if precision == "float64" else np.float32
+                    contract(T3w, Y, -lo, out=V2, dtype=dt, last=c2raw)
+                    del T3w
+                    t = _tick(timings, f"mul: contraction, {name} side", t)
                 dv2 = dev.dots(by_col, V2)
                 del V2
                 c2 = sc * sc * c2raw[seg]
