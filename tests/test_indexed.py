@@ -12,7 +12,7 @@ import pytest
 import prcl
 from prcl.ann import CandidateLists, _normalized
 from prcl.errors import InputError
-from prcl.icm import indexed
+from prcl.icm import indexed, moments
 from prcl.params import Params
 from prcl.reference.candidates import CandidateReferenceStepper, lists_mask
 from prcl.icm.loop import run_icm
@@ -167,27 +167,27 @@ def test_third_moment_and_contraction(n, d, col):
     X = rng.standard_normal((n, d)).astype(np.float32)
     Y = rng.standard_normal((23, d)).astype(np.float32)
     lo = -0.37
-    T3w = indexed.third_moment(X, col, chunk=16)
+    T3w = moments.third_moment(X, col, chunk=16)
     x1 = X.astype(np.float64) if col is None else np.hstack([X, np.full((n, 1), col)]).astype(np.float64)
     y1 = Y.astype(np.float64) if col is None else np.hstack([Y, np.full((23, 1), -lo)])
     direct = ((x1 @ y1.T) ** 2).T @ x1                    # sum_k x'_k (x'_k . y'_j)^2
     for dtype, tol in ((np.float64, 1e-6), (np.float32, 1e-5)):
-        got = indexed.contract(T3w, Y, None if col is None else -lo, chunk=5, dtype=dtype)
+        got = moments.contract(T3w, Y, None if col is None else -lo, chunk=5, dtype=dtype)
         scale = (np.abs(x1).T @ ((np.abs(x1) @ np.abs(y1).T) ** 2)).T   # sum of |terms|
         assert np.all(np.abs(got - direct) <= tol * scale + 1e-12)
-    np.testing.assert_allclose(T3w, indexed.third_moment_dense(X, col), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(T3w, moments.third_moment_dense(X, col), rtol=1e-5, atol=1e-5)
     # last=: the final column apart
     last = np.empty(23)
     out = np.zeros((23, 40), dtype=np.float32)
     e = x1.shape[1]
-    indexed.contract(T3w, Y, None if col is None else -lo, out=out, last=last)
+    moments.contract(T3w, Y, None if col is None else -lo, out=out, last=last)
     np.testing.assert_allclose(last, direct[:, -1], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(out[:, :e - 1], direct[:, :-1], rtol=1e-4, atol=1e-4)
 
 
 def test_khatri_rao_rows():
     Y = np.arange(12, dtype=np.float64).reshape(3, 4) - 5
-    K = indexed.khatri_rao(Y)
+    K = moments.khatri_rao(Y)
     iu = np.triu_indices(4)
     np.testing.assert_array_equal(K, Y[:, iu[0]] * Y[:, iu[1]])
 
@@ -286,7 +286,7 @@ def test_direct_moment_equals_the_sums_and_the_tensor(n, m, d):
     np.testing.assert_allclose(last, want[:, d], rtol=1e-5)
     assert not out[:, d:].any()
     out2, last2 = np.zeros_like(out), np.empty(m)
-    indexed.contract(indexed.third_moment(X, 1.0), Y, -lo, out=out2, last=last2)
+    moments.contract(moments.third_moment(X, 1.0), Y, -lo, out=out2, last=last2)
     np.testing.assert_allclose(out2[:, :d], out[:, :d], rtol=1e-4, atol=1e-3)
 
 
