@@ -349,3 +349,30 @@ def test_query_side_in_parts(cl_handle, monkeypatch, method, db):
     dev = cand.run_problem(cl_handle, prob, params)
     ref = prcl.optimize_descriptors(Xd, Xq, params, backend="numpy", candidates=lists)
     compare(dev, ref, method)
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+@pytest.mark.parametrize("M,N,d,K", [(37, 53, 12, 3), (61, 43, 20, 60), (2, 5, 3, 4)])
+def test_mul_exclusion_from_the_third_moments(cl_handle, M, N, d, K, mode):
+    """moment="tensor" (prcl.icm.moments, chosen where cheaper: 100k) gives the reference's
+    result, as the pass's accumulations do; only the exclusion constants differ between them."""
+    Xd, Xq = descriptors(M, N, d, seed=M + 2 * d)
+    params = Params(method="mul", max_iter=3, tol=0, **MODES[mode])
+    kind, value = resolve_candidates(K, M, N)
+    probs = {m: cand.build_descriptors(cl_handle, unit(Xd), unit(Xq), kind, value, params,
+                                       block=8, moment=m) for m in ("tensor", "accumulate")}
+    assert "pass: third moments" in probs["tensor"].timings
+    assert "pass: third moments" not in probs["accumulate"].timings
+    np.testing.assert_allclose(probs["tensor"].dbase, probs["accumulate"].dbase, rtol=2e-5, atol=2e-5)
+    np.testing.assert_array_equal(probs["tensor"].nbase, probs["accumulate"].nbase)
+    ref = prcl.optimize_descriptors(Xd, Xq, params, backend="numpy", candidates=K)
+    compare(cand.run_problem(cl_handle, probs["tensor"], params), ref, "mul")
+
+
+def test_moment_route_choice():
+    assert cand.tensor_cheaper(100_000, 100_000, 256)      # 2 e^3 (M + N) < 4 M N e
+    assert not cand.tensor_cheaper(27_600, 27_600, 256)
+    assert not cand.tensor_cheaper(10 ** 6, 10 ** 6, 4096)
+    with pytest.raises(InputError, match="moment must be one of"):
+        cand.build_descriptors(None, unit(np.ones((3, 2))), unit(np.ones((3, 2))), "k", 1,
+                               Params(), moment="x")

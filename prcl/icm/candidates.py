@@ -62,6 +62,7 @@ from ..seqlines import line_offsets
 from ..validate import (AsymmetryWarning, as_matrix, check_backend, check_inputs,
                         l2_normalize_rows, min_max_finite, normalization, warn_if_asymmetric)
 from .loop import run_icm
+from .moments import contract, third_moment, third_moment_flops
 
 KERNEL_FILE = "candidates.cl"
 
@@ -820,8 +821,19 @@ def gram_range(handle, X: np.ndarray):
 SIDE_KINDS = ("auto", "pairs", "lowrank")
 
 
+#: build_descriptors(moment=): how `mul`'s exclusion sums over the frozen nodes are formed
+#: ("accumulate": GEMMs on each block's (T - c0)^2, 4 M N d flops; "tensor": the third-moment
+#: tensor of the descriptors, prcl.icm.moments, 2 e^3 (M + N) per side; "auto": the cheaper)
+MOMENT_KINDS = ("auto", "accumulate", "tensor")
+
+
+def tensor_cheaper(M: int, N: int, d: int) -> bool:
+    """The third-moment route costs fewer flops than the pass's accumulations (both sides)."""
+    return 2 * third_moment_flops(M, N, d) < 4 * M * N * (d + 1)
+
+
 def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
-                      sides: str = "auto", vec=None) -> Problem:
+                      sides: str = "auto", vec=None, moment: str = "auto") -> Problem:
     """The problem from row-normalised float32 descriptors A (M x d) and B (N x d): one pass of
     GEMM blocks X_db X_q[J]^T; the frozen sums low-rank (enhance=None) or accumulated. block:
     columns per block of the pass; sides: SIDE_KINDS.
@@ -835,6 +847,8 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
     on the device (prcl_cand_dots)."""
     if sides not in SIDE_KINDS:
         raise InputError(f"sides must be one of {', '.join(SIDE_KINDS)}, got {sides!r}")
+    if moment not in MOMENT_KINDS:
+        raise InputError(f"moment must be one of {', '.join(MOMENT_KINDS)}, got {moment!r}")
     M, d = A.shape
     N = B.shape[0]
     timings = {}
@@ -845,13 +859,16 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
     q_loop, q_sq = c_loop_q > 0, mul and c_excl_q > 0
     need_sq = db_sq or q_sq
     need_lin = params.enhance is not None and (db_loop or q_loop or need_sq)
-    acc = _Accumulator(A, B, need_lin, need_sq)
+    # `mul`'s exclusion sums from the third moments where cheaper (T = S itself: enhance=None)
+    tensor = need_sq and params.enhance is None and (
+        moment == "tensor" or (moment == "auto" and tensor_cheaper(M, N, d)))
+    acc = _Accumulator(A, B, need_lin, need_sq and not tensor)
 
     def fill(c0, c1, out):
         np.matmul(A, B[c0:c1].T, out=out)
 
     ps = _Pass(handle, M, N, params, kind, value, fill, block, vec)
-    indptr, rows, traw, lraw = ps.run(acc if (need_lin or need_sq) else None)
+    indptr, rows, traw, lraw = ps.run(acc if (need_lin or (need_sq and not tensor)) else None)
     acc.finish()
     timings.update(ps.timings)
     t = time.perf_counter()
@@ -884,10 +901,10 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
     dots = _Dots(handle, r, c)
     # S_hat-space sums per column (database side) and per row (query side), centred: the
     # accumulator's centre c0 (T - c0 accumulated), delta = lo - c0
-    for side_loop, side_sq, X64, Y64, xsum, G, n_side, lo_s, s_s, gs, cl_, ce_, by_col, accs in (
-            (db_loop, db_sq, A64, B64, asum, None, M, lo_d, s_d, g_d, c_loop_db, c_excl_db, True,
+    for side_loop, side_sq, X64, Y64, X32, Y32, xsum, n_side, lo_s, s_s, gs, cl_, ce_, by_col, accs in (
+            (db_loop, db_sq, A64, B64, A, B, asum, M, lo_d, s_d, g_d, c_loop_db, c_excl_db, True,
              (acc.V, acc.V2)),
-            (q_loop, q_sq, B64, A64, bsum, None, N, lo_q, s_q, g_q, c_loop_q, c_excl_q, False,
+            (q_loop, q_sq, B64, A64, B, A, bsum, N, lo_q, s_q, g_q, c_loop_q, c_excl_q, False,
              (acc.U, acc.U2))):
         if not (side_loop or side_sq):
             continue
@@ -905,13 +922,20 @@ def build_descriptors(handle, A, B, kind, value, params: Params, block=None,
             dv = dots(X64, own, V1[:, :-1], seg_idx)          # x_i . sum_k x_k (T_kj - lo)
             F = (sc * dv - lo_s * sc * V1[seg_idx, -1]) / s_s - gs[own] * x
             prob.nbase += cl_ * F
-        if side_sq:
+        if side_sq and tensor:
+            # V2[k] = sum over the side of [x_m, 1] (T_m,k - lo)^2 from the side's third moments
+            t = _tick(timings, "precompute: frozen sums", t)
+            V2 = np.empty((Y32.shape[0], X32.shape[1] + 1))
+            contract(third_moment(X32, 1.0), Y32, -lo, out=V2)
+            t = _tick(timings, "pass: third moments", t)
+        elif side_sq:
             delta = lo - acc.c0
             if params.enhance is None:
                 V1c = V1 + (lo - acc.c0) * acc.count_row(xsum, n_side)[None, :]   # centred at c0
             else:
                 V1c = accs[0]
             V2 = accs[1] - 2.0 * delta * V1c + delta * delta * acc.count_row(xsum, n_side)[None, :]
+        if side_sq:
             dv2 = dots(X64, own, V2[:, :-1], seg_idx)         # x_i . sum_k x_k (T_kj - lo)^2
             c2 = sc * sc * V2[seg_idx, -1]
             E = (c2 - x * x) - ((sc * sc * dv2 - lo_s * c2) / s_s - gs[own] * x * x)
