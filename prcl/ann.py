@@ -53,7 +53,8 @@ def _range(r, name):
 
 def check_lists(rows, M: int | None = None, N: int | None = None) -> np.ndarray:
     """N x K' int64 candidate rows (-1 = none), checked: 2-D integer array, entries >= -1 (and
-    < M where M is given), no row twice in a query's list, N rows where N is given."""
+    < M where M is given), no row twice in a query's list, N rows where N is given (also the
+    check of candidates= lists, prcl.reference.candidates.resolve_candidates)."""
     try:
         lists = np.asarray(rows)
     except Exception as e:

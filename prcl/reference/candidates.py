@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..ann import check_lists
 from ..errors import InputError
 from ..params import Params
 from .icm import ReferenceStepper, seq_sum, seqconv
@@ -39,28 +40,7 @@ def resolve_candidates(candidates, M: int, N: int):
     if candidates is False or candidates is None or isinstance(candidates, (float, str, bytes)):
         raise InputError(f"candidates must be a count K >= 1, True (K = {DEFAULT_K}) or an N x K' "
                          f"integer array of database rows (-1 for none), got {candidates!r}")
-    try:
-        lists = np.asarray(candidates)
-    except Exception as e:
-        raise InputError(f"candidates cannot be read as an array: {e}") from None
-    if lists.dtype.kind not in "iu":
-        raise InputError(f"candidate lists must be an integer array (database rows, -1 for none), "
-                         f"got dtype {lists.dtype}")
-    if lists.ndim != 2 or lists.shape[0] != N:
-        raise InputError(f"candidate lists must be N x K' = {N} x K' (one row of database rows per "
-                         f"query), got shape {lists.shape}")
-    lists = lists.astype(np.int64)
-    bad = (lists < -1) | (lists >= M)
-    if bad.any():
-        j, t = np.argwhere(bad)[0]
-        raise InputError(f"candidate lists: row {lists[j, t]} of query {j} is out of range "
-                         f"(database rows are 0..{M - 1}, -1 for none)")
-    srt = np.sort(lists, axis=1)
-    dup = (srt[:, 1:] == srt[:, :-1]) & (srt[:, 1:] >= 0)
-    if dup.any():
-        j, t = np.argwhere(dup)[0]
-        raise InputError(f"candidate lists: query {j} names database row {srt[j, t + 1]} twice")
-    return "lists", lists
+    return "lists", check_lists(candidates, M, N)
 
 
 def top_k_rows(V: np.ndarray, K: int) -> np.ndarray:
