@@ -11,7 +11,8 @@ same process before and after the run, wall and CPU seconds of the whole call (d
 SparseResult out: the pass included), the phases (the streaming pass, the Gram ranges, the
 precomputation, the iterations), iterations / converged / backoffs, nnz, and the peak RSS. The
 pass's GEMM limit is its GEMM flops (S = X_db X_q^T: 2 M N d; `mul` also X_db^T (T o T) and
-(T o T) X_q: 4 M N d; the Gram ranges: (M^2 + N^2) d) at the better sgemm rate; "of the limit"
+(T o T) X_q: 4 M N d, or the third moments where cheaper: 2 e^3 (M + N) per side; the Gram
+ranges: (M^2 + N^2) d) at the better sgemm rate; "of the limit"
 is that over the measured time of those phases. AP / recall against the route's ground truth
 where M N <= 4e8 (the dense ground truth is M x N booleans).
 """
@@ -32,9 +33,16 @@ from bench_descriptors import make_descriptors, sgemm_rate  # noqa: E402
 from common import cpu_seconds, load, machine_line, peak_rss_mb  # noqa: E402
 
 
-def gemm_flops(M, N, d, method):
-    """(pass GEMM flops, Gram-range flops)."""
-    return (2 if method == "min" else 6) * M * N * d, (M * M + N * N) * d
+def gemm_flops(M, N, d, method, tensor=False):
+    """(pass GEMM flops, Gram-range flops); tensor: `mul`'s exclusion sums from the third
+    moments (prcl.icm.moments) instead of the pass's accumulations."""
+    if method == "min":
+        return 2 * M * N * d, (M * M + N * N) * d
+    if tensor:
+        from prcl.icm.moments import third_moment_flops
+        return 2 * M * N * d + third_moment_flops(M, N, d) + third_moment_flops(N, M, d), \
+            (M * M + N * N) * d
+    return 6 * M * N * d, (M * M + N * N) * d
 
 
 def child(args):
@@ -72,9 +80,10 @@ def child(args):
 def report(res):
     M, d, method = res["size"], res["d"], res["method"]
     t = res["timings"]
-    gflops, gram = gemm_flops(M, M, d, method)
+    gflops, gram = gemm_flops(M, M, d, method, tensor="pass: third moments" in t)
     rate = max(res["sgemm"])
-    pass_gemm = sum(v for k, v in t.items() if k in ("pass: S blocks", "pass: accumulations"))
+    pass_gemm = sum(v for k, v in t.items()
+                    if k in ("pass: S blocks", "pass: accumulations", "pass: third moments"))
     pass_all = sum(v for k, v in t.items() if k.startswith("pass"))
     limit = (gflops + gram) / (rate * 1e9)
     print(f"\n## {M:,} x {M:,}, d = {d}, {method}, K = {res['K']}"
