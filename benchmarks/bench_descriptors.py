@@ -238,13 +238,14 @@ def _run_profiled(X_db, X_q, method, max_iter, tol, accelerate, variant=None):
     from prcl.device import get_handle
     from prcl.icm import descriptors as desc
     from prcl.icm.loop import run_stepper
+    from prcl.validate import descriptor_pair
     variant = variant or {}
     marks, first = [], {}
     t0, c0 = time.perf_counter(), cpu_seconds()
     # optimize_descriptors' run, with the stepper's layout / square / width options
     h = get_handle(None)
     params = prcl.Params(method=method, max_iter=max_iter, tol=tol, accelerate=accelerate)
-    A, B = desc._normalized_pair(X_db, X_q)
+    A, B = descriptor_pair(X_db, X_q)
     st = desc.descriptor_stepper(h, A, B, params, layout=variant.get("layout", "panel"),
                                  square=variant.get("square", "opencl"), cols=variant.get("vec", 16))
     del A, B

@@ -106,8 +106,8 @@ def child(args):
         if M * N <= 4e8:
             # the lists' recall of the exact top-K of S (the pass path's first half)
             from prcl.ann import exact_topk
-            from prcl.ann import _normalized
-            _, top = exact_topk(_normalized(X_db, "X_db"), _normalized(X_q, "X_q"), args.K)
+            from prcl.validate import descriptor_pair
+            _, top = exact_topk(*descriptor_pair(X_db, X_q), args.K)
             out["pass"]["recall of exact top-K"] = candidate_recall(cl, top)
     if M * N <= 4e8:
         from prcl import metrics

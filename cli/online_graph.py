@@ -29,7 +29,7 @@ from prcl.baselines import OPR, VPR, opr, vpr
 from prcl.baselines.opr import OPR_E, OPR_F, OPR_H
 from prcl.baselines.vpr import check_descriptors
 from prcl.errors import InputError
-from prcl.icm.descriptors import l2_normalize_rows
+from prcl.validate import l2_normalize_rows
 from prcl.online import latency_stats
 from prcl.validate import as_matrix, min_max_finite
 

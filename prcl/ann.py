@@ -26,6 +26,7 @@ import time
 import numpy as np
 
 from .errors import InputError
+from .validate import descriptor_pair
 
 INDEXES = ("auto", "exact", "ivf", "hnsw")
 #: index="auto": exact (blocked GEMM) up to this many M x N pairs, else ivf.
@@ -114,26 +115,6 @@ class CandidateLists:
 
 
 # ------------------------------------------------------------------------------- searches
-
-
-def _normalized(X, name) -> np.ndarray:
-    """Rows L2-normalised, float32 (norms in float64), in chunks (as validate.l2_normalize_rows)."""
-    X = np.asarray(X)
-    if X.ndim != 2 or X.shape[0] < 1 or X.shape[1] < 1:
-        raise InputError(f"{name} must be a non-empty 2-D array (n x d), got shape {X.shape}")
-    if X.dtype.kind not in "iuf":
-        raise InputError(f"{name} must be a real array, got dtype {X.dtype}")
-    out = np.empty(X.shape, dtype=np.float32)
-    for r0 in range(0, X.shape[0], 1 << 16):
-        c = np.asarray(X[r0:r0 + (1 << 16)], dtype=np.float32)
-        if not np.isfinite(c).all():
-            raise InputError(f"{name} holds NaN or inf")
-        n = np.linalg.norm(c.astype(np.float64), axis=1)
-        if (n == 0).any():
-            raise InputError(f"{name} has an all-zero descriptor row (row {r0 + int(np.flatnonzero(n == 0)[0])}); "
-                             "it cannot be L2-normalised")
-        out[r0:r0 + c.shape[0]] = (c / n[:, None]).astype(np.float32)
-    return out
 
 
 def exact_topk(X, Y, K: int, block: int | None = None):
@@ -252,10 +233,7 @@ def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = 
         tm[name] = tm.get(name, 0.0) + time.perf_counter() - t
         t = time.perf_counter()
 
-    A, B = _normalized(X_db, "X_db"), _normalized(X_q, "X_q")
-    if A.shape[1] != B.shape[1]:
-        raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
-                         f"and {B.shape[1]}")
+    A, B = descriptor_pair(X_db, X_q)
     M, N = A.shape[0], B.shape[0]
     if index == "auto":
         index = "exact" if float(M) * N <= EXACT_MAX_PAIRS else "ivf"

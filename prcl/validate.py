@@ -9,6 +9,8 @@ from .errors import InputError
 
 #: Rows per block when a large matrix is scanned or converted, to bound temporary memory.
 BLOCK_ROWS = 512
+#: Rows per block of l2_normalize_rows.
+NORM_ROWS = 1 << 16
 
 
 class AsymmetryWarning(UserWarning):
@@ -172,10 +174,30 @@ def l2_normalize_rows(X, name: str) -> np.ndarray:
     inf and all-zero rows are InputErrors naming ``name``."""
     X = as_matrix(X, name)
     min_max_finite(X, name)
-    X = np.asarray(X, dtype=np.float32)
-    norms = np.linalg.norm(X.astype(np.float64), axis=1)
+    out = np.empty(X.shape, dtype=np.float32)
+    norms = np.empty(X.shape[0])
+    # in row blocks: no float64 copy of X (2 GB at 10^6 x 256)
+    for r0 in range(0, X.shape[0], NORM_ROWS):
+        c = np.asarray(X[r0:r0 + NORM_ROWS], dtype=np.float32)
+        norms[r0:r0 + c.shape[0]] = n = np.linalg.norm(c.astype(np.float64), axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):    # a zero row: the error below
+            out[r0:r0 + c.shape[0]] = c / n[:, None]
     zero = np.flatnonzero(norms == 0)
     if zero.size:
         raise InputError(f"{name} has {zero.size} all-zero descriptor row(s) (first: row {zero[0]}); "
                          "they cannot be L2-normalised")
-    return (X / norms[:, None]).astype(np.float32)
+    return out
+
+
+def descriptor_pair(X_db, X_q, min_rows: int = 1):
+    """(A, B): X_db and X_q L2-normalised (l2_normalize_rows), checked to have one descriptor
+    length; min_rows=2 also needs M, N >= 2 (the factors divide by M - 1, N - 1)."""
+    A, B = l2_normalize_rows(X_db, "X_db"), l2_normalize_rows(X_q, "X_q")
+    if A.shape[1] != B.shape[1]:
+        raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
+                         f"and {B.shape[1]}")
+    for n, name, letter in ((A.shape[0], "X_db", "M"), (B.shape[0], "X_q", "N")):
+        if n < min_rows:
+            raise InputError(f"{name} needs {letter} >= {min_rows} descriptors (its factors divide by "
+                             f"{letter} - 1), got {n}")
+    return A, B

@@ -7,6 +7,7 @@ import pytest
 import prcl
 from prcl import ann
 from prcl.errors import InputError
+from prcl.validate import l2_normalize_rows
 
 
 def brute_topk(X, Y, K):
@@ -46,7 +47,7 @@ def clustered(M, N, d, seed=0):
 
 
 def exact_ranges(X_db, X_q):
-    A, B = ann._normalized(X_db, "a"), ann._normalized(X_q, "b")
+    A, B = l2_normalize_rows(X_db, "a"), l2_normalize_rows(X_q, "b")
     return [(float(G.min()), float(G.max())) for G in (A @ B.T, A @ A.T, B @ B.T)]
 
 
@@ -54,7 +55,7 @@ def test_exact_lists_and_ranges():
     X_db, X_q = clustered(300, 170, 16)
     cl = ann.candidate_lists(X_db, X_q, 7, index="exact")
     assert isinstance(cl, prcl.CandidateLists) and cl.rows.shape == (170, 7) and cl.M == 300
-    A, B = ann._normalized(X_db, "a"), ann._normalized(X_q, "b")
+    A, B = l2_normalize_rows(X_db, "a"), l2_normalize_rows(X_q, "b")
     np.testing.assert_array_equal(cl.rows, brute_topk(A, B, 7))
     for got, want in zip((cl.s_range, cl.db_range, cl.q_range), exact_ranges(X_db, X_q)):
         np.testing.assert_allclose(got, want, atol=2e-6)

@@ -17,6 +17,7 @@ from prcl.icm.loop import run_stepper
 from prcl.icm.lowrank import LowRankReducer, scan_defines
 from prcl.icm.update import LowRankStepper
 from prcl.errors import InputError
+from prcl.validate import descriptor_pair
 from prcl.params import make_params
 
 from conftest import call_reducer, load_dataset
@@ -357,7 +358,7 @@ def run_layout(Xd, Xq, layout="panel", square="opencl", progress=None, **kw):
     options, which only benchmarks and tests choose."""
     params = make_params(**kw)
     h = get_handle(None)
-    A, B = desc._normalized_pair(Xd, Xq)
+    A, B = descriptor_pair(Xd, Xq)
     st = desc.descriptor_stepper(h, A, B, params, layout=layout, square=square)
     return run_stepper(st, params, progress, "opencl", h.description, 0.0)
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import prcl
-from prcl.ann import CandidateLists, _normalized
+from prcl.ann import CandidateLists
+from prcl.validate import l2_normalize_rows
 from prcl.errors import InputError
 from prcl.icm import indexed, moments
 from prcl.params import Params
@@ -33,7 +34,7 @@ def descriptors(M, N, d, seed=0):
 
 
 def exact_ranges(X_db, X_q):
-    A, B = (_normalized(X, "X").astype(np.float64) for X in (X_db, X_q))
+    A, B = (l2_normalize_rows(X, "X").astype(np.float64) for X in (X_db, X_q))
     return [(float(G.min()), float(G.max())) for G in (A @ B.T, A @ A.T, B @ B.T)]
 
 
@@ -101,7 +102,7 @@ def test_pass_paths_own_candidates(cl_handle, method):
 
 def own_reference(X_db, X_q, lists, ranges, params):
     """The float64 reference normalised by the given ranges, built here."""
-    A, B = (_normalized(X, "X").astype(np.float64) for X in (X_db, X_q))
+    A, B = (l2_normalize_rows(X, "X").astype(np.float64) for X in (X_db, X_q))
     mats = [(G - lo) / (hi - lo) for G, (lo, hi) in zip((A @ B.T, A @ A.T, B @ B.T), ranges)]
     st = CandidateReferenceStepper(*mats, lists_mask(lists, A.shape[0]), params)
     run = run_icm(st, params, None)

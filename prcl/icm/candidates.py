@@ -60,7 +60,7 @@ from ..reference.candidates import (CandidateReferenceStepper, candidate_mask, l
                                     resolve_candidates)
 from ..seqlines import line_offsets
 from ..validate import (AsymmetryWarning, as_matrix, check_backend, check_inputs,
-                        l2_normalize_rows, min_max_finite, normalization, warn_if_asymmetric)
+                        descriptor_pair, min_max_finite, normalization, warn_if_asymmetric)
 from .loop import run_icm
 from .moments import contract, third_moment, third_moment_flops
 
@@ -127,15 +127,8 @@ def optimize_descriptors_candidates(X_db, X_q, candidates, params: Params, *, ba
     _check_params(params)
     if mode not in ("lowrank", "dense"):
         raise InputError(f"mode must be one of lowrank, dense, got {mode!r}")
-    A, B = l2_normalize_rows(X_db, "X_db"), l2_normalize_rows(X_q, "X_q")
-    if A.shape[1] != B.shape[1]:
-        raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
-                         f"and {B.shape[1]}")
+    A, B = descriptor_pair(X_db, X_q, min_rows=2)
     M, N = A.shape[0], B.shape[0]
-    for n, name, letter in ((M, "X_db", "M"), (N, "X_q", "N")):
-        if n < 2:
-            raise InputError(f"{name} needs {letter} >= 2 descriptors (its factors divide by "
-                             f"{letter} - 1), got {n}")
     if mode == "dense" or backend == "numpy":
         return optimize_candidates(A @ B.T, A @ A.T, B @ B.T, candidates, params, backend=backend,
                                    device=device, progress=progress)

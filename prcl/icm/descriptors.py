@@ -40,7 +40,7 @@ from ..device import get_handle
 from ..errors import DeviceMemoryError, InputError
 from ..memory import SLACK_FLOATS, available_host_memory, check_memory, device_matrix
 from ..params import Params, resolve
-from ..validate import (as_matrix, check_backend, fill_normalized, l2_normalize_rows,
+from ..validate import (as_matrix, check_backend, descriptor_pair, fill_normalized,
                         min_max_finite, normalization)
 from .candidates import optimize_descriptors_candidates
 from .dense import optimize
@@ -60,18 +60,9 @@ GRAM_FLOATS = 1 << 22
 LAYOUTS = ("panel", "blocks")
 
 
-def _normalized_pair(X_db, X_q):
-    A = l2_normalize_rows(X_db, "X_db")
-    B = l2_normalize_rows(X_q, "X_q")
-    if A.shape[1] != B.shape[1]:
-        raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
-                         f"and {B.shape[1]}")
-    return A, B
-
-
 def similarities(X_db, X_q):
     """(S, S_db, S_q) of L2-normalised descriptors, float32 (dense, O(M N d + M^2 d + N^2 d))."""
-    A, B = _normalized_pair(X_db, X_q)
+    A, B = descriptor_pair(X_db, X_q)
     return A @ B.T, A @ A.T, B @ B.T
 
 
@@ -280,7 +271,7 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
     if params.storage == "half" and mode == "lowrank" and backend == "opencl":
         raise InputError("storage='half' holds S_db / S_q in half precision; descriptor mode "
                          "holds neither (only X_db, X_q): use storage='float', or mode='dense'")
-    A, B = _normalized_pair(X_db, X_q)
+    A, B = descriptor_pair(X_db, X_q)
     M, N = _check_pair(A, B)
     if mode == "dense" or backend == "numpy":
         S, S_db, S_q = A @ B.T, A @ A.T, B @ B.T

@@ -40,12 +40,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from ..ann import CandidateLists, _normalized
+from ..ann import CandidateLists
 from ..device import get_handle
 from ..errors import InputError
 from ..params import Params
 from ..reference.candidates import CandidateReferenceStepper, lists_mask
-from ..validate import check_backend
+from ..validate import check_backend, descriptor_pair
 from .candidates import (KERNEL_FILE as CAND_KERNELS, PAIR_BYTES, Problem, SideData, _check_params,
                          _device_run, _lists_rows, _side_used, _sparse_result, _split_side,
                          gram_range, line_defines, line_positions)
@@ -410,19 +410,6 @@ def build_indexed(handle, A, B, lists: np.ndarray, ranges, params: Params, sides
 # ---------------------------------------------------------------------------- entry point
 
 
-def _pair(X_db, X_q):
-    A, B = _normalized(X_db, "X_db"), _normalized(X_q, "X_q")
-    if A.shape[1] != B.shape[1]:
-        raise InputError(f"X_db and X_q must have the same descriptor length, got {A.shape[1]} "
-                         f"and {B.shape[1]}")
-    M, N = A.shape[0], B.shape[0]
-    for n, name, letter in ((M, "X_db", "M"), (N, "X_q", "N")):
-        if n < 2:
-            raise InputError(f"{name} needs {letter} >= 2 descriptors (its factors divide by "
-                             f"{letter} - 1), got {n}")
-    return A, B
-
-
 def optimize_indexed(X_db, X_q, candidates: CandidateLists, params: Params, *, backend="opencl",
                      device=None, progress=None, sides="auto"):
     """SPEC 9 from descriptors and a CandidateLists (prcl.optimize_descriptors dispatches here):
@@ -440,7 +427,7 @@ def optimize_indexed(X_db, X_q, candidates: CandidateLists, params: Params, *, b
                          "normalises S itself by the given range): pass plain candidate lists "
                          "(an array) for the streaming pass, or enhance=None")
     t0 = time.perf_counter()
-    A, B = _pair(X_db, X_q)
+    A, B = descriptor_pair(X_db, X_q, min_rows=2)
     M, N = A.shape[0], B.shape[0]
     lists = candidates.checked(M, N)
     ranges = (candidates.s_range, candidates.db_range, candidates.q_range)
@@ -540,7 +527,7 @@ def add_seqconv_candidates(X_db, X_q, candidates: CandidateLists, K: int, L: int
     (prcl_idx_lines: 23 dots per pooled node for L = 11; up to 23 K' pooled rows per query), in
     chunks of POOL_QUERIES queries. SeqConv's ranking needs no range (the normalisation is
     affine with a positive scale). The ranges are kept."""
-    A, B = _pair(X_db, X_q)
+    A, B = descriptor_pair(X_db, X_q, min_rows=2)
     M, N = A.shape[0], B.shape[0]
     lists = candidates.checked(M, N)
     handle = get_handle(device)
