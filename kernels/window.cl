@@ -27,7 +27,12 @@
  *                 from colsum(P^2) (aux[aux0 + a]); 3: dbv rows 0..na-1 = D~ P, the `min`
  *                 den of the database side from the descriptor scan (kernels/lowrank.cl
  *                 prcl_min_scan) in scan (rows of M floats)
- *   PRCL_SEQ_*    the line geometry: exact integer offsets (prcl.online.window.line_defines)
+ *   PRCL_SEQ_*    the line geometry: exact integer offsets (prcl.online.window.line_defines);
+ *                 PRCL_SEQ_SHIFT0 / PRCL_SEQ_SHIFTMAX: the lines of the column with absolute
+ *                 index t0 + col are shifted forward by clamp(SHIFT0 - (t0 + col), 0,
+ *                 SHIFTMAX) queries (the stream's first columns keep L samples:
+ *                 prcl.reference.online.start_shift); PRCL_SEQ_DROWX: the row offsets of
+ *                 slope s at line position t + shift (PRCL_SEQ_XLEN = LEN + SHIFTMAX per slope)
  *   PRCL_CLIP_LO, PRCL_CLIP_HI  the bounds of a clipped S_hat (float literals)
  */
 
@@ -35,6 +40,7 @@
 
 __constant int prcl_on_drow[PRCL_SEQ_SLOPES * PRCL_SEQ_LEN] = PRCL_SEQ_DROW;
 __constant int prcl_on_dcol[PRCL_SEQ_LEN] = PRCL_SEQ_DCOL;
+__constant int prcl_on_drowx[PRCL_SEQ_SLOPES * PRCL_SEQ_XLEN] = PRCL_SEQ_DROWX;
 __constant float prcl_on_lanes[16] = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
 
 /* S_hat of a raw value: (raw - lo) * scale, clamped to [PRCL_CLIP_LO, PRCL_CLIP_HI] with
@@ -68,10 +74,11 @@ inline PRCL_FV prcl_shat_v(const PRCL_FV raw, const float lo, const float scale,
  * queries that left the window (use_far: some have): num += far0 acc1_i,
  * den += far1 + far2 acc2_i (each term may be 0 on its own: w_loop_q = 0, or qbar = 0).
  * Global size (ceil(M / PRCL_V) rounded to the group, na); lanes past M are computed on the
- * zero padding and never stored.
+ * zero padding and never stored. t0: the absolute query index of window column 0 (the
+ * start-of-stream shift of the lines, PRCL_SEQ_SHIFT0).
  * --------------------------------------------------------------------------------------- */
 __kernel void prcl_online_sweep(const int M, const int ms, const int W, const int capA,
-                                const int nf, const int na, const int wbase,
+                                const int nf, const int na, const int wbase, const int t0,
                                 __global const float *restrict ring_p,
                                 __global const float *restrict ring_raw,
                                 __global const float *restrict pa,
@@ -144,7 +151,8 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
              * the window holds the active columns' past) takes the unrolled path, where the
              * compiler sees every offset and loads each distinct sample once */
             __global const float *rp[PRCL_SEQ_LEN];
-            int inside = 1;
+            const int sh = clamp(PRCL_SEQ_SHIFT0 - (t0 + col), 0, PRCL_SEQ_SHIFTMAX);
+            int inside = sh == 0;
 #pragma unroll
             for (int t = 0; t < PRCL_SEQ_LEN; ++t) {
                 const int c = col + prcl_on_dcol[t], cc = clamp(c, 0, nw - 1);
@@ -173,10 +181,10 @@ __kernel void prcl_online_sweep(const int M, const int ms, const int W, const in
                 PRCL_FV cnt = (PRCL_FV)(0.0f);
 #endif
                 for (int t = 0; t < PRCL_SEQ_LEN; ++t) {
-                    const int c = col + prcl_on_dcol[t];
+                    const int c = col + prcl_on_dcol[t] + sh;
                     if (c < 0 || c >= nw)
                         continue;                       /* outside the window: dropped */
-                    const int o = prcl_on_drow[s * PRCL_SEQ_LEN + t];
+                    const int o = prcl_on_drowx[s * PRCL_SEQ_XLEN + t + sh];
                     __global const float *r = c < nf ? PRCL_ROW(ring_p, wbase + c) : PRCL_ROW(pa, c - nf);
                     sum += PRCL_LOAD(r + i0 + o);       /* rows outside 0..M-1 read the zero pad */
 #if PRCL_SEQ_MEAN

@@ -227,6 +227,8 @@ class Plan:
     s_range: tuple | None
     q_range: tuple | None
     s_adapt: str = "freeze"
+    start_lines: str = "shift"
+    calibrate: str = "max"
     s_clip: bool = False
     q_clip: bool = False
     knobs: tuple = field(default=(), compare=False, repr=False)
@@ -237,7 +239,16 @@ class Plan:
 
 #: The keywords make_plan takes (the caller's knobs of a Plan), in order.
 PLAN_NAMES = ("lag", "window", "active", "sweeps", "warmup", "q_count", "q_far", "s_range",
-              "q_range", "s_adapt")
+              "q_range", "s_adapt", "start_lines", "calibrate")
+#: How the sequence lines of the stream's first columns are formed (Plan.start_lines):
+#: "shift" (default): a column whose line would reach before query 0 is shifted forward so
+#: that it keeps L samples, at most min(lag, L - 1) queries ahead (it is answered at lag);
+#: "truncate": the samples before query 0 are dropped (SPEC 3's border rule alone).
+START_LINES = ("shift", "truncate")
+#: How an answer column is scaled when it is given (Plan.calibrate): "max" (default): divided
+#: by its largest value where that is positive (column-local, so causal; the ranking inside the
+#: column is unchanged, the columns become comparable under one threshold); "none": as optimised.
+CALIBRATE = ("max", "none")
 
 
 def contrast_bound(R: int = SEQSLAM_R) -> float:
@@ -259,7 +270,8 @@ def _range(name, value):
 
 
 def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, warmup="auto",
-              q_count=None, q_far=None, s_range=None, q_range=None, s_adapt="freeze") -> Plan:
+              q_count=None, q_far=None, s_range=None, q_range=None, s_adapt="freeze",
+              start_lines="shift", calibrate="max") -> Plan:
     """Check the online knobs against ``params`` and fill in the defaults.
 
     lag: query j is answered at the arrival of query j + lag. active (default
@@ -269,13 +281,15 @@ def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, w
     queries that optimise the whole window for up to params.max_iter sweeps ("auto": 0 for
     `mul`, the window for `min`; None: the window). q_count, q_far: the query factors' n_q and
     far field (defaults ONLINE_METHOD_DEFAULTS). s_range / q_range: fixed (clipped) ranges;
-    s_adapt: how an adapted S range follows the stream (S_ADAPT). params.enhance must be None
-    or "contrast" (column-local)."""
+    s_adapt: how an adapted S range follows the stream (S_ADAPT). start_lines: the lines of the
+    stream's first columns (START_LINES); calibrate: the scaling of an answer (CALIBRATE).
+    params.enhance must be None or "contrast" (column-local)."""
     if not isinstance(params, Params):
         raise InputError(f"params must be a prcl.Params, got {type(params).__name__}")
     knobs = (("lag", lag), ("window", window), ("active", active), ("sweeps", sweeps),
              ("warmup", warmup), ("q_count", q_count), ("q_far", q_far), ("s_range", s_range),
-             ("q_range", q_range), ("s_adapt", s_adapt))
+             ("q_range", q_range), ("s_adapt", s_adapt), ("start_lines", start_lines),
+             ("calibrate", calibrate))
     lag = _number("lag", lag, integer=True, minimum=0)
     L = params.L
     # default: the answered column and every column within half a line of the newest stay
@@ -308,6 +322,10 @@ def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, w
                          "enhance='contrast' or None")
     if s_adapt not in S_ADAPT:
         raise InputError(f"s_adapt must be one of {', '.join(S_ADAPT)}, got {s_adapt!r}")
+    if start_lines not in START_LINES:
+        raise InputError(f"start_lines must be one of {', '.join(START_LINES)}, got {start_lines!r}")
+    if calibrate not in CALIBRATE:
+        raise InputError(f"calibrate must be one of {', '.join(CALIBRATE)}, got {calibrate!r}")
     s_range, q_range = _range("s_range", s_range), _range("q_range", q_range)
     s_clip, q_clip = s_range is not None, q_range is not None
     if not params.normalize:
@@ -329,7 +347,8 @@ def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, w
         s_clip = True
     return Plan(lag=lag, window=window, active=active, sweeps=sweeps, warmup=warmup,
                 q_count=q_count, q_far=q_far, s_range=s_range, q_range=q_range, s_adapt=s_adapt,
-                s_clip=s_clip, q_clip=q_clip, knobs=knobs)
+                start_lines=start_lines, calibrate=calibrate, s_clip=s_clip, q_clip=q_clip,
+                knobs=knobs)
 
 
 def online_run(params=None, plan=None, overrides: dict | None = None):

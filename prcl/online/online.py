@@ -89,7 +89,7 @@ from ..eval.sparse import SparseResult
 from ..icm.loop import Result
 from ..params import Params, Plan, online_run
 from ..reference.icm import normalize as ref_norm
-from ..reference.online import OnlineReference
+from ..reference.online import OnlineReference, calibrate_answer
 from ..reference.online_candidates import OnlineCandidateReference
 from ..validate import (as_matrix, check_backend, check_inputs, l2_normalize_rows, normalization,
                         warn_if_asymmetric)
@@ -120,7 +120,11 @@ def _vector(v, name, n=None):
 #: mode's defaults the frozen S_hat of the non-candidates in the query sums and lines
 #: outweighs the shrunk candidates: AP 0.48 / 0.81 / 0.89 / 0.01 against 0.97 / 0.91 / 1.00 /
 #: 0.58). `min`: the dense mode's defaults (measured best).
-CANDIDATE_DEFAULTS = {"mul": {"causal": False, "q_far": False, "q_count": 1000}, "min": {}}
+#: Both keep SPEC 3's truncated lines at the stream's start: the candidate mode does not
+#: implement start_lines="shift" (its sets are chosen from lines of a fixed geometry).
+CANDIDATE_DEFAULTS = {"mul": {"causal": False, "q_far": False, "q_count": 1000,
+                              "start_lines": "truncate"},
+                      "min": {"start_lines": "truncate"}}
 
 
 def candidate_defaults(method, params, plan, overrides) -> dict:
@@ -176,6 +180,9 @@ class Online:
             extra = candidate_defaults(self.params.method, params, plan, overrides)
             if extra:
                 self.params, self.plan = online_run(params, plan, {**overrides, **extra})
+            if self.plan.start_lines != "truncate":
+                raise InputError("candidates=K takes start_lines='truncate' only (the candidate "
+                                 "mode's lines keep SPEC 3's border rule at the stream's start)")
         check_backend(backend)
         if vector_width is not None and vector_width not in VECTOR_WIDTHS:
             raise InputError(f"vector_width must be one of {', '.join(map(str, VECTOR_WIDTHS))} "
@@ -335,6 +342,8 @@ class Online:
         except DivergenceError as e:
             self.failed = f"DivergenceError at query {t}"
             raise e from None
+        if out is not None:
+            out = calibrate_answer(out, self.plan.calibrate)
         self.latency.append(time.perf_counter() - t0)
         return out
 
@@ -363,10 +372,12 @@ class Online:
         if self.t < 0:
             return []
         if self.backend == "numpy":
-            return self._ref.flush()
-        if self._cand is not None:
-            return self._cand.flush()
-        return self._dev.flush(min(self.plan.lag, self.t + 1))
+            out = self._ref.flush()
+        elif self._cand is not None:
+            out = self._cand.flush()
+        else:
+            out = self._dev.flush(min(self.plan.lag, self.t + 1))
+        return [calibrate_answer(a, self.plan.calibrate) for a in out]
 
     def _state(self, name, default):
         src = self._ref if self.backend == "numpy" else (

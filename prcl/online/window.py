@@ -14,7 +14,7 @@ import numpy as np
 from ..baselines import contrast
 from ..errors import DivergenceError
 from ..params import CLIP, DIVERGENCE_THRESHOLD, SEQSLAM_R, SLOPES_TENTHS, Params, Plan, backoff
-from ..reference.online import online_line_offsets
+from ..reference.online import online_line_offsets, shifted_line_offsets
 from . import ranges
 from .dense_side import DenseSide
 from .descriptor_side import DescriptorSide
@@ -29,12 +29,20 @@ CPU_VEC, OTHER_VEC = 16, 4
 VECTOR_WIDTHS = (1, 2, 4, 8, 16)
 
 
-def line_defines(L: int, causal: bool, lag: int, mean: bool) -> dict:
-    """-D constants of the sequence lines in kernels/window.cl (exact integer offsets)."""
+def line_defines(L: int, causal: bool, lag: int, mean: bool, start_lines: str = "shift") -> dict:
+    """-D constants of the sequence lines in kernels/window.cl (exact integer offsets), with
+    the start-of-stream shift (prcl.reference.online.start_shift: at most SHIFTMAX queries,
+    for the columns before SHIFT0)."""
     dcol, drow = online_line_offsets(L, causal, lag)
+    g = int(dcol[-1])
+    shift0 = L - 1 - g
+    shiftmax = max(0, min(int(lag), L - 1) - g) if start_lines == "shift" else 0   # start_shift's cap
+    _, drowx = shifted_line_offsets(np.arange(int(dcol[0]), int(dcol[-1]) + shiftmax + 1), 0)
     table = lambda a: "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"   # noqa: E731
     return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(SLOPES_TENTHS), "PRCL_SEQ_MEAN": int(mean),
-            "PRCL_SEQ_DROW": table(drow), "PRCL_SEQ_DCOL": table(dcol)}
+            "PRCL_SEQ_DROW": table(drow), "PRCL_SEQ_DCOL": table(dcol),
+            "PRCL_SEQ_SHIFT0": shift0, "PRCL_SEQ_SHIFTMAX": shiftmax,
+            "PRCL_SEQ_XLEN": L + shiftmax, "PRCL_SEQ_DROWX": table(drowx)}
 
 
 def row_stride(M: int, V: int) -> int:
@@ -75,7 +83,7 @@ class Window:
             defines = dict(base, PRCL_MIN=int(params.method == "min"), PRCL_DB_MODE=self.db_mode,
                            PRCL_CLIP_LO=f"{CLIP[0]!r}f", PRCL_CLIP_HI=f"{CLIP[1]!r}f",
                            **line_defines(params.L, params.causal, plan.lag,
-                                          params.seq_target == "mean"))
+                                          params.seq_target == "mean", plan.start_lines))
             k = lambda name, **kw: Launcher.build(h, KERNEL_FILE, name, defines, **kw)   # noqa: E731
             self.k_sweep = k("prcl_online_sweep", want=16 if h.is_cpu else 64,
                              local_bytes_per_item=4)
@@ -342,7 +350,8 @@ class Window:
         scan = getattr(self.side, "scan", None)
         far = self.far
         self.k_sweep((-(-M // self.V), self.na), M=M, ms=self.Ms, W=self.W, capA=self.Acap,
-                     nf=self.nw - self.na, na=self.na, wbase=self.wbase, ring_p=self.ring_p,
+                     nf=self.nw - self.na, na=self.na, wbase=self.wbase,
+                     t0=self.t + 1 - self.nw, ring_p=self.ring_p,
                      ring_raw=self.ring_raw, pa=pa, pn=pn, **self._norm(), dbv=self.dbv,
                      aux=aux, aux0=aux0, adb=self.adb, gdb=self.gdb,
                      scan=scan if scan is not None else self.gdb, c_loop_db=self.c_ldb,

@@ -21,6 +21,39 @@ def online_line_offsets(L: int, causal: bool, lag: int):
     return d.astype(np.int32), drow
 
 
+def start_shift(a: int, L: int, causal: bool, lag: int, start_lines: str = "shift") -> int:
+    """How many queries forward the lines of the column with absolute query index ``a`` are
+    shifted (Plan.start_lines): with "shift", a column whose line (offsets
+    :func:`online_line_offsets`) would reach before query 0 is moved forward until it starts
+    at query 0, keeping L samples, but never beyond min(lag, L - 1) queries ahead of it (its
+    answer is given at the arrival of a + lag); 0 with "truncate" and for every later column."""
+    if start_lines != "shift":
+        return 0
+    g = 0 if causal else min(int(lag), L // 2)
+    return max(0, min(L - 1 - g - int(a), min(int(lag), L - 1) - g))
+
+
+def shifted_line_offsets(dcol, shift: int):
+    """(dcol, drow) of lines whose query offsets are ``dcol + shift`` (SPEC 3's rows:
+    round_half_away(slope * d) for each slope)."""
+    d = np.asarray(dcol, dtype=np.int64) + int(shift)
+    drow = np.array([[round_half_away(p * int(dd), 10) for dd in d] for p in SLOPES_TENTHS],
+                    dtype=np.int32)
+    return d.astype(np.int32), drow
+
+
+def calibrate_answer(a, calibrate: str = "max") -> np.ndarray:
+    """An answer column as it is given (Plan.calibrate): "max" divides it by its largest value
+    where that is positive and at least float32's smallest normal number (else it is left as
+    it is); "none" leaves it. Column-local: the ranking inside the column does not change."""
+    a = np.asarray(a, dtype=np.float32)
+    if calibrate == "max" and a.size:
+        m = float(np.max(a))
+        if np.isfinite(m) and m >= float(np.finfo(np.float32).tiny):
+            return (a.astype(np.float64) / m).astype(np.float32)
+    return a
+
+
 def local_zscore(s, R: int = 10) -> np.ndarray:
     """SPEC 7's contrast enhancement of one query column, before its global shift:
     -DD_i = (s_i - mean) / std over rows max(0, i - R//2) .. min(M - 1, i + R//2) (ddof = 1;
@@ -120,6 +153,7 @@ class OnlineReference:
         self.warmup, self.q_count, self.q_far = plan.warmup, plan.q_count, plan.q_far
         self.enhance, self.R = params.enhance, R
         self.dcol, self.drow = online_line_offsets(params.L, params.causal, plan.lag)
+        self.start_lines = plan.start_lines
         self.s_norm = _RunningRange(plan.s_range,
                                     until=None if plan.s_adapt == "running" else self.W,
                                     clip=CLIP if plan.s_clip or plan.s_range is None else None,
@@ -231,6 +265,13 @@ class OnlineReference:
         self.sweeps_total.append(total)
         self.stopped.append(bool(delta < p.tol))
 
+    def _lines(self, j: int, n: int):
+        """(dcol, drow) of window column j of n (absolute query index t - n + 1 + j): the
+        run's lines, shifted forward at the stream's start (:func:`start_shift`)."""
+        sh = start_shift(self.t - n + 1 + j, self.params.L, self.params.causal, self.lag,
+                         self.start_lines)
+        return (self.dcol, self.drow) if sh == 0 else shifted_line_offsets(self.dcol, sh)
+
     def _sweep(self, Pw, Q, act, w, S_hat):
         """One synchronous update of the active columns act (window indices) from Pw (n x M)."""
         p = self.params
@@ -271,9 +312,10 @@ class OnlineReference:
                         a += c_eq * (1.0 - qbar) * self.acc2
             if w > 0:                               # SPEC 3 lines through (i, j), truncated
                 best = np.full(M, -np.inf)
-                for srow in self.drow:
+                dcol, drow = self._lines(j, n)
+                for srow in drow:
                     total, count = np.zeros(M), np.zeros(M)
-                    for d, o in zip(self.dcol, srow):
+                    for d, o in zip(dcol, srow):
                         col = j + int(d)
                         if col < 0 or col >= n:
                             continue                # outside the window: dropped
