@@ -77,7 +77,19 @@ def test_opencl_matches_reference(cl_handle, M, N, method, kw):
     dev, ref = _both(S, S_db, S_q, method=method, **kw)
     _compare(dev.S, ref.S, method)
     assert dev.latency.shape == (N,) and np.all(dev.latency > 0)
-    assert list(dev.sweeps) == list(ref.sweeps)
+    _compare_sweeps(dev.sweeps, ref.sweeps, method)
+
+
+def _compare_sweeps(a, b, method):
+    """`mul`: the same sweeps at every arrival. `min`: a comparison decided differently in
+    float32 moves one node, and with it delta, across tol: at most 2 arrivals may stop one
+    sweep earlier or later."""
+    a, b = np.asarray(a), np.asarray(b)
+    if method == "mul":
+        assert list(a) == list(b)
+    else:
+        diff = np.abs(a - b)
+        assert diff.max() <= 1 and np.count_nonzero(diff) <= 2, (list(a), list(b))
 
 
 @pytest.mark.parametrize("sides", ["db", "q", "none"])
@@ -175,7 +187,8 @@ def test_reference_is_batch_icm_when_everything_is_active(causal):
         # every column active, the window no longer than the run: a Plan make_plan would
         # refuse (its window must hold the active columns' past lines), made directly
         plan = Plan(lag=8, window=17, active=17, sweeps=1, warmup=0, q_count=17, q_far=False,
-                    s_range=(S.min(), S.max()), q_range=(S_q.min(), S_q.max()))
+                    s_range=(S.min(), S.max()), q_range=(S_q.min(), S_q.max()),
+                    start_lines="truncate")             # SPEC 3's border rule, as batch
         on = reference.OnlineReference(D, params, plan)
         for t in range(17):
             on.add(S[:, t], S_q[t, :t])
@@ -654,7 +667,8 @@ def test_signatures_are_read_from_the_prototypes():
     sig = signature("window.cl", "prcl_online_sweep")
     names = [n for n, _, _ in sig]
     letters = {n: letter for n, letter, _ in sig}
-    assert len(sig) == 33 and names[:3] == ["M", "ms", "W"] and names[-1] == "scratch"
+    assert len(sig) == 34 and names[:3] == ["M", "ms", "W"] and names[-1] == "scratch"
+    assert names[7] == "t0"
     assert letters["lo"] == "f" and letters["pa"] == "b" and letters["slot"] == "i"
     assert [n for n, _, local in sig if local] == ["scratch"]
     assert [letter for _, letter, _ in signature("lowrank.cl", "prcl_min_scan")] == list("iiibbbbffllb")

@@ -342,8 +342,8 @@ class Online:
         except DivergenceError as e:
             self.failed = f"DivergenceError at query {t}"
             raise e from None
-        if out is not None:
-            out = calibrate_answer(out, self.plan.calibrate)
+        if out is not None and self._cand is None and self.backend != "numpy":
+            out = calibrate_answer(out, self.plan.calibrate)   # the references calibrate theirs
         self.latency.append(time.perf_counter() - t0)
         return out
 
@@ -372,12 +372,11 @@ class Online:
         if self.t < 0:
             return []
         if self.backend == "numpy":
-            out = self._ref.flush()
-        elif self._cand is not None:
-            out = self._cand.flush()
-        else:
-            out = self._dev.flush(min(self.plan.lag, self.t + 1))
-        return [calibrate_answer(a, self.plan.calibrate) for a in out]
+            return self._ref.flush()            # the references (and CandidateWindow, one of
+        if self._cand is not None:              # them) calibrate their answers
+            return self._cand.flush()
+        return [calibrate_answer(a, self.plan.calibrate)
+                for a in self._dev.flush(min(self.plan.lag, self.t + 1))]
 
     def _state(self, name, default):
         src = self._ref if self.backend == "numpy" else (

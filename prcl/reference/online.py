@@ -123,7 +123,8 @@ class OnlineReference:
        delta > 2 (or non-finite) with w > 0 is a divergence (SPEC 4): w backs off, every
        window column returns to its S_hat and the budget restarts; else S is committed and
        delta < tol ends the arrival.
-    5. the answer is a copy of column t - lag (t >= lag).
+    5. the answer is column t - lag (t >= lag), as :func:`calibrate_answer` gives it
+       (``plan.calibrate``: divided by its largest value, by default).
 
     The factors of an active node (i, j), SPEC 2 with these sets:
     - database side: exactly SPEC 2 (sums over k of column j only);
@@ -133,8 +134,9 @@ class OnlineReference:
       loop + qbar acc1_i (num) and qbar n_out (den), `mul` exclusion + (1 - qbar) acc2_i
       (`min` has no far-field exclusion: it needs the old values); without q_far n_q =
       q_count (fixed: the window alone); n_q at least 2;
-    - sequence: SPEC 3's lines with query offsets :func:`online_line_offsets`, samples outside
-      the window (older than its first or newer than query t) or outside 0..M-1 dropped.
+    - sequence: SPEC 3's lines with query offsets :func:`online_line_offsets`, shifted forward
+      at the stream's start (:func:`start_shift`, ``plan.start_lines``), samples outside the
+      window (older than its first or newer than query t) or outside 0..M-1 dropped.
     """
 
     def __init__(self, D, params, plan, *, R: int = 10, M=None):
@@ -209,13 +211,14 @@ class OnlineReference:
             self.n_out += 1
         self._optimise()
         if t >= self.lag:
-            return self.P[len(self.P) - 1 - self.lag].astype(np.float32)
+            return calibrate_answer(self.P[len(self.P) - 1 - self.lag], self.plan.calibrate)
         return None
 
     def flush(self):
         """The answers still pending, oldest first (the last min(lag, t + 1) columns)."""
         k = min(self.lag, self.t + 1)
-        return [self.P[len(self.P) - k + i].astype(np.float32) for i in range(k)]
+        return [calibrate_answer(self.P[len(self.P) - k + i], self.plan.calibrate)
+                for i in range(k)]
 
     # -- the sweeps --------------------------------------------------------------------------
     def _Q(self):

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .online import OnlineReference
+from .online import OnlineReference, calibrate_answer
 
 
 def top_k(v: np.ndarray, K: int) -> np.ndarray:
@@ -109,7 +109,7 @@ class OnlineCandidateReference(OnlineReference):
             j = len(self.P) - 1 - self.lag
             m = self.masks[j]
             self.answer_rows = [np.flatnonzero(m)]
-            return fill_answer(self.P[j], m).astype(np.float32)
+            return calibrate_answer(fill_answer(self.P[j], m), self.plan.calibrate)
         self.answer_rows = []
         return None
 
@@ -117,7 +117,8 @@ class OnlineCandidateReference(OnlineReference):
         k = min(self.lag, self.t + 1)
         cols = range(len(self.P) - k, len(self.P))
         self.answer_rows = [np.flatnonzero(self.masks[c]) for c in cols]
-        return [fill_answer(self.P[c], self.masks[c]).astype(np.float32) for c in cols]
+        return [calibrate_answer(fill_answer(self.P[c], self.masks[c]), self.plan.calibrate)
+                for c in cols]
 
     def _optimise(self):
         n = len(self.P)

@@ -44,10 +44,13 @@ def cases():
         yield f"delta_descriptors/{backend}", lambda b=backend: baselines.delta_descriptors(
             X_db, X_q, backend=b)
         for method in ("mul", "min"):
+            # the protocol of 905c7aa: truncated start lines, answers as optimised (the
+            # defaults since issue 21: start_lines="shift", calibrate="max")
+            old = dict(start_lines="truncate", calibrate="none")
             yield f"online/{backend}/{method}", lambda m=method, b=backend: prcl.online_replay(
-                S, S_db, S_q, method=m, backend=b, lag=3).S
+                S, S_db, S_q, method=m, backend=b, lag=3, **old).S
             yield f"online-desc/{backend}/{method}", lambda m=method, b=backend: prcl.online_replay(
-                X_db=X_db, X_q=X_q, method=m, backend=b, lag=2).S
+                X_db=X_db, X_q=X_q, method=m, backend=b, lag=2, **old).S
 
 
 def main():
