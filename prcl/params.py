@@ -198,8 +198,13 @@ S_ADAPT = ("freeze", "running")
 
 #: Method-dependent defaults of the online protocol (prcl/online/online.py says why);
 #: warmup None: the window.
-ONLINE_METHOD_DEFAULTS = {"mul": {"q_count": 1, "q_far": True, "warmup": 0, "sweeps": 2},
-                          "min": {"q_count": 200, "q_far": False, "warmup": None, "sweeps": 3}}
+#: active_extra: columns kept active beyond max(lag + 1, L // 2 + 1) (`mul`: 2, measured:
+#: lag-5 AP on the packaged data's first 100 queries 0.95 -> 0.99 on gardens point, above batch
+#: causal; benchmarks/README-online.md).
+ONLINE_METHOD_DEFAULTS = {"mul": {"q_count": 1, "q_far": True, "warmup": 0, "sweeps": 2,
+                                  "active_extra": 2},
+                          "min": {"q_count": 200, "q_far": False, "warmup": None, "sweeps": 3,
+                                  "active_extra": 0}}
 
 #: The two Params fields whose online default differs from batch's: trailing sequence lines
 #: (a centred line needs later queries) and a warm-up budget of 10 sweeps. They apply where
@@ -275,7 +280,7 @@ def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, w
     """Check the online knobs against ``params`` and fill in the defaults.
 
     lag: query j is answered at the arrival of query j + lag. active (default
-    max(lag + 1, L // 2 + 1)): the newest columns optimised at an arrival. window (default
+    max(lag + 1, L // 2 + 1), + 2 for `mul`): the newest columns optimised at an arrival. window (default
     max(active + L - 1 - g, 2 L), g = 0 for trailing lines, min(lag, L // 2) centred): the
     columns kept. sweeps: per arrival (default 2 for `mul`, 3 for `min`). warmup: the first
     queries that optimise the whole window for up to params.max_iter sweeps ("auto": 0 for
@@ -295,7 +300,7 @@ def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, w
     # default: the answered column and every column within half a line of the newest stay
     # active (lag 0 with 1 active column measured far worse: mul AP 0.44 vs 0.74 on gp dl/dr)
     if active is None:
-        active = max(lag + 1, L // 2 + 1)
+        active = max(lag + 1, L // 2 + 1) + ONLINE_METHOD_DEFAULTS[params.method]["active_extra"]
     active = _number("active", active, integer=True, minimum=1)
     if active < lag + 1:
         raise InputError(f"active must be >= lag + 1 = {lag + 1} (the answered column must still "

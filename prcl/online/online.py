@@ -127,11 +127,15 @@ CANDIDATE_DEFAULTS = {"mul": {"causal": False, "q_far": False, "q_count": 1000,
                       "min": {"start_lines": "truncate"}}
 
 
-def candidate_defaults(method, params, plan, overrides) -> dict:
+def candidate_defaults(method, params, plan, overrides, lag=None, L=None) -> dict:
     """CANDIDATE_DEFAULTS of the method for the knobs the caller left open (causal only where
-    no Params was given: a given Params is used as it is)."""
+    no Params was given: a given Params is used as it is), and the active columns of before
+    issue 21's `mul` default, max(lag + 1, L // 2 + 1) (the candidate mode was measured so)."""
     given = set(overrides) | (set(dict(plan.knobs)) if plan is not None else set())
     out = {}
+    open_active = "active" not in overrides and (plan is None or dict(plan.knobs).get("active") is None)
+    if lag is not None and open_active:
+        out["active"] = max(int(lag) + 1, int(L) // 2 + 1)
     for k, v in CANDIDATE_DEFAULTS[method].items():
         if k in given or (k == "causal" and params is not None):
             continue
@@ -177,7 +181,8 @@ class Online:
         self.failed = None          # the message of a DivergenceError: the object refuses work
         self.params, self.plan = online_run(params, plan, overrides)
         if self.candidates is not None:
-            extra = candidate_defaults(self.params.method, params, plan, overrides)
+            extra = candidate_defaults(self.params.method, params, plan, overrides,
+                                       self.plan.lag, self.params.L)
             if extra:
                 self.params, self.plan = online_run(params, plan, {**overrides, **extra})
             if self.plan.start_lines != "truncate":
