@@ -50,12 +50,20 @@ PLAN_OPTIONS = [
     click.option("--window", type=click.IntRange(min=2), default=None, metavar="W",
                  help="Query columns kept (default: enough for the lines of the active columns, >= 2L)."),
     click.option("--active", type=click.IntRange(min=1), default=None, metavar="A",
-                 help="Newest columns optimised at each arrival (default: max(lag + 1, L // 2 + 1))."),
+                 help="Newest columns optimised at each arrival (default: max(lag + 1, L // 2 + 1), "
+                      "+ 2 for mul without --candidates)."),
     click.option("--sweeps", type=click.IntRange(min=1), default=None, metavar="N",
                  help="ICM sweeps per arrival after the warm-up (default: 2 for mul, 3 for min)."),
     click.option("--warmup", type=click.IntRange(min=0), default=None, metavar="N",
                  help="First N queries: the whole window optimised to convergence (default: 0 for "
                       "mul, the window for min)."),
+    click.option("--start-lines", type=click.Choice(["shift", "truncate"]), default=None,
+                 help="Sequence lines of the stream's first columns: shifted forward to keep L "
+                      "samples, at most lag queries ahead (default), or truncated at query 0 "
+                      "(SPEC 3's border rule; the only choice with --candidates)."),
+    click.option("--calibrate", type=click.Choice(["max", "none"]), default=None,
+                 help="Each answer divided by its largest value (default: max; the ranking inside "
+                      "a column is unchanged, the columns share one threshold), or as optimised."),
 ]
 #: The run options of online ICM besides the factors (online defaults: 10 sweeps a warm-up
 #: arrival, trailing lines).
@@ -78,8 +86,10 @@ def _factors(centred, **values) -> dict:
     return options.factor_values(causal=None if centred is None else not centred, **values)
 
 
-def _plan(warmup, **values) -> dict:
-    return dict(values, warmup="auto" if warmup is None else warmup)
+def _plan(warmup, start_lines, calibrate, **values) -> dict:
+    # start_lines / calibrate not given: the mode's default (the candidate mode's differs)
+    given = {k: v for k, v in (("start_lines", start_lines), ("calibrate", calibrate)) if v is not None}
+    return dict(values, warmup="auto" if warmup is None else warmup, **given)
 
 
 @click.command("online", short_help="Replay a recorded run query by query (online ICM).")

@@ -247,7 +247,7 @@ PLAN_NAMES = ("lag", "window", "active", "sweeps", "warmup", "q_count", "q_far",
               "q_range", "s_adapt", "start_lines", "calibrate")
 #: How the sequence lines of the stream's first columns are formed (Plan.start_lines):
 #: "shift" (default): a column whose line would reach before query 0 is shifted forward so
-#: that it keeps L samples, at most min(lag, L - 1) queries ahead (it is answered at lag);
+#: that it keeps L samples, at most min(lag, L // 2) queries ahead (it is answered at lag);
 #: "truncate": the samples before query 0 are dropped (SPEC 3's border rule alone).
 START_LINES = ("shift", "truncate")
 #: How an answer column is scaled when it is given (Plan.calibrate): "max" (default): divided

@@ -169,3 +169,27 @@ def test_unwritable_output_is_refused_before_work(bundle, tmp_path):
     p, *_ = bundle
     r = run("online", p, "-o", tmp_path / "missing" / "on.npz", ok=False)
     assert r.exit_code == 2 and "does not exist" in r.output
+
+
+def test_start_lines_and_calibrate_options(bundle, tmp_path):
+    """--start-lines / --calibrate reach the plan (facts) and give the library's matrix; not
+    given, the mode's defaults apply (shift and max; truncate with --candidates)."""
+    p, S, S_db, S_q = bundle
+    out = tmp_path / "on.npz"
+    run("online", p, "--method", "mul", "--start-lines", "truncate", "--calibrate", "none", "-o", out)
+    want = prcl.online_replay(S, S_db, S_q, method="mul", start_lines="truncate", calibrate="none")
+    with np.load(out) as z:
+        assert np.array_equal(z["S"], want.S)
+    facts = io.read_facts(out)
+    assert facts["param_start_lines"] == "truncate" and facts["param_calibrate"] == "none"
+    run("online", p, "--method", "mul", "-o", out)
+    facts = io.read_facts(out)
+    assert facts["param_start_lines"] == "shift" and facts["param_calibrate"] == "max"
+    with np.load(out) as z:
+        assert np.array_equal(z["S"], prcl.online_replay(S, S_db, S_q, method="mul").S)
+    run("online", p, "--method", "mul", "--candidates", 4, "-o", out)
+    assert io.read_facts(out)["param_start_lines"] == "truncate"
+    r = run("online", p, "--candidates", 4, "--start-lines", "shift", "-o", tmp_path / "x.npz", ok=False)
+    assert "start_lines='truncate' only" in r.output and not (tmp_path / "x.npz").exists()
+    r = run("online", p, "--calibrate", "zscore", "-o", tmp_path / "x.npz", ok=False)
+    assert r.exit_code == 2 and not (tmp_path / "x.npz").exists()

@@ -66,7 +66,10 @@ CASES = [(37, 41, "mul", {}), (37, 41, "min", {}), (17, 30, "mul", {"lag": 0}),
          (29, 37, "mul", {"enhance": "contrast", "normalize": False}),
          (29, 37, "min", {"enhance": "contrast", "normalize": False}),
          (19, 35, "mul", {"s_adapt": "running"}), (19, 35, "min", {"s_adapt": "running"}),
-         (31, 44, "min", {"q_count": 10}), (31, 44, "mul", {"q_far": False, "q_count": 10})]
+         (31, 44, "min", {"q_count": 10}), (31, 44, "mul", {"q_far": False, "q_count": 10}),
+         # issue 21's start shift at its longest (lag 8: up to 8 ahead) and with centred lines
+         (29, 37, "mul", {"lag": 8}), (29, 37, "min", {"lag": 7, "causal": False}),
+         (29, 37, "mul", {"start_lines": "truncate", "calibrate": "none"})]
 
 
 @pytest.mark.parametrize("M,N,method,kw", CASES,

@@ -78,7 +78,7 @@ def test_all_candidates_is_the_dense_online_mode(method):
     S, S_db, S_q = random_problem(M, N, seed=11)[:3]
     kw = dict(method=method, lag=5, causal=True, q_far=method == "mul",
               q_count=1 if method == "mul" else 200,          # the dense mode's defaults,
-              start_lines="truncate")                         # with the candidates' lines
+              start_lines="truncate", active=6)               # with the candidates' lines, active
     dense = online_replay(S, S_db, S_q, backend="numpy", **kw)
     ref = online_replay(S, S_db, S_q, backend="numpy", candidates=M, **kw)
     np.testing.assert_allclose(ref.S, dense.S, rtol=0, atol=1e-6)

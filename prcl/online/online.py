@@ -133,7 +133,7 @@ def candidate_defaults(method, params, plan, overrides, lag=None, L=None) -> dic
     issue 21's `mul` default, max(lag + 1, L // 2 + 1) (the candidate mode was measured so)."""
     given = set(overrides) | (set(dict(plan.knobs)) if plan is not None else set())
     out = {}
-    open_active = "active" not in overrides and (plan is None or dict(plan.knobs).get("active") is None)
+    open_active = overrides.get("active") is None and (plan is None or dict(plan.knobs).get("active") is None)
     if lag is not None and open_active:
         out["active"] = max(int(lag) + 1, int(L) // 2 + 1)
     for k, v in CANDIDATE_DEFAULTS[method].items():

@@ -36,7 +36,7 @@ def line_defines(L: int, causal: bool, lag: int, mean: bool, start_lines: str = 
     dcol, drow = online_line_offsets(L, causal, lag)
     g = int(dcol[-1])
     shift0 = L - 1 - g
-    shiftmax = max(0, min(int(lag), L - 1) - g) if start_lines == "shift" else 0   # start_shift's cap
+    shiftmax = max(0, min(int(lag), L // 2) - g) if start_lines == "shift" else 0   # start_shift's cap
     _, drowx = shifted_line_offsets(np.arange(int(dcol[0]), int(dcol[-1]) + shiftmax + 1), 0)
     table = lambda a: "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"   # noqa: E731
     return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(SLOPES_TENTHS), "PRCL_SEQ_MEAN": int(mean),

@@ -25,12 +25,14 @@ def start_shift(a: int, L: int, causal: bool, lag: int, start_lines: str = "shif
     """How many queries forward the lines of the column with absolute query index ``a`` are
     shifted (Plan.start_lines): with "shift", a column whose line (offsets
     :func:`online_line_offsets`) would reach before query 0 is moved forward until it starts
-    at query 0, keeping L samples, but never beyond min(lag, L - 1) queries ahead of it (its
-    answer is given at the arrival of a + lag); 0 with "truncate" and for every later column."""
+    at query 0, keeping L samples, but never beyond min(lag, L // 2) queries ahead of it (its
+    answer is given at the arrival of a + lag; L // 2 is as far as a centred line reaches:
+    reaching up to L - 1 ahead made `min` diverge at lag 10); 0 with "truncate", for every
+    later column, and for centred lines (they reach that far already)."""
     if start_lines != "shift":
         return 0
     g = 0 if causal else min(int(lag), L // 2)
-    return max(0, min(L - 1 - g - int(a), min(int(lag), L - 1) - g))
+    return max(0, min(L - 1 - g - int(a), min(int(lag), L // 2) - g))
 
 
 def shifted_line_offsets(dcol, shift: int):
