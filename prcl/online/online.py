@@ -3,11 +3,12 @@
 A robot sees query t after queries 0..t-1 and must answer within its frame time. An
 :class:`Online` object keeps a window of the last ``window`` query columns in device memory
 and, at each arrival, optimises only the newest ``active`` columns (default
-max(lag + 1, L // 2 + 1)), warm-started from their last iterate, for at most ``sweeps``
+max(lag + 1, L // 2 + 1), + 2 for `mul`), warm-started from their last iterate, for at most ``sweeps``
 synchronous ICM sweeps (default 2 for `mul`, 3 for `min`: the latency targets at M = 2133
 with the AP of 3 sweeps within 0.03); older window columns are frozen
 and serve as the fixed values of the sequence lines and the query-side sums. The answer for
-query j is a copy of its column at the arrival of query j + lag; it never changes.
+query j is its column at the arrival of query j + lag, divided by its largest value
+(``calibrate="max"``, the default; "none": as optimised); it never changes.
 
 The protocol, exactly (the float64 reference is ``prcl.reference.OnlineReference``,
 ``backend="numpy"``):
@@ -32,7 +33,10 @@ The protocol, exactly (the float64 reference is ``prcl.reference.OnlineReference
   alone, weakly weighted).
 - sequence: SPEC 3's lines, trailing (``causal=True``, the default online) or centred once
   L // 2 later queries are in (``causal=False``: offsets -(L-1-g)..g, g = min(lag, L // 2));
-  samples outside the window or the matrix are dropped.
+  samples outside the window or the matrix are dropped. ``start_lines="shift"`` (default):
+  the stream's first columns, whose line would reach before query 0, have it shifted forward
+  to keep L samples, at most min(lag, L // 2) queries ahead (prcl.reference.online.start_shift;
+  "truncate": SPEC 3's border rule alone). Issue 21, measured in benchmarks/README-online.md.
 - while fewer than ``warmup`` queries have arrived every window column is active and each
   arrival runs SPEC 4 on them for up to ``max_iter`` sweeps (online default 10): `min` with
   the paper's w_seq = 0.2 is unstable (batch backs off on every packaged dataset), and only an
