@@ -381,9 +381,12 @@ def test_memory_does_not_grow_with_the_stream(cl_handle, method):
 def test_window_default_and_bounds():
     p = make_params(method="mul", causal=True)
     plan = make_plan(p, lag=5)
-    assert plan.active == 6 and plan.window >= plan.active + 10      # causal lines: L - 1 back
-    assert make_plan(p, lag=0).active == 6 and make_plan(p, lag=8).active == 9
-    assert make_plan(make_params(method="mul", L=5), lag=0).active == 3
+    # max(lag + 1, L // 2 + 1), + 2 for mul (issue 21)
+    assert plan.active == 8 and plan.window >= plan.active + 10      # causal lines: L - 1 back
+    assert make_plan(p, lag=0).active == 8 and make_plan(p, lag=8).active == 11
+    assert make_plan(make_params(method="mul", L=5), lag=0).active == 5
+    q = make_params(method="min", causal=True)
+    assert make_plan(q, lag=5).active == 6 and make_plan(q, lag=8).active == 9
     centred = make_plan(make_params(method="mul", causal=False), lag=5)
     assert centred.window >= centred.active + 5
     with pytest.raises(InputError, match="window must be >="):

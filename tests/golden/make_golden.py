@@ -44,9 +44,9 @@ def cases():
         yield f"delta_descriptors/{backend}", lambda b=backend: baselines.delta_descriptors(
             X_db, X_q, backend=b)
         for method in ("mul", "min"):
-            # the protocol of 905c7aa: truncated start lines, answers as optimised (the
-            # defaults since issue 21: start_lines="shift", calibrate="max")
-            old = dict(start_lines="truncate", calibrate="none")
+            # the protocol of 905c7aa: truncated start lines, answers as optimised, 6 active
+            # columns (the defaults since issue 21: start_lines="shift", calibrate="max", mul 8)
+            old = dict(start_lines="truncate", calibrate="none", active=6)
             yield f"online/{backend}/{method}", lambda m=method, b=backend: prcl.online_replay(
                 S, S_db, S_q, method=m, backend=b, lag=3, **old).S
             yield f"online-desc/{backend}/{method}", lambda m=method, b=backend: prcl.online_replay(
