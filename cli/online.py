@@ -59,8 +59,8 @@ PLAN_OPTIONS = [
                       "mul, the window for min)."),
     click.option("--start-lines", type=click.Choice(["shift", "truncate"]), default=None,
                  help="Sequence lines of the stream's first columns: shifted forward to keep L "
-                      "samples, at most lag queries ahead (default), or truncated at query 0 "
-                      "(SPEC 3's border rule; the only choice with --candidates)."),
+                      "samples, at most min(lag, L // 2) queries ahead (default), or truncated at "
+                      "query 0 (SPEC 3's border rule)."),
     click.option("--calibrate", type=click.Choice(["max", "none"]), default=None,
                  help="Each answer divided by its largest value (default: max; the ranking inside "
                       "a column is unchanged, the columns share one threshold), or as optimised."),

@@ -187,9 +187,10 @@ def test_start_lines_and_calibrate_options(bundle, tmp_path):
     assert facts["param_start_lines"] == "shift" and facts["param_calibrate"] == "max"
     with np.load(out) as z:
         assert np.array_equal(z["S"], prcl.online_replay(S, S_db, S_q, method="mul").S)
-    run("online", p, "--method", "mul", "--candidates", 4, "-o", out)
+    run("online", p, "--method", "min", "--candidates", 4, "--start-lines", "truncate", "-o", out)
     assert io.read_facts(out)["param_start_lines"] == "truncate"
-    r = run("online", p, "--candidates", 4, "--start-lines", "shift", "-o", tmp_path / "x.npz", ok=False)
-    assert "start_lines='truncate' only" in r.output and not (tmp_path / "x.npz").exists()
+    with np.load(out) as z:
+        assert np.array_equal(z["S"], prcl.online_replay(S, S_db, S_q, method="min", candidates=4,
+                                                         start_lines="truncate").S)
     r = run("online", p, "--calibrate", "zscore", "-o", tmp_path / "x.npz", ok=False)
     assert r.exit_code == 2 and not (tmp_path / "x.npz").exists()

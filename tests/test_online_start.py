@@ -130,10 +130,9 @@ def test_plan_checks_the_new_knobs():
     with pytest.raises(InputError, match="calibrate must be one of max, none"):
         make_plan(p, calibrate="zscore")
     S, S_db, _ = random_problem(11, 5, seed=1)
-    with pytest.raises(InputError, match="candidates=K takes start_lines='truncate' only"):
-        prcl.Online(S_db, method="mul", candidates=4, start_lines="shift")
     on = prcl.Online(S_db, method="mul", candidates=4)
-    assert on.plan.start_lines == "truncate" and on.plan.active == 6   # the candidate defaults
+    assert on.plan.start_lines == "shift" and on.plan.active == 6   # the candidate defaults
+    assert not on.params.causal        # centred lines: the shift is 0 (they reach lag ahead)
     assert prcl.Online(S_db, method="mul", backend="numpy").plan.active == 8
     assert prcl.Online(S_db, method="min", backend="numpy").plan.active == 6
 
@@ -167,3 +166,45 @@ def test_online_is_as_good_as_batch(cl_handle, name, method, N):
     old = _ap(online_replay(d["S"], d["S_db"], d["S_q"], method=method, lag=5,
                             start_lines="truncate", calibrate="none").S, d)
     assert on >= old - 1e-9                        # the new rules never cost AP here
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("causal", [True, False])
+def test_candidate_mode_shifts_its_lines_too(cl_handle, method, causal):
+    """The candidate mode (SPEC 9 per arrival) with the start shift: K >= M is the dense online
+    mode exactly (reference 1e-6, host path 2e-4), and the host path equals its float64
+    reference with K < M (the same candidate rows: sets chosen with the shifted lines, once
+    more when they are complete)."""
+    M, N = 29, 30
+    S, S_db, S_q = random_problem(M, N, seed=11)[:3]
+    kw = dict(method=method, lag=5, causal=causal, q_far=method == "mul",
+              q_count=1 if method == "mul" else 200, start_lines="shift", active=6)
+    dense = online_replay(S, S_db, S_q, backend="numpy", **kw)
+    ref = online_replay(S, S_db, S_q, backend="numpy", candidates=M, **kw)
+    np.testing.assert_allclose(ref.S, dense.S, rtol=0, atol=1e-6)
+    fast = online_replay(S, S_db, S_q, candidates=10 * M, **kw)
+    np.testing.assert_allclose(fast.S, dense.S, rtol=0, atol=2e-4)
+    for K in (3, 7):
+        r = online_replay(S, S_db, S_q, backend="numpy", candidates=K, **kw)
+        f = online_replay(S, S_db, S_q, candidates=K, **kw)
+        np.testing.assert_allclose(f.S, r.S, rtol=0, atol=2e-4)
+        assert all(np.array_equal(a, b) for a, b in zip(r.candidate_rows, f.candidate_rows))
+    t = online_replay(S, S_db, S_q, backend="numpy", candidates=7,
+                      **dict(kw, start_lines="truncate"))
+    if causal:                         # trailing lines: the shift changes the first columns
+        assert not np.array_equal(t.S[:, :3], online_replay(
+            S, S_db, S_q, backend="numpy", candidates=7, **kw).S[:, :3])
+
+
+def test_chosen_at_rule():
+    """A column's set is chosen at its arrival and once more when its lines are complete:
+    g = 0 with the start shift (trailing lines, lag 5): query a's lines reach lead(a) ahead."""
+    from prcl.reference.online_candidates import chosen_at
+    lead = lambda a: start_shift(a, 11, True, 5)            # noqa: E731
+    # at t = 5 (window of 6: columns 0..5): query 0 (lead 5) is complete, and the newest
+    assert chosen_at(5, 6, lead) == [0, 5]
+    # at t = 10 (window of 11): queries 5 (lead 5), 6 (4), 7 (3), 8 (2), 9 (1) and the newest
+    assert chosen_at(10, 11, lead) == [5, 6, 7, 8, 9, 10]
+    assert chosen_at(30, 22, lead) == [21]                  # past the start: the newest only
+    centred = lambda a: 5                                   # noqa: E731  g = 5, no shift
+    assert chosen_at(30, 22, centred) == [16, 21]

@@ -34,7 +34,8 @@ from ..errors import DivergenceError, InputError
 from ..icm.descriptors import Side
 from ..params import DIVERGENCE_THRESHOLD, backoff
 from ..reference.candidates import DEFAULT_K
-from ..reference.online_candidates import OnlineCandidateReference, chosen_now
+from ..reference.online import shifted_line_offsets, start_shift
+from ..reference.online_candidates import OnlineCandidateReference
 
 
 
@@ -263,8 +264,8 @@ class CandidateWindow(OnlineCandidateReference):
                 self.P[c] = np.where(m, self.P[c], self.shat[c])
         else:
             self.shat[n - 1] = self.P[n - 1].copy()     # the base add() set P = S_hat
-        for c in chosen_now(n, self.g):
-            sc = seqconv_fast(self.shat, c, self.dcol, self.drow)
+        for c in self._chosen(n):
+            sc = seqconv_fast(self.shat, c, *self._lines(c, n))
             rows = np.union1d(top_k_fast(self.shat[c], self.Kc), top_k_fast(sc, self.Kc))
             old = self.rowsets[c]
             if old is not None and old.shape == rows.shape and np.array_equal(old, rows):
@@ -364,7 +365,14 @@ class CandidateWindow(OnlineCandidateReference):
             o += rows.size
         rows = np.concatenate(rows_all)
         col = np.concatenate(col_all)
-        offs = np.unique(self.drow)
+        # the lines of each node's column: the run's, shifted at the stream's start
+        sh = np.array([start_shift(self.t - n + 1 + j, p.L, p.causal, self.lag, self.start_lines)
+                       for j in range(n)], dtype=np.int64)[col]
+        dn = self.dcol[None, :].astype(np.int64) + sh[:, None]             # nodes x L
+        lo = int(self.dcol[0])
+        _, drowx = shifted_line_offsets(np.arange(lo, int(dn.max()) + 1), 0)   # slopes x d
+        drow_n = np.transpose(drowx[:, dn - lo], (1, 2, 0))                # nodes x L x S
+        offs = np.unique(drow_n)
         R = rows[:, None] + offs[None, :]
         U = np.unique(np.concatenate([rows, R[(R >= 0) & (R < M)]]))
         loc = np.searchsorted(U, rows)
@@ -373,10 +381,9 @@ class CandidateWindow(OnlineCandidateReference):
         w = self.w
         if w > 0:                           # lines: flat indices into PU, in-range weights
             nU = U.size
-            S, L = self.drow.shape
-            cc = col[:, None] + self.dcol[None, :]                      # nodes x L
+            cc = col[:, None] + dn                                      # nodes x L
             okc = (cc >= 0) & (cc < n)
-            RR = rows[:, None, None] + self.drow.T[None, :, :]          # nodes x L x S
+            RR = rows[:, None, None] + drow_n                           # nodes x L x S
             ok = okc[:, :, None] & (RR >= 0) & (RR < M)
             li = np.searchsorted(U, np.clip(RR, 0, M - 1))
             li = np.minimum(li, nU - 1)

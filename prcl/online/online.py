@@ -124,11 +124,7 @@ def _vector(v, name, n=None):
 #: mode's defaults the frozen S_hat of the non-candidates in the query sums and lines
 #: outweighs the shrunk candidates: AP 0.48 / 0.81 / 0.89 / 0.01 against 0.97 / 0.91 / 1.00 /
 #: 0.58). `min`: the dense mode's defaults (measured best).
-#: Both keep SPEC 3's truncated lines at the stream's start: the candidate mode does not
-#: implement start_lines="shift" (its sets are chosen from lines of a fixed geometry).
-CANDIDATE_DEFAULTS = {"mul": {"causal": False, "q_far": False, "q_count": 1000,
-                              "start_lines": "truncate"},
-                      "min": {"start_lines": "truncate"}}
+CANDIDATE_DEFAULTS = {"mul": {"causal": False, "q_far": False, "q_count": 1000}, "min": {}}
 
 
 def candidate_defaults(method, params, plan, overrides, lag=None, L=None) -> dict:
@@ -189,9 +185,6 @@ class Online:
                                        self.plan.lag, self.params.L)
             if extra:
                 self.params, self.plan = online_run(params, plan, {**overrides, **extra})
-            if self.plan.start_lines != "truncate":
-                raise InputError("candidates=K takes start_lines='truncate' only (the candidate "
-                                 "mode's lines keep SPEC 3's border rule at the stream's start)")
         check_backend(backend)
         if vector_width is not None and vector_width not in VECTOR_WIDTHS:
             raise InputError(f"vector_width must be one of {', '.join(map(str, VECTOR_WIDTHS))} "

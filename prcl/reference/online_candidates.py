@@ -14,8 +14,10 @@ The rule, exactly (prcl.online.candidates computes the same with low-rank sums):
   samples outside the window (older than its first column or newer than the last arrival) or
   outside 0..M-1 dropped.
 - **When it is fixed.** C_j is chosen at the arrival of query j (its lines truncated at query
-  j) and, with lines reaching g > 0 queries ahead, chosen once more at the arrival of j + g
-  (its lines complete); then it never changes (trailing lines, g = 0: fixed at its arrival).
+  j) and, with lines reaching g > 0 queries ahead (g + the start shift of
+  :func:`prcl.reference.online.start_shift` for the stream's first columns), chosen once more
+  at the arrival of j + g (its lines complete); then it never changes (trailing lines, g = 0,
+  no shift: fixed at its arrival).
   Two choices per arrival at most (each one O(55 M) SeqConv column), not g + 1. A node that
   leaves C_j returns to S_hat; a node that joins starts from S_hat. g <= lag, so an answered
   column's set is fixed.
@@ -37,7 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .online import OnlineReference, calibrate_answer
+from .online import OnlineReference, calibrate_answer, start_shift
 
 
 def top_k(v: np.ndarray, K: int) -> np.ndarray:
@@ -75,10 +77,17 @@ def select(shat_cols, j: int, K: int, dcol, drow) -> np.ndarray:
     return np.union1d(a, b)
 
 
-def chosen_now(n: int, g: int) -> list:
-    """The window columns (of n) whose candidate set is chosen at this arrival: the newest, and
-    the one g queries older (its lines complete) where g > 0."""
-    return sorted({n - 1} | ({n - 1 - g} if 0 < g <= n - 1 else set()))
+def chosen_at(t: int, n: int, lead) -> list:
+    """The window columns (of n, the newest is query t) whose candidate set is chosen at this
+    arrival: the newest, and each column c whose lines reach lead(a) > 0 queries ahead (a its
+    query index, lead = g + its start shift) and are complete now (t - a == lead(a))."""
+    out = {n - 1}
+    for c in range(n - 1):
+        a = t - n + 1 + c
+        d = lead(a)
+        if d > 0 and t - a == d:
+            out.add(c)
+    return sorted(out)
 
 
 def fill_answer(col: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -131,13 +140,20 @@ class OnlineCandidateReference(OnlineReference):
         for c in range(n):                          # non-candidates hold S_hat (current units)
             m = self.masks[c]
             self.P[c] = np.where(m, self.P[c], S_hat[c])
-        for c in chosen_now(n, self.g):             # columns whose set is chosen now
-            rows = select(S_hat, c, self.Kc, self.dcol, self.drow)
+        for c in self._chosen(n):                   # columns whose set is chosen now
+            rows = select(S_hat, c, self.Kc, *self._lines(c, n))
             m = np.zeros(M, dtype=bool)
             m[rows] = True
             self.P[c] = np.where(m & self.masks[c], self.P[c], S_hat[c])
             self.masks[c] = m
         super()._optimise()
+
+    def _lead(self, a: int) -> int:
+        """How far ahead the lines of query a reach: g, + its start shift."""
+        return self.g + start_shift(a, self.params.L, self.params.causal, self.lag, self.start_lines)
+
+    def _chosen(self, n: int) -> list:
+        return chosen_at(self.t, n, self._lead)
 
     def _sweep(self, Pw, Q, act, w, S_hat):
         """The dense online update of the active columns with SPEC 9's `min` exception; the
@@ -181,9 +197,10 @@ class OnlineCandidateReference(OnlineReference):
                         a += c_eq * (1.0 - qbar) * self.acc2
             if w > 0:
                 best = np.full(M, -np.inf)
-                for srow in self.drow:
+                dcol, drow = self._lines(j, n)
+                for srow in drow:
                     total, count = np.zeros(M), np.zeros(M)
-                    for d, o in zip(self.dcol, srow):
+                    for d, o in zip(dcol, srow):
                         col = j + int(d)
                         if col < 0 or col >= n:
                             continue
