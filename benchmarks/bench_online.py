@@ -3,7 +3,7 @@
     python3 benchmarks/bench_online.py                  # everything (quality, choices, latency, memory)
     python3 benchmarks/bench_online.py --quality        # packaged data: batch vs online AP
     python3 benchmarks/bench_online.py --choices        # the design choices, one row each (lag 5)
-    python3 benchmarks/bench_online.py --latency        # M = 2133 synthetic (benchmarks/gen.py)
+    python3 benchmarks/bench_online.py --latency [--before]   # M = 2133 synthetic (benchmarks/gen.py)
     python3 benchmarks/bench_online.py --memory         # RSS over a 3000-query stream
     python3 benchmarks/bench_online.py --descriptors    # X_db mode, M = 27,600, d = 256
     python3 benchmarks/bench_online.py --lags [--short 100]   # issue 21: lags 0/2/5/10 x s_adapt vs batch
@@ -262,17 +262,25 @@ def synthetic(M, N, seed=0):
     return S, S_db, S_q
 
 
-def latency(M=2133, N=600, methods=("mul", "min"), repeats=1):
+#: --before: the protocol of before issue 21's defaults, measured beside them
+BEFORE = {"active": 6, "start_lines": "truncate", "calibrate": "none"}
+
+
+def latency(M=2133, N=600, methods=("mul", "min"), repeats=1, before=False):
     """Per-query latency after the warm-up; the constructor (every kernel is built there, the
-    database uploaded) and the warm-up queries are reported in their own columns."""
+    database uploaded) and the warm-up queries are reported in their own columns. before: each
+    method also with BEFORE (rows interleaved, so that both see the same machine)."""
     print(f"## Latency per query at M = {M} (synthetic, benchmarks/gen.py), lag 5, N = {N}\n")
     print(machine(), "|", load(), "\n")
     S, S_db, S_q = synthetic(M, N)
     rows = []
-    for m in methods:
+    runs = [(m, {}) for m in methods]
+    if before:
+        runs = [r for m in methods for r in ((m, {}), (m, BEFORE))]
+    for m, extra in runs:
         for rep in range(repeats):
             t0 = time.perf_counter()
-            on = prcl.Online(S_db, method=m, lag=5)
+            on = prcl.Online(S_db, method=m, lag=5, **extra)
             setup = time.perf_counter() - t0
             W, warm = on.plan.window, on.plan.warmup
             c0 = cpu_seconds()
@@ -282,7 +290,7 @@ def latency(M=2133, N=600, methods=("mul", "min"), repeats=1):
             skip = max(warm, 1)                 # the first query builds nothing, but warms caches
             lat = np.asarray(on.latency[skip:]) * 1e3
             ws = np.asarray(on.latency[:skip]) * 1e3
-            rows.append([m, f"{setup:.2f}", f"{ws[0]:.1f}", f"{np.median(lat):.2f}",
+            rows.append([m + (" (before)" if extra else ""), f"{setup:.2f}", f"{ws[0]:.1f}", f"{np.median(lat):.2f}",
                          f"{np.percentile(lat, 95):.2f}", f"{np.percentile(lat, 99):.2f}",
                          f"{lat.max():.2f}", f"{np.percentile(lat, 99) / np.median(lat):.2f}",
                          f"{cpu / N * 1e3:.2f}", f"{np.mean(on.sweeps_done[skip:]):.2f}",
@@ -501,6 +509,8 @@ def main(argv=None):
     ap_.add_argument("--M", type=int, default=2133)
     ap_.add_argument("--N", type=int, default=600)
     ap_.add_argument("--repeats", type=int, default=1)
+    ap_.add_argument("--before", action="store_true",
+                     help="latency: each method also with the protocol of before issue 21 (BEFORE)")
     ap_.add_argument("--only", default=None, help="choices: comma-separated row labels")
     ap_.add_argument("--short", type=int, default=None, help="lags: the first SHORT queries alone")
     ap_.add_argument("--prefix-oracle", action="store_true",
@@ -517,7 +527,7 @@ def main(argv=None):
     if a.choices or every:
         choices(methods=methods, only=a.only.split(",") if a.only else None)
     if a.latency or every:
-        latency(M=a.M, N=a.N, methods=methods, repeats=a.repeats)
+        latency(M=a.M, N=a.N, methods=methods, repeats=a.repeats, before=a.before)
     if a.memory or every:
         memory(M=a.M, methods=methods)
     if a.descriptors:

@@ -26,6 +26,12 @@ class DenseSide:
         self.k_db = Launcher.build(h, KERNEL_FILE, "prcl_online_db",
                              dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=cols),
                              want=8 if h.is_cpu else 64)
+        # fewer active columns than the blocking (the first arrivals of a warm-up): one column
+        # a work-item, so that 1 column costs one column's work, not cols columns' (min's first
+        # add() was 4-5x the median with the blocked kernel)
+        self.k_db1 = self.k_db if cols == 1 else Launcher.build(
+            h, KERNEL_FILE, "prcl_online_db", dict(defines, PRCL_DB_ROWS=rows, PRCL_DB_COLS=1),
+            want=8 if h.is_cpu else 64)
         self.scan = None
 
     def allocate(self, S_db, lo, scale, M: int, ms: int, pad: int, params, adb, gdb):
@@ -48,6 +54,10 @@ class DenseSide:
 
     def sums(self, pa, na: int, dbv):
         """dbv rows 0..na-1: sum_k D_ik p_k; rows na..2na-1: the exclusion sums."""
+        if na < self.cols:
+            self.k_db1((-(-self.M // self.rows), na), M=self.M, ms=self.ms, na=na, D=self.D,
+                       pa=pa, dbv=dbv)
+            return
         self.k_db((-(-self.M // self.rows), -(-na // self.cols)), M=self.M, ms=self.ms, na=na,
                   D=self.D, pa=pa, dbv=dbv)
 
@@ -56,7 +66,7 @@ class DenseSide:
         return self.D, 0
 
     def launchers(self) -> list:
-        return [self.k_db]
+        return [self.k_db] if self.k_db1 is self.k_db else [self.k_db, self.k_db1]
 
     def release(self):
         self.bufs.release()

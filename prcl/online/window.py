@@ -76,8 +76,12 @@ class Window:
                                                      (2 if params.method == "mul" else 3))
             base = {"PRCL_V": V, "PRCL_PADL": PAD_LEFT}
             if D is not None:
+                # register blocking of the pass over D: at most 6 columns a work-item, the
+                # active columns split evenly (8 active: 2 x 4, 2.7 ms a sweep less than 6 + 2 at
+                # M = 2133, benchmarks/README-online.md)
+                passes = -(-plan.active // 6)
                 self.side = DenseSide(h, dict(base, PRCL_MIN=int(params.method == "min")),
-                                      cols=min(6, self.Acap))
+                                      cols=min(-(-plan.active // passes), self.Acap))
             elif X is not None:
                 self.side = DescriptorSide(h, X, params, base, self.Acap, plan.active, self.W)
             defines = dict(base, PRCL_MIN=int(params.method == "min"), PRCL_DB_MODE=self.db_mode,
