@@ -44,6 +44,27 @@ def shifted_line_offsets(dcol, shift: int):
     return d.astype(np.int32), drow
 
 
+def line_best(cols, j: int, dcol, drow, mean: bool) -> np.ndarray:
+    """The best line through every node of column j of ``cols`` (n columns of M values, oldest
+    first): the max over slopes of the sum (mean: the mean) of the in-range samples, query
+    offsets dcol and row offsets drow (slopes x offsets); samples outside the n columns or
+    0..M-1 dropped."""
+    n, M = len(cols), cols[0].shape[0]
+    best = np.full(M, -np.inf)
+    for srow in drow:
+        total, count = np.zeros(M), np.zeros(M)
+        for d, o in zip(dcol, srow):
+            col = j + int(d)
+            if col < 0 or col >= n:
+                continue                            # outside the window: dropped
+            rows = np.arange(M) + int(o)
+            inside = (rows >= 0) & (rows < M)
+            total[inside] += cols[col][rows[inside]]
+            count += inside
+        best = np.maximum(best, total / np.maximum(count, 1.0) if mean else total)
+    return best
+
+
 def calibrate_answer(a, calibrate: str = "max") -> np.ndarray:
     """An answer column as it is given (Plan.calibrate): "max" divides it by its largest value
     where that is positive and at least float32's smallest normal number (else it is left as
@@ -316,22 +337,12 @@ class OnlineReference:
                     if p.method == "mul":
                         a += c_eq * (1.0 - qbar) * self.acc2
             if w > 0:                               # SPEC 3 lines through (i, j), truncated
-                best = np.full(M, -np.inf)
-                dcol, drow = self._lines(j, n)
-                for srow in drow:
-                    total, count = np.zeros(M), np.zeros(M)
-                    for d, o in zip(dcol, srow):
-                        col = j + int(d)
-                        if col < 0 or col >= n:
-                            continue                # outside the window: dropped
-                        rows = np.arange(M) + int(o)
-                        inside = (rows >= 0) & (rows < M)
-                        total[inside] += Pw[col][rows[inside]]
-                        count += inside
-                    if p.seq_target == "mean":
-                        total = total / np.maximum(count, 1.0)
-                    best = np.maximum(best, total)
                 a += w
-                b += -2.0 * w * best
+                b += -2.0 * w * self._line_best(Pw, j)
             out[k] = -b / (2.0 * a)
         return out
+
+    def _line_best(self, Pw, j: int) -> np.ndarray:
+        """SPEC 3's best line through every node of window column j of Pw (n x M), with the
+        column's lines (:meth:`_lines`) and the run's seq_target."""
+        return line_best(Pw, j, *self._lines(j, len(Pw)), mean=self.params.seq_target == "mean")

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .online import OnlineReference, calibrate_answer, start_shift
+from .online import OnlineReference, calibrate_answer, line_best, start_shift
 
 
 def top_k(v: np.ndarray, K: int) -> np.ndarray:
@@ -53,21 +53,7 @@ def online_seqconv(shat_cols, j: int, dcol, drow) -> np.ndarray:
     """SeqConv (line means, max over slopes) of window column j from the window's S_hat columns
     (oldest first), with the online line offsets dcol (query offsets) and drow (slopes x
     offsets); samples outside the window or 0..M-1 are dropped."""
-    n = len(shat_cols)
-    M = shat_cols[0].shape[0]
-    best = np.full(M, -np.inf)
-    for srow in drow:
-        total, count = np.zeros(M), np.zeros(M)
-        for d, o in zip(dcol, srow):
-            col = j + int(d)
-            if col < 0 or col >= n:
-                continue
-            rows = np.arange(M) + int(o)
-            inside = (rows >= 0) & (rows < M)
-            total[inside] += shat_cols[col][rows[inside]]
-            count += inside
-        best = np.maximum(best, total / np.maximum(count, 1.0))
-    return best
+    return line_best(shat_cols, j, dcol, drow, mean=True)
 
 
 def select(shat_cols, j: int, K: int, dcol, drow) -> np.ndarray:
@@ -196,22 +182,7 @@ class OnlineCandidateReference(OnlineReference):
                     if p.method == "mul":
                         a += c_eq * (1.0 - qbar) * self.acc2
             if w > 0:
-                best = np.full(M, -np.inf)
-                dcol, drow = self._lines(j, n)
-                for srow in drow:
-                    total, count = np.zeros(M), np.zeros(M)
-                    for d, o in zip(dcol, srow):
-                        col = j + int(d)
-                        if col < 0 or col >= n:
-                            continue
-                        rows = np.arange(M) + int(o)
-                        inside = (rows >= 0) & (rows < M)
-                        total[inside] += Pw[col][rows[inside]]
-                        count += inside
-                    if p.seq_target == "mean":
-                        total = total / np.maximum(count, 1.0)
-                    best = np.maximum(best, total)
                 a += w
-                b += -2.0 * w * best
+                b += -2.0 * w * self._line_best(Pw, j)
             out[k] = np.where(mj, -b / (2.0 * a), S_hat[j])
         return out
