@@ -320,21 +320,9 @@ __kernel void prcl_cand_refs(const int nnz, const int M, const int N,
 
 /* ------------------------------------------------------- one-time: dot products, pair weights */
 #ifdef PRCL_SETUP_DV
+#include "dot8.h"
 /* x . y of two rows of 8 PRCL_SETUP_DV floats */
-inline float prcl_cand_dot2(__global const float *restrict x, __global const float *restrict y)
-{
-    float8 a0 = (float8)(0.0f), a1 = (float8)(0.0f);
-    int t = 0;
-    for (; t + 1 < PRCL_SETUP_DV; t += 2) {
-        a0 = fma(vload8(t, x), vload8(t, y), a0);
-        a1 = fma(vload8(t + 1, x), vload8(t + 1, y), a1);
-    }
-    for (; t < PRCL_SETUP_DV; ++t)
-        a0 = fma(vload8(t, x), vload8(t, y), a0);
-    const float8 acc = a0 + a1;
-    const float4 h = acc.lo + acc.hi;
-    return (h.x + h.y) + (h.z + h.w);
-}
+#define prcl_cand_dot2(x, y) prcl_dot8((x), (y), PRCL_SETUP_DV)
 
 /* out[t] = X[xi[t]] . Y[yi[t]] (the per-node dot products of the frozen sums). */
 __kernel void prcl_cand_dots(const int count, __global const int *restrict xi,

@@ -13,21 +13,9 @@
  * _PC, _POS).
  */
 
+#include "dot8.h"
 /* x . y of two rows of 8 PRCL_IDX_DV floats */
-inline float prcl_idx_dot(__global const float *restrict x, __global const float *restrict y)
-{
-    float8 a0 = (float8)(0.0f), a1 = (float8)(0.0f);
-    int t = 0;
-    for (; t + 1 < PRCL_IDX_DV; t += 2) {
-        a0 = fma(vload8(t, x), vload8(t, y), a0);
-        a1 = fma(vload8(t + 1, x), vload8(t + 1, y), a1);
-    }
-    for (; t < PRCL_IDX_DV; ++t)
-        a0 = fma(vload8(t, x), vload8(t, y), a0);
-    const float8 acc = a0 + a1;
-    const float4 h = acc.lo + acc.hi;
-    return (h.x + h.y) + (h.z + h.w);
-}
+#define prcl_idx_dot(x, y) prcl_dot8((x), (y), PRCL_IDX_DV)
 
 #if PRCL_IDX_SEQ
 __constant int prcl_idx_pr[PRCL_CAND_U] = PRCL_CAND_PR;
