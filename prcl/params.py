@@ -274,6 +274,12 @@ def _range(name, value):
     return lo, hi
 
 
+def base_active(lag: int, L: int) -> int:
+    """The active columns every method keeps at least by default: the answered column and
+    every column within half a line of the newest, max(lag + 1, L // 2 + 1)."""
+    return max(int(lag) + 1, int(L) // 2 + 1)
+
+
 def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, warmup="auto",
               q_count=None, q_far=None, s_range=None, q_range=None, s_adapt="freeze",
               start_lines="shift", calibrate="max") -> Plan:
@@ -300,7 +306,7 @@ def make_plan(params: Params, *, lag=5, window=None, active=None, sweeps=None, w
     # default: the answered column and every column within half a line of the newest stay
     # active (lag 0 with 1 active column measured far worse: mul AP 0.44 vs 0.74 on gp dl/dr)
     if active is None:
-        active = max(lag + 1, L // 2 + 1) + ONLINE_METHOD_DEFAULTS[params.method]["active_extra"]
+        active = base_active(lag, L) + ONLINE_METHOD_DEFAULTS[params.method]["active_extra"]
     active = _number("active", active, integer=True, minimum=1)
     if active < lag + 1:
         raise InputError(f"active must be >= lag + 1 = {lag + 1} (the answered column must still "

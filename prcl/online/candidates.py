@@ -34,7 +34,7 @@ from ..errors import DivergenceError, InputError
 from ..icm.descriptors import Side
 from ..params import DIVERGENCE_THRESHOLD, backoff
 from ..reference.candidates import DEFAULT_K
-from ..reference.online import shifted_line_offsets, start_shift
+from ..reference.online import shifted_line_offsets
 from ..reference.online_candidates import OnlineCandidateReference
 
 
@@ -366,8 +366,7 @@ class CandidateWindow(OnlineCandidateReference):
         rows = np.concatenate(rows_all)
         col = np.concatenate(col_all)
         # the lines of each node's column: the run's, shifted at the stream's start
-        sh = np.array([start_shift(self.t - n + 1 + j, p.L, p.causal, self.lag, self.start_lines)
-                       for j in range(n)], dtype=np.int64)[col]
+        sh = np.array([self._shift(self.t - n + 1 + j) for j in range(n)], dtype=np.int64)[col]
         dn = self.dcol[None, :].astype(np.int64) + sh[:, None]             # nodes x L
         lo = int(self.dcol[0])
         _, drowx = shifted_line_offsets(np.arange(lo, int(dn.max()) + 1), 0)   # slopes x d

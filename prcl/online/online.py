@@ -91,7 +91,7 @@ from ..device import get_handle
 from ..errors import DivergenceError, InputError
 from ..eval.sparse import SparseResult
 from ..icm.loop import Result
-from ..params import Params, Plan, online_run
+from ..params import Params, Plan, base_active, online_run
 from ..reference.icm import normalize as ref_norm
 from ..reference.online import OnlineReference, calibrate_answer
 from ..reference.online_candidates import OnlineCandidateReference
@@ -135,7 +135,7 @@ def candidate_defaults(method, params, plan, overrides, lag=None, L=None) -> dic
     out = {}
     open_active = overrides.get("active") is None and (plan is None or dict(plan.knobs).get("active") is None)
     if lag is not None and open_active:
-        out["active"] = max(int(lag) + 1, int(L) // 2 + 1)
+        out["active"] = base_active(lag, L)
     for k, v in CANDIDATE_DEFAULTS[method].items():
         if k in given or (k == "causal" and params is not None):
             continue
@@ -344,8 +344,8 @@ class Online:
         except DivergenceError as e:
             self.failed = f"DivergenceError at query {t}"
             raise e from None
-        if out is not None and self._cand is None and self.backend != "numpy":
-            out = calibrate_answer(out, self.plan.calibrate)   # the references calibrate theirs
+        if out is not None and self._dev is not None:           # the OpenCL window; the
+            out = calibrate_answer(out, self.plan.calibrate)   # references calibrate theirs
         self.latency.append(time.perf_counter() - t0)
         return out
 

@@ -14,7 +14,7 @@ import numpy as np
 from ..baselines import contrast
 from ..errors import DivergenceError
 from ..params import CLIP, DIVERGENCE_THRESHOLD, SEQSLAM_R, SLOPES_TENTHS, Params, Plan, backoff
-from ..reference.online import online_line_offsets, shifted_line_offsets
+from ..reference.online import online_line_offsets, shifted_line_offsets, start_shift_max
 from . import ranges
 from .dense_side import DenseSide
 from .descriptor_side import DescriptorSide
@@ -34,9 +34,8 @@ def line_defines(L: int, causal: bool, lag: int, mean: bool, start_lines: str = 
     the start-of-stream shift (prcl.reference.online.start_shift: at most SHIFTMAX queries,
     for the columns before SHIFT0)."""
     dcol, drow = online_line_offsets(L, causal, lag)
-    g = int(dcol[-1])
-    shift0 = L - 1 - g
-    shiftmax = max(0, min(int(lag), L // 2) - g) if start_lines == "shift" else 0   # start_shift's cap
+    shift0 = L - 1 - int(dcol[-1])
+    shiftmax = start_shift_max(L, causal, lag, start_lines)
     _, drowx = shifted_line_offsets(np.arange(int(dcol[0]), int(dcol[-1]) + shiftmax + 1), 0)
     table = lambda a: "{" + ",".join(str(int(v)) for v in np.ravel(a)) + "}"   # noqa: E731
     return {"PRCL_SEQ_LEN": L, "PRCL_SEQ_SLOPES": len(SLOPES_TENTHS), "PRCL_SEQ_MEAN": int(mean),

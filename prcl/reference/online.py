@@ -15,10 +15,7 @@ def online_line_offsets(L: int, causal: bool, lag: int):
     g = 0 (causal) or g = min(lag, L // 2) (centred once L // 2 later queries are in: at the
     answer, a column's line never reaches a query that has not arrived)."""
     g = 0 if causal else min(int(lag), L // 2)
-    d = np.arange(-(L - 1 - g), g + 1, dtype=np.int64)
-    drow = np.array([[round_half_away(p * int(dd), 10) for dd in d] for p in SLOPES_TENTHS],
-                    dtype=np.int32)
-    return d.astype(np.int32), drow
+    return shifted_line_offsets(np.arange(-(L - 1 - g), g + 1), 0)
 
 
 def start_shift(a: int, L: int, causal: bool, lag: int, start_lines: str = "shift") -> int:
@@ -29,10 +26,17 @@ def start_shift(a: int, L: int, causal: bool, lag: int, start_lines: str = "shif
     answer is given at the arrival of a + lag; L // 2 is as far as a centred line reaches:
     reaching up to L - 1 ahead made `min` diverge at lag 10); 0 with "truncate", for every
     later column, and for centred lines (they reach that far already)."""
+    g = 0 if causal else min(int(lag), L // 2)
+    return max(0, min(L - 1 - g - int(a), start_shift_max(L, causal, lag, start_lines)))
+
+
+def start_shift_max(L: int, causal: bool, lag: int, start_lines: str = "shift") -> int:
+    """The largest :func:`start_shift` of a run (query 0's): min(lag, L // 2) minus how far
+    the run's lines reach ahead already; 0 with "truncate"."""
     if start_lines != "shift":
         return 0
     g = 0 if causal else min(int(lag), L // 2)
-    return max(0, min(L - 1 - g - int(a), min(int(lag), L // 2) - g))
+    return max(0, min(int(lag), L // 2) - g)
 
 
 def shifted_line_offsets(dcol, shift: int):
@@ -291,11 +295,15 @@ class OnlineReference:
         self.sweeps_total.append(total)
         self.stopped.append(bool(delta < p.tol))
 
+    def _shift(self, a: int) -> int:
+        """The start shift of the lines of query a (:func:`start_shift` with the run's L,
+        causal, lag and start_lines)."""
+        return start_shift(a, self.params.L, self.params.causal, self.lag, self.start_lines)
+
     def _lines(self, j: int, n: int):
         """(dcol, drow) of window column j of n (absolute query index t - n + 1 + j): the
         run's lines, shifted forward at the stream's start (:func:`start_shift`)."""
-        sh = start_shift(self.t - n + 1 + j, self.params.L, self.params.causal, self.lag,
-                         self.start_lines)
+        sh = self._shift(self.t - n + 1 + j)
         return (self.dcol, self.drow) if sh == 0 else shifted_line_offsets(self.dcol, sh)
 
     def _sweep(self, Pw, Q, act, w, S_hat):

@@ -18,7 +18,8 @@ The rule, exactly (prcl.online.candidates computes the same with low-rank sums):
   :func:`prcl.reference.online.start_shift` for the stream's first columns), chosen once more
   at the arrival of j + g (its lines complete); then it never changes (trailing lines, g = 0,
   no shift: fixed at its arrival).
-  Two choices per arrival at most (each one O(55 M) SeqConv column), not g + 1. A node that
+  One or two choices per arrival (each one O(55 M) SeqConv column), not g + 1; up to L // 2 + 1
+  at the arrivals where the shifted lines of the stream's first columns complete. A node that
   leaves C_j returns to S_hat; a node that joins starts from S_hat. g <= lag, so an answered
   column's set is fixed.
 - **Frozen nodes.** Every non-candidate node of a window column holds S_hat_ij (in the current
@@ -39,7 +40,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .online import OnlineReference, calibrate_answer, line_best, start_shift
+from .online import OnlineReference, calibrate_answer, line_best
 
 
 def top_k(v: np.ndarray, K: int) -> np.ndarray:
@@ -136,7 +137,7 @@ class OnlineCandidateReference(OnlineReference):
 
     def _lead(self, a: int) -> int:
         """How far ahead the lines of query a reach: g, + its start shift."""
-        return self.g + start_shift(a, self.params.L, self.params.causal, self.lag, self.start_lines)
+        return self.g + self._shift(a)
 
     def _chosen(self, n: int) -> list:
         return chosen_at(self.t, n, self._lead)
