@@ -74,3 +74,69 @@ if __name__ == "__main__":   # a quick look at what it makes
     S, S_db, S_q, gt = make_inputs(500, 520)
     print("S", S.shape, S.min(), S.max(), "mean on GT", S[gt].mean(), "off GT", S[~gt].mean())
     print("queries with a true match:", int(gt.any(axis=0).sum()), "of", gt.shape[1])
+
+
+# ------------------------------------------------------------------------------ route kinds
+#: Generated routes of the kinds issue 26 designs the defaults on (beside make_inputs' "loops"):
+#: "shift": the scale bars' route (an AR(1) walk; the queries are the route shifted by 3 plus
+#: noise and an appearance drift); "rowbias": Nordland-like (database and queries drive the
+#: route once in order; stretches of database images share a component with every query, so
+#: those rows are similar to everything: per-place row bias); "daynight": Gardens-Point-like
+#: (a lateral shift blends each query's place with the next, and the light changes along the
+#: query run: a per-query appearance drift and noise level, so columns differ in scale).
+KINDS = ("loops", "shift", "rowbias", "daynight")
+
+
+def _smooth_walk(n, rng, smooth=0.95):
+    """A scalar AR(1) walk of n steps with unit variance."""
+    out = np.empty(n)
+    x = rng.standard_normal()
+    for k in range(n):
+        x = smooth * x + np.sqrt(1 - smooth ** 2) * rng.standard_normal()
+        out[k] = x
+    return out
+
+
+def route_descriptors(M, N, kind="shift", seed=0, d=DIM, noise=1.0):
+    """(X_db, X_q, GThard, GTsoft) of one generated route of the given kind (KINDS): float32
+    unit descriptors (M x d, N x d) and bool M x N ground truth (hard: the same place; soft:
+    places at most 2 apart); noise scales the queries' noise. Deterministic for (M, N, kind,
+    seed, d, noise)."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    rng = np.random.default_rng([seed, KINDS.index(kind)])
+    if kind == "loops":
+        db, q, n_places = routes(M, N, rng)
+    else:
+        off = 3 if kind == "shift" else int(rng.integers(0, 4))
+        n_places = max(M, N + off) + 2
+        db = np.arange(M)
+        q = (np.arange(N) + off) % M
+    places = np.empty((n_places, d))
+    x = rng.standard_normal(d)
+    for k in range(n_places):
+        x = 0.9 * x + np.sqrt(1 - 0.81) * rng.standard_normal(d)
+        places[k] = x
+    drift = rng.standard_normal(d)
+    if kind in ("loops", "shift"):
+        Xdb = places[db] + 0.6 * rng.standard_normal((M, d))
+        Xq = places[q] + 0.8 * drift[None, :] + 0.9 * noise * rng.standard_normal((N, d))
+    elif kind == "rowbias":
+        b = np.maximum(_smooth_walk(M, rng), 0.0) ** 2            # stretches of biased rows
+        Xdb = places[db] + 0.6 * rng.standard_normal((M, d)) + 1.2 * b[:, None] * drift[None, :]
+        Xq = places[q] + 0.8 * drift[None, :] + 0.9 * noise * rng.standard_normal((N, d))
+    else:                                                          # daynight
+        light = 1.0 / (1.0 + np.exp(-3.0 * _smooth_walk(N, rng, 0.98)))   # 0 day .. 1 night
+        nxt = np.minimum(q + 1, n_places - 1)
+        view = 0.65 * places[q] + 0.35 * places[nxt]                       # lateral shift
+        Xdb = places[db] + 0.5 * rng.standard_normal((M, d))
+        Xq = (view + (0.4 + 1.2 * light)[:, None] * drift[None, :]
+              + noise * (0.6 + 0.9 * light)[:, None] * rng.standard_normal((N, d)))
+    gap = np.abs(db[:, None] - q[None, :])
+    return (_unit(Xdb).astype(np.float32), _unit(Xq).astype(np.float32), gap == 0, gap <= 2)
+
+
+def route_inputs(M, N, kind="shift", seed=0, noise=1.0):
+    """(S, S_db, S_q, GThard, GTsoft) of route_descriptors' route (float32 cosine similarities)."""
+    Xdb, Xq, hard, soft = route_descriptors(M, N, kind, seed, noise=noise)
+    return Xdb @ Xq.T, Xdb @ Xdb.T, Xq @ Xq.T, hard, soft

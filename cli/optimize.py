@@ -13,6 +13,7 @@ from prcl.errors import InputError
 from prcl.icm.indexed import add_seqconv_candidates
 
 from . import options
+from .run_options import parse_candidates, run_opts
 
 
 def _named(path, what):
@@ -131,13 +132,15 @@ def index_candidates(inputs, K, index, params, device):
 @click.command(short_help="Optimise a similarity matrix with ICM.")
 @options.problem_opts()
 @options.output_opt()
-@options.params_opts
+@run_opts
 @retrieval_opts
-@click.option("--candidates", type=click.IntRange(min=1), default=None, metavar="K",
+@click.option("--candidates", default=None, metavar="K|auto|none", callback=parse_candidates,
               help="Candidate ICM (SPEC 9): only each query's K best database images by S and by "
                    "SeqConv(S) are optimised, the others stay fixed; no M x N buffer. OUT must be "
                    ".npz: a scipy sparse matrix (scipy.sparse.load_npz) of the candidates' values "
-                   "(prcl eval reads it). --pairs / --matches rank each query's candidates only.")
+                   "(prcl eval reads it). --pairs / --matches rank each query's candidates only. "
+                   "none: dense ICM. [default: auto: dense up to about 3700 x 3700 (from "
+                   "descriptors 5000 x 5000), else K = 25; dense with --paper]")
 @click.option("--index", "index", type=click.Choice(["exact", "ivf", "hnsw", "auto"]), default=None,
               help="With --candidates and descriptors: take each query's K candidates from a "
                    "nearest-neighbour index (prcl.ann: exact = blocked GEMM; ivf / hnsw = faiss, "
@@ -148,7 +151,7 @@ def index_candidates(inputs, K, index, params, device):
 @options.device_opt
 @options.verbosity_opts
 @options.handle_errors
-def optimize(problem, output, params, retrieval, candidates, index, device):
+def optimize(problem, output, run, retrieval, candidates, index, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -164,10 +167,10 @@ def optimize(problem, output, params, retrieval, candidates, index, device):
       prcl optimize --db-desc D_db.npy --q-desc D_q.npy --candidates 25 -o S_cand.npz \\
           --pairs pairs.txt --top 10
     """
-    if candidates is not None:
-        if not str(output).lower().endswith(".npz"):
-            raise click.UsageError("--candidates writes a scipy sparse matrix: OUT must be .npz")
-    if index is not None and candidates is None:
+    npz = str(output).lower().endswith(".npz")
+    if isinstance(candidates, int) and not npz:
+        raise click.UsageError("--candidates writes a scipy sparse matrix: OUT must be .npz")
+    if index is not None and not isinstance(candidates, int):
         raise click.UsageError("--index picks the candidates of candidate ICM: give --candidates K")
     handle = options.resolve_device(device)
     descriptors = problem.descriptors
@@ -175,32 +178,45 @@ def optimize(problem, output, params, retrieval, candidates, index, device):
         raise click.UsageError("--index searches descriptors: give --db-desc / --q-desc (with a "
                                "similarity matrix, --candidates K alone finds the candidates exactly)")
     spec, problem = problem, problem.load()
+    params = run.params
+    M, N = problem.shape
+    if candidates == "auto" and M is not None and N is not None:
+        if run.dense(M, N, descriptors):
+            candidates = None
+        elif not npz:
+            raise click.UsageError(f"at {M} x {N} the defaults run candidate ICM (SPEC 9), which "
+                                   "writes a scipy sparse matrix: OUT must be .npz (or give "
+                                   "--candidates none for dense ICM)")
     if retrieval.wanted:
         db_names, q_names, GThard = retrieval.prepare(problem, spec)
     call = prcl.optimize_descriptors if descriptors else prcl.optimize
-    extra = {} if candidates is None else {"candidates": candidates}
+    extra = {"candidates": candidates}
     if index is not None:
         try:
             extra["candidates"] = index_candidates(problem.inputs, candidates, index, params,
                                                    handle.device)
         except InputError as e:
             raise options.data_error(e, problem.files) from None
-    run = lambda progress: call(**problem.inputs, params=params, device=handle.device,  # noqa: E731
-                                progress=progress, **extra)
+    keywords = run.keywords()
+    job = lambda progress: call(**problem.inputs, device=handle.device,  # noqa: E731
+                                progress=progress, **keywords, **extra)
     files, sources = problem.files, problem.sources
 
     progress = options.Progress(params.max_iter, params.tol)
     try:
         with options.reported_warnings(files):
-            result = run(progress)
+            result = job(progress)
     except InputError as e:
         raise options.data_error(e, files) from None
     finally:
         progress.close()
 
+    if result.choice is not None:
+        options.info(result.choice.line())
     facts = options.result_facts(result, sources)
-    if candidates is not None:
-        facts.update(candidates=int(candidates), nnz=int(result.nnz))
+    sparse = hasattr(result, "indptr")
+    if sparse:
+        facts.update(candidates=int(result.K if result.K is not None else -1), nnz=int(result.nnz))
         save_sparse(output, result, facts)
         M, N = result.shape
     else:
@@ -209,10 +225,9 @@ def optimize(problem, output, params, retrieval, candidates, index, device):
     tol = params.tol
     state = (f"converged (delta {result.delta:.3g} < tol {tol:g})" if result.converged
              else f"NOT converged (delta {result.delta:.3g} >= tol {tol:g}; raise --max-iter)")
-    stored = "" if candidates is None else f" ({result.nnz} candidates stored, K = {candidates})"
+    stored = f" ({result.nnz} candidates stored, K = {result.K})" if sparse else ""
     options.info(f"{output}: {M} x {N}{stored}, {result.iterations} iterations, {state}, "
                  f"w_seq {result.w_seq:g}, {result.backoffs} backoff{'s' if result.backoffs != 1 else ''}, "
                  f"{result.seconds:.2f} s on {result.device}")
     if retrieval.wanted:                # a candidate run: its stored entries only (SPEC 9)
-        retrieval.write(result.S if candidates is None else result.to_scipy(), db_names, q_names,
-                        GThard)
+        retrieval.write(result.to_scipy() if sparse else result.S, db_names, q_names, GThard)

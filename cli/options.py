@@ -478,36 +478,6 @@ def factor_values(method, no_seq, w_seq, w_loop_db, w_excl_db, w_loop_q, w_excl_
                 seq_target=seq_target, normalize=not no_normalize, **rest)
 
 
-#: The options of one batch run besides the factors (params_opts).
-RUN_OPTIONS = [
-        click.option("--max-iter", type=click.IntRange(min=1), default=200, show_default=True,
-                     metavar="N", help="Iteration budget (restarts after a divergence backoff)."),
-        click.option("--tol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
-                     metavar="X", help="Stop when max |S - P| < tol."),
-        causal_opt,
-        click.option("--enhance", type=click.Choice(["contrast", "seqslam"]), default=None,
-                     help="ICM on an enhanced S (SPEC 7): SeqSLAM's local contrast enhancement "
-                          "norm(-DD), or SeqSLAM's output norm(seqslam(S)) (then consider --no-seq)."),
-        click.option("--on-stall", type=click.Choice(["stop", "backoff"]), default="stop",
-                     show_default=True,
-                     help="When the budget runs out unconverged: stop (SPEC 4), or back off w_seq as "
-                          "for a divergence and restart (never down to w_seq 0)."),
-        click.option("--accelerate", is_flag=True,
-                     help="Chebyshev-accelerated iterates (mul only): the same fixed point and "
-                          "stopping rule as SPEC 4, fewer iterations (one more M x N buffer)."),
-        click.option("--storage", type=click.Choice(["float", "half"]), default="float",
-                     show_default=True,
-                     help="Device storage of the normalised S_db / S_q: float32, or half precision "
-                          "(half their memory; the sums are computed by the OpenCL kernels then)."),
-]
-
-
-def params_opts(f):
-    """FACTOR_OPTIONS + RUN_OPTIONS: the command gets ``params``, one validated prcl.Params."""
-    return option_group("params", FACTOR_OPTIONS + RUN_OPTIONS,
-                        lambda **v: prcl.Params(**factor_values(**v)))(f)
-
-
 class Problem:
     """What load_problem read: ``inputs`` (S, S_db, S_q or X_db, X_q: the keyword arguments
     of the library call), ``files`` (array name -> label, for error messages), ``sources``
@@ -624,6 +594,9 @@ def result_facts(result, sources: dict) -> dict:
     }
     for k, v in (result.params or {}).items():
         facts[f"param_{k}"] = v
+    choice = getattr(result, "choice", None)
+    if choice is not None:                     # what the defaults chose, and why
+        facts["choice"] = choice.line()
     for k, v in sources.items():
         facts[f"source_{k}"] = v
     return facts

@@ -54,6 +54,11 @@ class Params:
     #: Chebyshev acceleration of the synchronous update (prcl/icm/accelerate.py): the same fixed
     #: point and SPEC 4's stopping rule, fewer iterations; off by default.
     accelerate: bool = False
+    #: SPEC 11: "max" divides each query's column of the result by its largest value (stored
+    #: values for candidate ICM); "none" is the result as SPEC 2-4 and 9 define it (the paper's
+    #: output). prcl.optimize's defaults choose it from the answer (prcl/auto.py) where the
+    #: caller gives no Params object; the online mode has its own (Plan.calibrate).
+    calibrate: str = "none"
 
     def __post_init__(self):
         for name, value in _validated(self).items():
@@ -124,7 +129,7 @@ def _validated(p: Params) -> dict:
     if p.seq_target not in SEQ_TARGETS:
         raise InputError(f"seq_target must be one of {', '.join(SEQ_TARGETS)}, got {p.seq_target!r}")
     for name, value, allowed in (("enhance", p.enhance, ENHANCES), ("on_stall", p.on_stall, ON_STALL),
-                                 ("storage", p.storage, STORAGES)):
+                                 ("storage", p.storage, STORAGES), ("calibrate", p.calibrate, CALIBRATE)):
         if value not in allowed:
             raise InputError(f"{name} must be one of {', '.join(map(str, allowed))}, got {value!r}")
     out = {}

@@ -43,6 +43,8 @@ class SparseResult:
     timings: dict = field(default_factory=dict)
     #: K of the candidate rule (None: the caller's own lists)
     K: int | None = None
+    #: what the defaults chose and why (prcl.auto.Choice), as in prcl.Result
+    choice: object = None
 
     def __post_init__(self):
         self.shape = (int(self.shape[0]), int(self.shape[1]))

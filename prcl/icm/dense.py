@@ -8,6 +8,7 @@ import warnings
 
 import numpy as np
 
+from ..auto import configure, finish
 from ..baselines.contrast import enhance_buffer
 from ..device import get_handle
 from ..errors import InputError
@@ -24,7 +25,8 @@ from .update import OpenCLStepper
 
 
 def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="opencl",
-             device=None, progress=None, path=None, candidates=None, **overrides) -> Result:
+             device=None, progress=None, path=None, candidates="auto", preset="auto",
+             **overrides) -> Result:
     """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
 
     S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
@@ -40,12 +42,19 @@ def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="o
     4's stopping rule and fixed point, fewer iterations (one more M x N buffer on the device).
     ``candidates``: candidate ICM (SPEC 9; prcl/icm/candidates.py): a count K (True: the
     default K), or an N x K' integer array of database rows per query (-1 for none); returns a
-    :class:`prcl.SparseResult` and never forms an M x N buffer.
+    :class:`prcl.SparseResult` and never forms an M x N buffer. None: dense. "auto" (default):
+    dense or K = 25 by size (prcl.auto.DENSE_WORK).
+
+    ``preset="auto"`` (default): where no Params object is given, the method, the enhancement
+    and the calibration (SPEC 11) that the caller does not set are chosen from the data alone
+    (prcl/auto.py); the choice and its reasons are in ``result.choice``. ``preset="paper"``:
+    the paper's literal configuration (SPEC 5: `mul`, raw S, uncalibrated, dense).
     """
+    overrides, candidates, choice = configure(_shape(S), params, overrides, candidates, preset)
     params = resolve(params, overrides)
     if candidates is not None:
-        return optimize_candidates(S, S_db, S_q, candidates, params, backend=backend,
-                                   device=device, progress=progress)
+        return finish(optimize_candidates(S, S_db, S_q, candidates, params, backend=backend,
+                                          device=device, progress=progress), choice, params)
     check_backend(backend, progress)
     if path is not None and path not in PATHS:
         raise InputError(f"path must be one of {', '.join(PATHS)} or None, got {path!r}")
@@ -59,10 +68,20 @@ def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="o
             warn_if_asymmetric(A, name, stacklevel=3)
     if backend == "numpy":
         stepper = _numpy_stepper(S, S_db, S_q, params)
-        return run_stepper(stepper, params, progress, backend, "numpy", t0)
+        return finish(run_stepper(stepper, params, progress, backend, "numpy", t0), choice, params)
     stepper = opencl_stepper(S, S_db, S_q, params, device, path=path)
-    return run_stepper(stepper, params, progress, backend,
-                       f"{stepper.h.description}; {stepper.reducer_description}", t0)
+    return finish(run_stepper(stepper, params, progress, backend,
+                              f"{stepper.h.description}; {stepper.reducer_description}", t0),
+                  choice, params)
+
+
+def _shape(A):
+    """(M, N) of a 2-D input, (0, 0) for anything else (check_inputs then names the problem)."""
+    try:
+        shape = np.shape(A)
+    except Exception:           # ragged lists and the like: check_inputs says what is wrong
+        return 0, 0
+    return shape if len(shape) == 2 else (0, 0)
 
 
 def opencl_stepper(S, S_db, S_q, params: Params, device=None, path=None,

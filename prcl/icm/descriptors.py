@@ -35,6 +35,7 @@ import time
 import numpy as np
 
 from ..ann import CandidateLists
+from ..auto import configure, finish
 from ..baselines.contrast import enhance_buffer
 from ..device import get_handle
 from ..errors import DeviceMemoryError, InputError
@@ -243,8 +244,8 @@ def _check_memory(handle, M, N, d, method, accelerate=False, stored_shat=False, 
 
 
 def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="opencl",
-                         device=None, progress=None, mode="lowrank", candidates=None,
-                         **overrides):
+                         device=None, progress=None, mode="lowrank", candidates="auto",
+                         preset="auto", **overrides):
     """ICM on the descriptors X_db (M x d, database) and X_q (N x d, queries).
 
     Rows are L2-normalised; the result equals ``prcl.optimize(S, S_db, S_q)`` on their cosine
@@ -258,13 +259,18 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
     prcl.ann.candidate_lists' nearest-neighbour index) runs the pass-free path
     (prcl.icm.indexed): no M x N pass where its ranges are given.
     """
+    shape = (_rows(X_db), _rows(X_q))
+    overrides, candidates, choice = configure(shape, params, overrides, candidates, preset,
+                                              descriptors=True)
     params = resolve(params, overrides)
     if isinstance(candidates, CandidateLists):
-        return optimize_indexed(X_db, X_q, candidates, params, backend=backend, device=device,
-                                progress=progress)
+        return finish(optimize_indexed(X_db, X_q, candidates, params, backend=backend,
+                                       device=device, progress=progress), choice, params)
     if candidates is not None:
-        return optimize_descriptors_candidates(X_db, X_q, candidates, params, backend=backend,
-                                               device=device, progress=progress, mode=mode)
+        return finish(optimize_descriptors_candidates(X_db, X_q, candidates, params,
+                                                      backend=backend, device=device,
+                                                      progress=progress, mode=mode),
+                      choice, params)
     check_backend(backend, progress)
     if mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -276,12 +282,25 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
     if mode == "dense" or backend == "numpy":
         S, S_db, S_q = A @ B.T, A @ A.T, B @ B.T
         del A, B
-        return optimize(S, S_db, S_q, params, backend=backend, device=device, progress=progress)
+        # optimize calibrates as params says; the defaults' choice is made here
+        return finish(optimize(S, S_db, S_q, params.replace(calibrate="none"), backend=backend,
+                               device=device, progress=progress, candidates=None),
+                      choice, params)
     t0 = time.perf_counter()
     handle = get_handle(device)
     stepper = descriptor_stepper(handle, A, B, params)
     del A, B
-    return run_stepper(stepper, params, progress, "opencl", handle.description, t0)
+    return finish(run_stepper(stepper, params, progress, "opencl", handle.description, t0),
+                  choice, params)
+
+
+def _rows(X) -> int:
+    """The row count of a 2-D input, 0 for anything else (descriptor_pair names the problem)."""
+    try:
+        shape = np.shape(X)
+    except Exception:
+        return 0
+    return int(shape[0]) if len(shape) == 2 else 0
 
 
 def descriptor_stepper(handle, A, B, params, layout: str = "panel", square: str = "opencl",

@@ -30,6 +30,9 @@ class Result:
     params: dict = field(default_factory=dict)
     #: seconds per phase where the stepper keeps them (descriptor mode: GEMMs, square, sort, ...)
     timings: dict = field(default_factory=dict)
+    #: what prcl.optimize's defaults chose and why (prcl.auto.Choice; None where the caller
+    #: gave the configuration: a Params object or preset="paper")
+    choice: object = None
 
     def __repr__(self):
         return (f"Result(S={self.S.shape[0]}x{self.S.shape[1]}, iterations={self.iterations}, "
