@@ -1,4 +1,4 @@
-"""Candidate ICM on the device (prcl/icm/candidates.py, kernels/candidates.cl) against the
+"""Candidate ICM on the device (prcl/icm/candidates/, kernels/candidates.cl) against the
 float64 reference (prcl/reference/candidates.py), SPEC.md section 9.
 
 Tolerance as tests/test_opencl_vs_reference.py: 2e-4 after 3 iterations; `min` end to end may
@@ -296,7 +296,7 @@ def test_memory_is_checked_up_front(cl_handle, monkeypatch):
     prob = cand.build_dense(cl_handle, S, S_db, S_q, "k", 3, params)
     need = cand.stepper_bytes(prob, params)
     assert need > 4 * prob.nnz * 30
-    monkeypatch.setattr(cand, "available_host_memory", lambda: need // 2)
+    monkeypatch.setattr(cand.stepper, "available_host_memory", lambda: need // 2)
     if cl_handle.is_cpu:
         with pytest.raises(DeviceMemoryError, match="fewer candidates"):
             cand.CandidateStepper(cl_handle, prob, params)
@@ -324,7 +324,7 @@ def test_gram_range_is_the_min_max_of_the_gram_matrix(cl_handle, monkeypatch):
     X = unit(np.random.default_rng(4).standard_normal((300, 7)))
     G = X @ X.T
     assert cand.gram_range(cl_handle, X) == (float(G.min()), float(G.max()))
-    monkeypatch.setattr(cand, "BLOCK_FLOATS", 300 * 16)         # blocks of 16 rows
+    monkeypatch.setattr(cand.descriptor_inputs, "BLOCK_FLOATS", 300 * 16)  # blocks of 16 rows
     lo, hi = cand.gram_range(cl_handle, X)
     assert lo == pytest.approx(float(G.min()), abs=1e-6) and hi == pytest.approx(float(G.max()), abs=1e-6)
 
@@ -339,7 +339,7 @@ def test_query_side_in_parts(cl_handle, monkeypatch, method, db):
     Xd, Xq = rng.standard_normal((M, d)), rng.standard_normal((N, d))
     lists = np.stack([rng.choice(np.arange(1, M), size=3, replace=False) for _ in range(N)])
     lists[: N // 2, 0] = 0                       # row 0 is a candidate of half the queries
-    monkeypatch.setattr(cand, "PAIR_BYTES", 4 * 900)
+    monkeypatch.setattr(cand.descriptor_inputs, "PAIR_BYTES", 4 * 900)
     params = Params(method=method, max_iter=3, tol=0, w_loop_db=1.0 if db else 0.0,
                     w_excl_db=20.0 if db else 0.0)
     kind, value = resolve_candidates(lists, M, N)

@@ -38,7 +38,7 @@ def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="o
     (``PRCL_REDUCE_PATH``, else blas for `mul` on CPU devices, opencl otherwise: what measured
     faster). ``accelerate=True``: Chebyshev-accelerated iterates (prcl/icm/accelerate.py), SPEC
     4's stopping rule and fixed point, fewer iterations (one more M x N buffer on the device).
-    ``candidates``: candidate ICM (SPEC 9; prcl/icm/candidates.py): a count K (True: the
+    ``candidates``: candidate ICM (SPEC 9; prcl/icm/candidates/): a count K (True: the
     default K), or an N x K' integer array of database rows per query (-1 for none); returns a
     :class:`prcl.SparseResult` and never forms an M x N buffer.
     """
