@@ -1,6 +1,7 @@
-"""The compile-time geometry of the candidate kernels (kernels/candidates.cl): SeqConv's lines
-as distinct positions shared between slopes, and the #defines (tables of offsets) that the
-streaming pass, the stepper and prcl.icm.indexed compile the kernels with.
+"""The compile-time geometry of the candidate kernels (kernels/candidates.cl, candidates_pass.cl,
+candlines.h): SeqConv's lines as distinct positions shared between slopes, and the #defines
+(tables of offsets) that the streaming pass, the stepper and prcl.icm.indexed compile the
+kernels with.
 """
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import numpy as np
 from ...seqlines import line_offsets
 
 KERNEL_FILE = "candidates.cl"
+#: The streaming pass's kernels (prcl_cand_topk, _seqconv, _lines, _square).
+PASS_KERNEL_FILE = "candidates_pass.cl"
 
 
 

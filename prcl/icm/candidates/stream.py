@@ -15,7 +15,7 @@ from ...errors import InputError
 from ...memory import SLACK_FLOATS, _alloc
 from ...params import SEQSLAM_R, Params
 from ...seqlines import line_offsets
-from .defines import KERNEL_FILE, line_defines, line_positions
+from .defines import PASS_KERNEL_FILE, line_defines, line_positions
 from .problem import Problem, _tick
 
 #: Floats per block buffer of the streaming pass (M x block columns; 128 MB: 320 columns at
@@ -93,15 +93,15 @@ class _Pass:
                 mm = [cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * (self.block + SLACK_FLOATS))
                       for _ in range(2)]
                 bufs += [scbuf] + scratch + mm
-                k_topk = h.launcher(KERNEL_FILE, "prcl_cand_topk", lines, "iiiiibbbbb",
+                k_topk = h.launcher(PASS_KERNEL_FILE, "prcl_cand_topk", lines, "iiiiibbbbb",
                                     want=1 if h.is_cpu else 64)
-                k_seq = h.launcher(KERNEL_FILE, "prcl_cand_seqconv", lines, "iiiibb")
+                k_seq = h.launcher(PASS_KERNEL_FILE, "prcl_cand_seqconv", lines, "iiiibb")
                 host_idx = np.empty(self.block * K, dtype=np.int32)
                 host_mm = np.empty(self.block, dtype=np.float32)
-            k_lines = h.launcher(KERNEL_FILE, "prcl_cand_lines", lines, "iiibbbbbb")
+            k_lines = h.launcher(PASS_KERNEL_FILE, "prcl_cand_lines", lines, "iiibbbbbb")
             if acc is not None:
                 sq_def = dict(lines, PRCL_CAND_LIN=int(acc.lin))
-                k_square = h.launcher(KERNEL_FILE, "prcl_cand_square", sq_def, "iiiifbbb")
+                k_square = h.launcher(PASS_KERNEL_FILE, "prcl_cand_square", sq_def, "iiiifbbb")
                 x2 = _alloc(h, M * self.block + SLACK_FLOATS)
                 x1 = _alloc(h, M * self.block + SLACK_FLOATS) if acc.lin else x2
                 xbufs = [x1, x2]
