@@ -36,7 +36,7 @@ sys.path.insert(0, str(HERE.parent))
 from common import cpu_seconds, load, machine_line, rss_mb  # noqa: E402
 
 import prcl                                    # noqa: E402
-import prcl.icm.descriptors as _desc           # noqa: E402
+import prcl.icm.factors as _desc               # noqa: E402
 from prcl import metrics                       # noqa: E402
 from prcl.io import packaged_datasets, packaged_path   # noqa: E402
 
@@ -55,7 +55,7 @@ def table(header, rows):
 
 
 def cached_gram_range():
-    """prcl.icm.descriptors.gram_range memoised in GRAM_CACHE by (shape, a digest of X)."""
+    """prcl.icm.factors.gram_range memoised in GRAM_CACHE by (shape, a digest of X)."""
     orig = _desc.gram_range
 
     def gram_range(X, block=None):

@@ -15,7 +15,7 @@ from ..errors import InputError
 from ..memory import SLACK_FLOATS, empty_matrix, map_matrix, unmap_matrix
 
 if TYPE_CHECKING:
-    from .descriptors import Side
+    from .factors import Side
 
 
 KERNEL_FILE = "lowrank.cl"

@@ -31,7 +31,7 @@ import math
 import numpy as np
 
 from ..errors import DivergenceError, InputError
-from ..icm.descriptors import Side
+from ..icm.factors import Side
 from ..params import DIVERGENCE_THRESHOLD, backoff
 from ..reference.candidates import DEFAULT_K
 from ..reference.online import shifted_line_offsets
@@ -105,7 +105,7 @@ def seqconv_fast(cols, j: int, dcol, drow) -> np.ndarray:
 
 
 class _XSide:
-    """Database sums from descriptors: D = (X X^T - lo) / s_D (prcl.icm.descriptors.Side's lo,
+    """Database sums from descriptors: D = (X X^T - lo) / s_D (prcl.icm.factors.Side's lo,
     s_D, g = diag D and the row sums), in the space of the L2-normalised X itself.
 
     A column's part is u = X^T S_hat and (`mul`) v = X^T S_hat^2. S_hat = clip(a s + b) with

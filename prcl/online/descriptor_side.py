@@ -1,6 +1,6 @@
 """Online ICM's database side from descriptors X_db (kernels/descriptor_side.cl): the loop and
 exclusion sums of the active columns through the low-rank identities of descriptor mode
-(prcl/icm/descriptors.py's Side: O(M d) per column), `min`'s comparison sums by a per-column
+(prcl/icm/factors.py's Side: O(M d) per column), `min`'s comparison sums by a per-column
 sort (host, on the mapped keys) and kernels/lowrank.cl's scan (prcl.icm.lowrank's launcher),
 and the new query's similarities s and s_q as dot products on the device (X_db and a ring of
 the window's query descriptors)."""
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..icm.descriptors import Side
+from ..icm.factors import Side
 from ..icm import lowrank
 from .kernels import Buffers, Launcher
 
