@@ -1,6 +1,10 @@
 """Write tests/golden/golden.npz: prcl's results on fixed random inputs, made with the code
 before the layout change of issue 17 (commit 905c7aa), so that test_golden.py can check that
-a refactor changes no bit. Run: python tests/golden/make_golden.py (it overwrites the file)."""
+a refactor changes no bit. Run: python tests/golden/make_golden.py (it overwrites the file).
+
+The results depend on the CPU (PoCL compiles for it, OpenBLAS picks its kernels): one file per
+CPU target, named by PRCL_GOLDEN (golden.npz: AMD EPYC, haswell; golden-skylake-avx512.npz:
+Intel Xeon, skylake-avx512; both made from the code of cc37e45, before issue 26)."""
 import os
 from pathlib import Path
 
@@ -26,17 +30,23 @@ def descriptors(M, N, d, seed):
     return X_db, X_q
 
 
+#: the paper's configuration (uncalibrated, dense), what the code of 905c7aa computed; issue 26's
+#: defaults choose a configuration from the data
+PAPER = "paper"
+
+
 def cases():
     S, S_db, S_q = problem(37, 53, 1)
     X_db, X_q = descriptors(41, 29, 16, 2)
     for backend in ("opencl", "numpy"):
         for method in ("mul", "min"):
             yield f"optimize/{backend}/{method}", lambda m=method, b=backend: prcl.optimize(
-                S, S_db, S_q, method=m, backend=b, max_iter=30).S
+                S, S_db, S_q, method=m, backend=b, max_iter=30, preset=PAPER).S
             yield f"optimize/{backend}/{method}/causal-contrast", lambda m=method, b=backend: prcl.optimize(
-                S, S_db, None, method=m, backend=b, causal=True, enhance="contrast", max_iter=30).S
+                S, S_db, None, method=m, backend=b, causal=True, enhance="contrast", max_iter=30,
+                preset=PAPER).S
             yield f"descriptors/{backend}/{method}", lambda m=method, b=backend: prcl.optimize_descriptors(
-                X_db, X_q, method=m, backend=b, max_iter=30).S
+                X_db, X_q, method=m, backend=b, max_iter=30, preset=PAPER).S
         yield f"seqconv/{backend}", lambda b=backend: prcl.seqconv(S, backend=b)
         yield f"seqslam/{backend}", lambda b=backend: baselines.seqslam(S, backend=b)
         yield f"diagonal/{backend}", lambda b=backend: baselines.diagonal(S, backend=b)
