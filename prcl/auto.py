@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .calibrate import column_maxima
+from .calibrate import calibrate_result, column_maxima
 from .errors import InputError
 from .reference.candidates import DEFAULT_K
 
@@ -200,7 +200,6 @@ def choose_calibration(maxima) -> tuple[str, dict]:
 def finish(result, choice: Choice | None, params):
     """Calibrate the result as the run asked (params.calibrate, or the defaults' choice from
     the answer) and record the choice in it. Returns the result."""
-    from .calibrate import calibrate_result
     how = params.calibrate
     if choice is not None and choice.calibrate == "auto":
         how, st = choose_calibration(column_maxima(result))

@@ -47,10 +47,10 @@ def test_accelerate_is_a_validated_parameter():
             make_params(accelerate=bad)
     S, S_db, S_q = random_problem(6, 7, seed=1)
     with pytest.raises(InputError, match="accelerate"):
-        prcl.optimize(S, S_db, S_q, accelerate="on")
+        prcl.optimize(S, S_db, S_q, accelerate="on", preset="paper")
     X = np.random.default_rng(0).standard_normal((6, 3))
     with pytest.raises(InputError, match="accelerate"):
-        prcl.optimize_descriptors(X, X, accelerate=2)
+        prcl.optimize_descriptors(X, X, accelerate=2, preset="paper")
 
 
 @pytest.mark.parametrize("call", ["params", "optimize", "descriptors"])
@@ -60,10 +60,10 @@ def test_min_is_refused(call):
         if call == "params":
             make_params(method="min", accelerate=True)
         elif call == "optimize":
-            prcl.optimize(S, S_db, S_q, method="min", accelerate=True)
+            prcl.optimize(S, S_db, S_q, method="min", accelerate=True, preset="paper")
         else:
             X = np.random.default_rng(0).standard_normal((6, 3))
-            prcl.optimize_descriptors(X, X, method="min", accelerate=True)
+            prcl.optimize_descriptors(X, X, method="min", accelerate=True, preset="paper")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -201,7 +201,7 @@ def test_nonfinite_after_extrapolation_is_redone_plainly():
 
 def fixed_point(S, S_db, S_q, **kw):
     """The float64 fixed point (numpy backend, tol 1e-9)."""
-    r = prcl.optimize(S, S_db, S_q, backend="numpy", tol=1e-9, max_iter=5000, **kw)
+    r = prcl.optimize(S, S_db, S_q, backend="numpy", tol=1e-9, max_iter=5000, **kw, preset="paper")
     assert r.converged
     return r.S
 
@@ -229,7 +229,7 @@ def check_same(plain, rho, acc, star=None, fewer=True):
 @pytest.mark.parametrize("M,N,seed", [(37, 53, 0), (61, 47, 1), (20, 24, 6), (2, 31, 3)])
 def test_random_problems_same_fixed_point(backend, M, N, seed):
     S, S_db, S_q = random_problem(M, N, seed=seed)
-    plain, rho, acc = runs(lambda **kw: prcl.optimize(S, S_db, S_q, backend=backend, **kw))
+    plain, rho, acc = runs(lambda **kw: prcl.optimize(S, S_db, S_q, backend=backend, **kw, preset="paper"))
     check_same(plain, rho, acc, fixed_point(S, S_db, S_q), fewer=M > 2)   # 2 x 31: 4 iterations
 
 
@@ -239,7 +239,7 @@ def test_random_problems_same_fixed_point(backend, M, N, seed):
 def test_options_same_fixed_point(cl_handle, kw):
     """Fast problems (11-19 plain iterations) gain nothing and may take a few more."""
     S, S_db, S_q = random_problem(29, 33, seed=4)
-    plain, rho, acc = runs(lambda **k: prcl.optimize(S, S_db, S_q, **kw, **k))
+    plain, rho, acc = runs(lambda **k: prcl.optimize(S, S_db, S_q, **kw, **k, preset="paper"))
     check_same(plain, rho, acc, fixed_point(S, S_db, S_q, **kw), fewer=False)
     assert acc.iterations <= max(plain.iterations + 6, 1.5 * plain.iterations)
 
@@ -247,7 +247,7 @@ def test_options_same_fixed_point(cl_handle, kw):
 def test_packaged_data_dense(cl_handle):
     """Gardens Point 200 x 200: the slowest packaged case (156 plain iterations, rho ~0.97)."""
     z = load_dataset("gardenspoint_day_right__night_right")
-    plain, rho, acc = runs(lambda **kw: prcl.optimize(z["S"], z["S_db"], z["S_q"], **kw))
+    plain, rho, acc = runs(lambda **kw: prcl.optimize(z["S"], z["S_db"], z["S_q"], **kw, preset="paper"))
     check_same(plain, rho, acc)
     assert acc.iterations <= plain.iterations // 2
 
@@ -259,10 +259,10 @@ def test_descriptor_mode_same_fixed_point(cl_handle):
     rng = np.random.default_rng(5)
     for X_db, X_q in ((z["D_db"][:300], z["D_q"][:280]),
                       (rng.standard_normal((67, 19)), rng.standard_normal((59, 19)))):
-        plain, rho, acc = runs(lambda **kw: prcl.optimize_descriptors(X_db, X_q, **kw))
+        plain, rho, acc = runs(lambda **kw: prcl.optimize_descriptors(X_db, X_q, **kw, preset="paper"))
         check_same(plain, rho, acc)
         if X_db.shape[1] < 100:
-            dense = prcl.optimize_descriptors(X_db, X_q, accelerate=True, mode="dense")
+            dense = prcl.optimize_descriptors(X_db, X_q, accelerate=True, mode="dense", preset="paper")
             assert np.abs(dense.S - acc.S).max() <= max(BOUND, 2 * TOL / (1 - rho))
 
 
@@ -285,7 +285,7 @@ def test_backoffs_as_spec(backend, w_seq):
         trace = []
         res[acc] = prcl.optimize(S, seq=True, w_seq=w_seq, normalize=False, max_iter=300,
                                  accelerate=acc, backend=backend,
-                                 progress=lambda it, d, w, t=trace: t.append((w, d)))
+                                 progress=lambda it, d, w, t=trace: t.append((w, d)), preset="paper")
         traces[acc] = trace
     plain, acc = res[False], res[True]
     assert plain.backoffs >= 1

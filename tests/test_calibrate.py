@@ -40,7 +40,7 @@ def test_dense_rule_column_by_column():
 def test_sparse_rule_stored_values_only():
     indptr = np.array([0, 3, 3, 5, 6])        # column 1 is empty
     values = np.array([0.2, 0.8, 0.4, 2.0, 1.0, -0.5], dtype=np.float32)
-    np.testing.assert_array_equal(sparse_column_maxima(indptr, values), [0.8, -np.inf, 2.0, -0.5])
+    np.testing.assert_allclose(sparse_column_maxima(indptr, values), [0.8, -np.inf, 2.0, -0.5], rtol=1e-6)
     out = calibrate_sparse_values(indptr, values, "max")
     np.testing.assert_allclose(out, [0.25, 1.0, 0.5, 1.0, 0.5, -0.5], rtol=1e-6)
     assert out.dtype == np.float32

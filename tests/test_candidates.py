@@ -276,7 +276,9 @@ def test_descriptor_lists_and_k_at_least_m(cl_handle):
 def test_bad_input(cl_handle):
     S, S_db, S_q = random_problem(8, 6, seed=1)
     Xd, Xq = descriptors(8, 6, 4)
-    for bad in (0, -1, False, 1.5, [[0, 8]] * 6, [[1, 1]] * 6, [[0]] * 5, np.zeros((6, 2))):
+    # False and None are dense ICM (no candidates), "auto" the defaults' choice by size
+    assert not hasattr(prcl.optimize(S, S_db, S_q, candidates=False), "indptr")
+    for bad in (0, -1, 1.5, "many", [[0, 8]] * 6, [[1, 1]] * 6, [[0]] * 5, np.zeros((6, 2))):
         with pytest.raises(InputError):
             prcl.optimize(S, S_db, S_q, candidates=bad)
         with pytest.raises(InputError):

@@ -210,8 +210,8 @@ def test_every_factor_combination_equals_dense(method, seq):
     for w_loop_db, w_excl_db, w_loop_q, w_excl_q in FACTORS:
         kw = dict(method=method, seq=seq, w_loop_db=w_loop_db, w_excl_db=w_excl_db,
                   w_loop_q=w_loop_q, w_excl_q=w_excl_q, max_iter=3, tol=0.0)
-        a = prcl.optimize_descriptors(Xd, Xq, **kw)
-        b = prcl.optimize_descriptors(Xd, Xq, mode="dense", **kw)
+        a = prcl.optimize_descriptors(Xd, Xq, **kw, preset="paper")
+        b = prcl.optimize_descriptors(Xd, Xq, mode="dense", **kw, preset="paper")
         assert a.iterations == b.iterations and a.backoffs == b.backoffs
         diff = np.abs(a.S - b.S)
         worst = max(worst, float(diff.max()))
@@ -226,8 +226,8 @@ def test_every_factor_combination_equals_dense(method, seq):
 def test_first_iteration_equals_dense(method):
     """One iteration from S_hat: no accumulated drift, so min agrees as tightly as mul."""
     Xd, Xq = descriptors(60, 52, 100, seed=10)
-    a = prcl.optimize_descriptors(Xd, Xq, method=method, max_iter=1)
-    b = prcl.optimize_descriptors(Xd, Xq, method=method, max_iter=1, mode="dense")
+    a = prcl.optimize_descriptors(Xd, Xq, method=method, max_iter=1, preset="paper")
+    b = prcl.optimize_descriptors(Xd, Xq, method=method, max_iter=1, mode="dense", preset="paper")
     assert np.abs(a.S - b.S).max() < 1e-5
 
 
@@ -237,17 +237,17 @@ def test_normalize_false_equals_dense():
     Xq = np.abs(Xq)
     for method in ("mul", "min"):
         kw = dict(method=method, normalize=False, max_iter=3, tol=0.0)
-        a = prcl.optimize_descriptors(Xd, Xq, **kw)
-        b = prcl.optimize_descriptors(Xd, Xq, mode="dense", **kw)
+        a = prcl.optimize_descriptors(Xd, Xq, **kw, preset="paper")
+        b = prcl.optimize_descriptors(Xd, Xq, mode="dense", **kw, preset="paper")
         assert np.abs(a.S - b.S).max() < 2e-4
 
 
 def test_result_fields_and_numpy_backend():
     Xd, Xq = descriptors(20, 18, 5, seed=12)
-    r = prcl.optimize_descriptors(Xd, Xq, max_iter=4, tol=0.0)
+    r = prcl.optimize_descriptors(Xd, Xq, max_iter=4, tol=0.0, preset="paper")
     assert isinstance(r, prcl.Result) and r.S.dtype == np.float32 and r.S.shape == (20, 18)
     assert r.backend == "opencl" and r.iterations == 4 and r.params["method"] == "mul"
-    ref = prcl.optimize_descriptors(Xd, Xq, max_iter=4, tol=0.0, backend="numpy")
+    ref = prcl.optimize_descriptors(Xd, Xq, max_iter=4, tol=0.0, backend="numpy", preset="paper")
     assert np.abs(r.S - ref.S).max() < 2e-4
 
 
@@ -277,15 +277,15 @@ def test_bad_input_names_the_problem(make, match):
     Xd, Xq = descriptors(8, 6, 4, seed=14)
     X_db, X_q = make(Xd, Xq)
     with pytest.raises(InputError, match=match):
-        prcl.optimize_descriptors(X_db, X_q)
+        prcl.optimize_descriptors(X_db, X_q, preset="paper")
 
 
 def test_bad_mode_and_params():
     Xd, Xq = descriptors(8, 6, 4, seed=15)
     with pytest.raises(InputError, match="mode must be one of"):
-        prcl.optimize_descriptors(Xd, Xq, mode="sparse")
+        prcl.optimize_descriptors(Xd, Xq, mode="sparse", preset="paper")
     with pytest.raises(InputError, match="method must be one of"):
-        prcl.optimize_descriptors(Xd, Xq, method="max")
+        prcl.optimize_descriptors(Xd, Xq, method="max", preset="paper")
 
 
 def test_memory_estimate_never_quadratic():
@@ -303,8 +303,8 @@ def test_no_quadratic_host_allocation():
     Xd, Xq = descriptors(6000, 16, 8, seed=17)
     tracemalloc.start()
     try:
-        prcl.optimize_descriptors(Xd, Xq, max_iter=2, tol=0.0)
-        prcl.optimize_descriptors(Xd, Xq, method="min", max_iter=2, tol=0.0)
+        prcl.optimize_descriptors(Xd, Xq, max_iter=2, tol=0.0, preset="paper")
+        prcl.optimize_descriptors(Xd, Xq, method="min", max_iter=2, tol=0.0, preset="paper")
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
@@ -337,8 +337,8 @@ def test_nordland_ap_equals_dense(nordland, method, max_iter):
     """mul to convergence; min (which needs ~200 iterations) for the first 40 of both runs.
     d = 2048 > M: each side runs on its exact rank-357 factor (reduce_rank)."""
     kw = dict(method=method, max_iter=max_iter)
-    a = prcl.optimize_descriptors(nordland["D_db"], nordland["D_q"], **kw)
-    b = prcl.optimize(nordland["S"], nordland["S_db"], nordland["S_q"], **kw)
+    a = prcl.optimize_descriptors(nordland["D_db"], nordland["D_q"], **kw, preset="paper")
+    b = prcl.optimize(nordland["S"], nordland["S_db"], nordland["S_q"], **kw, preset="paper")
     ap_a = prcl.metrics.average_precision(a.S, nordland["GThard"], nordland["GTsoft"])
     ap_b = prcl.metrics.average_precision(b.S, nordland["GThard"], nordland["GTsoft"])
     raw = prcl.metrics.average_precision(nordland["S"], nordland["GThard"], nordland["GTsoft"])
@@ -439,7 +439,7 @@ def test_layouts_agree_on_whole_runs(method):
     Xd, Xq = descriptors(61, 43, 11, seed=22)
     kw = dict(method=method, max_iter=4, tol=0.0)
     runs = {layout: run_layout(Xd, Xq, layout=layout, **kw) for layout in desc.LAYOUTS}
-    np.testing.assert_array_equal(runs["panel"].S, prcl.optimize_descriptors(Xd, Xq, **kw).S)
+    np.testing.assert_array_equal(runs["panel"].S, prcl.optimize_descriptors(Xd, Xq, **kw, preset="paper").S)
     diff = np.abs(runs["panel"].S - runs["blocks"].S)
     if method == "mul":
         assert diff.max() < 2e-5
@@ -469,12 +469,12 @@ def test_panel_buffers_and_estimate(cl_handle):
 def test_enhance_and_rank_reduced_inputs_keep_s_hat_stored():
     """enhance= and d > M make S_hat a buffer of its own; the result still equals the dense mode."""
     Xd, Xq = descriptors(24, 28, 40, seed=24)        # d = 40 > M = 24: rank-reduced database side
-    a = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0)
-    b = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, mode="dense")
+    a = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, preset="paper")
+    b = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, mode="dense", preset="paper")
     assert np.abs(a.S - b.S).max() < 2e-4
     Xd, Xq = descriptors(30, 34, 8, seed=25)
-    a = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, enhance="contrast")
-    b = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, enhance="contrast", mode="dense")
+    a = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, enhance="contrast", preset="paper")
+    b = prcl.optimize_descriptors(Xd, Xq, max_iter=3, tol=0.0, enhance="contrast", mode="dense", preset="paper")
     assert np.abs(a.S - b.S).max() < 2e-4
 
 

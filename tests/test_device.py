@@ -23,9 +23,9 @@ def test_every_listed_device_runs_and_agrees(cl_handle):
     rng = np.random.default_rng(1)
     S = rng.random((19, 23))
     D = rng.random((19, 19)); D = (D + D.T) / 2
-    ref = prcl.optimize(S, D, None, max_iter=3, tol=0, backend="numpy")
+    ref = prcl.optimize(S, D, None, max_iter=3, tol=0, backend="numpy", preset="paper")
     for d in prcl.devices():
-        r = prcl.optimize(S, D, None, max_iter=3, tol=0, device=d.id)
+        r = prcl.optimize(S, D, None, max_iter=3, tol=0, device=d.id, preset="paper")
         assert np.abs(r.S - ref.S).max() < 2e-4, d
 
 

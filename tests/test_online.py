@@ -771,7 +771,7 @@ def test_online_quality_on_packaged_data(cl_handle, name, method):
     whole, first100 = ONLINE_AP[name][method]
     got = ap(online_replay(d["S"], d["S_db"], d["S_q"], method=method).S)
     assert got >= whole - 0.005, f"{name} {method}: online AP {got:.3f}, pinned {whole:.3f}"
-    causal = ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=method, causal=True).S)
+    causal = ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=method, causal=True, preset="paper").S)
     assert got >= causal - 0.01, f"{name} {method}: online {got:.3f} < batch causal {causal:.3f}"
     got = ap(online_replay(d["S"][:, :100], d["S_db"], d["S_q"][:100, :100], method=method).S, 100)
     assert got >= first100 - 0.005, f"{name} {method}, first 100: {got:.3f}, pinned {first100:.3f}"

@@ -159,8 +159,8 @@ def test_online_is_as_good_as_batch(cl_handle, name, method, N):
         d = {"S": d["S"][:, :N], "S_db": d["S_db"], "S_q": d["S_q"][:N, :N],
              "GThard": d["GThard"][:, :N], "GTsoft": d["GTsoft"][:, :N]}
     on = _ap(online_replay(d["S"], d["S_db"], d["S_q"], method=method, lag=5).S, d)
-    centred = _ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=method).S, d)
-    causal = _ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=method, causal=True).S, d)
+    centred = _ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=method, preset="paper").S, d)
+    causal = _ap(prcl.optimize(d["S"], d["S_db"], d["S_q"], method=method, causal=True, preset="paper").S, d)
     assert on >= centred - 0.02, (on, centred)
     assert on >= causal - 1e-9, (on, causal)
     old = _ap(online_replay(d["S"], d["S_db"], d["S_q"], method=method, lag=5,

@@ -54,8 +54,8 @@ def test_three_iterations_match_reference(cl_handle, M, N, side, method, mode):
     db, q = SIDES[side]
     S, S_db, S_q = random_problem(M, N, seed=M * 1000 + N, db=db, q=q)
     kw = dict(method=method, max_iter=3, tol=0, **SEQ_MODES[mode])
-    dev = prcl.optimize(S, S_db, S_q, **kw)
-    ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw)
+    dev = prcl.optimize(S, S_db, S_q, **kw, preset="paper")
+    ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw, preset="paper")
     assert dev.S.dtype == np.float32 and dev.S.shape == (M, N)
     assert (dev.iterations, dev.backoffs, dev.w_seq) == (ref.iterations, ref.backoffs, ref.w_seq)
     _compare(dev.S, ref.S.astype(np.float64), method)
@@ -66,8 +66,8 @@ def test_three_iterations_match_reference(cl_handle, M, N, side, method, mode):
 def test_seq_target_matches_reference(cl_handle, M, N, target):
     S, S_db, S_q = random_problem(M, N, seed=7)
     kw = dict(method="mul", max_iter=3, tol=0, seq_target=target)
-    dev = prcl.optimize(S, S_db, S_q, **kw)
-    ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw)
+    dev = prcl.optimize(S, S_db, S_q, **kw, preset="paper")
+    ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw, preset="paper")
     _compare(dev.S, ref.S, "mul")
 
 
@@ -117,8 +117,8 @@ def test_stepper_delta_is_max_abs_change(cl_handle):
 def test_every_reduce_path_matches_reference(cl_handle, path, method, M, N):
     S, S_db, S_q = random_problem(M, N, seed=21)
     kw = dict(method=method, max_iter=3, tol=0)
-    dev = prcl.optimize(S, S_db, S_q, path=path, **kw)
-    ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw)
+    dev = prcl.optimize(S, S_db, S_q, path=path, **kw, preset="paper")
+    ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw, preset="paper")
     assert path in dev.device
     _compare(dev.S, ref.S, method)
 
@@ -133,5 +133,5 @@ def test_update_kernel_widths_match_reference(cl_handle, vec, causal):
         st = opencl_stepper(S, S_db, S_q, make_params(**kw), cols=vec)
         assert st.cols == vec
         dev = run_stepper(st, st.params, None, "opencl", "", 0.0)
-        ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw)
+        ref = prcl.optimize(S, S_db, S_q, backend="numpy", **kw, preset="paper")
         _compare(dev.S, ref.S, "mul")

@@ -116,7 +116,7 @@ def test_three_iterations_each_path(cl_handle, method, path, use_scipy, plan):
                      lambda: DenseReducer(cl_handle, M, N, S_db, S_q, params, plan=plan,
                                           path=path, use_scipy=use_scipy),
                      params, None, 0.0)
-    ref = prcl.optimize(S, S_db, S_q, method=method, max_iter=3, tol=0.0, backend="numpy")
+    ref = prcl.optimize(S, S_db, S_q, method=method, max_iter=3, tol=0.0, backend="numpy", preset="paper")
     assert (res.iterations, res.backoffs) == (ref.iterations, ref.backoffs)
     err = np.abs(res.S.astype(np.float64) - ref.S)
     if method == "mul":
@@ -272,9 +272,9 @@ def test_float32_input_is_borrowed_not_copied(cl_handle, method, path):
         assert np.abs(want - reference.normalize(S32.astype(np.float64))).max() < 2e-7
     finally:
         st.close()
-    res = prcl.optimize(S32, S_db, S_q, method=method, max_iter=3, tol=0.0, path=path)
+    res = prcl.optimize(S32, S_db, S_q, method=method, max_iter=3, tol=0.0, path=path, preset="paper")
     ref = prcl.optimize(S32.astype(np.float64), S_db, S_q, method=method, max_iter=3, tol=0.0,
-                        backend="numpy")
+                        backend="numpy", preset="paper")
     assert np.array_equal(S32, keep)
     err = np.abs(res.S - ref.S)
     if method == "mul":

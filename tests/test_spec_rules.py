@@ -15,7 +15,7 @@ from conftest import random_problem, sym
 
 def one_step(S, S_db=None, S_q=None, backend="numpy", **kw):
     kw.setdefault("seq", False)
-    return prcl.optimize(S, S_db, S_q, max_iter=1, tol=0, backend=backend, **kw).S.astype(np.float64)
+    return prcl.optimize(S, S_db, S_q, max_iter=1, tol=0, backend=backend, **kw, preset="paper").S.astype(np.float64)
 
 
 # --- SPEC 1: normalisation ------------------------------------------------------------------
@@ -31,9 +31,9 @@ def test_optimize_normalises_all_three_inputs(backend):
     S, S_db, S_q = random_problem(17, 19, seed=5)
     S, S_db, S_q = 3.0 * S - 1.0, 10.0 * S_db + 4.0, 0.5 * S_q - 7.0
     np.fill_diagonal(S_db, 100.0)          # diagonal maximum: must enter the min-max
-    a = prcl.optimize(S, S_db, S_q, max_iter=3, tol=0, backend=backend)
+    a = prcl.optimize(S, S_db, S_q, max_iter=3, tol=0, backend=backend, preset="paper")
     n = lambda X: (X - X.min()) / (X.max() - X.min())
-    b = prcl.optimize(n(S), n(S_db), n(S_q), max_iter=3, tol=0, normalize=False, backend=backend)
+    b = prcl.optimize(n(S), n(S_db), n(S_q), max_iter=3, tol=0, normalize=False, backend=backend, preset="paper")
     np.testing.assert_allclose(a.S, b.S, atol=2e-6)
 
 
@@ -43,12 +43,12 @@ def test_constant_matrix_is_an_error(backend, which):
     args = {"S": S, "S_db": S_db, "S_q": S_q}
     args[which] = np.full_like(args[which], 0.25)
     with pytest.raises(InputError, match=rf"{which} is constant"):
-        prcl.optimize(args["S"], args["S_db"], args["S_q"], backend=backend)
+        prcl.optimize(args["S"], args["S_db"], args["S_q"], backend=backend, preset="paper")
 
 
 def test_constant_matrix_is_fine_without_normalisation(backend):
     S = np.full((5, 6), 0.5)
-    r = prcl.optimize(S, seq=False, normalize=False, backend=backend)
+    r = prcl.optimize(S, seq=False, normalize=False, backend=backend, preset="paper")
     np.testing.assert_allclose(r.S, 0.5)
 
 
@@ -215,7 +215,7 @@ def test_backoff_resets_and_restarts_budget(backend):
     trace = []
     S = _diverging()
     r = prcl.optimize(S, seq=True, w_seq=0.5, normalize=False, max_iter=40, backend=backend,
-                      progress=lambda it, d, w: trace.append((it, d, w)))
+                      progress=lambda it, d, w: trace.append((it, d, w)), preset="paper")
     ws = [w for _, _, w in trace]
     # w drops by exactly 0.1 per backoff, never otherwise
     steps = [round(a - b, 9) for a, b in zip(ws, ws[1:]) if a != b]
@@ -226,7 +226,7 @@ def test_backoff_resets_and_restarts_budget(backend):
         if w2 != w:
             assert d > 2
     # the iterate resets: the final attempt equals a fresh run with the final w
-    fresh = prcl.optimize(S, seq=True, w_seq=r.w_seq, normalize=False, max_iter=40, backend=backend)
+    fresh = prcl.optimize(S, seq=True, w_seq=r.w_seq, normalize=False, max_iter=40, backend=backend, preset="paper")
     assert fresh.backoffs == 0
     np.testing.assert_array_equal(fresh.S, r.S)
     last_attempt = sum(1 for _, _, w in trace if w == r.w_seq)
@@ -239,7 +239,7 @@ def test_budget_restarts_after_backoff(backend):
     S = _diverging()
     trace = []
     r = prcl.optimize(S, seq=True, w_seq=0.5, normalize=False, max_iter=6, tol=0, backend=backend,
-                      progress=lambda it, d, w: trace.append(w))
+                      progress=lambda it, d, w: trace.append(w), preset="paper")
     assert r.backoffs >= 2
     assert trace.count(r.w_seq) == 6            # full budget after the last reset
     assert r.iterations == len(trace) > 6 and not r.converged
@@ -248,7 +248,7 @@ def test_budget_restarts_after_backoff(backend):
 def test_five_backoffs_reach_exactly_zero(backend):
     S = _diverging()
     # L = 31: the growth factor 31 w / (1 + w) exceeds 1 for every w >= 0.1
-    r = prcl.optimize(S, seq=True, w_seq=0.5, L=31, normalize=False, max_iter=50, backend=backend)
+    r = prcl.optimize(S, seq=True, w_seq=0.5, L=31, normalize=False, max_iter=50, backend=backend, preset="paper")
     assert r.backoffs == 5 and r.w_seq == 0.0
     # with w = 0 the prior alone remains: S = S_hat after convergence
     np.testing.assert_allclose(r.S, S, atol=1e-6)
@@ -259,7 +259,7 @@ def test_convergence_stops_below_tol(backend):
     S, S_db, S_q = random_problem(20, 24, seed=6)
     trace = []
     r = prcl.optimize(S, S_db, S_q, tol=1e-3, backend=backend,
-                      progress=lambda it, d, w: trace.append(d))
+                      progress=lambda it, d, w: trace.append(d), preset="paper")
     assert r.converged and r.iterations == len(trace) < 200
     assert trace[-1] < 1e-3 and all(d >= 1e-3 for d in trace[:-1])
     assert r.delta == trace[-1]
@@ -267,13 +267,13 @@ def test_convergence_stops_below_tol(backend):
 
 def test_max_iter_caps_the_run(backend):
     S, S_db, S_q = random_problem(20, 24, seed=6)
-    r = prcl.optimize(S, S_db, S_q, max_iter=4, tol=0, backend=backend)
+    r = prcl.optimize(S, S_db, S_q, max_iter=4, tol=0, backend=backend, preset="paper")
     assert r.iterations == 4 and not r.converged
 
 
 def test_seq_off_reports_zero_weight(backend):
     S, S_db, S_q = random_problem(8, 9, seed=6)
-    r = prcl.optimize(S, S_db, S_q, seq=False, backend=backend)
+    r = prcl.optimize(S, S_db, S_q, seq=False, backend=backend, preset="paper")
     assert r.w_seq == 0.0 and r.backoffs == 0
 
 
@@ -293,30 +293,30 @@ def test_on_stall_backoff_restarts_with_lower_weight(backend):
     # tol = 0 never converges: every budget stalls; w_seq 0.3 -> 0.2 -> 0.1, and there it stops
     # (a stall never backs off to 0, which would drop the sequence factor)
     r = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.3, max_iter=5, tol=0, on_stall="backoff",
-                      backend=backend, progress=lambda it, d, w: trace.append(w))
+                      backend=backend, progress=lambda it, d, w: trace.append(w), preset="paper")
     assert trace == [0.3] * 5 + [0.2] * 5 + [0.1] * 5
     assert r.backoffs == 2 and r.w_seq == 0.1 and r.iterations == 15 and not r.converged
     # the last attempt starts from S_hat: it equals a fresh run with the final weight
-    fresh = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.1, max_iter=5, tol=0, backend=backend)
+    fresh = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.1, max_iter=5, tol=0, backend=backend, preset="paper")
     np.testing.assert_array_equal(fresh.S, r.S)
 
 
 def test_on_stall_backoff_never_drops_the_sequence_factor(backend):
     S, S_db, S_q = random_problem(20, 24, seed=6)
     r = prcl.optimize(S, S_db, S_q, method="min", w_seq=0.1, max_iter=4, tol=0, on_stall="backoff",
-                      backend=backend)
+                      backend=backend, preset="paper")
     assert r.iterations == 4 and r.backoffs == 0 and r.w_seq == 0.1
 
 
 def test_on_stall_backoff_leaves_converged_runs_alone(backend):
     S, S_db, S_q = random_problem(20, 24, seed=6)
-    a = prcl.optimize(S, S_db, S_q, tol=1e-3, backend=backend)
-    b = prcl.optimize(S, S_db, S_q, tol=1e-3, on_stall="backoff", backend=backend)
+    a = prcl.optimize(S, S_db, S_q, tol=1e-3, backend=backend, preset="paper")
+    b = prcl.optimize(S, S_db, S_q, tol=1e-3, on_stall="backoff", backend=backend, preset="paper")
     assert a.converged and b.converged and a.iterations == b.iterations and b.backoffs == a.backoffs
     np.testing.assert_array_equal(a.S, b.S)
 
 
 def test_on_stall_default_is_spec(backend):
     S, S_db, S_q = random_problem(20, 24, seed=6)
-    r = prcl.optimize(S, S_db, S_q, max_iter=4, tol=0, backend=backend)
+    r = prcl.optimize(S, S_db, S_q, max_iter=4, tol=0, backend=backend, preset="paper")
     assert r.iterations == 4 and r.backoffs == 0 and r.params["on_stall"] == "stop"

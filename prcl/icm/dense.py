@@ -79,7 +79,7 @@ def _shape(A):
     """(M, N) of a 2-D input, (0, 0) for anything else (check_inputs then names the problem)."""
     try:
         shape = np.shape(A)
-    except Exception:           # ragged lists and the like: check_inputs says what is wrong
+    except (TypeError, ValueError):     # ragged lists: check_inputs says what is wrong
         return 0, 0
     return shape if len(shape) == 2 else (0, 0)
 

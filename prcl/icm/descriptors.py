@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from ..ann import CandidateLists
 from ..auto import configure, finish
 from ..baselines.contrast import enhance_buffer
@@ -174,7 +176,7 @@ def _rows(X) -> int:
     """The row count of a 2-D input, 0 for anything else (descriptor_pair names the problem)."""
     try:
         shape = np.shape(X)
-    except Exception:
+    except (TypeError, ValueError):      # ragged lists: descriptor_pair says what is wrong
         return 0
     return int(shape[0]) if len(shape) == 2 else 0
 
