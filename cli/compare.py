@@ -110,23 +110,36 @@ def _mcn(d, dev, progress):
     return baselines.mcn(*_descriptors(d), seed=MCN_SEED), {"seed": MCN_SEED}
 
 
-def _icm(method, enhance=None, seq=True):
+def _facts(r) -> dict:
+    return {"iterations": r.iterations, "converged": r.converged, "w_seq": r.w_seq,
+            "backoffs": r.backoffs}
+
+
+def _icm(method, enhance=None, seq=True, calibrate="none"):
+    """The paper's ICM (uncalibrated, dense), or its answers calibrated (SPEC 11)."""
     def run(d, dev, progress):
         r = prcl.optimize(d.S, d.S_db, d.S_q, method=method, enhance=enhance, seq=seq,
-                          device=dev, progress=progress)
-        return r.S, {"iterations": r.iterations, "converged": r.converged, "w_seq": r.w_seq,
-                     "backoffs": r.backoffs}
+                          calibrate=calibrate, device=dev, progress=progress, preset="paper")
+        return r.S, _facts(r)
     return run
 
 
-def _icm_cand(method):
+def _defaults(d, dev, progress):
+    """prcl.optimize with no option: the configuration chosen from the data (prcl/auto.py)."""
+    r = prcl.optimize(d.S, d.S_db, d.S_q, device=dev, progress=progress)
+    c = r.choice
+    extra = {**_facts(r), "choice": (f"{c.method}, {'dense' if c.candidates is None else 'K=%d' % c.candidates}"
+                                     f", {c.enhance or 'raw'}, calibrate {c.calibrate}")}
+    return r if hasattr(r, "indptr") else r.S, extra
+
+
+def _icm_cand(method, calibrate="none"):
     """Candidate ICM (SPEC 9) with K candidates per query; the result is a SparseResult, which
     prcl.metrics scores by SPEC 9's rule."""
     def run(d, dev, progress, K=DEFAULT_K):
-        r = prcl.optimize(d.S, d.S_db, d.S_q, method=method, candidates=K, device=dev,
-                          progress=progress)
-        return r, {"iterations": r.iterations, "converged": r.converged, "w_seq": r.w_seq,
-                   "backoffs": r.backoffs, "K": K, "nnz": r.nnz}
+        r = prcl.optimize(d.S, d.S_db, d.S_q, method=method, candidates=K, calibrate=calibrate,
+                          device=dev, progress=progress, preset="paper")
+        return r, {**_facts(r), "K": K, "nnz": r.nnz}
     return run
 
 
@@ -145,11 +158,16 @@ METHODS = {
     "icm-mul+contrast": (_icm("mul", "contrast"), "ICM mul+seq on SeqSLAM's contrast-enhanced S"),
     "icm-min+contrast": (_icm("min", "contrast"), "ICM min+seq on SeqSLAM's contrast-enhanced S"),
     "icm-min/seqslam": (_icm("min", "seqslam", seq=False), "ICM min, seq off, on SeqSLAM's output"),
+    "icm-mul/cal": (_icm("mul", calibrate="max"), "ICM mul+seq, each query's column divided by its max (SPEC 11)"),
+    "icm-min/cal": (_icm("min", calibrate="max"), "ICM min+seq, each query's column divided by its max (SPEC 11)"),
+    "defaults": (_defaults, "prcl.optimize with no option: method, candidates, enhancement and calibration chosen from the data"),
 }
 #: Candidate ICM (SPEC 9): named in --methods, or added by --candidates K; not in "all".
 CANDIDATE_METHODS = {
     "icm-mul/cand": (_icm_cand("mul"), "candidate ICM mul (SPEC 9), K of --candidates per query"),
     "icm-min/cand": (_icm_cand("min"), "candidate ICM min (SPEC 9), K of --candidates per query"),
+    "icm-mul/cand/cal": (_icm_cand("mul", "max"), "candidate ICM mul (SPEC 9), calibrated (SPEC 11)"),
+    "icm-min/cand/cal": (_icm_cand("min", "max"), "candidate ICM min (SPEC 9), calibrated (SPEC 11)"),
 }
 #: Other names of methods: a column keeps the name asked for.
 ALIASES = {"diagonal": "able"}

@@ -74,8 +74,9 @@ def _list_datasets(ctx, param, value):
 @options.handle_errors
 def demo(dataset, plot_dir, as_json, device):
     """Optimise a packaged real similarity matrix (default: Gardens Point Walking, day-right
-    database vs. night-right queries) and compare raw, SeqConv, ICM mul+seq and ICM min+seq
-    by average precision, recall at 100 % precision, recall@1 and time."""
+    database vs. night-right queries) and compare raw, SeqConv, the paper's ICM mul+seq and ICM
+    min+seq and prcl's defaults by average precision, recall at 100 % precision, recall@1 and
+    time."""
     plot_path = options.plot_dir(plot_dir) if plot_dir is not None else None
     handle = options.resolve_device(device)
     path = io.packaged_path(dataset)
@@ -93,16 +94,20 @@ def demo(dataset, plot_dir, as_json, device):
         t0 = time.perf_counter()
         out = prcl.seqconv(S, device=handle.device)
         runs["SeqConv"] = (out, time.perf_counter() - t0, None)
-        for method in ("mul", "min"):
+        # the paper's two configurations (SPEC 5), then prcl's defaults (chosen from the data)
+        for name, kw in (("ICM_mul+seq", dict(method="mul", preset="paper")),
+                         ("ICM_min+seq", dict(method="min", preset="paper")),
+                         ("defaults", {})):
             progress = options.Progress(200, 1e-4)
             t0 = time.perf_counter()
             try:
                 with options.reported_warnings():
-                    res = prcl.optimize(S, S_db, S_q, method=method, device=handle.device,
-                                        progress=progress)
+                    res = prcl.optimize(S, S_db, S_q, device=handle.device, progress=progress,
+                                        **kw)
             finally:
                 progress.close()
-            runs[f"ICM_{method}+seq"] = (res.S, time.perf_counter() - t0, res)
+            runs[name] = (res.S, time.perf_counter() - t0, res)
+        choice = runs["defaults"][2].choice
     except InputError as e:
         raise options.data_error(e, {"S": str(path)}) from None
     results = []
@@ -112,6 +117,8 @@ def demo(dataset, plot_dir, as_json, device):
         if res is not None:
             r.update(iterations=res.iterations, converged=res.converged, w_seq=res.w_seq,
                      backoffs=res.backoffs)
+            if res.choice is not None:
+                r["choice"] = res.choice.as_dict()
         results.append(r)
     if as_json:
         click.echo(json.dumps({"dataset": dataset, "M": M, "N": N, "device": handle.description,
@@ -122,6 +129,10 @@ def demo(dataset, plot_dir, as_json, device):
                  "iterations": str(r.get("iterations", "-"))} for r in results]
         click.echo(table(rows, name_header="method", extra=("time", "iterations")))
         click.echo("")
+        click.echo(f"prcl defaults: {choice.method}, "
+                   f"{'dense' if choice.candidates is None else 'K = %d' % choice.candidates}, "
+                   f"enhance {choice.enhance or 'none'}, calibrate {choice.calibrate} (chosen from "
+                   "the data alone; ICM_mul+seq and ICM_min+seq are the paper's configurations)")
         click.echo("AP: average precision (multi-match, the authors' createPR); R@100P: recall at "
                    "100 % precision;\nR@1: single-best-match recall. Time: wall clock, including "
                    "the OpenCL program builds (cached on disk by PoCL).")

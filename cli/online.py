@@ -204,10 +204,12 @@ def online(problem, output, factors, plan, graph, evaluate, gt, candidates, devi
 
 
 def _evaluate(result, problem, params, GThard, GTsoft, handle, files, candidates=None):
-    """Online AP beside batch ICM (centred, causal; the same factors and enhancement) and the
-    raw S (cli/eval.py's table)."""
+    """Online AP beside batch ICM (centred, causal; the same factors, enhancement and
+    calibration) and the raw S (cli/eval.py's table)."""
     # batch ICM with its own iteration budget (the online --max-iter is the warm-up's)
+    # the online answers' calibration (Plan.calibrate) for the batch rows too: the same scale
     params = {k: v for k, v in params.items() if k != "max_iter"}
+    params["calibrate"] = result.params.get("calibrate", "none")
     call = prcl.optimize_descriptors if problem.descriptors else prcl.optimize
     rows = []
     try:
@@ -215,7 +217,8 @@ def _evaluate(result, problem, params, GThard, GTsoft, handle, files, candidates
             rows.append({"name": "raw S", **evaluate_matrix(problem.inputs["S"], GThard, GTsoft)})
         with options.reported_warnings(files):
             for causal, name in ((False, "centred"), (True, "causal")):
-                batch = call(**problem.inputs, device=handle.device, causal=causal, **params)
+                batch = call(**problem.inputs, device=handle.device, causal=causal,
+                             candidates=None, **params)
                 rows.append({"name": f"batch ICM ({name})", **evaluate_matrix(batch.S, GThard, GTsoft)})
             if candidates is not None:
                 batch = call(**problem.inputs, device=handle.device, causal=False,

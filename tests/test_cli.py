@@ -160,7 +160,7 @@ def test_optimize_accelerate(files, tmp_path):
     run("optimize", files["bundle"], "--accelerate", "-o", out)
     S, D, Q = files["arrays"]
     want = prcl.optimize(S, D, Q, accelerate=True)
-    plain = prcl.optimize(S, D, Q)
+    plain = prcl.optimize(S, D, Q, method="mul")       # accelerate is for mul: the defaults keep it
     z = np.load(out)
     assert bool(z["param_accelerate"]) is True and int(z["iterations"]) == want.iterations
     np.testing.assert_allclose(z["S"], want.S, atol=1e-6)
@@ -528,8 +528,8 @@ def test_demo_prints_credit_and_table(demo_run):
     assert "Gardens Point Walking" in out and "A. Glover" in out and "10.5281/zenodo.4590133" in out
     assert "Gardens Point Walking, day right (database) vs. night right (queries), 200 x 200" in out
     rows = {l.split()[0]: l.split() for l in out.splitlines() if l.split() and l.split()[0] in
-            ("raw", "SeqConv", "ICM_mul+seq", "ICM_min+seq")}
-    assert list(rows) == ["raw", "SeqConv", "ICM_mul+seq", "ICM_min+seq"]
+            ("raw", "SeqConv", "ICM_mul+seq", "ICM_min+seq", "defaults")}
+    assert list(rows) == ["raw", "SeqConv", "ICM_mul+seq", "ICM_min+seq", "defaults"]
     header = next(l for l in out.splitlines() if l.startswith("method"))
     assert header.split()[:5] == ["method", "AP", "R@100P", "R@1", "time"]
     ap = {k: float(v[1]) for k, v in rows.items()}
@@ -537,6 +537,9 @@ def test_demo_prints_credit_and_table(demo_run):
     assert ap["ICM_min+seq"] >= 0.99
     assert ap["ICM_mul+seq"] == pytest.approx(0.888, abs=0.01)
     assert ap["SeqConv"] > ap["raw"]
+    # the defaults' row beside the paper's: chosen from the data, at least the paper's best
+    assert ap["defaults"] >= max(ap["ICM_mul+seq"], ap["ICM_min+seq"]) - 0.02
+    assert "prcl defaults: min, dense, enhance none, calibrate max" in out
     assert rows["SeqConv"][4] .replace(".", "").isdigit() and rows["SeqConv"][5] == "s"
 
 
@@ -562,7 +565,8 @@ def test_demo_json_other_dataset():
     res = json.loads(run("demo", "--dataset", "gardenspoint_day_left__day_right", "--json").stdout)
     assert res["dataset"] == "gardenspoint_day_left__day_right" and res["M"] == 200
     methods = [r["method"] for r in res["results"]]
-    assert methods == ["raw", "SeqConv", "ICM_mul+seq", "ICM_min+seq"]
+    assert methods == ["raw", "SeqConv", "ICM_mul+seq", "ICM_min+seq", "defaults"]
+    assert res["results"][4]["choice"]["method"] == "min"
     ap = {r["method"]: r["AP"] for r in res["results"]}
     assert ap["raw"] == pytest.approx(0.26, abs=0.01)
     assert ap["ICM_min+seq"] > ap["raw"] + 0.3

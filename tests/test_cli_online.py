@@ -80,10 +80,10 @@ def test_eval_prints_online_beside_batch(bundle, tmp_path):
     line = next(l for l in r.output.splitlines() if l.startswith("online ICM"))
     assert line.split()[4] == f"{online_ap:.3f}"
     G = np.load(p)
-    batch = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q).S, G["GThard"], G["GTsoft"])
+    batch = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q, method="mul", calibrate="max").S, G["GThard"], G["GTsoft"])
     line = next(l for l in r.output.splitlines() if l.startswith("batch ICM (centred)"))
     assert line.split()[3] == f"{batch:.3f}"
-    causal = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q, causal=True).S,
+    causal = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q, method="mul", causal=True, calibrate="max").S,
                                             G["GThard"], G["GTsoft"])
     gap = r.output.strip().splitlines()[-1]        # the gaps to both batch rows
     assert gap == (f"online ICM (lag 5): AP {online_ap:.3f}; batch centred {batch:.3f} (gap "
@@ -97,14 +97,15 @@ def test_eval_batch_rows_use_the_same_enhancement(bundle, tmp_path):
     G = np.load(p)
     for causal, name in ((False, "centred"), (True, "causal")):
         want = prcl.metrics.average_precision(
-            prcl.optimize(S, S_db, S_q, method="min", enhance="contrast", causal=causal).S,
+            prcl.optimize(S, S_db, S_q, method="min", enhance="contrast", causal=causal,
+                          calibrate="max").S,
             G["GThard"], G["GTsoft"])
         line = next(l for l in r.output.splitlines() if l.startswith(f"batch ICM ({name})"))
         assert line.split()[3] == f"{want:.3f}"
-    plain = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q, method="min").S,
+    plain = prcl.metrics.average_precision(prcl.optimize(S, S_db, S_q, method="min", preset="paper").S,
                                            G["GThard"], G["GTsoft"])
     enhanced = prcl.metrics.average_precision(
-        prcl.optimize(S, S_db, S_q, method="min", enhance="contrast").S, G["GThard"], G["GTsoft"])
+        prcl.optimize(S, S_db, S_q, method="min", enhance="contrast", preset="paper").S, G["GThard"], G["GTsoft"])
     assert f"{plain:.3f}" != f"{enhanced:.3f}"       # the test can tell the two apart
 
 

@@ -85,11 +85,11 @@ def test_table_layout_values_best_mark_and_average(data):
                   "seqslam": ap(baselines.seqslam(d["a"]["S"]), d["a"]),
                   "delta": ap(baselines.delta(d["a"]["S"], d["a"]["S_db"], d["a"]["S_q"]), d["a"]),
                   "diagonal": ap(baselines.diagonal(d["a"]["S"]), d["a"]),
-                  "icm-mul": ap(prcl.optimize(d["a"]["S"], d["a"]["S_db"], d["a"]["S_q"]).S, d["a"])},
+                  "icm-mul": ap(prcl.optimize(d["a"]["S"], d["a"]["S_db"], d["a"]["S_q"], preset="paper").S, d["a"])},
             "b": {"raw": ap(d["b"]["S"], d["b"]),
                   "seqslam": ap(baselines.seqslam(d["b"]["S"]), d["b"]),
                   "diagonal": ap(baselines.diagonal(d["b"]["S"]), d["b"]),
-                  "icm-mul": ap(prcl.optimize(d["b"]["S"]).S, d["b"])}}
+                  "icm-mul": ap(prcl.optimize(d["b"]["S"], preset="paper").S, d["b"])}}
     for name, vals in want.items():
         best = max(f"{v:.3f}" for v in vals.values())
         for m in methods:
@@ -179,7 +179,7 @@ def test_json_carries_numbers_seconds_and_notes(data):
     assert (a["M"], a["N"]) == (24, 30)
     assert set(a["results"]) == {"raw", "delta", "icm-min/seqslam"}
     ref = prcl.optimize(d["a"]["S"], d["a"]["S_db"], d["a"]["S_q"], method="min", seq=False,
-                        enhance="seqslam")
+                        enhance="seqslam", preset="paper")
     res = a["results"]["icm-min/seqslam"]
     assert res["AP"] == pytest.approx(ap(ref.S, d["a"]), abs=1e-12)
     assert res["iterations"] == ref.iterations and res["w_seq"] == 0.0
@@ -392,7 +392,7 @@ def test_optimize_enhance_option(data, tmp_path, enhance):
 
 def test_optimize_enhance_bad_value(data, tmp_path):
     paths, _ = data
-    fails(2, r"Invalid value for '--enhance': 'sharpen' is not one of 'contrast', 'seqslam'",
+    fails(2, r"Invalid value for '--enhance': 'sharpen' is not one of 'none', 'contrast', 'seqslam'",
           "optimize", paths["a"], "--enhance", "sharpen", "-o", tmp_path / "o.npy")
 
 
