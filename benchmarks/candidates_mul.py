@@ -1,0 +1,296 @@
+"""Candidate `mul` (SPEC.md section 9): which exclusion rule keeps it from collapsing. Runs
+candidate ICM in float64 under several rules for `mul`'s exclusion factor and prints AP (SPEC 9's
+metric on the sparse result), calibrated AP (each query's stored values divided by their
+largest, SPEC 11) and recall@1, on the four packaged matrices and on generated routes
+(benchmarks/gen.py route_inputs; kind "shift" is the scale bars' generator).
+
+    python benchmarks/candidates_mul.py                 # packaged + shift routes at 3000^2
+    python benchmarks/candidates_mul.py --size 1000 --kinds shift loops --seeds 0 1
+    python benchmarks/candidates_mul.py --check         # the fast stepper against masked_step
+
+The rules (``mul`` unless named otherwise; loop sums always run over every node, frozen ones at
+S_hat, with the dense divisors, as SPEC 9 says):
+
+- ``all``: SPEC 9 before issue 26: the exclusion sums run over ALL k != i (l != j), frozen
+  nodes at S_hat, divisors M - 1, N - 1;
+- ``cand``: the exclusion sums run over the candidates only (frozen nodes add nothing, as for
+  `min`), divisors M - 1, N - 1;
+- ``cand/n``: as ``cand``, divided by the count of the other candidates of the column
+  (database side) or of the row (query side) instead;
+- ``local``: loop AND exclusion sums over the candidates only, divisors M - 1, N - 1;
+- ``min``: SPEC 9's `min` (the comparison sums over the candidates only).
+
+The stepper here is exact float64 (checked against prcl.reference.candidates.masked_step by
+--check) but touches only the candidates: the sums over frozen nodes are computed once, the
+iterations use each column's and each row's candidate pairs and each candidate's lines.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy import sparse as sp
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from common import machine_line  # noqa: E402
+from gen import route_inputs  # noqa: E402
+
+import prcl  # noqa: E402
+from prcl import metrics  # noqa: E402
+from prcl.icm.loop import run_icm  # noqa: E402
+from prcl.params import Params, resolve  # noqa: E402
+from prcl.reference.candidates import candidate_mask, masked_step, sparse_arrays, top_k_rows  # noqa: E402
+from prcl.reference.icm import normalize, seq_lines  # noqa: E402
+from prcl.seqlines import line_offsets  # noqa: E402
+
+DATA = Path(prcl.__file__).resolve().parent / "data"
+RULES = ("all", "cand", "cand/n", "local", "min")
+CHUNK = 4096
+
+
+def _rowdots(A, B, ia, ib):
+    """(A[ia[n]] . B[ib[n]]) for every n, in chunks."""
+    out = np.empty(len(ia))
+    for s in range(0, len(ia), CHUNK):
+        out[s:s + CHUNK] = np.einsum("nk,nk->n", A[ia[s:s + CHUNK]], B[ib[s:s + CHUNK]])
+    return out
+
+
+def _pairs(groups, idx, X):
+    """COO (n, m, X[key_n, key_m]) over the pairs n != m of every group: groups is a list of
+    (node ids, keys)."""
+    ns, ms, ws = [], [], []
+    for nodes, keys in groups:
+        if len(nodes) < 2:
+            continue
+        a, b = np.meshgrid(np.arange(len(nodes)), np.arange(len(nodes)), indexing="ij")
+        off = a != b
+        ns.append(nodes[a[off]])
+        ms.append(nodes[b[off]])
+        ws.append(X[keys[a[off]], keys[b[off]]])
+    if not ns:
+        z = np.zeros(0, dtype=np.int64)
+        return z, z, np.zeros(0)
+    return np.concatenate(ns), np.concatenate(ms), np.concatenate(ws)
+
+
+class FastCandidateStepper:
+    """Exact float64 candidate ICM on the candidates only (the shared host loop drives it)."""
+
+    name = "numpy float64 (candidates only)"
+
+    def __init__(self, S_hat, D, Q, mask, params: Params, rule: str, lines=None):
+        self.p, self.rule = params, rule
+        M, N = S_hat.shape
+        self.mask = mask
+        self.indptr, self.rows, _ = sparse_arrays(mask, S_hat)
+        r = self.rows
+        c = np.repeat(np.arange(N), np.diff(self.indptr))
+        self.cols, nnz = c, len(r)
+        self.s0 = S_hat[r, c]
+        node = np.full((M, N), -1, dtype=np.int64)
+        node[r, c] = np.arange(nnz)
+        D0, Q0 = D.copy(), Q.copy()
+        np.fill_diagonal(D0, 0.0)
+        np.fill_diagonal(Q0, 0.0)
+        Wd, Wq = 1.0 - D, 1.0 - Q
+        np.fill_diagonal(Wd, 0.0)
+        np.fill_diagonal(Wq, 0.0)
+        mat = lambda t: sp.csr_matrix((t[2], (t[0], t[1])), shape=(nnz, nnz))
+        colgroups = [(np.arange(self.indptr[j], self.indptr[j + 1]), r[self.indptr[j]:self.indptr[j + 1]])
+                     for j in range(N)]
+        byrow = np.argsort(r, kind="stable")
+        rptr = np.searchsorted(r[byrow], np.arange(M + 1))
+        rowgroups = [(byrow[rptr[i]:rptr[i + 1]], c[byrow[rptr[i]:rptr[i + 1]]]) for i in range(M)]
+        local = rule == "local"
+        self.cdb = np.full(nnz, params.w_loop_db / (M - 1))
+        self.cq = np.full(nnz, params.w_loop_q / (N - 1))
+        self.edb = np.full(nnz, params.w_excl_db / (M - 1))
+        self.eq = np.full(nnz, params.w_excl_q / (N - 1))
+        if rule == "cand/n":
+            ncol = np.diff(self.indptr)[c]
+            nrow = np.diff(rptr)[r]
+            self.edb = params.w_excl_db / np.maximum(ncol - 1, 1)
+            self.eq = params.w_excl_q / np.maximum(nrow - 1, 1)
+        self.Ad, self.Aq = mat(_pairs(colgroups, None, D0)), mat(_pairs(rowgroups, None, Q0))
+        if local:        # loop sums over the candidates only: no frozen part
+            self.Ld0 = self.Lq0 = np.zeros(nnz)
+            self.dD = np.asarray(self.Ad.sum(axis=1)).ravel()
+            self.dQ = np.asarray(self.Aq.sum(axis=1)).ravel()
+        else:
+            self.Ld0 = _rowdots(D0, S_hat.T, r, c)       # sum_k D_ik s_kj, all k at S_hat
+            self.Lq0 = _rowdots(S_hat, Q0, r, c)         # sum_l Q_jl s_il
+            self.dD, self.dQ = D0.sum(axis=1)[r], Q0.sum(axis=1)[c]
+        self.Wd_coo = _pairs(colgroups, None, Wd)
+        self.Wq_coo = _pairs(rowgroups, None, Wq)
+        self.Wd, self.Wq = mat(self.Wd_coo), mat(self.Wq_coo)
+        if rule == "all":
+            S2 = S_hat ** 2
+            self.Ed0 = _rowdots(Wd, S2.T, r, c)
+            self.Eq0 = _rowdots(S2, Wq, r, c)
+        # SeqSum's lines: the S_hat sums through each candidate and the candidates on them
+        sums = lines if lines is not None else seq_lines(S_hat, params.L, params.causal)[0]
+        dcol, drow = line_offsets(params.L, params.causal)
+        self.base, self.R = [], []
+        for s in range(drow.shape[0]):
+            self.base.append(sums[s][r, c])
+            ns, ms = [], []
+            for t in range(dcol.shape[0]):
+                rr, cc = r + drow[s, t], c + dcol[t]
+                ok = (rr >= 0) & (rr < M) & (cc >= 0) & (cc < N)
+                m = np.full(nnz, -1)
+                m[ok] = node[rr[ok], cc[ok]]
+                hit = m >= 0
+                ns.append(np.nonzero(hit)[0])
+                ms.append(m[hit])
+            ns, ms = np.concatenate(ns), np.concatenate(ms)
+            self.R.append(mat((ns, ms, np.ones(len(ns)))))
+        self.reset()
+
+    def reset(self):
+        self.P = self.s0.copy()
+        self.H = None
+
+    def step(self, w_seq: float) -> float:
+        p, P = self.p, self.P
+        y = P - self.s0
+        num = self.s0 + self.cdb * (self.Ld0 + self.Ad @ (P if self.rule == "local" else y)) \
+            + self.cq * (self.Lq0 + self.Aq @ (P if self.rule == "local" else y))
+        a = 1.0 + self.cdb * self.dD + self.cq * self.dQ
+        if self.rule == "all":
+            y2 = P ** 2 - self.s0 ** 2
+            a = a + self.edb * (self.Ed0 + self.Wd @ y2) + self.eq * (self.Eq0 + self.Wq @ y2)
+        elif self.rule in ("cand", "cand/n", "local"):
+            a = a + self.edb * (self.Wd @ P ** 2) + self.eq * (self.Wq @ P ** 2)
+        else:                                     # min: strict comparisons with candidates
+            for (n, m, w), e in ((self.Wd_coo, self.edb), (self.Wq_coo, self.eq)):
+                a = a + e * np.bincount(n, w * (P[n] < P[m]), minlength=len(P))
+        if p.seq and w_seq > 0:
+            target = np.max([b + R @ y for b, R in zip(self.base, self.R)], axis=0)
+            num = num + w_seq * target
+            a = a + w_seq
+        self.S = num / a
+        return float(np.max(np.abs(self.S - P))) if len(P) else 0.0
+
+    def commit(self):
+        self.H, self.P = self.P, self.S
+
+    def extrapolate(self, omega):
+        self.H, self.P = self.P, omega * self.S + (1.0 - omega) * self.H
+
+    def result(self):
+        return self.indptr, self.rows, self.P.astype(np.float32)
+
+    def close(self):
+        pass
+
+
+def problem(S, S_db, S_q, K, L=11):
+    """(S_hat, D, Q, mask, line sums of S_hat) of SPEC 9 (candidate rule of candidate_mask)."""
+    S_hat, D, Q = (normalize(np.asarray(X, dtype=np.float64), n) for X, n in
+                   ((S, "S"), (S_db, "S_db"), (S_q, "S_q")))
+    sums, counts = seq_lines(S_hat, L)
+    M, N = S_hat.shape
+    mask = np.zeros((M, N), dtype=bool)
+    cols = np.arange(N)[None, :]
+    mask[top_k_rows(S_hat, K), cols] = True
+    mask[top_k_rows((sums / counts).max(axis=0), K), cols] = True
+    return S_hat, D, Q, mask, sums
+
+
+def run(prob, rule, params=None):
+    S_hat, D, Q, mask, sums = prob
+    params = resolve(params, {"method": "min" if rule == "min" else "mul"})
+    st = FastCandidateStepper(S_hat, D, Q, mask, params, rule, lines=sums)
+    iterations, converged, w, backoffs, delta = run_icm(st, params)
+    indptr, rows, values = st.result()
+    res = prcl.SparseResult(shape=S_hat.shape, indptr=indptr, rows=rows, values=values,
+                            iterations=iterations, converged=converged, w_seq=w,
+                            backoffs=backoffs, delta=delta)
+    return res
+
+
+def calibrated(res):
+    """SPEC 11 by hand: each query's stored values divided by their largest (if positive)."""
+    mx = np.full(res.shape[1], 1.0)
+    for j in range(res.shape[1]):
+        v = res.values[res.indptr[j]:res.indptr[j + 1]]
+        if v.size and v.max() > 0:
+            mx[j] = v.max()
+    out = prcl.SparseResult(shape=res.shape, indptr=res.indptr, rows=res.rows,
+                            values=(res.values / np.repeat(mx, np.diff(res.indptr))))
+    return out
+
+
+def check():
+    """The fast stepper's update against masked_step (the reference) on a random problem of
+    awkward size, every rule the reference has."""
+    rng = np.random.default_rng(3)
+    M, N = 61, 47
+    S = rng.random((M, N))
+    A, B = rng.random((M, M)), rng.random((N, N))
+    prob = problem(S, A + A.T, B + B.T, 5)
+    S_hat, D, Q, mask, sums = prob
+    print("mask == candidate_mask:", bool(np.array_equal(mask, candidate_mask(S_hat, 5))))
+    P = np.where(mask, S_hat * rng.uniform(0.3, 1.2, S_hat.shape), S_hat)
+    for rule in RULES:
+        params = resolve(None, {"method": "min" if rule == "min" else "mul"})
+        st = FastCandidateStepper(S_hat, D, Q, mask, params, rule, lines=sums)
+        st.P = P[st.rows, st.cols]
+        st.step(params.w_seq)
+        ref = masked_step(P, S_hat, mask, D, Q, params)[st.rows, st.cols]
+        print(f"rule {rule:6s}: max |fast - masked_step| = {np.max(np.abs(st.S - ref)):.3g}")
+
+
+def datasets(args):
+    for f in [] if args.no_packaged else sorted(DATA.glob("*.npz")):
+        z = np.load(f)
+        name = (f.stem.replace("gardenspoint_", "GP ").replace("nordland357_", "Nordland357 ")
+                .replace("__", " / ").replace("_", "-"))
+        yield name, (z["S"], z["S_db"], z["S_q"]), z["GThard"], z["GTsoft"]
+    for kind in args.kinds:
+        for seed in args.seeds:
+            S, S_db, S_q, hard, soft = route_inputs(args.size, args.size, kind, seed, args.noise)
+            yield (f"{kind} {args.size}^2 seed {seed} noise {args.noise:g}", (S, S_db, S_q),
+                   hard, soft)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", type=int, default=3000)
+    ap.add_argument("--kinds", nargs="*", default=["shift"])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--noise", type=float, default=1.0, help="route_inputs' query noise scale")
+    ap.add_argument("--rules", nargs="+", default=list(RULES), choices=RULES)
+    ap.add_argument("-K", type=int, default=25)
+    ap.add_argument("--no-packaged", action="store_true")
+    ap.add_argument("--check", action="store_true")
+    args = ap.parse_args()
+    print(f"# candidate ICM, float64, K={args.K}; {machine_line()}")
+    if args.check:
+        check()
+        return
+    head = ["dataset"] + [f"{r} {m}" for r in args.rules for m in ("AP", "cal AP", "R@1", "it.")]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for name, mats, hard, soft in datasets(args):
+        t0 = time.perf_counter()
+        prob = problem(*mats, args.K)
+        cells = [name]
+        for rule in args.rules:
+            res = run(prob, rule)
+            cells += [f"{metrics.average_precision(res, hard, soft):.3f}",
+                      f"{metrics.average_precision(calibrated(res), hard, soft):.3f}",
+                      f"{metrics.recall_at_k(res, hard, 1, soft):.3f}",
+                      f"{res.iterations}{'' if res.converged else '*'}"]
+        print("| " + " | ".join(cells) + f" |   ({time.perf_counter() - t0:.0f} s)", flush=True)
+    print("(it.: iterations; * = not converged within max_iter)")
+
+
+if __name__ == "__main__":
+    main()
