@@ -18,6 +18,9 @@ S_hat, with the dense divisors, as SPEC 9 says):
 - ``cand/n``: as ``cand``, divided by the count of the other candidates of the column
   (database side) or of the row (query side) instead;
 - ``local``: loop AND exclusion sums over the candidates only, divisors M - 1, N - 1;
+- ``floor``: the exclusion sums over all nodes, a frozen node (k, j) at column j's lowest
+  candidate value of the iterate (what SPEC 9's dense output stores there; `min` likewise counts
+  frozen nodes as less similar than every candidate), divisors M - 1, N - 1;
 - ``min``: SPEC 9's `min` (the comparison sums over the candidates only).
 
 The stepper here is exact float64 (checked against prcl.reference.candidates.masked_step by
@@ -43,12 +46,13 @@ import prcl  # noqa: E402
 from prcl import metrics  # noqa: E402
 from prcl.icm.loop import run_icm  # noqa: E402
 from prcl.params import Params, resolve  # noqa: E402
-from prcl.reference.candidates import candidate_mask, masked_step, sparse_arrays, top_k_rows  # noqa: E402
+from prcl.reference.candidates import (CandidateReferenceStepper, candidate_mask,  # noqa: E402
+                                       masked_step, sparse_arrays, top_k_rows)
 from prcl.reference.icm import normalize, seq_lines  # noqa: E402
 from prcl.seqlines import line_offsets  # noqa: E402
 
 DATA = Path(prcl.__file__).resolve().parent / "data"
-RULES = ("all", "cand", "cand/n", "local", "min")
+RULES = ("all", "cand", "cand/n", "local", "floor", "min")
 CHUNK = 4096
 
 
@@ -128,6 +132,9 @@ class FastCandidateStepper:
         self.Wd_coo = _pairs(colgroups, None, Wd)
         self.Wq_coo = _pairs(rowgroups, None, Wq)
         self.Wd, self.Wq = mat(self.Wd_coo), mat(self.Wq_coo)
+        if rule == "floor":     # (1 - D_ik) summed over column j's frozen k; the dense (1 - Q)
+            self.fd = Wd.sum(axis=1)[r] - np.asarray(self.Wd.sum(axis=1)).ravel()
+            self.Wq_full = Wq
         if rule == "all":
             S2 = S_hat ** 2
             self.Ed0 = _rowdots(Wd, S2.T, r, c)
@@ -164,6 +171,10 @@ class FastCandidateStepper:
         if self.rule == "all":
             y2 = P ** 2 - self.s0 ** 2
             a = a + self.edb * (self.Ed0 + self.Wd @ y2) + self.eq * (self.Eq0 + self.Wq @ y2)
+        elif self.rule == "floor":
+            f2 = np.minimum.reduceat(P, self.indptr[:-1]) ** 2     # every column has candidates
+            a = (a + self.edb * (self.Wd @ P ** 2 + self.fd * f2[self.cols])
+                 + self.eq * ((self.Wq_full @ f2)[self.cols] + self.Wq @ (P ** 2 - f2[self.cols])))
         elif self.rule in ("cand", "cand/n", "local"):
             a = a + self.edb * (self.Wd @ P ** 2) + self.eq * (self.Wq @ P ** 2)
         else:                                     # min: strict comparisons with candidates
@@ -226,24 +237,64 @@ def calibrated(res):
     return out
 
 
-def check():
-    """The fast stepper's update against masked_step (the reference) on a random problem of
-    awkward size, every rule the reference has."""
-    rng = np.random.default_rng(3)
-    M, N = 61, 47
+def _dense_variant(P, S_hat, mask, D, Q, params, rule):
+    """The update of a `mul` rule in dense float64 (the check's independent form): masked_step
+    without exclusion gives -b / 2 a0; the rule's exclusion sums E, from the full iterate with
+    the frozen nodes at the value the rule gives them, make it -b / 2 (a0 + E)."""
+    M, N = P.shape
+    s0 = masked_step(P, S_hat, mask, D, Q, resolve(params, {"w_excl_db": 0, "w_excl_q": 0}))
+    D0, Q0 = D * (1 - np.eye(M)), Q * (1 - np.eye(N))
+    a0 = (1 + params.w_loop_db / (M - 1) * D0.sum(axis=1)[:, None]
+          + params.w_loop_q / (N - 1) * Q0.sum(axis=1)[None, :] + params.w_seq)
+    Wd, Wq = (1 - D) * (1 - np.eye(M)), (1 - Q) * (1 - np.eye(N))
+    if rule == "all":
+        F = P
+    elif rule == "floor":
+        F = np.where(mask, P, np.where(mask, P, np.inf).min(axis=0)[None, :])
+    else:
+        F = np.where(mask, P, 0.0)
+    ed = np.full((M, N), params.w_excl_db / (M - 1))
+    eq = np.full((M, N), params.w_excl_q / (N - 1))
+    if rule == "cand/n":
+        ed = params.w_excl_db / np.maximum(mask.sum(axis=0, keepdims=True) - 1, 1) + 0 * ed
+        eq = params.w_excl_q / np.maximum(mask.sum(axis=1, keepdims=True) - 1, 1) + 0 * eq
+    E = ed * (Wd @ F ** 2) + eq * (F ** 2 @ Wq.T)
+    return np.where(mask, s0 * a0 / (a0 + E), S_hat)
+
+
+def check_errors(M=61, N=47, K=5, seed=3) -> dict:
+    """{rule: max |fast - dense float64|} of one update on a random problem of awkward size:
+    masked_step (the reference) for `all` and `min`, _dense_variant for the other `mul` rules
+    (`local` changes the loop sums too and is not checked); "run all" / "run min": a whole run of
+    the shared host loop against CandidateReferenceStepper."""
+    rng = np.random.default_rng(seed)
     S = rng.random((M, N))
     A, B = rng.random((M, M)), rng.random((N, N))
-    prob = problem(S, A + A.T, B + B.T, 5)
-    S_hat, D, Q, mask, sums = prob
-    print("mask == candidate_mask:", bool(np.array_equal(mask, candidate_mask(S_hat, 5))))
+    S_hat, D, Q, mask, sums = prob = problem(S, A + A.T, B + B.T, K)
+    errs = {"mask": float(not np.array_equal(mask, candidate_mask(S_hat, K)))}
     P = np.where(mask, S_hat * rng.uniform(0.3, 1.2, S_hat.shape), S_hat)
     for rule in RULES:
         params = resolve(None, {"method": "min" if rule == "min" else "mul"})
         st = FastCandidateStepper(S_hat, D, Q, mask, params, rule, lines=sums)
         st.P = P[st.rows, st.cols]
         st.step(params.w_seq)
-        ref = masked_step(P, S_hat, mask, D, Q, params)[st.rows, st.cols]
-        print(f"rule {rule:6s}: max |fast - masked_step| = {np.max(np.abs(st.S - ref)):.3g}")
+        ref = (masked_step(P, S_hat, mask, D, Q, params) if rule in ("all", "min") else
+               None if rule == "local" else _dense_variant(P, S_hat, mask, D, Q, params, rule))
+        if ref is not None:
+            errs[rule] = float(np.max(np.abs(st.S - ref[st.rows, st.cols])))
+    for rule in ("all", "min"):
+        res = run(prob, rule)
+        params = resolve(None, {"method": "min" if rule == "min" else "mul"})
+        ref = CandidateReferenceStepper(S_hat, D, Q, mask, params)
+        iterations = run_icm(ref, params)[0]
+        errs[f"run {rule}"] = (float(np.max(np.abs(res.values - ref.result()[2])))
+                               + abs(iterations - res.iterations))
+    return errs
+
+
+def check():
+    for rule, err in check_errors().items():
+        print(f"{rule:8s}: max |fast - dense float64| = {err:.3g}")
 
 
 def datasets(args):
