@@ -11,7 +11,7 @@ largest, SPEC 11) and recall@1, on the four packaged matrices and on generated r
 The rules (``mul`` unless named otherwise; loop sums always run over every node, frozen ones at
 S_hat, with the dense divisors, as SPEC 9 says):
 
-- ``all``: SPEC 9 before issue 26: the exclusion sums run over ALL k != i (l != j), frozen
+- ``all``: SPEC 9 as it stands: the exclusion sums run over ALL k != i (l != j), frozen
   nodes at S_hat, divisors M - 1, N - 1;
 - ``cand``: the exclusion sums run over the candidates only (frozen nodes add nothing, as for
   `min`), divisors M - 1, N - 1;
@@ -47,8 +47,8 @@ from prcl import metrics  # noqa: E402
 from prcl.icm.loop import run_icm  # noqa: E402
 from prcl.params import Params, resolve  # noqa: E402
 from prcl.reference.candidates import (CandidateReferenceStepper, candidate_mask,  # noqa: E402
-                                       masked_step, sparse_arrays, top_k_rows)
-from prcl.reference.icm import normalize, seq_lines  # noqa: E402
+                                       masked_step, sparse_arrays)
+from prcl.reference.icm import normalize  # noqa: E402
 from prcl.seqlines import line_offsets  # noqa: E402
 
 DATA = Path(prcl.__file__).resolve().parent / "data"
@@ -56,17 +56,18 @@ RULES = ("all", "cand", "cand/n", "local", "floor", "min")
 CHUNK = 4096
 
 
-def _rowdots(A, B, ia, ib):
-    """(A[ia[n]] . B[ib[n]]) for every n, in chunks."""
+def _rowdots(A, B, ia, ib, square=False):
+    """(A[ia[n]] . B[:, ib[n]]) for every n (B squared elementwise where square), in chunks."""
     out = np.empty(len(ia))
     for s in range(0, len(ia), CHUNK):
-        out[s:s + CHUNK] = np.einsum("nk,nk->n", A[ia[s:s + CHUNK]], B[ib[s:s + CHUNK]])
+        Bc = B[:, ib[s:s + CHUNK]].T
+        out[s:s + CHUNK] = np.einsum("nk,nk->n", A[ia[s:s + CHUNK]], Bc ** 2 if square else Bc)
     return out
 
 
-def _pairs(groups, idx, X):
-    """COO (n, m, X[key_n, key_m]) over the pairs n != m of every group: groups is a list of
-    (node ids, keys)."""
+def _pairs(groups, X):
+    """COO (n, m, X[key_n, key_m]) over the pairs n != m of every group (a list of (node ids,
+    keys); keys are distinct within a group, so no pair is on X's diagonal)."""
     ns, ms, ws = [], [], []
     for nodes, keys in groups:
         if len(nodes) < 2:
@@ -83,79 +84,72 @@ def _pairs(groups, idx, X):
 
 
 class FastCandidateStepper:
-    """Exact float64 candidate ICM on the candidates only (the shared host loop drives it)."""
+    """Exact float64 candidate ICM on the candidates only (the shared host loop drives it).
+    The sums over frozen nodes are per-node dot products with D / Q computed once (their
+    diagonals taken out), so no dense copy of D, Q or of the line sums is made."""
 
     name = "numpy float64 (candidates only)"
 
-    def __init__(self, S_hat, D, Q, mask, params: Params, rule: str, lines=None):
+    def __init__(self, S_hat, D, Q, mask, params: Params, rule: str):
         self.p, self.rule = params, rule
         M, N = S_hat.shape
-        self.mask = mask
         self.indptr, self.rows, _ = sparse_arrays(mask, S_hat)
         r = self.rows
         c = np.repeat(np.arange(N), np.diff(self.indptr))
         self.cols, nnz = c, len(r)
-        self.s0 = S_hat[r, c]
-        node = np.full((M, N), -1, dtype=np.int64)
-        node[r, c] = np.arange(nnz)
-        D0, Q0 = D.copy(), Q.copy()
-        np.fill_diagonal(D0, 0.0)
-        np.fill_diagonal(Q0, 0.0)
-        Wd, Wq = 1.0 - D, 1.0 - Q
-        np.fill_diagonal(Wd, 0.0)
-        np.fill_diagonal(Wq, 0.0)
-        mat = lambda t: sp.csr_matrix((t[2], (t[0], t[1])), shape=(nnz, nnz))
-        colgroups = [(np.arange(self.indptr[j], self.indptr[j + 1]), r[self.indptr[j]:self.indptr[j + 1]])
-                     for j in range(N)]
+        s0 = self.s0 = S_hat[r, c]
+        dD, dQ = np.diag(D), np.diag(Q)
+        mat = lambda t, w: sp.csr_matrix((w, (t[0], t[1])), shape=(nnz, nnz))
+        colgroups = [(np.arange(self.indptr[j], self.indptr[j + 1]),
+                      r[self.indptr[j]:self.indptr[j + 1]]) for j in range(N)]
         byrow = np.argsort(r, kind="stable")
         rptr = np.searchsorted(r[byrow], np.arange(M + 1))
         rowgroups = [(byrow[rptr[i]:rptr[i + 1]], c[byrow[rptr[i]:rptr[i + 1]]]) for i in range(M)]
-        local = rule == "local"
         self.cdb = np.full(nnz, params.w_loop_db / (M - 1))
         self.cq = np.full(nnz, params.w_loop_q / (N - 1))
         self.edb = np.full(nnz, params.w_excl_db / (M - 1))
         self.eq = np.full(nnz, params.w_excl_q / (N - 1))
         if rule == "cand/n":
-            ncol = np.diff(self.indptr)[c]
-            nrow = np.diff(rptr)[r]
-            self.edb = params.w_excl_db / np.maximum(ncol - 1, 1)
-            self.eq = params.w_excl_q / np.maximum(nrow - 1, 1)
-        self.Ad, self.Aq = mat(_pairs(colgroups, None, D0)), mat(_pairs(rowgroups, None, Q0))
-        if local:        # loop sums over the candidates only: no frozen part
+            self.edb = params.w_excl_db / np.maximum(np.diff(self.indptr)[c] - 1, 1)
+            self.eq = params.w_excl_q / np.maximum(np.diff(rptr)[r] - 1, 1)
+        pd, pq = _pairs(colgroups, D), _pairs(rowgroups, Q)
+        self.Ad, self.Aq = mat(pd, pd[2]), mat(pq, pq[2])
+        self.Wd_coo, self.Wq_coo = (pd[0], pd[1], 1.0 - pd[2]), (pq[0], pq[1], 1.0 - pq[2])
+        self.Wd, self.Wq = mat(pd, 1.0 - pd[2]), mat(pq, 1.0 - pq[2])
+        if rule == "local":        # loop sums over the candidates only: no frozen part
             self.Ld0 = self.Lq0 = np.zeros(nnz)
             self.dD = np.asarray(self.Ad.sum(axis=1)).ravel()
             self.dQ = np.asarray(self.Aq.sum(axis=1)).ravel()
-        else:
-            self.Ld0 = _rowdots(D0, S_hat.T, r, c)       # sum_k D_ik s_kj, all k at S_hat
-            self.Lq0 = _rowdots(S_hat, Q0, r, c)         # sum_l Q_jl s_il
-            self.dD, self.dQ = D0.sum(axis=1)[r], Q0.sum(axis=1)[c]
-        self.Wd_coo = _pairs(colgroups, None, Wd)
-        self.Wq_coo = _pairs(rowgroups, None, Wq)
-        self.Wd, self.Wq = mat(self.Wd_coo), mat(self.Wq_coo)
-        if rule == "floor":     # (1 - D_ik) summed over column j's frozen k; the dense (1 - Q)
-            self.fd = Wd.sum(axis=1)[r] - np.asarray(self.Wd.sum(axis=1)).ravel()
-            self.Wq_full = Wq
-        if rule == "all":
-            S2 = S_hat ** 2
-            self.Ed0 = _rowdots(Wd, S2.T, r, c)
-            self.Eq0 = _rowdots(S2, Wq, r, c)
+        else:                      # sum_{k != i} D_ik s_kj, sum_{l != j} Q_jl s_il at S_hat
+            self.Ld0 = _rowdots(D, S_hat, r, c) - dD[r] * s0
+            self.Lq0 = _rowdots(S_hat, Q.T, r, c) - dQ[c] * s0
+            self.dD, self.dQ = (D.sum(axis=1) - dD)[r], (Q.sum(axis=1) - dQ)[c]
+        if rule == "floor":        # (1 - D_ik) summed over column j's frozen k
+            self.fd = (M - D.sum(axis=1) - 1.0 + dD)[r] - np.asarray(self.Wd.sum(axis=1)).ravel()
+            self.Q, self.dQfull = Q, dQ
+        if rule == "all":          # sum_{k != i} (1 - D_ik) s_kj^2, its query-side twin
+            s2 = s0 ** 2
+            self.Ed0 = ((S_hat ** 2).sum(axis=0)[c] - _rowdots(D, S_hat, r, c, True)
+                        - s2 * (1.0 - dD[r]))
+            self.Eq0 = ((S_hat ** 2).sum(axis=1)[r] - _rowdots(S_hat ** 2, Q.T, r, c)
+                        - s2 * (1.0 - dQ[c]))
         # SeqSum's lines: the S_hat sums through each candidate and the candidates on them
-        sums = lines if lines is not None else seq_lines(S_hat, params.L, params.causal)[0]
+        node = np.full((M, N), -1, dtype=np.int32)
+        node[r, c] = np.arange(nnz)
         dcol, drow = line_offsets(params.L, params.causal)
         self.base, self.R = [], []
         for s in range(drow.shape[0]):
-            self.base.append(sums[s][r, c])
-            ns, ms = [], []
+            base, ns, ms = np.zeros(nnz), [], []
             for t in range(dcol.shape[0]):
                 rr, cc = r + drow[s, t], c + dcol[t]
-                ok = (rr >= 0) & (rr < M) & (cc >= 0) & (cc < N)
-                m = np.full(nnz, -1)
-                m[ok] = node[rr[ok], cc[ok]]
-                hit = m >= 0
-                ns.append(np.nonzero(hit)[0])
-                ms.append(m[hit])
+                ok = np.nonzero((rr >= 0) & (rr < M) & (cc >= 0) & (cc < N))[0]
+                base[ok] += S_hat[rr[ok], cc[ok]]
+                m = node[rr[ok], cc[ok]]
+                ns.append(ok[m >= 0])
+                ms.append(m[m >= 0])
             ns, ms = np.concatenate(ns), np.concatenate(ms)
-            self.R.append(mat((ns, ms, np.ones(len(ns)))))
+            self.base.append(base)
+            self.R.append(mat((ns, ms), np.ones(len(ns))))
         self.reset()
 
     def reset(self):
@@ -165,16 +159,17 @@ class FastCandidateStepper:
     def step(self, w_seq: float) -> float:
         p, P = self.p, self.P
         y = P - self.s0
-        num = self.s0 + self.cdb * (self.Ld0 + self.Ad @ (P if self.rule == "local" else y)) \
-            + self.cq * (self.Lq0 + self.Aq @ (P if self.rule == "local" else y))
+        z = P if self.rule == "local" else y
+        num = (self.s0 + self.cdb * (self.Ld0 + self.Ad @ z) + self.cq * (self.Lq0 + self.Aq @ z))
         a = 1.0 + self.cdb * self.dD + self.cq * self.dQ
         if self.rule == "all":
             y2 = P ** 2 - self.s0 ** 2
             a = a + self.edb * (self.Ed0 + self.Wd @ y2) + self.eq * (self.Eq0 + self.Wq @ y2)
         elif self.rule == "floor":
             f2 = np.minimum.reduceat(P, self.indptr[:-1]) ** 2     # every column has candidates
+            wf2 = f2.sum() - f2 - self.Q @ f2 + self.dQfull * f2     # sum_{l != j} (1 - Q_jl) f_l^2
             a = (a + self.edb * (self.Wd @ P ** 2 + self.fd * f2[self.cols])
-                 + self.eq * ((self.Wq_full @ f2)[self.cols] + self.Wq @ (P ** 2 - f2[self.cols])))
+                 + self.eq * (wf2[self.cols] + self.Wq @ (P ** 2 - f2[self.cols])))
         elif self.rule in ("cand", "cand/n", "local"):
             a = a + self.edb * (self.Wd @ P ** 2) + self.eq * (self.Wq @ P ** 2)
         else:                                     # min: strict comparisons with candidates
@@ -200,29 +195,28 @@ class FastCandidateStepper:
         pass
 
 
-def problem(S, S_db, S_q, K, L=11):
-    """(S_hat, D, Q, mask, line sums of S_hat) of SPEC 9 (candidate rule of candidate_mask)."""
-    S_hat, D, Q = (normalize(np.asarray(X, dtype=np.float64), n) for X, n in
-                   ((S, "S"), (S_db, "S_db"), (S_q, "S_q")))
-    sums, counts = seq_lines(S_hat, L)
-    M, N = S_hat.shape
-    mask = np.zeros((M, N), dtype=bool)
-    cols = np.arange(N)[None, :]
-    mask[top_k_rows(S_hat, K), cols] = True
-    mask[top_k_rows((sums / counts).max(axis=0), K), cols] = True
-    return S_hat, D, Q, mask, sums
+def problem(S, S_db, S_q, K, lists=None, L=11):
+    """(S_hat, D, Q, mask) of SPEC 9: candidate_mask's rule, or the mask of lists = (indptr,
+    rows) of a SparseResult (the device's candidates, for sizes where the float64 SeqConv of
+    candidate_mask is too slow here)."""
+    S_hat, D, Q = (normalize(X, n) for X, n in ((S, "S"), (S_db, "S_db"), (S_q, "S_q")))
+    if lists is None:
+        return S_hat, D, Q, candidate_mask(S_hat, K, L)
+    indptr, rows = lists
+    mask = np.zeros(S_hat.shape, dtype=bool)
+    mask[rows, np.repeat(np.arange(S_hat.shape[1]), np.diff(indptr))] = True
+    return S_hat, D, Q, mask
 
 
 def run(prob, rule, params=None):
-    S_hat, D, Q, mask, sums = prob
+    S_hat, D, Q, mask = prob
     params = resolve(params, {"method": "min" if rule == "min" else "mul"})
-    st = FastCandidateStepper(S_hat, D, Q, mask, params, rule, lines=sums)
+    st = FastCandidateStepper(S_hat, D, Q, mask, params, rule)
     iterations, converged, w, backoffs, delta = run_icm(st, params)
     indptr, rows, values = st.result()
-    res = prcl.SparseResult(shape=S_hat.shape, indptr=indptr, rows=rows, values=values,
-                            iterations=iterations, converged=converged, w_seq=w,
-                            backoffs=backoffs, delta=delta)
-    return res
+    return prcl.SparseResult(shape=S_hat.shape, indptr=indptr, rows=rows, values=values,
+                             iterations=iterations, converged=converged, w_seq=w,
+                             backoffs=backoffs, delta=delta)
 
 
 def calibrated(res):
@@ -270,12 +264,12 @@ def check_errors(M=61, N=47, K=5, seed=3) -> dict:
     rng = np.random.default_rng(seed)
     S = rng.random((M, N))
     A, B = rng.random((M, M)), rng.random((N, N))
-    S_hat, D, Q, mask, sums = prob = problem(S, A + A.T, B + B.T, K)
-    errs = {"mask": float(not np.array_equal(mask, candidate_mask(S_hat, K)))}
+    S_hat, D, Q, mask = prob = problem(S, A + A.T, B + B.T, K)
+    errs = {}
     P = np.where(mask, S_hat * rng.uniform(0.3, 1.2, S_hat.shape), S_hat)
     for rule in RULES:
         params = resolve(None, {"method": "min" if rule == "min" else "mul"})
-        st = FastCandidateStepper(S_hat, D, Q, mask, params, rule, lines=sums)
+        st = FastCandidateStepper(S_hat, D, Q, mask, params, rule)
         st.P = P[st.rows, st.cols]
         st.step(params.w_seq)
         ref = (masked_step(P, S_hat, mask, D, Q, params) if rule in ("all", "min") else
@@ -321,6 +315,9 @@ def main():
     ap.add_argument("-K", type=int, default=25)
     ap.add_argument("--no-packaged", action="store_true")
     ap.add_argument("--check", action="store_true")
+    ap.add_argument("--device-lists", action="store_true",
+                    help="take the candidates from the OpenCL path (its float32 SeqConv) instead "
+                         "of candidate_mask's float64 one: for sizes where that is too slow")
     args = ap.parse_args()
     print(f"# candidate ICM, float64, K={args.K}; {machine_line()}")
     if args.check:
@@ -331,7 +328,12 @@ def main():
     print("|" + "---|" * len(head))
     for name, mats, hard, soft in datasets(args):
         t0 = time.perf_counter()
-        prob = problem(*mats, args.K)
+        lists = None
+        if args.device_lists:
+            r = prcl.optimize(*mats, candidates=args.K, method="min", max_iter=1)
+            lists = (r.indptr, r.rows)
+        prob = problem(*mats, args.K, lists)
+        del mats
         cells = [name]
         for rule in args.rules:
             res = run(prob, rule)

@@ -17,7 +17,7 @@ from prcl.reference.candidates import masked_step  # noqa: E402
 @pytest.mark.parametrize("M,N,K,seed", [(37, 29, 4, 0), (23, 41, 3, 1)])
 def test_fast_stepper_matches_dense_float64(M, N, K, seed):
     errs = cm.check_errors(M, N, K, seed)
-    assert set(errs) == {"mask", "all", "cand", "cand/n", "floor", "min", "run all", "run min"}
+    assert set(errs) == {"all", "cand", "cand/n", "floor", "min", "run all", "run min"}
     for rule, err in errs.items():
         assert err < 1e-12, (rule, err)
 
@@ -26,10 +26,10 @@ def test_rules_differ_from_spec():
     """The alternatives are other rules: their updates are not SPEC 9's (masked_step)."""
     rng = np.random.default_rng(5)
     A, B = rng.random((31, 31)), rng.random((19, 19))
-    S_hat, D, Q, mask, sums = cm.problem(rng.random((31, 19)), A + A.T, B + B.T, 3)
+    S_hat, D, Q, mask = cm.problem(rng.random((31, 19)), A + A.T, B + B.T, 3)
     params = resolve(None, {"method": "mul"})
     want = masked_step(S_hat, S_hat, mask, D, Q, params)
     for rule in ("cand", "cand/n", "local", "floor"):
-        st = cm.FastCandidateStepper(S_hat, D, Q, mask, params, rule, lines=sums)
+        st = cm.FastCandidateStepper(S_hat, D, Q, mask, params, rule)
         st.step(params.w_seq)
         assert np.max(np.abs(st.S - want[st.rows, st.cols])) > 1e-3, rule
