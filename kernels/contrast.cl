@@ -153,3 +153,38 @@ __kernel void prcl_seq_affine(const int M, const int N, __global const float *re
         out[o + t] = (prcl_seq_value(P, M, N, i, j0 + t) - lo) * scale;
 }
 #endif
+
+#ifdef PRCL_OSEQ_DS
+/* OpenSeqSLAM's trajectory search (SPEC 7, trajectory="openseqslam", doFindMatches.m) on
+ * Z = -DD before its global shift (prcl_zscore), zmax = max Z, so DD = zmax - Z.
+ * Cell (i, j) holds the score of start row s = i - ds/2 at the query window q0 = j - ds/2 ..
+ * j + ds/2: -(min over the slopes whose line fits, s + drow[v][ds] <= M - 1, of the SUM of DD at
+ * rows s + drow[v][k], queries q0 + k, k = 0..ds) -- the original's sum, in its order, of its
+ * single-precision DD. +INFINITY where the original reports no score (s < 0, a window past the
+ * queries, or no line that fits); the host gives those cells the minimum of the others.
+ * PRCL_OSEQ_DROW: floor(k v) for each slope, slope-major (prcl.seqlines.openseqslam_offsets).
+ * Global size (N, M). */
+__constant int prcl_oseq_drow[PRCL_OSEQ_SLOPES * (PRCL_OSEQ_DS + 1)] = PRCL_OSEQ_DROW;
+
+__kernel void prcl_openseq(const int M, const int N, __global const float *restrict Z,
+                           const float zmax, __global float *restrict out)
+{
+    const int j = (int)get_global_id(0), i = (int)get_global_id(1);
+    if (i >= M || j >= N)
+        return;
+    const int hw = PRCL_OSEQ_DS / 2, s = i - hw, q0 = j - hw;
+    float best = INFINITY;
+    if (s >= 0 && q0 >= 0 && j + hw <= N - 1) {
+        for (int v = 0; v < PRCL_OSEQ_SLOPES; ++v) {
+            __constant const int *off = prcl_oseq_drow + v * (PRCL_OSEQ_DS + 1);
+            if (s + off[PRCL_OSEQ_DS] > M - 1)
+                continue;
+            float t = 0.0f;
+            for (int k = 0; k <= PRCL_OSEQ_DS; ++k)
+                t += zmax - Z[(size_t)(s + off[k]) * N + q0 + k];
+            best = fmin(best, t);
+        }
+    }
+    out[(size_t)i * N + j] = best == INFINITY ? INFINITY : -best;
+}
+#endif

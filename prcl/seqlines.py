@@ -43,3 +43,21 @@ def seq_defines(L: int, mean: bool, causal: bool, slopes=SLOPES_TENTHS) -> dict:
             "PRCL_SEQ_DROW": table(drow), "PRCL_SEQ_DCOL": table(dcol),
             "PRCL_SEQ_RMIN": int(drow.min()), "PRCL_SEQ_RMAX": int(drow.max()),
             "PRCL_SEQ_CMIN": int(dcol.min()), "PRCL_SEQ_CMAX": int(dcol.max())}
+
+
+def openseqslam_offsets(L: int = 11, slopes_tenths=SLOPES_TENTHS):
+    """OpenSeqSLAM's trajectories (SPEC 7, ``trajectory="openseqslam"``): (ds, drow) with
+    ds = L - 1 rounded up to even and drow[s, k] = floor(k * v_s) for k = 0..ds, exact on the
+    rational v = p / 10. The line of start row s at query window j - ds/2 .. j + ds/2 samples
+    rows s + drow[., k] at queries j - ds/2 + k."""
+    ds = (L - 1) + (L - 1) % 2
+    drow = np.array([[(p * k) // 10 for k in range(ds + 1)] for p in slopes_tenths],
+                    dtype=np.int32)
+    return ds, drow
+
+
+def openseqslam_defines(L: int, slopes=SLOPES_TENTHS) -> dict:
+    """-D constants of kernels/contrast.cl's prcl_openseq: ds and the floor offset table."""
+    ds, drow = openseqslam_offsets(L, tuple(slopes))
+    return {"PRCL_OSEQ_DS": ds, "PRCL_OSEQ_SLOPES": len(slopes),
+            "PRCL_OSEQ_DROW": "{" + ",".join(str(int(v)) for v in drow.ravel()) + "}"}

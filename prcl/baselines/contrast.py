@@ -9,7 +9,7 @@ from ..device import get_handle
 from ..errors import InputError
 from ..memory import SLACK_FLOATS, _alloc, check_memory, device_matrix
 from ..params import SEQSLAM_R, SLOPES_TENTHS
-from ..seqlines import seq_defines
+from ..seqlines import openseqslam_defines, seq_defines
 
 KERNEL_FILE = "contrast.cl"
 
@@ -94,6 +94,13 @@ def seq_affine(h, P, out, M: int, N: int, L: int, causal: bool, slopes=SLOPES_TE
         defines["PRCL_SEQ_VEC"] = width
     kern = h.launcher(KERNEL_FILE, "prcl_seq_affine", defines, "iibffb")
     kern((-(-N // width), M), M, N, P, lo, scale, out)
+
+
+def openseq(h, Z, out, M: int, N: int, L: int, zmax: float):
+    """out = OpenSeqSLAM's per-cell trajectory scores (kernels/contrast.cl prcl_openseq) of
+    DD = zmax - Z, +inf where the original reports none."""
+    kern = h.launcher(KERNEL_FILE, "prcl_openseq", openseqslam_defines(L), "iibfb")
+    kern((N, M), M, N, Z, zmax, out)
 
 
 def upload_normalized(h, S, lo: float, scale: float):

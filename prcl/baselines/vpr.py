@@ -3,10 +3,11 @@ hashing", code PRBonn/vpr_relocalization): SPEC.md section 10, OPR plus relocali
 
 The search is OPR's (prcl.baselines.opr). The robot is *lost* at query 0 and whenever the last
 5 nodes of best's path are all non-matches (c > h; a path of fewer than 5 nodes is not lost,
-as in the authors' isLost). A lost query is not searched: the frontier is cleared, the
-candidates of a hash vote on the query's descriptor become children of the old best (acc =
-acc(old best) + c; at query 0 of the source), all are pushed, and best = the candidate of
-least c (ties: the lower row).
+as in the authors' isLost). A lost query is not searched: the frontier is cleared and, of
+the candidates of a hash vote on the query's descriptor, only the one of least c (ties: the
+lower row) becomes a child of the old best (acc = acc(old best) + c; at query 0 of the
+source), is pushed, and is best -- as the authors' code does ("just one most promising child is
+added to the graph"); the other candidates stay unvisited.
 
 Hash vote: bit b of a descriptor x is floor((x_b - min x) / (max x - min x) * 255) >= 127 (a
 constant descriptor has no bits); database image r scores the sum over the query's set bits b
@@ -102,22 +103,21 @@ class VPR(OPR):
         return np.array([fallback_row], dtype=np.int64)
 
     def _relocalize(self, j: int, x) -> None:
+        """SPEC 10: the frontier cleared; of the hash vote's candidates only the one of least c
+        (ties: the lower row) becomes a child of the old best, is pushed, and is best."""
         M, node = self.M, self._node
         old = self.best
-        acc_old = node[old][0]
         rows = self.candidates(x, old % M).tolist()
-        self._heap = []
-        best_c, best = None, None
-        for r in rows:
+        best_c, best_r = None, None
+        for r in rows:                              # rows ascending: strict < keeps the lower
             c = self.costs(j, r, r + 1)[0]
-            k = j * M + r
-            a = acc_old + c
-            node[k] = (a, old, c)
-            self._heap.append((a, j, r))
             if best_c is None or c < best_c:
-                best_c, best = c, k
-        heapq.heapify(self._heap)
-        self.best = best
+                best_c, best_r = c, r
+        a = node[old][0] + best_c
+        k = j * M + best_r
+        node[k] = (a, old, best_c)
+        self._heap = [(a, j, best_r)]
+        self.best = k
         self.lost.append(j)
 
     def add(self, s, x) -> int:

@@ -6,6 +6,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..params import SEQSLAM_R
+from ..seqlines import openseqslam_offsets
 from .icm import normalize, seq_lines, seqconv
 
 
@@ -38,11 +39,64 @@ def contrast_enhance(S, R: int = 10) -> np.ndarray:
     return DD - DD.min()
 
 
-def seqslam(S, L: int = 11, R: int = 10, causal: bool = False) -> np.ndarray:
-    """SPEC 7: -min over slopes of the MEAN of DD along the line (section 3 geometry)."""
+TRAJECTORIES = ("openseqslam", "centred")
+
+
+def seqslam_centred(S, L: int = 11, R: int = 10, causal: bool = False) -> np.ndarray:
+    """SPEC 7, trajectory="centred": -min over slopes of the MEAN of DD along the line
+    (section 3 geometry)."""
     DD = contrast_enhance(S, R)
     sums, counts = seq_lines(DD, L, causal)
     return -(sums / counts).min(axis=0)
+
+
+def openseqslam_scores(DD, L: int = 11) -> np.ndarray:
+    """OpenSeqSLAM's per-cell scores (doFindMatches.m), M x N float64: for query j (window
+    j - ds/2 .. j + ds/2) and start row s, min over slopes of the SUM of DD at rows
+    s + floor(k v), k = 0..ds (+inf where a line runs past the last row), reported at row
+    s + ds/2; NaN where the original reports nothing (the first / last ds/2 queries, the first
+    ds/2 rows). Summed k = 0..ds in order, as the original's sum; vectorised over s only."""
+    DD = np.asarray(DD, dtype=np.float64)
+    M, N = DD.shape
+    ds, drow = openseqslam_offsets(L)
+    half = ds // 2
+    out = np.full((M, N), np.nan)
+    starts = np.arange(max(M - half, 0))         # start rows whose report row exists
+    for j in range(half, N - half):
+        best = np.full(starts.shape, np.inf)
+        for off in drow:
+            fits = starts + off[-1] <= M - 1
+            s = starts[fits]
+            total = np.zeros(s.shape)
+            for k in range(ds + 1):
+                total = total + DD[s + off[k], j - half + k]
+            best[fits] = np.minimum(best[fits], total)
+        out[starts + half, j] = best
+    return out
+
+
+def fill_unscored(score) -> np.ndarray:
+    """SPEC 7: -score where the original scored a cell (finite), the minimum of those over the
+    rest; all 0 where it scored none (fewer than L queries, or too few rows)."""
+    out = -np.asarray(score, dtype=np.float64)
+    ok = np.isfinite(out)
+    out[~ok] = out[ok].min() if ok.any() else 0.0
+    return out
+
+
+def seqslam(S, L: int = 11, R: int = 10, causal: bool = False,
+            trajectory: str = "openseqslam") -> np.ndarray:
+    """SPEC 7's SeqSLAM: trajectory="openseqslam" (the default: the original's scores, borders
+    and unscored cells) or "centred" (SeqConv's lines on -DD)."""
+    if trajectory == "centred":
+        return seqslam_centred(S, L, R, causal)
+    if trajectory != "openseqslam":
+        raise InputError(f"trajectory must be one of {', '.join(TRAJECTORIES)}, got "
+                         f"{trajectory!r}")
+    if causal:
+        raise InputError("causal=True is for trajectory='centred' only (OpenSeqSLAM's window "
+                         "is centred)")
+    return fill_unscored(openseqslam_scores(contrast_enhance(S, R), L))
 
 
 def delta_filter(L: int = 16) -> np.ndarray:
@@ -109,5 +163,5 @@ def enhanced(S, enhance, L: int = 11, causal: bool = False, R: int = 10) -> np.n
     if enhance == "contrast":
         return normalize(-contrast_enhance(S, R), "S after contrast enhancement (-DD)")
     if enhance == "seqslam":
-        return normalize(seqslam(S, L, R, causal), "seqslam(S)")
+        return normalize(seqslam_centred(S, L, R, causal), "seqslam(S)")
     raise InputError(f"enhance must be 'contrast' or 'seqslam', got {enhance!r}")

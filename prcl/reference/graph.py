@@ -174,12 +174,11 @@ def graph_search(S, F: int = OPR_F, e: float = OPR_E, h: float = OPR_H, X_db=Non
             old = best
             frontier = []
             rows = hash_candidates(B_db, idf, B_q[j], old[1])
-            for r in rows:
-                node = (j, r)
-                parent[node] = old
-                acc[node] = acc[old] + cost(node)
-                frontier.append(node)
+            # SPEC 10: only the candidate of least c (ties: lower row) becomes a child
             best = min(((j, r) for r in rows), key=lambda n: (cost(n), n[1]))
+            parent[best] = old
+            acc[best] = acc[old] + cost(best)
+            frontier = [best]
         else:
             while frontier:
                 x = min(frontier, key=lambda n: (acc[n], n[0], n[1]))
