@@ -42,7 +42,6 @@ SEQ_COMMIT = "1ff633b"          # Sünderhauf's 2013 code; later commits add a t
 DATASETS = ("gardenspoint_day_right__night_right", "gardenspoint_day_left__night_right",
             "gardenspoint_day_left__day_right", "nordland357_spring__winter")
 OUT = ROOT / "tests" / "data" / "oracle_baselines.npz"
-PROVENANCE = ROOT / "tests" / "data" / "oracle_baselines.md"
 F, E = 5, 0.7
 SHUFFLE_BLOCK = (120, 200)      # Nordland queries 120..199 in a fixed random order
 SHUFFLE_SEED = 31
@@ -314,6 +313,58 @@ def run_seqslam(matlab: Path, work: Path, S: np.ndarray):
     return DD, cls, score
 
 
+def write_provenance(meta: dict, path: Path, fixture: Path) -> None:
+    """tests/data/oracle_baselines.md: what produced the fixture, from its recorded meta."""
+    lines = [
+        "# oracle_baselines.npz: the authors' programs' own outputs",
+        "",
+        f"Written by `benchmarks/oracle_baselines.py` (rerun it to regenerate; nothing fetched is "
+        f"committed). Read by `tests/test_oracle_baselines.py`. The values are the programs' "
+        f"own, never edited.",
+        "",
+        "| program | snapshot (fetched) | commit |", "|---|---|---|",
+        f"| OPR: `run_localizer_cost_matrix_based` (apps/cost_matrix_based_matching) | "
+        f"github:{OPR_REPO} | {meta['commits'][OPR_REPO]} |",
+        f"| VPR: `cost_matrix_based_matching_dh`, `hash_features` | github:{VPR_REPO} | "
+        f"{meta['commits'][VPR_REPO]} |",
+        f"| OpenSeqSLAM: `doContrastEnhancement.m`, `doFindMatches.m` (unmodified) | "
+        f"github:{SEQ_REPO} | {meta['commits'][SEQ_REPO]} |",
+        "",
+        f"Built with {meta['tools']['g++']}, OpenCV {meta['tools']['opencv']} (Debian "
+        "libopencv-dev), libyaml-cpp-dev, cmake: only the needed src/ files, no gtest, no Qt, "
+        "`-std=c++11 -O3 -DCV_GRAY2BGR=cv::COLOR_GRAY2BGR`. "
+        f"OpenSeqSLAM ran under {meta['tools']['octave']}. Machine: {meta['machine']}.",
+        "",
+        "Inputs (no trailing whitespace, no final newline: the programs' `while (!eof)` readers "
+        "otherwise read one value too many): the cost file `N M` then per query its M values of "
+        "ŝ = float32(norm(S)) (the program: c = 1 / ŝ); VPR's query features one file per image "
+        "(`1 1 d`, then the descriptor), its hash index from `hash_features` on the database "
+        "features (trailing spaces stripped); OpenSeqSLAM's `results.D = 1 - norm(S)` (M x N, "
+        f"double), R = 10, ds = 10, v = 0.8..1.2. F = {meta['F']}, e = {meta['e']}.",
+        "",
+        "Keys: `opr/<data>/h<h>/rows|match|visited` (matched_path.txt: row per query, -1 none; "
+        "state REAL; visited = the green (expanded) and path cells of its cost image, M x N "
+        "packbits), `vpr/<packaged|shuffled>/h<h>/rows|match` (Nordland357; `vpr/shuffle_order`: "
+        f"queries {meta['shuffle_block'][0]}..{meta['shuffle_block'][1] - 1} in a random order, "
+        f"seed {meta['shuffle_seed']}), `seqslam/<data>/score` (per scored query ds/2 .. N-1-ds/2, "
+        "OpenSeqSLAM's `score` vector of findSingleMatch, M + 1 start rows, recorded by a `min` "
+        "placed first on the path that hands every call on to Octave's own), `seqslam/<data>/DD` "
+        "(its contrast-enhanced matrix, class as it computes: single); `meta` (JSON).",
+        "",
+        "| method | data | h | order | matches | visited / relocalizations |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in meta["cases"]:
+        if c["method"] == "seqslam":
+            lines.append(f"| seqslam | {c['data']} | | | {c['queries']} scored queries | |")
+        else:
+            extra = c.get("visited", c.get("relocalizations"))
+            lines.append(f"| {c['method']} | {c['data']} | {c['h']} | {c['order']} | "
+                         f"{c['matches']} | {extra} |")
+    lines += ["", f"Fixture size: {fixture.stat().st_size} bytes (compressed npz)."]
+    path.write_text("\n".join(lines) + "\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mirror", default="/work/.mirror", type=Path,
@@ -387,11 +438,13 @@ def main(argv=None) -> int:
                 shuffle_seed=SHUFFLE_SEED, machine=platform.platform(),
                 cpu=platform.processor() or platform.machine(),
                 tools={"g++": sh(["g++", "--version"]).split("\n")[0],
-                       "octave": sh(["octave", "--version"]).split("\n")[0],
+                       "octave": [ln for ln in sh(["octave", "--version"]).split("\n")
+                                  if "version" in ln][0],
                        "opencv": sh(["pkg-config", "--modversion", "opencv4"]).strip()})
     store["meta"] = np.array(json.dumps(meta))
     np.savez_compressed(a.out, **store)
-    print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes)")
+    write_provenance(meta, a.out.with_suffix(".md"), a.out)
+    print(f"wrote {a.out} ({os.path.getsize(a.out)} bytes) and {a.out.with_suffix('.md')}")
     print(json.dumps(meta, indent=1))
     return 0
 

@@ -75,8 +75,10 @@ def _seqconv(d, dev, progress):
     return prcl.seqconv(d.S, device=dev), {}
 
 
-def _seqslam(d, dev, progress):
-    return baselines.seqslam(d.S, device=dev), {}
+def _seqslam(trajectory):
+    def run(d, dev, progress):
+        return baselines.seqslam(d.S, device=dev, trajectory=trajectory), {"trajectory": trajectory}
+    return run
 
 
 def _delta(d, dev, progress):
@@ -147,7 +149,9 @@ def _icm_cand(method, calibrate="none"):
 METHODS = {
     "raw": (_raw, "the input S itself"),
     "seqconv": (_seqconv, "SeqConv: max over slopes 0.8..1.2 of the mean of S along L = 11 lines (SPEC 3)"),
-    "seqslam": (_seqslam, "SeqSLAM: local contrast enhancement (R = 10) then SeqConv's line search on it"),
+    "seqslam": (_seqslam("openseqslam"), "SeqSLAM as OpenSeqSLAM: local contrast enhancement (R = 10), then "
+                                          "its trajectory search (sum of DD along start-anchored lines, SPEC 7)"),
+    "seqslam/centred": (_seqslam("centred"), "SeqSLAM with SeqConv's centred line search on -DD (prcl's variant)"),
     "delta": (_delta, "Delta descriptors (L = 16): cosine of the temporally differenced descriptors"),
     "able": (_able, "ABLE (= Diagonal): mean of norm(S) along the slope-1 diagonal over the last 11 frames"),
     "opr": (_opr, "OPR: lazy shortest-path search for one match per query on 1 / norm(S) (SPEC 10)"),
@@ -374,7 +378,8 @@ def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, rec
     Methods (ICM with the paper's defaults):
       raw               S itself
       seqconv           SeqConv, the mean along sequence lines (SPEC 3)
-      seqslam           SeqSLAM: local contrast enhancement, then the line search
+      seqslam           SeqSLAM as OpenSeqSLAM: contrast enhancement, its trajectories
+      seqslam/centred   SeqSLAM with SeqConv's centred lines (prcl's variant)
       delta             Delta descriptors (needs S_db, S_q or D_db, D_q)
       able (diagonal)   ABLE: mean along the diagonal over the last 11 frames
       opr               OPR: one match per query by a lazy graph search

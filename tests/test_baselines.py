@@ -45,12 +45,20 @@ def dots(X_db, X_q):
 
 # --- against the reference --------------------------------------------------------------------
 
-@pytest.mark.parametrize("M,N", SIZES)
-@pytest.mark.parametrize("L,R,causal", [(11, 10, False), (5, 7, False), (1, 10, False),
-                                        (11, 1, False), (11, 3, True), (4, 10, True), (13, 11, False)])
-def test_seqslam_matches_reference(cl_handle, M, N, L, R, causal):
+TOL_OSEQ = 1e-4      # openseqslam: sums of 11 DD values (up to ~40), float32 on the device
+
+
+@pytest.mark.parametrize("M,N", SIZES + [(11, 31), (9, 11), (8, 40)])
+@pytest.mark.parametrize("L,R,causal,trajectory", [
+    (11, 10, False, "centred"), (5, 7, False, "centred"), (1, 10, False, "centred"),
+    (11, 1, False, "centred"), (11, 3, True, "centred"), (4, 10, True, "centred"),
+    (13, 11, False, "centred"), (11, 10, False, "openseqslam"), (5, 7, False, "openseqslam"),
+    (1, 10, False, "openseqslam"), (13, 3, False, "openseqslam")])
+def test_seqslam_matches_reference(cl_handle, M, N, L, R, causal, trajectory):
     S = np.random.default_rng(M * 100 + N).random((M, N))
-    close(baselines.seqslam(S, L=L, R=R, causal=causal), reference.seqslam(S, L, R, causal))
+    close(baselines.seqslam(S, L=L, R=R, causal=causal, trajectory=trajectory),
+          reference.seqslam(S, L, R, causal, trajectory),
+          TOL if trajectory == "centred" else TOL_OSEQ)
 
 
 @pytest.mark.parametrize("M,N", SIZES)
@@ -74,7 +82,8 @@ def test_delta_matches_reference(cl_handle, M, N, L):
 def test_ties_match_reference(cl_handle, M, N):
     """Integer-valued S: ties everywhere, windows that are constant in some columns."""
     S = np.random.default_rng(5).integers(0, 3, (M, N)).astype(np.float64)
-    close(baselines.seqslam(S), reference.seqslam(S))
+    close(baselines.seqslam(S), reference.seqslam(S), TOL_OSEQ)
+    close(baselines.seqslam(S, trajectory="centred"), reference.seqslam(S, trajectory="centred"))
     close(baselines.diagonal(S), reference.diagonal(S), tol=2e-6)
     X_db = np.random.default_rng(6).integers(-1, 2, (M, 4)).astype(np.float32)
     X_q = np.random.default_rng(7).integers(-1, 2, (N, 4)).astype(np.float32)
@@ -85,7 +94,7 @@ def test_ties_match_reference(cl_handle, M, N):
 @pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int32])
 def test_any_real_dtype_float32_out(cl_handle, dtype):
     S = (np.random.default_rng(2).random((19, 21)) * 100).astype(dtype)
-    for f, ref, tol in ((baselines.seqslam, reference.seqslam, TOL),
+    for f, ref, tol in ((baselines.seqslam, reference.seqslam, TOL_OSEQ),
                         (baselines.diagonal, reference.diagonal, 2e-6)):
         close(f(S), ref(S), tol)
         close(f(S, backend="numpy"), ref(S), 1e-6)
@@ -95,7 +104,8 @@ def test_far_from_zero_values_keep_their_precision(cl_handle):
     """S = 1000 + small differences: the z-scores and means see the differences, not the offset."""
     rng = np.random.default_rng(9)
     for S in (1000 + rng.random((31, 40)).astype(np.float32), 1000 + 1e-3 * rng.random((31, 40))):
-        close(baselines.seqslam(S), reference.seqslam(S))
+        close(baselines.seqslam(S), reference.seqslam(S), TOL_OSEQ)
+        close(baselines.seqslam(S, trajectory="centred"), reference.seqslam(S, trajectory="centred"))
         close(baselines.diagonal(S), reference.diagonal(S), tol=2e-6)
 
 
@@ -111,9 +121,10 @@ HAND_DD = np.array([[np.sqrt(2), 1 / np.sqrt(2)], [1 / np.sqrt(2), 1 / np.sqrt(2
 @pytest.mark.parametrize("R", [2, 3])          # R // 2 = 1 for both
 def test_contrast_enhancement_by_hand(backend, R):
     np.testing.assert_allclose(reference.contrast_enhance(HAND_S, R), HAND_DD, atol=1e-12)
-    # L = 1: the line is the node itself, seqslam = -DD
-    got = baselines.seqslam(HAND_S, L=1, R=R, backend=backend)
-    np.testing.assert_allclose(got, -HAND_DD, atol=1e-6)
+    # L = 1: the line is the node itself, seqslam = -DD (both searches: ds = 0)
+    for trajectory in ("openseqslam", "centred"):
+        got = baselines.seqslam(HAND_S, L=1, R=R, backend=backend, trajectory=trajectory)
+        np.testing.assert_allclose(got, -HAND_DD, atol=1e-6)
 
 
 def test_seqslam_window_is_the_mean_over_the_line(backend):
@@ -121,10 +132,32 @@ def test_seqslam_window_is_the_mean_over_the_line(backend):
     every slope (o(v, +-1) = +-1 for v in 0.8 .. 1.2)."""
     S = np.array([[0.0, 0.3, 0.9], [0.2, 1.0, 0.4], [0.7, 0.1, 0.6]])
     DD = reference.contrast_enhance(S, 10)
-    got = baselines.seqslam(S, L=3, backend=backend)
+    got = baselines.seqslam(S, L=3, backend=backend, trajectory="centred")
     assert got[1, 1] == pytest.approx(-(DD[0, 0] + DD[1, 1] + DD[2, 2]) / 3, abs=1e-6)
     # border: (0, 0) keeps (0, 0) and (1, 1) only
     assert got[0, 0] == pytest.approx(-(DD[0, 0] + DD[1, 1]) / 2, abs=1e-6)
+
+
+def test_openseqslam_trajectories_by_hand(backend):
+    """L = 3: ds = 2, lines from start row s at queries j - 1, j, j + 1 through rows s + floor(k v):
+    v = 0.8, 0.9: s, s, s + 1; v = 1.0 .. 1.2: s, s + 1, s + 2. The SUM of DD, the least over
+    the lines that fit, reported at row s + 1; on 4 x 5, queries 1..3 and rows 1..3 are scored
+    (row 3: s = 2, only the v = 0.8 line fits); the rest hold the least of -score."""
+    S = np.array([[0.0, 0.3, 0.9, 0.5, 0.2], [0.2, 1.0, 0.4, 0.8, 0.6],
+                  [0.7, 0.1, 0.6, 0.3, 0.9], [0.4, 0.5, 0.2, 0.7, 0.1]])
+    DD = reference.contrast_enhance(S, 10)
+    want = np.full((4, 5), np.nan)
+    for j in (1, 2, 3):
+        for s in (0, 1, 2):
+            flat = DD[s, j - 1] + DD[s, j] + DD[s + 1, j + 1]
+            lines = [flat] + ([DD[s, j - 1] + DD[s + 1, j] + DD[s + 2, j + 1]] if s + 2 <= 3 else [])
+            want[s + 1, j] = -min(lines)
+    want[np.isnan(want)] = np.nanmin(want)
+    got = baselines.seqslam(S, L=3, backend=backend)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert got[0, 2] == got.min() and got[3, 4] == got.min()
+    # fewer than L queries: nothing scored, all 0
+    np.testing.assert_array_equal(baselines.seqslam(S[:, :2], L=3, backend=backend), 0.0)
 
 
 def test_constant_window_gives_exactly_zero_on_the_device(cl_handle):
@@ -177,7 +210,8 @@ def test_diagonal_and_causal_seqslam_use_no_later_query(backend):
     assert np.abs(a[:, 15:] - b[:, 15:]).max() > 1e-3
     # SeqSLAM's global shift DD - min(DD) sees every entry: causal up to one constant (which
     # moves no entry against another, so no ranking and no AP)
-    a, b = (baselines.seqslam(A, causal=True, backend=backend) for A in (S, T))
+    a, b = (baselines.seqslam(A, causal=True, backend=backend, trajectory="centred")
+            for A in (S, T))
     diff = a[:, :15] - b[:, :15]
     np.testing.assert_allclose(diff, diff[0, 0], atol=1e-5)
     assert np.abs(a[:, 15:] - b[:, 15:] - diff[0, 0]).max() > 1e-3
@@ -187,9 +221,10 @@ def test_seqslam_centred_uses_later_queries(backend):
     S = np.random.default_rng(8).random((20, 25))
     T = S.copy()
     T[:, 15:] = T[:, 15:][::-1]
-    a = baselines.seqslam(S, backend=backend)
-    b = baselines.seqslam(T, backend=backend)
-    assert np.abs(a[:, 10:15] - b[:, 10:15]).max() > 1e-3   # windows reach 5 queries ahead
+    for trajectory in ("centred", "openseqslam"):
+        a = baselines.seqslam(S, backend=backend, trajectory=trajectory)
+        b = baselines.seqslam(T, backend=backend, trajectory=trajectory)
+        assert np.abs(a[:, 10:15] - b[:, 10:15]).max() > 1e-3   # windows reach 5 queries ahead
 
 
 def test_delta_matrix_is_numpy_convolve_same():
@@ -341,7 +376,8 @@ def test_scalar_kernel_forms_match_reference(cl_handle, monkeypatch, M, N):
     """PRCL_VEC = 1 (the GPU build: one column per work-item) on PoCL."""
     monkeypatch.setattr(contrast, "_vec", lambda h: 1)
     S = np.random.default_rng(M + N).random((M, N))
-    close(baselines.seqslam(S), reference.seqslam(S))
+    close(baselines.seqslam(S), reference.seqslam(S), TOL_OSEQ)
+    close(baselines.seqslam(S, trajectory="centred"), reference.seqslam(S, trajectory="centred"))
     close(baselines.diagonal(S), reference.diagonal(S), tol=2e-6)
     X_db, X_q = descriptors(M, N, seed=1)
     close(baselines.delta(*dots(X_db, X_q)), reference.delta(*dots(X_db, X_q)))
@@ -430,6 +466,10 @@ def test_enhance_of_a_one_row_matrix_is_a_clear_error(backend):
     (lambda: baselines.seqslam(np.random.rand(5, 6), R=0), r"R must be >= 1, got 0"),
     (lambda: baselines.seqslam(np.random.rand(5, 6), R=True), r"R must be a number, got True"),
     (lambda: baselines.seqslam(np.random.rand(5, 6), R=2.5), r"R must be an integer, got 2.5"),
+    (lambda: baselines.seqslam(np.random.rand(5, 6), trajectory="seqconv"),
+     r"trajectory must be one of openseqslam, centred, got 'seqconv'"),
+    (lambda: baselines.seqslam(np.random.rand(5, 6), causal=True),
+     r"causal=True is for trajectory='centred' only"),
     (lambda: baselines.delta_descriptors(np.random.rand(5, 3), np.random.rand(6, 3), L="16"),
      r"L must be a number, got '16'"),
     (lambda: baselines.diagonal(np.random.rand(5, 6), L=-1), r"L must be >= 1"),
@@ -496,7 +536,7 @@ def test_inputs_are_not_modified(backend):
 # --- the packaged data: issue 10's table ---------------------------------------------------------
 
 # AP measured by the author of issue 10 with float64 implementations of SPEC 7 (independent of
-# this code): raw, SeqConv, SeqSLAM, Delta, Diagonal.
+# this code): raw, SeqConv, SeqSLAM (the centred search), Delta, Diagonal.
 ISSUE_TABLE = {
     "gardenspoint_day_right__night_right": (0.450, 0.896, 0.661, 0.675, 0.912),
     "gardenspoint_day_left__night_right": (0.102, 0.402, 0.067, 0.280, 0.414),
@@ -510,10 +550,24 @@ def test_issue_table_is_reproduced(backend, name):
     d = load_dataset(name)
     S = d["S"]
     ap = lambda A: metrics.average_precision(A, d["GThard"], d["GTsoft"])
-    got = (ap(S), ap(prcl.seqconv(S, backend=backend)), ap(baselines.seqslam(S, backend=backend)),
+    got = (ap(S), ap(prcl.seqconv(S, backend=backend)),
+           ap(baselines.seqslam(S, backend=backend, trajectory="centred")),
            ap(baselines.delta(S, d["S_db"], d["S_q"], backend=backend)),
            ap(baselines.diagonal(S, backend=backend)))
     np.testing.assert_allclose(got, ISSUE_TABLE[name], atol=0.002)
     if "D_db" in d:          # Nordland's pixel descriptors give the same Delta
         assert ap(baselines.delta_descriptors(d["D_db"], d["D_q"], backend=backend)) == \
             pytest.approx(ISSUE_TABLE[name][3], abs=0.002)
+
+
+# AP of OpenSeqSLAM itself (the original under Octave), measured by the author of issue 31.
+ORIGINAL_SEQSLAM_AP = {"gardenspoint_day_right__night_right": 0.667,
+                       "nordland357_spring__winter": 0.612}
+
+
+@pytest.mark.parametrize("name", list(ORIGINAL_SEQSLAM_AP))
+def test_openseqslam_ap_is_the_originals(backend, name):
+    d = load_dataset(name)
+    got = metrics.average_precision(baselines.seqslam(d["S"], backend=backend), d["GThard"],
+                                    d["GTsoft"])
+    assert got == pytest.approx(ORIGINAL_SEQSLAM_AP[name], abs=0.002)

@@ -269,6 +269,32 @@ def test_hand_traced_vpr_lost_after_five_non_matches():
     assert both(S, 1, 0.7, 1.5, HAND_L_DB, HAND_L_Q).lost == [0]
 
 
+HAND_C = np.array([[0.5, 1.0, 1.0],        # c = 1/ŝ:  2   1   1
+                   [0.0, 0.25, 0.5],       #          inf  4   2
+                   [1.0, 0.25, 0.5],       #           1   4   2
+                   [0.0, 0.25, 0.5]])      #          inf  4   2
+HAND_C_DB = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 1, 1]], dtype=float)
+HAND_C_Q = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 1, 0, 0]], dtype=float)
+
+
+def test_hand_traced_vpr_relocalization_adds_one_child():
+    """SPEC 10: of several candidates only the least-cost one becomes a child. F = 1, h = 3.7.
+    Query 0's bits 1000 are rows 0 and 2's: equal scores, both candidates, c = 2 and 1: the
+    child is (0,2), acc 1, and (0,0) stays unvisited. q1: pop (0,2): push (1,1..3) acc 5, least
+    c (tie) row 1: best (1,1). q2: pop (1,1): push (2,0..2) acc 6, 7, 7: best (2,0). Path
+    2, 1, 0 (query 1 a non-match, c 4 > h).
+    Had both candidates been pushed (the earlier SPEC): at q2, (0,0) (acc 2; 2 + 1 * 2.5 * 0.7
+    < 5) would be expanded, (1,0) (acc 3) become best, then (2,0): path 0, 0, 0."""
+    s = both(HAND_C, 1, 0.7, 3.7, HAND_C_DB, HAND_C_Q)
+    assert s.lost == [0]
+    assert s.candidates(HAND_C_Q[0], 0).tolist() == [0, 2]
+    assert 0 not in s._node                        # (0,0): not a child
+    rows, match = s.path()
+    assert rows.tolist() == [2, 1, 0] and match.tolist() == [True, False, True]
+    R = refgraph.graph_search(HAND_C, 1, 0.7, 3.7, X_db=HAND_C_DB, X_q=HAND_C_Q)
+    assert R.path_rows.tolist() == [2, 1, 0]
+
+
 def test_hash_vote_rules():
     """Scores, the 0.7 threshold over sharing images only, the fallbacks."""
     X_db = np.array([[1, 1, 1, 0, 0],      # bits 11100
