@@ -172,7 +172,11 @@ def main():
         X_db = rng.standard_normal((M, args.d)).astype(f32)
         X_q = rng.standard_normal((N, args.d)).astype(f32)
         cases = [
-            ("seqslam", lambda: baselines.seqslam(S, device=h.device), lambda: numpy_seqslam(S)),
+            ("seqslam/centred", lambda: baselines.seqslam(S, device=h.device, trajectory="centred"),
+             lambda: numpy_seqslam(S)),
+            ("seqslam (openseqslam; numpy: the float64 reference)",
+             lambda: baselines.seqslam(S, device=h.device),
+             lambda: baselines.seqslam(S, backend="numpy")),
             ("delta", lambda: baselines.delta(S, S_db, S_q, device=h.device),
              lambda: numpy_delta(S, S_db, S_q)),
             (f"delta_descriptors (d={args.d})", lambda: baselines.delta_descriptors(X_db, X_q, device=h.device),

@@ -180,3 +180,17 @@ def test_centred_search_differs_from_the_original(oracle):
     got = baselines.seqslam(S, trajectory="centred", backend="numpy").astype(np.float64)
     scored = np.isfinite(want)
     assert not np.allclose(got[scored], -want[scored] / 11, atol=1e-3)
+
+
+def test_online_cli_relocalizes_as_the_program(oracle, tmp_path):
+    """prcl online --method vpr (the online VPR) on the shuffled Nordland case at h = 1.5: as
+    many relocalizations as the authors' program made."""
+    from conftest import run_cli
+    from prcl import io
+    S, X_db, X_q = vpr_case(oracle, "shuffled")
+    p, out = tmp_path / "run.npz", tmp_path / "vpr.npz"
+    np.savez(p, S=S, D_db=X_db, D_q=X_q)
+    run_cli("online", p, "--method", "vpr", "--opr-h", "1.5", "--opr-range", "0", "1", "-o", out)
+    case = [c for c in oracle["meta"]["cases"]
+            if c["method"] == "vpr" and c["order"] == "shuffled" and c["h"] == 1.5][0]
+    assert io.read_facts(out)["relocalizations"] == case["relocalizations"]

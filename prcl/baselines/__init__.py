@@ -2,7 +2,9 @@
 delta, diagonal (ABLE, SPEC 10), with SeqSLAM's contrast enhancement in contrast.
 
 - :func:`seqslam`: SeqSLAM (Milford & Wyeth 2012): OpenSeqSLAM's local contrast enhancement
-  along the database axis, then SeqConv's line search on -DD (the mean, -min over slopes);
+  along the database axis, then ``trajectory="openseqslam"`` (default: the original's
+  start-anchored floor-rounded lines, the SUM of DD, its borders; kernels/contrast.cl
+  prcl_openseq) or ``"centred"`` (SeqConv's line search on -DD, the mean, -min over slopes);
 - :func:`delta` / :func:`delta_descriptors`: Delta descriptors (Garg et al. 2020) from the raw
   dot-product matrices S, S_db, S_q, or from the descriptors;
 - :func:`diagonal`: the mean of norm(S) along the slope-1 diagonal over the trailing L frames.
