@@ -397,6 +397,11 @@ def test_enhanced_s_hat_matches_reference(cl_handle, enhance, M, N, causal):
         buf.release()
     close(got, reference.enhanced(S, enhance, 11, causal), tol=2e-6)
     assert got.min() == 0.0 and got.max() == pytest.approx(1.0, abs=1e-6)
+    if enhance == "seqslam":       # SPEC 7: enhance="seqslam" keeps the centred search
+        centred = reference.seqslam(S, 11, 10, causal, "centred")
+        close(got, reference.normalize(centred, "x"), tol=2e-6)
+        if not causal and N > 10 and M > 8:
+            assert np.abs(reference.normalize(reference.seqslam(S), "x") - got).max() > 0.05
 
 
 # --- ICM with enhance= ----------------------------------------------------------------------------
