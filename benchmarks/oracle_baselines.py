@@ -208,7 +208,8 @@ def s_hat32(S) -> np.ndarray:
     return normalize(np.asarray(S, dtype=np.float64), "S").astype(np.float32)
 
 
-def shuffled(S, X_q):
+def shuffled(S):
+    """Query order with the block SHUFFLE_BLOCK in a fixed random order."""
     rng = np.random.default_rng(SHUFFLE_SEED)
     order = np.arange(S.shape[1])
     a, b = SHUFFLE_BLOCK
@@ -349,7 +350,8 @@ def write_provenance(meta: dict, path: Path, fixture: Path) -> None:
         f"seed {meta['shuffle_seed']}), `seqslam/<data>/score` (per scored query ds/2 .. N-1-ds/2, "
         "OpenSeqSLAM's `score` vector of findSingleMatch, M + 1 start rows, recorded by a `min` "
         "placed first on the path that hands every call on to Octave's own), `seqslam/<data>/DD` "
-        "(its contrast-enhanced matrix, class as it computes: single); `meta` (JSON).",
+        "(its contrast-enhanced matrix, class as it computes: single); "
+        "`seqslam/random41x29/S` (that case's input, seed 7); `meta` (JSON).",
         "",
         "| method | data | h | order | matches | visited / relocalizations |",
         "|---|---|---|---|---|---|",
@@ -409,7 +411,7 @@ def main(argv=None) -> int:
 
     d = load("nordland357_spring__winter")
     S = np.asarray(d["S"], dtype=np.float64)
-    order = shuffled(S, d["D_q"])
+    order = shuffled(S)
     store["vpr/shuffle_order"] = order
     for kind in ("packaged", "shuffled"):
         cols = order if kind == "shuffled" else np.arange(S.shape[1])

@@ -23,8 +23,6 @@ its descriptor; the normalisation choices are OPR's (``s_range``).
 """
 from __future__ import annotations
 
-import heapq
-
 import numpy as np
 
 from ..errors import InputError

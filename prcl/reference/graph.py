@@ -172,9 +172,9 @@ def graph_search(S, F: int = OPR_F, e: float = OPR_E, h: float = OPR_H, X_db=Non
         if vpr and is_lost(j):
             lost.append(j)
             old = best
-            frontier = []
             rows = hash_candidates(B_db, idf, B_q[j], old[1])
-            # SPEC 10: only the candidate of least c (ties: lower row) becomes a child
+            # SPEC 10: the frontier cleared; only the candidate of least c (ties: lower row)
+            # becomes a child (of the old best), is pushed, and is best
             best = min(((j, r) for r in rows), key=lambda n: (cost(n), n[1]))
             parent[best] = old
             acc[best] = acc[old] + cost(best)
