@@ -163,15 +163,14 @@ __kernel void prcl_seq_affine(const int M, const int N, __global const float *re
  * single-precision DD. +INFINITY where the original reports no score (s < 0, a window past the
  * queries, or no line that fits); the host gives those cells the minimum of the others.
  * PRCL_OSEQ_DROW: floor(k v) for each slope, slope-major (prcl.seqlines.openseqslam_offsets).
- * Global size (N, M). */
+ * A work-item takes PRCL_VEC consecutive cells of row i (vector loads where all of their
+ * windows are inside the queries; which lines fit depends on i alone).
+ * Global size (ceil(N / PRCL_VEC), M). */
 __constant int prcl_oseq_drow[PRCL_OSEQ_SLOPES * (PRCL_OSEQ_DS + 1)] = PRCL_OSEQ_DROW;
 
-__kernel void prcl_openseq(const int M, const int N, __global const float *restrict Z,
-                           const float zmax, __global float *restrict out)
+inline float prcl_openseq_one(__global const float *restrict Z, const int M, const int N,
+                              const float zmax, const int i, const int j)
 {
-    const int j = (int)get_global_id(0), i = (int)get_global_id(1);
-    if (i >= M || j >= N)
-        return;
     const int hw = PRCL_OSEQ_DS / 2, s = i - hw, q0 = j - hw;
     float best = INFINITY;
     if (s >= 0 && q0 >= 0 && j + hw <= N - 1) {
@@ -185,6 +184,34 @@ __kernel void prcl_openseq(const int M, const int N, __global const float *restr
             best = fmin(best, t);
         }
     }
-    out[(size_t)i * N + j] = best == INFINITY ? INFINITY : -best;
+    return best == INFINITY ? INFINITY : -best;
+}
+
+__kernel void prcl_openseq(const int M, const int N, __global const float *restrict Z,
+                           const float zmax, __global float *restrict out)
+{
+    const int j0 = (int)get_global_id(0) * PRCL_VEC, i = (int)get_global_id(1);
+    if (i >= M || j0 >= N)
+        return;
+#if PRCL_VEC > 1
+    const int hw = PRCL_OSEQ_DS / 2, s = i - hw;
+    if (s >= 0 && j0 - hw >= 0 && j0 + PRCL_VEC - 1 + hw <= N - 1) {
+        PRCL_BL_FV best = (PRCL_BL_FV)(INFINITY);
+        for (int v = 0; v < PRCL_OSEQ_SLOPES; ++v) {
+            __constant const int *off = prcl_oseq_drow + v * (PRCL_OSEQ_DS + 1);
+            if (s + off[PRCL_OSEQ_DS] > M - 1)
+                continue;
+            PRCL_BL_FV t = (PRCL_BL_FV)(0.0f);
+            for (int k = 0; k <= PRCL_OSEQ_DS; ++k)
+                t += zmax - PRCL_BL_LOAD(Z + (size_t)(s + off[k]) * N + j0 - hw + k);
+            best = fmin(best, t);
+        }
+        PRCL_BL_STORE(select(-best, (PRCL_BL_FV)(INFINITY), isinf(best)),
+                      out + (size_t)i * N + j0);
+        return;
+    }
+#endif
+    for (int j = j0; j < j0 + PRCL_VEC && j < N; ++j)
+        out[(size_t)i * N + j] = prcl_openseq_one(Z, M, N, zmax, i, j);
 }
 #endif

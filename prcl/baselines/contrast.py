@@ -99,8 +99,9 @@ def seq_affine(h, P, out, M: int, N: int, L: int, causal: bool, slopes=SLOPES_TE
 def openseq(h, Z, out, M: int, N: int, L: int, zmax: float):
     """out = OpenSeqSLAM's per-cell trajectory scores (kernels/contrast.cl prcl_openseq) of
     DD = zmax - Z, +inf where the original reports none."""
-    kern = h.launcher(KERNEL_FILE, "prcl_openseq", openseqslam_defines(L), "iibfb")
-    kern((N, M), M, N, Z, zmax, out)
+    defines = {"PRCL_VEC": _vec(h), **openseqslam_defines(L)}
+    kern = h.launcher(KERNEL_FILE, "prcl_openseq", defines, "iibfb")
+    kern((-(-N // _vec(h)), M), M, N, Z, zmax, out)
 
 
 def upload_normalized(h, S, lo: float, scale: float):

@@ -12,7 +12,7 @@ from ..errors import InputError
 from ..params import SEQSLAM_R, _count, _seq_length
 from ..reference import baselines as reference
 from ..validate import as_matrix, check_backend, normalization
-from .contrast import device_input, minmax, new_matrix, openseq, read_matrix, seq_affine, zscore
+from .contrast import device_input, minmax, openseq, read_matrix, seq_affine, zscore
 
 KERNEL_FILE = "contrast.cl"
 BACKENDS = ("opencl", "numpy")
@@ -51,17 +51,19 @@ def seqslam(S, L: int = 11, R: int = SEQSLAM_R, causal: bool = False, device=Non
         return reference.seqslam(S, L, R, causal, trajectory).astype(np.float32)
     M, N = S.shape
     h, X = device_input(S, device, lo, scale)
-    Z = out = None
+    Z = None
     try:
         Z = zscore(h, X, M, N, R)
         _, zmax = minmax(h, Z, M * N)
         if trajectory == "centred":
             seq_affine(h, Z, X, M, N, L, causal, lo=zmax)   # SeqConv(-DD) = SeqConv(Z) - max Z
             return read_matrix(h, X, M, N)
-        out = new_matrix(h, M, N)
-        openseq(h, Z, out, M, N, L, zmax)
-        return reference.fill_unscored(-read_matrix(h, out, M, N)).astype(np.float32)
+        openseq(h, Z, X, M, N, L, zmax)                    # X is free after the z-score
+        out = read_matrix(h, X, M, N)
+        unscored = np.isinf(out)                           # SPEC 7: the min of the scored
+        out[unscored] = out[~unscored].min() if not unscored.all() else 0.0
+        return out
     finally:
-        for b in (X, Z, out):
+        for b in (X, Z):
             if b is not None:
                 b.release()
