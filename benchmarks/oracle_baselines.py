@@ -5,9 +5,10 @@ libopencv-dev and libyaml-cpp-dev, runs OpenSeqSLAM (Sünderhauf, snapshot
 agtbaskara/openslam_openseqslam at 1ff633b) unmodified under GNU Octave, feeds them the packaged
 matrices (and cases that exercise VPR's relocalization: a low h, a shuffled block of queries),
 and stores the programs' own outputs -- OPR / VPR matched paths, OPR's visited nodes (read from
-its cost image), OpenSeqSLAM's per-cell trajectory scores and its DD -- under tests/data/ with
-their provenance. Nothing fetched is copied into the project: the sources are read from `fetch`ed
-git snapshots (``--mirror``) into a scratch folder (``--work``).
+its cost image), VPR's hash-vote candidates (from its log), OpenSeqSLAM's per-cell trajectory
+scores and its DD -- under tests/data/ with their provenance. Nothing fetched is copied into the
+project: the sources are read from `fetch`ed git snapshots (``--mirror``) into a scratch folder
+(``--work``).
 
 Run (needs: apt-get install libopencv-dev libyaml-cpp-dev cmake g++ octave):
     python benchmarks/oracle_baselines.py [--mirror /work/.mirror] [--work /tmp/prcl-oracle]
@@ -250,7 +251,18 @@ def run_vpr(exes: dict, work: Path, S32: np.ndarray, X_db, X_q, h: float):
     out = sh([str(exes["cost_matrix_based_matching_dh"]), "config.yaml"], cwd=work,
              log=work / "run.log")
     rows, match = read_path(work / "matched_path.txt", N)
-    return rows, match, out.count("RELOCALIZATION")
+    return rows, match, out.count("RELOCALIZATION"), read_candidates(out)
+
+
+def read_candidates(log: str) -> np.ndarray:
+    """The hash-vote candidates the program printed at each relocalization (getSuccessorsIfLost's
+    `[INFO][Node] qu: j; ref: r; cost: c`, its only Node print): (query, row) pairs, sorted."""
+    pairs = []
+    for line in log.split("\n"):
+        if line.startswith("[INFO][Node] qu: "):
+            q, r = line[len("[INFO][Node] qu: "):].split(";")[:2]
+            pairs.append((int(q), int(r.split(":")[1])))
+    return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
 
 
 SEQ_DRIVER = r"""
@@ -419,9 +431,10 @@ def main(argv=None) -> int:
         Xq = np.asarray(d["D_q"])[cols]
         for h in (3.7, 2.5, 1.5):
             tag = f"vpr/{kind}/h{h}"
-            rows, match, nreloc = run_vpr(vpr_exes, work / "runs" / f"vpr_{kind}" / f"h{h}",
-                                          S32, d["D_db"], Xq, h)
+            rows, match, nreloc, cands = run_vpr(vpr_exes, work / "runs" / f"vpr_{kind}" / f"h{h}",
+                                                 S32, d["D_db"], Xq, h)
             store[f"{tag}/rows"], store[f"{tag}/match"] = rows, match
+            store[f"{tag}/candidates"] = cands
             cases.append(dict(method="vpr", data="nordland357_spring__winter", h=h, order=kind,
                               matches=int(match.sum()), relocalizations=nreloc))
             print(cases[-1], flush=True)

@@ -7,8 +7,9 @@ benchmarks/oracle_baselines.py (provenance: tests/data/oracle_baselines.md): for
 image); for SeqSLAM (OpenSeqSLAM's doFindMatches.m under Octave) every per-start-row score of
 every query and its contrast-enhanced DD. The programs read ŝ as float32 (cv::Mat CV_32FC1), so
 prcl runs on float64(float32(norm(S))): the same costs 1 / ŝ in double. Checked query for query
-(OPR / VPR, fast search and float64 reference) and cell for cell (SeqSLAM, both backends; the
-original computes in single precision, hence the tolerance).
+(OPR / VPR, fast search and float64 reference; VPR's hash-vote candidates at every
+relocalization, from the program's log) and cell for cell (SeqSLAM, both backends; the original
+computes in single precision, hence the tolerance).
 """
 import json
 from pathlib import Path
@@ -109,6 +110,11 @@ def test_vpr_path_equals_the_programs(oracle, kind, h):
     np.testing.assert_array_equal(rows, oracle[f"{tag}/rows"])
     np.testing.assert_array_equal(match, oracle[f"{tag}/match"])
     assert len(s.lost) == case["relocalizations"]
+    # the hash vote: the program's candidates at each relocalization, query for query
+    want = oracle[f"{tag}/candidates"]
+    assert sorted(set(want[:, 0].tolist())) == s.lost
+    for j in s.lost:
+        np.testing.assert_array_equal(s.candidates(X_q[j], -1), want[want[:, 0] == j, 1])
 
 
 def test_vpr_reference_path_equals_the_programs(oracle):
