@@ -48,7 +48,8 @@ def cases():
             yield f"descriptors/{backend}/{method}", lambda m=method, b=backend: prcl.optimize_descriptors(
                 X_db, X_q, method=m, backend=b, max_iter=30, preset=PAPER).S
         yield f"seqconv/{backend}", lambda b=backend: prcl.seqconv(S, backend=b)
-        yield f"seqslam/{backend}", lambda b=backend: baselines.seqslam(S, backend=b)
+        yield f"seqslam/{backend}", lambda b=backend: baselines.seqslam(S, backend=b,
+                                                                        trajectory="centred")
         yield f"diagonal/{backend}", lambda b=backend: baselines.diagonal(S, backend=b)
         yield f"delta/{backend}", lambda b=backend: baselines.delta(S, S_db, S_q, backend=b)
         yield f"delta_descriptors/{backend}", lambda b=backend: baselines.delta_descriptors(
