@@ -5,7 +5,8 @@ the packaged data and on generated routes (benchmarks/gen.py's four kinds), AP b
 Every prcl configuration: method mul / min, S raw / contrast-enhanced, dense / candidates
 (K = 25), calibrate none / max (SPEC 11); "defaults" is prcl.optimize(S, S_db, S_q) with no
 option (its choice printed); "paper" is preset="paper". Baselines as their authors publish
-them: SeqSLAM, Delta, ABLE, OPR.
+them: SeqSLAM (OpenSeqSLAM's trajectories, and prcl's stronger centred variant), Delta, ABLE,
+OPR.
 
 The generated routes come in two sets: the *design* set (noise 2 and 4, seeds 1-2, 400 x 300),
 on which the rule was designed, and the *held-back* set (noise 3, seeds 3-4, 500 x 350), run
@@ -36,7 +37,7 @@ from prcl.calibrate import calibrate_result  # noqa: E402
 from prcl.eval import metrics  # noqa: E402
 
 DATA = Path(prcl.__file__).resolve().parent / "data"
-BASELINES = ("seqslam", "delta", "able", "opr")
+BASELINES = ("seqslam", "seqslam/centred", "delta", "able", "opr")
 SETS = ("packaged", "design", "heldback", "large")
 
 
@@ -90,7 +91,8 @@ def run(S, S_db, S_q, hard, soft, large):
     row["defaults seconds"] = time.perf_counter() - t0
     choice = d.choice
     row["paper"] = (row["mul"] if not large else float("nan"))
-    row["seqslam"] = ap(baselines.seqslam(S))
+    row["seqslam"] = ap(baselines.seqslam(S))                         # OpenSeqSLAM's own search
+    row["seqslam/centred"] = ap(baselines.seqslam(S, trajectory="centred"))   # prcl's variant
     row["delta"] = ap(baselines.delta(S, S_db, S_q))
     row["able"] = ap(baselines.able(S))
     row["opr"] = ap(baselines.opr(S))

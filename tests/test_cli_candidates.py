@@ -58,13 +58,16 @@ def test_compare_adds_the_candidate_columns(cl_handle):
     path = DATA / "gardenspoint_day_left__night_right.npz"
     r = run_cli("compare", path, "--methods", "raw,icm-mul", "--candidates", 10, "--json")
     out = json.loads(r.stdout)
-    assert out["methods"] == ["raw", "icm-mul", "icm-mul/cand", "icm-min/cand"]
+    assert out["methods"] == ["raw", "icm-mul", "icm-mul/cand", "icm-min/cand",
+                              "icm-mul/cand/cal", "icm-min/cand/cal"]
     res = out["datasets"][0]["results"]
     z = np.load(path)
-    want = prcl.optimize(z["S"], z["S_db"], z["S_q"], method="min", candidates=10)
-    assert res["icm-min/cand"]["AP"] == pytest.approx(
-        metrics.average_precision(want, z["GThard"], z["GTsoft"]), abs=1e-6)
-    assert res["icm-mul/cand"]["K"] == 10
+    for name, calibrate in (("icm-min/cand", "none"), ("icm-min/cand/cal", "max")):
+        want = prcl.optimize(z["S"], z["S_db"], z["S_q"], method="min", candidates=10,
+                             calibrate=calibrate)
+        assert res[name]["AP"] == pytest.approx(
+            metrics.average_precision(want, z["GThard"], z["GTsoft"]), abs=1e-6)
+    assert res["icm-mul/cand"]["K"] == 10 and res["icm-min/cand/cal"]["K"] == 10
 
 
 def test_compare_names_a_candidate_method_without_the_option(cl_handle):
