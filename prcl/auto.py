@@ -70,7 +70,8 @@ class Choice:
 
     def line(self) -> str:
         """One line for stderr: the configuration and the reasons for what was chosen."""
-        mode = "dense" if self.candidates is None else f"candidates K={self.candidates}"
+        mode = ("dense" if self.candidates is None else "candidates (the caller's lists)"
+                if self.candidates == -1 else f"candidates K={self.candidates}")
         parts = [f"method={self.method}", mode, f"enhance={self.enhance}",
                  f"calibrate={self.calibrate}"]
         why = "; ".join(f"{k}: {v}" for k, v in self.reasons.items())
