@@ -14,10 +14,21 @@ from .validate import fill_normalized
 SLACK_FLOATS = 16
 
 
+def check_alloc(handle, nbytes: int, what: str = "a buffer"):
+    """DeviceMemoryError where one buffer of nbytes exceeds the device's (possibly emulated,
+    prcl.limits) largest allocation."""
+    limit = handle.limits.max_alloc
+    if nbytes > limit:
+        raise DeviceMemoryError(f"{what} of {nbytes / 2**20:.1f} MiB exceeds the largest buffer "
+                                f"{handle.device.name} allows ({limit / 2**20:.1f} MiB"
+                                f"{', emulated' if 'alloc' in handle.limits.emulated else ''})")
+
+
 def _alloc(handle, nfloats, read_only=False):
     cl = handle.cl
+    check_alloc(handle, 4 * nfloats)
     flags = cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE
-    if handle.is_cpu:
+    if handle.unified:
         flags |= cl.mem_flags.ALLOC_HOST_PTR        # host memory: maps are zero-copy
     return cl.Buffer(handle.context, flags, 4 * nfloats)
 
@@ -54,7 +65,7 @@ def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
     buffer is the only float32 copy (a memory-mapped input is read block by block)."""
     cl = handle.cl
     M, N = A.shape
-    if handle.is_cpu:
+    if handle.unified:
         buf = _alloc(handle, M * N + SLACK_FLOATS, read_only=False)
         flat, _ = cl.enqueue_map_buffer(handle.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION,
                                         0, (M * N + SLACK_FLOATS,), np.float32)
@@ -62,6 +73,7 @@ def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
         flat[M * N:] = 0.0
         flat.base.release(handle.queue)
         return buf
+    check_alloc(handle, 4 * (M * N + SLACK_FLOATS), f"a {M} x {N} matrix")
     A32 = np.empty((M, N), dtype=np.float32)
     fill_normalized(A32, A, lo, scale)
     buf = cl.Buffer(handle.context, cl.mem_flags.READ_ONLY if read_only else cl.mem_flags.READ_WRITE,
@@ -74,7 +86,7 @@ def device_matrix(handle, A: np.ndarray, read_only=True, lo=0.0, scale=None):
 def borrowable(handle, A) -> bool:
     """Whether A can back a device buffer as it is: a CPU device (host memory, zero-copy
     USE_HOST_PTR) and a C-contiguous, aligned float32 array."""
-    return (handle.is_cpu and isinstance(A, np.ndarray) and A.dtype == np.float32
+    return (handle.unified and isinstance(A, np.ndarray) and A.dtype == np.float32
             and A.ndim == 2 and A.flags.c_contiguous and A.flags.aligned and A.size > 0)
 
 
@@ -114,25 +126,25 @@ def available_host_memory():
 def check_memory(handle, M, N, reducer_bytes, largest_side=0, host_available=None, host_extra=0):
     """Fail up front, naming the bytes, when a run cannot fit the device (or, for CPU devices,
     whose buffers live in host memory, the host). Returns the device bytes needed."""
-    dev = handle.device
+    dev, lim = handle.device, handle.limits
     gib = 2.0 ** 30
     # the dense stepper's buffers: S_hat, P, S (+ den with intra-set sums), prcl.icm.update
     total = 4 * (M * N + SLACK_FLOATS) * (3 + bool(reducer_bytes > 0)) + reducer_bytes
     biggest = 4 * (max(M * N, largest_side) + SLACK_FLOATS)
-    if biggest > dev.max_mem_alloc_size:
+    if biggest > lim.max_alloc:
         raise DeviceMemoryError(
             f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
-            f"allows at most {dev.max_mem_alloc_size / gib:.2f} GiB per buffer")
-    if total > dev.global_mem_size:
+            f"allows at most {lim.max_alloc / gib:.2f} GiB per buffer")
+    if total > lim.global_mem:
         raise DeviceMemoryError(
             f"a {M} x {N} run needs {total / gib:.2f} GiB of device memory but {dev.name} has "
-            f"{dev.global_mem_size / gib:.2f} GiB")
+            f"{lim.global_mem / gib:.2f} GiB")
     # host side: the float32 conversions made while uploading (+ the buffers on a CPU device)
-    host = 4 * M * N + biggest + host_extra + (total if handle.is_cpu else 0)
+    host = 4 * M * N + biggest + host_extra + (total if handle.unified else 0)
     avail = available_host_memory() if host_available is None else host_available
     if avail is not None and host > avail:
         raise DeviceMemoryError(
             f"a {M} x {N} run needs {host / gib:.2f} GiB of host memory "
-            f"({'device buffers in host memory on ' + dev.name + ' plus ' if handle.is_cpu else ''}"
+            f"({'device buffers in host memory on ' + dev.name + ' plus ' if handle.unified else ''}"
             f"upload conversions) but only {avail / gib:.2f} GiB is available")
     return total

@@ -322,7 +322,7 @@ def test_delta_keeps_its_precision_for_offset_and_stationary_descriptors(cl_hand
         import unittest.mock
 
         class NotCPU:
-            is_cpu = False
+            is_cpu = unified = False
 
             def __getattr__(self, name):
                 return getattr(cl_handle, name)

@@ -178,9 +178,11 @@ def test_one_driver_env_restricts_a_new_process(cl_handle, monkeypatch):
         assert version in r["platforms"] and set(r["platforms"]) <= set(full)
         assert "restricted by OCL_ICD_FILENAMES=" in r["others"]["9:0"]
         seen.setdefault(env["OCL_ICD_FILENAMES"], r["platforms"])
-    # distinct drivers: disjoint platform lists that together are the full list
-    merged = [v for plats in seen.values() for v in plats]
-    assert sorted(merged) == sorted(full)
+    # distinct drivers: disjoint platform lists that together are the full list (of the
+    # platforms with devices: Mesa's Clover and Rusticl without RUSTICL_ENABLE offer none)
+    with_devices = [full[int(d.id.split(":")[0])] for d in devs if d.id.endswith(":0")]
+    merged = [v for plats in seen.values() for v in plats if v in with_devices]
+    assert sorted(merged) == sorted(with_devices)
     if len(seen) > 1:
         assert all(len(plats) < len(full) for plats in seen.values())
     # no device argument: the default (PRCL_DEVICE / PYOPENCL_CTX / the best), as get_handle

@@ -10,7 +10,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 #: Lowest first. A module may import its own layer and the layers below it.
 LAYERS = [
-    ("base", ["prcl.errors", "prcl.params", "prcl.validate", "prcl.seqlines", "prcl.device",
+    ("base", ["prcl.errors", "prcl.params", "prcl.validate", "prcl.seqlines", "prcl.drivers",
+              "prcl.limits", "prcl.device",
               "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs", "prcl.ann", "prcl.calibrate"]),
     ("eval", ["prcl.eval"]),
     ("reference", ["prcl.reference"]),

@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def fake_handle(global_mem, max_alloc, is_cpu=False):
     dev = SimpleNamespace(name="FakeDev", global_mem_size=global_mem, max_mem_alloc_size=max_alloc)
-    return SimpleNamespace(device=dev, is_cpu=is_cpu)
+    limits = SimpleNamespace(global_mem=global_mem, max_alloc=max_alloc, emulated=())
+    return SimpleNamespace(device=dev, is_cpu=is_cpu, unified=is_cpu, limits=limits)
 
 
 def test_memory_estimate_fails_up_front_with_sizes():

@@ -126,7 +126,7 @@ def delta(S, S_db, S_q, L: int = 16, device=None, backend: str = "opencl") -> np
     try:
         T = new_matrix(h, M, N)                  # K_db S / w - r, rounded once to float32
         bufs.append(T)
-        if h.is_cpu:                             # host memory: fill it in place
+        if h.unified:                            # host memory: fill it in place
             cl = h.cl
             flat, _ = cl.enqueue_map_buffer(h.queue, T, cl.map_flags.WRITE_INVALIDATE_REGION, 0,
                                             (M * N,), np.float32)

@@ -101,22 +101,22 @@ def _check_memory(handle, M, N, d, method, accelerate=False, stored_shat=False, 
         return est
     dev, gib = handle.device, 2.0 ** 30
     biggest = 4 * (M * N + SLACK_FLOATS)
-    if biggest > dev.max_mem_alloc_size:
+    if biggest > handle.limits.max_alloc:
         raise DeviceMemoryError(
             f"a {M} x {N} run needs single buffers of {biggest / gib:.2f} GiB but {dev.name} "
-            f"allows at most {dev.max_mem_alloc_size / gib:.2f} GiB per buffer")
-    if est["device"] > dev.global_mem_size:
+            f"allows at most {handle.limits.max_alloc / gib:.2f} GiB per buffer")
+    if est["device"] > handle.limits.global_mem:
         raise DeviceMemoryError(
             f"a {M} x {N} run needs {est['device'] / gib:.2f} GiB of device memory but {dev.name} "
-            f"has {dev.global_mem_size / gib:.2f} GiB")
+            f"has {handle.limits.global_mem / gib:.2f} GiB")
     # host: the factors (+ the device buffers on a CPU device; + the host S_hat while a stored
     # one is uploaded)
-    host = est["host"] + (est["device"] if handle.is_cpu else 0) + (biggest if stored_shat else 0)
+    host = est["host"] + (est["device"] if handle.unified else 0) + (biggest if stored_shat else 0)
     avail = available_host_memory()
     if avail is not None and host > avail:
         raise DeviceMemoryError(
             f"a {M} x {N} run needs {host / gib:.2f} GiB of host memory "
-            f"({'device buffers in host memory on ' + dev.name + ' plus ' if handle.is_cpu else ''}"
+            f"({'device buffers in host memory on ' + dev.name + ' plus ' if handle.unified else ''}"
             f"factors) but only {avail / gib:.2f} GiB is available")
     return est
 

@@ -134,7 +134,7 @@ def default_path(handle, method: str = "mul") -> str:
         if env not in PATHS:
             raise InputError(f"{PATH_ENV} must be one of {', '.join(PATHS)}, got {env!r}")
         return env
-    return "blas" if handle.is_cpu and method == "mul" else "opencl"
+    return "blas" if handle.unified and method == "mul" else "opencl"
 
 
 def panels_aligned(handle, vec: int) -> bool:
@@ -156,9 +156,9 @@ class _Side:
         self.buf = _alloc(handle, n * n + SLACK_FLOATS, read_only=False)
         self.host = None
         self._hostcopy = None
-        if handle.is_cpu:
+        if handle.unified:
             flat, _ = cl.enqueue_map_buffer(handle.queue, self.buf,
-                                            cl.map_flags.READ | cl.map_flags.WRITE,
+                                            cl.map_flags.WRITE_INVALIDATE_REGION,
                                             0, (n * n + SLACK_FLOATS,), np.float32)
             X = flat[:n * n].reshape(n, n)
         else:
@@ -174,12 +174,16 @@ class _Side:
         if complement:
             for r0 in range(0, n, 1024):           # in place, row blocks: no temporary
                 np.subtract(np.float32(1.0), X[r0:r0 + 1024], out=X[r0:r0 + 1024])
-        if handle.is_cpu:
+        if handle.unified:
+            flat.base.release(handle.queue)
             if want_host:
-                self.host = X                 # stays mapped (kernels only read the buffer)
+                # the host BLAS's view stays mapped for reading only: kernels read this buffer
+                # too, and a kernel's view of a buffer mapped for writing is undefined (OpenCL
+                # 1.2, 5.4.2.1; Oclgrind reports every such read). Zero-copy on CPU devices.
+                flat, _ = cl.enqueue_map_buffer(handle.queue, self.buf, cl.map_flags.READ,
+                                                0, (n * n + SLACK_FLOATS,), np.float32)
+                self.host = flat[:n * n].reshape(n, n)
                 self._map = flat
-            else:
-                flat.base.release(handle.queue)
         else:
             cl.enqueue_copy(handle.queue, self.buf, flat)
             if want_host:
@@ -231,9 +235,9 @@ class _HalfSide:
         total = count + 2 * SLACK_FLOATS
         nbytes = total * np.dtype(dtype).itemsize
         self.buf = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE | (
-            cl.mem_flags.ALLOC_HOST_PTR if handle.is_cpu else 0), nbytes)
+            cl.mem_flags.ALLOC_HOST_PTR if handle.unified else 0), nbytes)
         try:
-            if handle.is_cpu:
+            if handle.unified:
                 flat, _ = cl.enqueue_map_buffer(handle.queue, self.buf,
                                                 cl.map_flags.WRITE_INVALIDATE_REGION,
                                                 0, (total,), dtype)
@@ -269,7 +273,7 @@ class _HalfSide:
                 else:
                     flat[:count].reshape(n, n)[r0:r1] = bits
             self.rowsum = rowsum
-            if handle.is_cpu:
+            if handle.unified:
                 flat.base.release(handle.queue)
             else:
                 cl.enqueue_copy(handle.queue, self.buf, flat)

@@ -90,7 +90,7 @@ class DescriptorSide:
             self.scan_a = self.bufs.upload(side.a.astype(np.float32))
             self.scan_zero = self.bufs.upload(np.zeros(self.Acap, dtype=np.float32))
             self.keys = self.bufs.keep(cl.Buffer(
-                h.context, cl.mem_flags.READ_WRITE | (cl.mem_flags.ALLOC_HOST_PTR if h.is_cpu else 0),
+                h.context, cl.mem_flags.READ_WRITE | (cl.mem_flags.ALLOC_HOST_PTR if h.unified else 0),
                 8 * self.Acap * M))
             self.scan = self.bufs.zeros(self.Acap * M + 16)
             self.scan_c_cnt = side.c_excl * (1.0 + side.lo / side.s)

@@ -101,7 +101,7 @@ class Buffers:
         where ``host``)."""
         h, cl = self.h, self.h.cl
         nbytes = int(nfloats) * np.dtype(dtype).itemsize
-        if host or h.is_cpu:
+        if host or h.unified:
             b = _alloc(h, -(-nbytes // 4))
         else:
             b = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, nbytes)

@@ -43,11 +43,11 @@ def check_stepper_memory(handle, prob: Problem, params: Params) -> int:
     memory (or, on CPU devices, whose buffers are host memory, the available host memory)."""
     need = stepper_bytes(prob, params)
     dev, gib = handle.device, 2.0 ** 30
-    if need > dev.global_mem_size:
+    if need > handle.limits.global_mem:
         raise DeviceMemoryError(f"candidate ICM with {prob.nnz} candidates needs {need / gib:.2f} GiB "
-                                f"of device memory but {dev.name} has {dev.global_mem_size / gib:.2f} "
+                                f"of device memory but {dev.name} has {handle.limits.global_mem / gib:.2f} "
                                 "GiB: use fewer candidates")
-    avail = available_host_memory() if handle.is_cpu else None
+    avail = available_host_memory() if handle.unified else None
     if avail is not None and need > avail:
         raise DeviceMemoryError(f"candidate ICM with {prob.nnz} candidates needs {need / gib:.2f} GiB "
                                 f"of host memory (device buffers on {dev.name}) but only "
