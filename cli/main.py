@@ -13,6 +13,7 @@ from .eval import eval_cmd
 from .gt import gt
 from .online import online
 from .optimize import optimize
+from .selftest import selftest
 from .seqconv import seqconv
 
 
@@ -31,7 +32,7 @@ def cli(ctx, verbose, quiet):
     ctx.obj = options.Context(verbose - quiet)
 
 
-for _command in (optimize, seqconv, eval_cmd, demo, devices, compare, online, gt):
+for _command in (optimize, seqconv, eval_cmd, demo, devices, compare, online, gt, selftest):
     cli.add_command(_command)
 
 
