@@ -150,6 +150,16 @@ def test_every_kernel_file_is_built_under_oclgrind(oclgrind_env):
     assert not reports and report["ok"], (reports[:20], failed_rows(report))
 
 
+def test_oclgrind_on_the_discrete_gpu_plan(oclgrind_env):
+    """PRCL_LIMITS=cpu=0,wg=64: the kernels as planned for a GPU (node-per-work-item forms,
+    explicit copies, no host-memory buffers), with an embedded GPU's work-group, checked."""
+    env = dict(oclgrind_env, PRCL_LIMITS="cpu=0,wg=64,local=16K")
+    report, reports, stderr = selftest_child(env, [])
+    assert report is not None, stderr[-2000:]
+    assert report["limits"]["unified"] == 0 and report["limits"]["wg"] == 64
+    assert not reports and report["ok"], (reports[:20], failed_rows(report))
+
+
 def test_oclgrind_sees_the_restored_map_bug(oclgrind_env):
     report, reports, _ = selftest_child(oclgrind_env, ["--path", "dense.min.blas"], MAP_BUG)
     assert any("mapped for writing" in ln for ln in reports), reports[:10]

@@ -180,6 +180,19 @@ def candidates_indexed(method):
     return run
 
 
+def candidates_parts(device, size):
+    """A hub row (database row 0 among half the queries' candidates, d = 2): the query side in
+    parts, pair weights for the short rows and the descriptors for the long one."""
+    M, N = size
+    rng = np.random.default_rng(8)
+    X_db, X_q = rng.standard_normal((M, 2)), rng.standard_normal((N, 2))
+    lists = np.stack([rng.choice(np.arange(1, M), size=3, replace=False) for _ in range(N)])
+    lists[: N // 2, 0] = 0
+    kw = dict(method="min", max_iter=3, tol=0, candidates=lists)
+    return _sparse(optimize_descriptors(X_db, X_q, device=device, **kw),
+                   optimize_descriptors(X_db, X_q, backend="numpy", **kw), "min")
+
+
 def candidates_ann(device, size):
     """prcl.ann's lists (exact search at this size) into the indexed path."""
     X_db, X_q = descriptors(*size, d=8, seed=6)
@@ -241,6 +254,7 @@ CASES = {
     "candidates.descriptors.min": candidates_descriptors("min", enhance="contrast"),
     "candidates.indexed.mul": candidates_indexed("mul"),
     "candidates.indexed.min": candidates_indexed("min"),
+    "candidates.parts": candidates_parts,
     "candidates.ann": candidates_ann,
     "seqconv": seqconv_path,
     "seqslam": baseline("seqslam"),
