@@ -149,6 +149,9 @@ class DeviceInfo:
 def _type_name(dev) -> str:
     cl = _cl()
     t = dev.type
+    kinds = (cl.device_type.GPU, cl.device_type.CPU, cl.device_type.ACCELERATOR)
+    if sum(bool(t & k) for k in kinds) > 1:
+        return "OTHER"        # Oclgrind's simulator claims every type: never the default GPU
     if t & cl.device_type.GPU:
         return "GPU"
     if t & cl.device_type.CPU:

@@ -1,12 +1,11 @@
-"""The OpenCL ICD loader and its drivers: pyopencl behind a clear error, and the environment that
-gives a new process one driver only.
-
-:func:`_cl` imports pyopencl (a DeviceError naming the fix where it is missing). The ICD loader
-(ocl-icd, bundled with pyopencl's wheels) opens every installed OpenCL driver at the first
-platform query of a process; :func:`driver_libraries`, :func:`probe_drivers` and
-:func:`pick_driver` find which driver library offers a platform, by listing each library alone
-in a subprocess, for prcl.device.one_driver_env (`prcl devices --env ID`). :func:`loader_note`
-is the note device errors end with while the environment restricts the loader.
+"""The OpenCL ICD loader and its drivers: pyopencl behind a clear error, and the environment
+that gives a new process one driver only. :func:`_cl` imports pyopencl (a DeviceError naming
+the fix where it is missing). The ICD loader (ocl-icd, bundled with pyopencl's wheels) opens
+every installed OpenCL driver at the first platform query of a process; :func:`driver_libraries`,
+:func:`probe_drivers` and :func:`pick_driver` find which driver library offers a platform, by
+listing each library alone in a subprocess, for prcl.device.one_driver_env (`prcl devices --env
+ID`). :func:`loader_note` is the note device errors end with while the environment restricts
+the loader.
 """
 from __future__ import annotations
 

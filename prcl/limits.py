@@ -1,14 +1,12 @@
-"""The device facts prcl sizes its work by, read once per handle, and their emulation.
-
-prcl reads five facts of a device: the largest work-group (``wg``: CL_DEVICE_MAX_WORK_GROUP_SIZE),
+"""The device facts prcl sizes its work by, read once per handle, and their emulation: prcl
+reads five facts of a device: the largest work-group (``wg``: CL_DEVICE_MAX_WORK_GROUP_SIZE),
 the __local memory (``local``), the largest single buffer (``alloc``: CL_DEVICE_MAX_MEM_ALLOC_SIZE),
 the device memory (``global``) and whether its buffers live in host memory (``unified``: then
 maps are zero-copy, buffers are allocated with ALLOC_HOST_PTR and the dense `mul` reducer
 defaults to the host BLAS on mapped buffers; else every upload and read-back is an explicit
 copy, the discrete-device path). ``unified`` is true on CPU devices (what prcl always did: the
-driver's CL_DEVICE_HOST_UNIFIED_MEMORY is not trusted, Oclgrind reports 0 and Rusticl 1).
-
-Each fact can be lowered, never raised, to emulate a smaller device on a big one: the
+driver's CL_DEVICE_HOST_UNIFIED_MEMORY is not trusted, Oclgrind reports 0 and Rusticl 1). Each
+fact can be lowered, never raised, to emulate a smaller device on a big one: the
 environment variable ``PRCL_LIMITS`` (read when a handle is made, so a new value gives a new
 handle) or ``get_handle(device, limits=...)`` take ``"wg=64,local=16K,alloc=128M"``-style
 text (sizes with K / M / G suffixes, powers of 1024) or a dict. ``unified=0`` forces the

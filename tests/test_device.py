@@ -48,7 +48,7 @@ def test_substring_selection(cl_handle):
 
 def fake_entry(idx, kind, version, units=2):
     cl = device._cl()
-    t = {"GPU": cl.device_type.GPU, "CPU": cl.device_type.CPU}[kind]
+    t = {"GPU": cl.device_type.GPU, "CPU": cl.device_type.CPU, "ALL": cl.device_type.ALL}[kind]
     return (idx, SimpleNamespace(version=version), SimpleNamespace(type=t, max_compute_units=units))
 
 
@@ -60,6 +60,8 @@ def test_ranking_prefers_gpu_then_newest_pocl():
     assert max([a, b, c], key=device._rank) is c
     d = fake_entry("3:0", "CPU", "OpenCL 3.0 PoCL 3.0  Linux")
     assert max([a, d], key=device._rank) is d             # a release beats its rc
+    e = fake_entry("4:0", "ALL", "OpenCL 1.2 (Oclgrind 21.10)")   # a simulator: every type
+    assert max([e, a], key=device._rank) is a and device._type_name(e[2]) == "OTHER"
 
 
 def test_missing_driver_names_the_fix(monkeypatch):

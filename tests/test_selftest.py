@@ -31,7 +31,8 @@ def test_every_path_passes_on_each_pocl(cl_handle, dev):
     assert [r.path for r in report.rows] == list(CASES) + ["build.every-kernel-file"] and rows == report.rows
     assert report.size == (41, 33) and report.limits["wg"] >= 1
     assert report.ok, [r for r in report.rows if not r.ok]
-    assert all(0 <= r.max_error < 2e-4 and r.ms >= 0 for r in report.rows)
+    assert all(0 <= r.max_error < 2e-4 and r.ms >= 0 for r in report.rows[:-1])
+    assert report.rows[-1].max_error is None and "-  pass" in report.table().splitlines()[-3]
 
 
 def test_table_and_json(cl_handle):

@@ -28,7 +28,7 @@ SIZES = {"small": (41, 33), "tiny": (17, 13)}
 @dataclass
 class Row:
     path: str
-    max_error: float
+    max_error: float | None       # None: no numbers (the build-coverage row)
     ok: bool
     ms: float
     note: str = ""
@@ -120,8 +120,7 @@ def run(device=None, size: str | None = None, only=None, progress=None) -> Repor
     if only is None:
         missing = sorted(p.name for p in kernel_dir().glob("*.cl"))
         missing = [f for f in missing if f not in built_files(handle)]
-        report.rows.append(Row("build.every-kernel-file", 0.0 if not missing else float("inf"),
-                               not missing, 0.0,
+        report.rows.append(Row("build.every-kernel-file", None, not missing, 0.0,
                                f"never built: {', '.join(missing)}" if missing else ""))
         if progress is not None:
             progress(report.rows[-1])
