@@ -7,6 +7,8 @@ device's result, the reference's and the comparison rule. Rules, as in the test 
 ``close`` (max abs error < tol), ``flips`` (`min` is discontinuous: float32 and float64
 iterates may decide a comparison of nearly equal values differently, so at most 0.2 % of the
 nodes may differ by more than tol), and for candidate runs the same candidate nodes first.
+The batch paths run ``preset="paper"`` (SPEC 5 literally: no data-chosen calibration or
+candidate mode, so each case runs the path its name says).
 OPR, VPR, MCN and Online's candidate mode run on the host (no kernel) and are not cases.
 """
 from __future__ import annotations
@@ -89,7 +91,7 @@ def _icm(method):
 
 def _dense(method, device, size, **kw):
     S, S_db, S_q = problem(*size, seed=size[0] * 7 + size[1])
-    kw = dict(method=method, max_iter=3, tol=0, **kw)
+    kw = dict(preset="paper", method=method, max_iter=3, tol=0, **kw)
     dev = optimize(S, S_db, S_q, device=device, **kw)
     ref = optimize(S, S_db, S_q, backend="numpy", **{k: v for k, v in kw.items() if k != "path"})
     return Check(dev.S, ref.S, _icm(method))
@@ -116,7 +118,7 @@ def dense_narrow(device, size):
 
 def dense_half(device, size):
     S, S_db, S_q = problem(*size, seed=5, quantum=1.0 / 1024)
-    kw = dict(method="min", max_iter=3, tol=0)
+    kw = dict(preset="paper", method="min", max_iter=3, tol=0)
     dev = optimize(S, S_db, S_q, device=device, storage="half", **kw)
     return Check(dev.S, optimize(S, S_db, S_q, backend="numpy", **kw).S, "flips")
 
@@ -127,7 +129,7 @@ def dense_enhance(enhance, method):
 
 def dense_accelerate(device, size):
     S, S_db, S_q = problem(*size, seed=9)
-    kw = dict(method="mul", accelerate=True, max_iter=40)
+    kw = dict(preset="paper", method="mul", accelerate=True, max_iter=40)
     dev = optimize(S, S_db, S_q, device=device, **kw)
     return Check(dev.S, optimize(S, S_db, S_q, backend="numpy", **kw).S)
 
@@ -135,7 +137,7 @@ def dense_accelerate(device, size):
 def descriptor_path(method):
     def run(device, size):
         X_db, X_q = descriptors(*size, d=11, seed=2)
-        kw = dict(method=method, max_iter=3, tol=0)
+        kw = dict(preset="paper", method=method, max_iter=3, tol=0)
         dev = optimize_descriptors(X_db, X_q, device=device, **kw)
         return Check(dev.S, optimize_descriptors(X_db, X_q, backend="numpy", **kw).S, _icm(method))
     return run
@@ -144,7 +146,7 @@ def descriptor_path(method):
 def candidates_dense(method):
     def run(device, size):
         S, S_db, S_q = problem(*size, seed=13)
-        kw = dict(method=method, max_iter=3, tol=0, candidates=5)
+        kw = dict(preset="paper", method=method, max_iter=3, tol=0, candidates=5)
         return _sparse(optimize(S, S_db, S_q, device=device, **kw),
                        optimize(S, S_db, S_q, backend="numpy", **kw), method)
     return run
@@ -153,7 +155,7 @@ def candidates_dense(method):
 def candidates_descriptors(method, enhance=None):
     def run(device, size):
         X_db, X_q = descriptors(*size, d=7, seed=3)
-        kw = dict(method=method, max_iter=3, tol=0, candidates=4, enhance=enhance)
+        kw = dict(preset="paper", method=method, max_iter=3, tol=0, candidates=4, enhance=enhance)
         return _sparse(optimize_descriptors(X_db, X_q, device=device, **kw),
                        optimize_descriptors(X_db, X_q, backend="numpy", **kw), method)
     return run
@@ -172,7 +174,7 @@ def candidates_indexed(method):
         rng = np.random.default_rng(4)
         lists = np.array([rng.choice(M, 5, replace=False) for _ in range(N)], dtype=np.int64)
         lists[N // 2, 2:] = -1
-        kw = dict(method=method, max_iter=3, tol=0)
+        kw = dict(preset="paper", method=method, max_iter=3, tol=0)
         dev = optimize_descriptors(X_db, X_q, device=device, **kw,
                                    candidates=CandidateLists(lists, *_exact_ranges(X_db, X_q)))
         ref = optimize_descriptors(X_db, X_q, backend="numpy", candidates=lists, **kw)
@@ -188,7 +190,7 @@ def candidates_parts(device, size):
     X_db, X_q = rng.standard_normal((M, 2)), rng.standard_normal((N, 2))
     lists = np.stack([rng.choice(np.arange(1, M), size=3, replace=False) for _ in range(N)])
     lists[: N // 2, 0] = 0
-    kw = dict(method="min", max_iter=3, tol=0, candidates=lists)
+    kw = dict(preset="paper", method="min", max_iter=3, tol=0, candidates=lists)
     return _sparse(optimize_descriptors(X_db, X_q, device=device, **kw),
                    optimize_descriptors(X_db, X_q, backend="numpy", **kw), "min")
 
@@ -197,7 +199,7 @@ def candidates_ann(device, size):
     """prcl.ann's lists (exact search at this size) into the indexed path."""
     X_db, X_q = descriptors(*size, d=8, seed=6)
     lists = ann.candidate_lists(X_db, X_q, K=4)
-    kw = dict(method="mul", max_iter=3, tol=0)
+    kw = dict(preset="paper", method="mul", max_iter=3, tol=0)
     dev = optimize_descriptors(X_db, X_q, device=device, candidates=lists, **kw)
     ref = optimize_descriptors(X_db, X_q, backend="numpy", candidates=lists.rows, **kw)
     return _sparse(dev, ref, "mul")
