@@ -95,7 +95,7 @@ def test_too_big_for_the_emulated_buffer_size(cl_handle, monkeypatch):
     rng = np.random.default_rng(0)
     X_db, X_q = rng.standard_normal((6000, 8)), rng.standard_normal((5600, 8))
     with pytest.raises(DeviceMemoryError, match=r"6000 x 5600 run needs single buffers .* at most 0.12 GiB"):
-        prcl.optimize_descriptors(X_db, X_q, max_iter=1)
+        prcl.optimize_descriptors(X_db, X_q, max_iter=1, preset="paper")
     assert cl_handle.limits.max_alloc > 128 << 20
 
 
