@@ -211,12 +211,13 @@ def seqconv_path(device, size):
                  tol=TOL_BASELINE)
 
 
-def baseline(name):
+def baseline(name, **kw):
     def run(device, size):
         S, S_db, S_q = problem(*size, seed=19)
         f = getattr(baselines, name)
         args = (S, S_db, S_q) if name == "delta" else (S,)
-        return Check(f(*args, device=device), f(*args, backend="numpy"), tol=TOL_BASELINE)
+        return Check(f(*args, device=device, **kw), f(*args, backend="numpy", **kw),
+                     tol=TOL_BASELINE)
     return run
 
 
@@ -260,6 +261,7 @@ CASES = {
     "candidates.ann": candidates_ann,
     "seqconv": seqconv_path,
     "seqslam": baseline("seqslam"),
+    "seqslam.centred": baseline("seqslam", trajectory="centred"),
     "delta": baseline("delta"),
     "diagonal": baseline("diagonal"),
     "online.dense.mul": online_dense("mul"),
