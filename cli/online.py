@@ -12,7 +12,7 @@ from prcl import io
 from prcl.errors import InputError
 from prcl.online.online import CANDIDATE_DEFAULTS
 
-from . import online_graph, options
+from . import checkpoint, online_graph, options
 from .eval import evaluate as evaluate_matrix, table
 
 
@@ -114,10 +114,12 @@ def _plan(warmup, start_lines, calibrate, **values) -> dict:
                    "query, on the host). OUT's columns hold the non-candidates at the column's "
                    "lowest candidate value; --eval scores the candidates only (SPEC 9) beside "
                    "batch candidate ICM.")
+@options.option_group("resume", checkpoint.STATE_OPTIONS, checkpoint._state)
 @options.device_opt
 @options.verbosity_opts
+@checkpoint.interruptible
 @options.handle_errors
-def online(problem, output, factors, plan, graph, evaluate, gt, candidates, device):
+def online(problem, output, factors, plan, graph, evaluate, gt, candidates, resume, device):
     """Replay the recorded run INPUT (rows = database, columns = queries) query by query
     through online ICM (SPEC 8): query t sees only queries 0..t, the answer for query j is
     given at the arrival of query j + lag and never changes. Writes the online matrix (the
@@ -137,6 +139,11 @@ def online(problem, output, factors, plan, graph, evaluate, gt, candidates, devi
       prcl online S.npy --db S_db.npy --q S_q.npy --method min -o online.npz
       prcl online --db-desc D_db.npy --q-desc D_q.npy -o online.npz
       prcl online data.npz --method opr -o opr.npz --eval
+      prcl online data.npz --state run.prcl --save-every 100 -o online.npz
+
+    --state FILE keeps the stream's state (and the answers so far) in FILE: an interrupted
+    replay (Ctrl-C, SIGTERM, a crash) run again with the same command continues from it, with
+    the answers of an uninterrupted replay.
     """
     if evaluate and gt is None and problem.descriptors:
         raise click.UsageError("--eval needs ground truth: --gt FILE (with --db-desc / --q-desc)")
@@ -162,6 +169,9 @@ def online(problem, output, factors, plan, graph, evaluate, gt, candidates, devi
         if candidates is not None:
             raise click.UsageError(f"--candidates is online ICM's (SPEC 9); --method "
                                    f"{factors['method']} answers one match per query")
+        if resume:
+            raise click.UsageError(f"--state is online ICM's; --method {factors['method']} has "
+                                   "no state to save")
         return online_graph.run(problem, input_file, output, factors["method"], graph, GThard,
                                 GTsoft, handle, files)
 
@@ -177,7 +187,7 @@ def online(problem, output, factors, plan, graph, evaluate, gt, candidates, devi
         with options.reported_warnings(files):
             extra = {} if candidates is None else {"candidates": candidates}
             result = prcl.online_replay(**problem.inputs, device=handle.device, progress=live,
-                                        **params, **plan, **extra)
+                                        **params, **plan, **extra, **resume)
     except InputError as e:
         raise options.data_error(e, files) from None
     finally:

@@ -91,7 +91,9 @@ class Side:
       mul   = colsum(Y^2) - Y^2 - D0 Y^2 = -(Le (Xa^T Y^2)) - (1 - g) o Y^2   (Le = [X / s, -lo / s - 1])
     """
 
-    def __init__(self, X: np.ndarray, name: str, w_loop: float, w_excl: float, normalize: bool):
+    def __init__(self, X: np.ndarray, name: str, w_loop: float, w_excl: float, normalize: bool,
+                 gram=None):
+        # gram: (min, max) of X X^T where already known (prcl.Online.prepare: a saved map)
         n, d = X.shape
         if n < 2:
             raise InputError(f"{name} needs at least 2 descriptors (its factors divide by n - 1), got {n}")
@@ -102,7 +104,7 @@ class Side:
         self.name, self.n, self.d = name, n, d
         self.X = X
         if normalize:
-            lo, hi = gram_range(X)
+            lo, hi = gram_range(X) if gram is None or self.reduced else gram
             if hi == lo:
                 raise InputError(f"{name} {name}^T is constant (every value is {lo:g}): it cannot "
                                  "be min-max normalised (are all descriptors identical?)")

@@ -104,6 +104,12 @@ def seqconv_fast(cols, j: int, dcol, drow) -> np.ndarray:
     return out
 
 
+def gram_matrix(X32):
+    """(G = X^T X, X^T 1) in float64 of the float32 descriptors (once per map)."""
+    X64 = X32.astype(np.float64)
+    return X64.T @ X64, X64.sum(axis=0)
+
+
 class _XSide:
     """Database sums from descriptors: D = (X X^T - lo) / s_D (prcl.icm.factors.Side's lo,
     s_D, g = diag D and the row sums), in the space of the L2-normalised X itself.
@@ -113,16 +119,17 @@ class _XSide:
     once per map: O(d^2) per column, no pass over X); X^T S_hat^2 = a^2 X^T s^2 + 2 a b G x +
     b^2 X^T 1 + corrections, where X^T s^2 is one more GEMV at the arrival (`mul` only)."""
 
-    def __init__(self, X, params):
-        self.side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+    def __init__(self, X, params, gram=None, G=None):
+        # gram, G: X X^T's (min, max) and (G, X^T 1) where known (prcl.Online.prepare)
+        self.side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize, gram)
         # the low-rank panels of the dense modes (M x (d + 1), float32 and 2 x float64: ~500 MB
         # at 100k x 256) are not used here
         self.side.Xa = self.side.Lb = self.side.Le = None
         self.X32 = np.ascontiguousarray(X, dtype=np.float32)
-        X64 = self.X32.astype(np.float64)
-        self.G = X64.T @ X64
-        self.xsum = X64.sum(axis=0)
-        del X64
+        if G is not None:
+            self.G, self.xsum = G
+        else:
+            self.G, self.xsum = gram_matrix(self.X32)
         self.mul = params.method == "mul"
         self.c_loop, self.c_excl = self.side.c_loop, self.side.c_excl
         self.rowsum = self.side.rowsum
@@ -213,11 +220,12 @@ class _DenseSide:
 class CandidateWindow(OnlineCandidateReference):
     """The host implementation: the protocol of the reference with cached S_hat columns,
     per-column database sums and vectorised sweeps over the candidates. ``D``: the normalised
-    S_db (float32 or float64, M x M) or None; ``X``: the L2-normalised X_db (float32) or None."""
+    S_db (float32 or float64, M x M) or None; ``X``: the L2-normalised X_db (float32) or None;
+    ``gram``, ``G``: its prepared X X^T range and (X^T X, X^T 1), or None (computed here)."""
 
-    def __init__(self, params, plan, K, M, D=None, X=None):
+    def __init__(self, params, plan, K, M, D=None, X=None, gram=None, G=None):
         super().__init__(None, params, plan, K, M=M)
-        self.side = _XSide(X, params) if X is not None else (
+        self.side = _XSide(X, params, gram, G) if X is not None else (
             _DenseSide(D, params) if D is not None else None)
         self.shat = []              # S_hat of the window columns (oldest first)
         self.cols = []              # per column: the side's O(M d) part (None: not yet)

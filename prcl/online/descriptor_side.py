@@ -25,10 +25,12 @@ class DescriptorSide:
     the most active columns; ``active``: those of a steady-state arrival; ``window``: the
     query descriptors kept."""
 
-    def __init__(self, h, X, params, defines: dict, capacity: int, active: int, window: int):
+    def __init__(self, h, X, params, defines: dict, capacity: int, active: int, window: int,
+                 gram=None):
         self.h = h
         self.bufs = Buffers(h)
-        self.side = side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize)
+        self.side = side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize,
+                                gram)
         self.min = params.method == "min"
         self.V = defines["PRCL_V"]
         self.Acap, self.W = capacity, window

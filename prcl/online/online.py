@@ -80,24 +80,21 @@ small work on the candidates, on the host (numpy), no OpenCL device.
 """
 from __future__ import annotations
 
-import math
 import time
 from array import array
-from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import persist
 from ..device import get_handle
 from ..errors import DivergenceError, InputError
-from ..eval.sparse import SparseResult
-from ..icm.loop import Result
 from ..params import Params, Plan, base_active, online_run
 from ..reference.icm import normalize as ref_norm
 from ..reference.online import OnlineReference, calibrate_answer
 from ..reference.online_candidates import OnlineCandidateReference
-from ..validate import (as_matrix, check_backend, check_inputs, l2_normalize_rows, normalization,
-                        warn_if_asymmetric)
+from ..validate import as_matrix, check_backend, normalization, warn_if_asymmetric
 from .candidates import CandidateWindow, resolve_k
+from .prepare import MapPrep
 from .window import VECTOR_WIDTHS, Window
 
 #: The largest magnitude a raw value may have on the device.
@@ -143,6 +140,17 @@ def candidate_defaults(method, params, plan, overrides, lag=None, L=None) -> dic
     return out
 
 
+def resolve(params, plan, candidates, overrides):
+    """(Params, Plan) of an Online run (prcl.params.online_run, then the candidate mode's
+    defaults where the caller left them open)."""
+    p, pl = online_run(params, plan, dict(overrides))
+    if candidates is not None:
+        extra = candidate_defaults(p.method, params, plan, overrides, pl.lag, p.L)
+        if extra:
+            p, pl = online_run(params, plan, {**overrides, **extra})
+    return p, pl
+
+
 class Online:
     """ICM one query at a time (SPEC 8). See the module docstring for the protocol.
 
@@ -168,6 +176,12 @@ class Online:
     the non-candidates at the column's lowest candidate value, and ``answer_rows`` holds the
     candidate rows of the answers last returned. It runs on the host (numpy: no OpenCL
     device is used; ``device`` names it), with S_db, X_db or neither.
+
+    Interrupting and resuming (prcl/online/state.py): ``save(path)`` writes the stream's
+    state (window, iterates, stream position, plan, the map's preparation), and
+    ``Online.load(path, S_db=... or X_db=...)`` continues it: the answers are bit-identical to
+    those of the uninterrupted stream. ``Online.prepare(X_db, path=...)``: X_db's one-time
+    preparation (the range of X_db X_db^T), saved once; pass the result as ``X_db=``.
     """
 
     def __init__(self, S_db=None, *, X_db=None, params: Params | None = None,
@@ -179,12 +193,7 @@ class Online:
         self.closed = False
         self.ended = False          # flush() was called: the stream is over
         self.failed = None          # the message of a DivergenceError: the object refuses work
-        self.params, self.plan = online_run(params, plan, overrides)
-        if self.candidates is not None:
-            extra = candidate_defaults(self.params.method, params, plan, overrides,
-                                       self.plan.lag, self.params.L)
-            if extra:
-                self.params, self.plan = online_run(params, plan, {**overrides, **extra})
+        self.params, self.plan = resolve(params, plan, self.candidates, overrides)
         check_backend(backend)
         if vector_width is not None and vector_width not in VECTOR_WIDTHS:
             raise InputError(f"vector_width must be one of {', '.join(map(str, VECTOR_WIDTHS))} "
@@ -192,6 +201,7 @@ class Online:
         if S_db is not None and X_db is not None:
             raise InputError("give S_db or X_db, not both")
         self.backend = backend
+        self.vector_width = vector_width
         self.latency = array("d")           # seconds per add(), 8 bytes a query
         self.t = -1
         self.use_q = None
@@ -210,11 +220,16 @@ class Online:
             D = (S_db, lo, scale)           # normalised block by block where it is stored
             self.M = S_db.shape[0]
         X = None
+        self.map = None                     # the map's name and fingerprint (save / load)
+        if S_db is not None:
+            self.map = {"kind": "S_db", "fingerprint": persist.fingerprint(S_db)}
+        prep = None
         if X_db is not None:
-            X = l2_normalize_rows(X_db, "X_db")
-            if X.shape[0] < 2:
-                raise InputError("X_db needs M >= 2 descriptors (the database factors divide by M - 1)")
+            prep = X_db if isinstance(X_db, MapPrep) else MapPrep(X_db)
+            X = prep.X
             self.M, self.d = X.shape
+            self.map = {"kind": "X_db", "fingerprint": prep.fingerprint}
+        self.prep = prep
         if backend == "numpy":
             self._ref = None
             self._ref_D = None
@@ -242,16 +257,18 @@ class Online:
                 if scale is not None:
                     Dn = (Dn - lo) * scale
                 Dn = Dn.astype(np.float32)
-            self._cand_args = (Dn, X)
             if self.M is not None:
-                self._cand = CandidateWindow(self.params, self.plan, self.candidates, self.M,
-                                             D=Dn, X=X)
+                self._cand = CandidateWindow(
+                    self.params, self.plan, self.candidates, self.M, D=Dn, X=X,
+                    gram=prep.gram() if X is not None and self.params.normalize else None,
+                    G=prep.gram_matrix() if X is not None else None)
             self.device = f"host (numpy), candidates K = {self.candidates}"
             return
         self.handle = get_handle(device)
         self.device = self.handle.description
         # every kernel is built here (the device buffers too once M is known), never in add()
-        self._dev = Window(self.handle, self.params, self.plan, D, X, vector_width)
+        self._dev = Window(self.handle, self.params, self.plan, D, X, vector_width,
+                           gram=prep.gram() if X is not None and self.params.normalize else None)
 
     # -- the public interface ---------------------------------------------------------------
     def _check_open(self):
@@ -349,13 +366,16 @@ class Online:
         self.latency.append(time.perf_counter() - t0)
         return out
 
+    def _make_ref(self):
+        if self.candidates is not None:
+            self._ref = OnlineCandidateReference(self._ref_D, self.params, self.plan,
+                                                 self.candidates, M=self.M)
+        else:
+            self._ref = OnlineReference(self._ref_D, self.params, self.plan, M=self.M)
+
     def _add_numpy(self, s, s_q, x):
         if self._ref is None:
-            if self.candidates is not None:
-                self._ref = OnlineCandidateReference(self._ref_D, self.params, self.plan,
-                                                     self.candidates, M=self.M)
-            else:
-                self._ref = OnlineReference(self._ref_D, self.params, self.plan, M=self.M)
+            self._make_ref()
         if x is not None:
             x64 = x.astype(np.float64)
             s = self._X.astype(np.float64) @ x64
@@ -415,6 +435,34 @@ class Online:
         """Per arrival: its last sweep moved no node by tol or more (SPEC 4's convergence)."""
         return list(self._state("stopped", []))
 
+    # -- interrupting and resuming (prcl/online/state.py) --------------------------------------
+    def save(self, path):
+        """Write this stream's state to ``path`` (atomically); continue it with Online.load."""
+        self.save_with(path)
+
+    def save_with(self, path, extra: dict | None = None):
+        """save(path) with ``extra`` arrays beside the state (Online.load ignores them;
+        prcl.online.state.load_state returns them)."""
+        from .state import save_state
+        save_state(self, path, extra)
+
+    @classmethod
+    def load(cls, path, S_db=None, *, X_db=None, params=None, plan=None, device=None,
+             **overrides) -> "Online":
+        """The stream saved at ``path``, continued: give the map it was saved with (S_db, or
+        X_db: the descriptors or their MapPrep); params / plan / overrides, where given, must
+        match the saved ones (an InputError names what differs)."""
+        from .state import load_state
+        return load_state(path, S_db=S_db, X_db=X_db, params=params, plan=plan, device=device,
+                          overrides=overrides)[0]
+
+    @staticmethod
+    def prepare(X_db, path=None, candidates=False) -> MapPrep:
+        """X_db's one-time preparation (L2-normalised rows, the range of X_db X_db^T; with
+        ``candidates`` also X^T X for the candidate mode), read from ``path`` where it holds
+        this map's and else computed (and written there). Pass it as ``Online(X_db=prep)``."""
+        return MapPrep.prepare(X_db, path, candidates)
+
     def close(self):
         if self._dev is not None:
             self._dev.release()
@@ -434,125 +482,3 @@ class Online:
             self.close()
         except Exception:
             pass
-
-
-# ------------------------------------------------------------------------------ replay
-
-
-@dataclass(repr=False)
-class OnlineResult(Result):
-    """What online_replay returns: a Result whose S is the online matrix (SPEC 8: column j is
-    the answer given at the arrival of query j + lag, the last ones from flush()), with the
-    seconds each query took (``latency``, every query: the warm-up included) and per arrival
-    the sweeps its answer rests on (``sweeps``: after its last backoff).
-
-    ``iterations`` is every sweep run (those before a backoff included, SPEC 4's total);
-    ``converged`` is True when every arrival stopped on SPEC 4's rule (its last sweep moved
-    no node by tol or more) rather than on its sweep budget (rare with the default 2 or 3
-    sweeps: the online mode bounds the work, it does not iterate to convergence);
-    ``converged_queries`` counts the arrivals that did; ``delta`` is not tracked (NaN)."""
-    latency: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    sweeps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    converged_queries: int = 0
-    #: with candidates=K: per query, the candidate rows of its answer (ascending)
-    candidate_rows: list | None = None
-
-    def to_sparse(self):
-        """With candidates: the online matrix as a prcl SparseResult (SPEC 9's metric: an entry
-        that is not a candidate is never retrieved)."""
-        if self.candidate_rows is None:
-            raise InputError("to_sparse() needs a run with candidates=K")
-        M, N = self.S.shape
-        indptr = np.zeros(N + 1, dtype=np.int64)
-        np.cumsum([r.size for r in self.candidate_rows], out=indptr[1:])
-        rows = np.concatenate(self.candidate_rows).astype(np.int64)
-        cols = np.repeat(np.arange(N), np.diff(indptr))
-        return SparseResult(shape=(M, N), indptr=indptr, rows=rows,
-                            values=self.S[rows, cols].astype(np.float32),
-                            iterations=self.iterations, converged=self.converged,
-                            w_seq=self.w_seq, backoffs=self.backoffs, backend=self.backend,
-                            device=self.device)
-
-    def __repr__(self):
-        lat = self.latency
-        med = float(np.median(lat)) * 1e3 if lat.size else math.nan
-        return (f"OnlineResult(S={self.S.shape[0]}x{self.S.shape[1]}, sweeps={self.iterations}, "
-                f"w_seq={self.w_seq}, backoffs={self.backoffs}, median latency={med:.2f} ms, "
-                f"device={self.device!r})")
-
-
-def latency_stats(latency, warmup: int = 0) -> dict:
-    """median, p95, p99 and max of per-query seconds over every query (NaN for an empty run),
-    and the max of the first ``warmup`` queries (NaN without)."""
-    lat = np.asarray(latency, dtype=np.float64)
-    if lat.size == 0:
-        out = {k: math.nan for k in ("median", "p95", "p99", "max")}
-    else:
-        out = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
-               "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
-    w = lat[:max(0, int(warmup))]
-    out["warmup_max"] = float(w.max()) if w.size else math.nan
-    return out
-
-
-def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None,
-                  params: Params | None = None, plan: Plan | None = None, backend="opencl",
-                  device=None, vector_width=None, progress=None, **overrides) -> OnlineResult:
-    """Replay a recorded run query by query through :class:`Online` (params, plan, backend,
-    device, vector_width and the keyword overrides as Online takes them).
-
-    S (M x N, rows = database) with optional S_db (M x M) and S_q (N x N), or descriptors
-    X_db (M x d) and X_q (N x d). ``progress(t, answer_column_index, answer, seconds)`` is
-    called after each query (answer None while t < lag). Returns an :class:`OnlineResult`
-    (with ``candidates=K``: its ``candidate_rows`` and ``to_sparse()``).
-    """
-    kwargs = dict(params=params, plan=plan, backend=backend, device=device,
-                  vector_width=vector_width, **overrides)
-    if progress is not None and not callable(progress):
-        raise InputError("progress must be a callable (t, j, answer, seconds) or None")
-    t0 = time.perf_counter()
-    if X_db is not None or X_q is not None:
-        if S is not None or S_db is not None or S_q is not None:
-            raise InputError("give S (with S_db, S_q) or X_db and X_q, not both")
-        if X_db is None or X_q is None:
-            raise InputError("X_db and X_q go together: give both")
-        X_q = as_matrix(X_q, "X_q")
-        N = X_q.shape[0]
-        feed = lambda t: {"x": X_q[t]}                       # noqa: E731
-        on = Online(X_db=X_db, **kwargs)
-        M = on.M
-    else:
-        if S is None:
-            raise InputError("S (M x N similarities) is required, or X_db and X_q")
-        S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
-        on = Online(S_db, **kwargs)
-        W = on.plan.window
-        feed = lambda t: {"s": S[:, t],                      # noqa: E731
-                          "s_q": None if S_q is None else S_q[t, max(0, t - W + 1):t]}
-    out = np.empty((M, N), dtype=np.float32)
-    lag = on.plan.lag
-    crow = [None] * N if on.candidates is not None else None
-    try:
-        for t in range(N):
-            a = on.add(**feed(t))
-            if a is not None:
-                out[:, t - lag] = a
-                if crow is not None:
-                    crow[t - lag] = on.answer_rows[0]
-            if progress is not None:
-                progress(t, t - lag if a is not None else None, a, on.latency[-1])
-        for k, col in enumerate(on.flush()):
-            out[:, N - min(lag, N) + k] = col
-            if crow is not None:
-                crow[N - min(lag, N) + k] = on.answer_rows[k]
-        stopped = np.asarray(on.stopped, dtype=bool)
-        params = dict(on.params.as_dict(), **on.plan.as_dict())
-        return OnlineResult(S=out, iterations=int(np.sum(on.sweeps_total)),
-                            converged=bool(stopped.size and stopped.all()),
-                            w_seq=on.w_seq, backoffs=on.backoffs, backend=on.backend,
-                            device=on.device, seconds=time.perf_counter() - t0, params=params,
-                            latency=np.asarray(on.latency, dtype=np.float64),
-                            sweeps=np.asarray(on.sweeps_done, dtype=np.int64),
-                            converged_queries=int(stopped.sum()), candidate_rows=crow)
-    finally:
-        on.close()

@@ -1,0 +1,211 @@
+"""The files that let a run survive an interruption: one format for the online state
+(prcl.Online.save / load, the map preparation of prcl.Online.prepare) and the batch checkpoints
+(prcl.optimize(checkpoint=...)). A file is a zip archive (stored, not compressed) of .npy
+arrays and one ``meta.json``: the kind of file, its format version, the JSON metadata and a
+CRC-32 of every array's bytes; writes are atomic (a temporary file in the same folder, fsync,
+rename, fsync of the folder: prcl.io.write_atomic), so a kill at any instant leaves the old file or the new one.
+Reading checks all of it and turns every problem (missing, truncated, flipped bytes, a foreign
+file, another kind) into one InputError naming the file. Live objects are never pickled: a
+small tree codec (:func:`encode` / :func:`decode`) stores plain values, numpy arrays (by
+name, into the archive), array.array and the few registered classes by their attributes.
+:func:`fingerprint` names an array by its shape, dtype and a CRC of a sample of its values."""
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+import zlib
+from array import array
+
+import numpy as np
+
+from .errors import InputError
+from .io import write_atomic
+
+#: The format version written; files of other versions are refused.
+VERSION = 1
+META = "meta.json"
+#: Rows (and columns) of the sample a fingerprint hashes.
+SAMPLE = 257
+#: Classes whose objects the codec stores by their attributes (registered by their modules).
+CLASSES: dict = {}
+
+
+def register(cls):
+    """Let :func:`encode` store objects of ``cls`` by their __dict__ (a class decorator)."""
+    CLASSES[f"{cls.__module__}.{cls.__qualname__}"] = cls
+    return cls
+
+
+# ---------------------------------------------------------------------------- the tree codec
+def encode(value, arrays: dict, name: str = "v"):
+    """A JSON-able tree for ``value``; its numpy arrays go into ``arrays`` under names that
+    start with ``name``."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, (np.generic,)):
+        return value if not isinstance(value, float) or np.isfinite(value) else {"__f__": repr(value)}
+    if isinstance(value, (np.ndarray, np.generic)):
+        arrays[name] = np.asarray(value)
+        return {"__a__": name, "scalar": isinstance(value, np.generic)}
+    if isinstance(value, array):
+        arrays[name] = np.frombuffer(value.tobytes(), dtype=np.dtype(value.typecode))
+        return {"__aa__": name, "typecode": value.typecode}
+    if isinstance(value, list):
+        return [encode(v, arrays, f"{name}.{i}") for i, v in enumerate(value)]
+    if isinstance(value, tuple):
+        return {"__t__": [encode(v, arrays, f"{name}.{i}") for i, v in enumerate(value)]}
+    if isinstance(value, dict):
+        if not all(isinstance(k, str) for k in value):
+            raise TypeError(f"{name}: only dicts with str keys can be stored")
+        return {"__d__": {k: encode(v, arrays, f"{name}.{k}") for k, v in value.items()}}
+    key = f"{type(value).__module__}.{type(value).__qualname__}"
+    if key in CLASSES:
+        return {"__o__": key, "d": encode(dict(vars(value)), arrays, name)}
+    raise TypeError(f"{name}: a {key} cannot be stored")
+
+
+def decode(tree, arrays: dict):
+    """The value :func:`encode` stored (arrays: the archive's)."""
+    if isinstance(tree, list):
+        return [decode(v, arrays) for v in tree]
+    if not isinstance(tree, dict):
+        return tree
+    if "__f__" in tree:
+        return float(tree["__f__"])
+    if "__a__" in tree:
+        a = arrays[tree["__a__"]]
+        return a[()] if tree["scalar"] else a
+    if "__aa__" in tree:
+        return array(tree["typecode"], arrays[tree["__aa__"]].tobytes())
+    if "__t__" in tree:
+        return tuple(decode(v, arrays) for v in tree["__t__"])
+    if "__d__" in tree:
+        return {k: decode(v, arrays) for k, v in tree["__d__"].items()}
+    if "__o__" in tree:
+        obj = object.__new__(CLASSES[tree["__o__"]])
+        obj.__dict__.update(decode(tree["d"], arrays))
+        return obj
+    raise ValueError(f"unknown node {sorted(tree)}")
+
+
+# ---------------------------------------------------------------------------- fingerprints
+def _contiguous(a) -> np.ndarray:
+    a = np.asarray(a)                       # np.ascontiguousarray would make a 0-d array 1-d
+    return a if a.flags.c_contiguous else a.copy(order="C")
+
+
+def _crc(a: np.ndarray) -> str:
+    a = _contiguous(a).reshape(-1)
+    return f"{zlib.crc32(a.view(np.uint8)) & 0xFFFFFFFF:08x}"
+
+
+def fingerprint(a) -> dict:
+    """Shape, dtype and a CRC-32 of a sample of the values of an array (up to SAMPLE evenly
+    spaced rows, and as many columns: cheap for a 10^6 x 10^6 memory map)."""
+    if a is None:
+        return None
+    a = np.asarray(a)
+    out = {"shape": list(a.shape), "dtype": str(a.dtype)}
+    if a.size:
+        idx = [np.unique(np.linspace(0, n - 1, min(n, SAMPLE)).astype(np.int64)) for n in a.shape[:2]]
+        out["sample"] = _crc(a[np.ix_(*idx)] if a.ndim == 2 else a[idx[0]])
+    return out
+
+
+def file_facts(paths) -> dict:
+    """{path: [size, mtime_ns]} of the given files (those that exist)."""
+    out = {}
+    for p in paths or ():
+        try:
+            st = os.stat(p)
+        except OSError:
+            continue
+        out[str(p)] = [st.st_size, st.st_mtime_ns]
+    return out
+
+
+def differences(saved: dict, now: dict, prefix: str = "") -> list:
+    """The keys (dotted) whose values differ between two metadata dicts, with both values."""
+    out = []
+    for k in sorted(set(saved) | set(now)):
+        a, b = saved.get(k), now.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k} {a!r} (saved) vs {b!r} (now)")
+    return out
+
+
+# ---------------------------------------------------------------------------- files
+def save(path, kind: str, meta: dict, arrays: dict):
+    """Write ``meta`` (JSON-able) and ``arrays`` (name -> numpy array) to ``path`` atomically."""
+    crcs = {}
+
+    def write(f):
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+            for name, a in arrays.items():
+                a = _contiguous(a)
+                crcs[name] = _crc(a)
+                with z.open(name + ".npy", "w", force_zip64=True) as out:
+                    np.lib.format.write_array(out, a, allow_pickle=False)
+            head = {"prcl": kind, "version": VERSION, "crc": crcs, "meta": meta}
+            z.writestr(META, json.dumps(head))
+
+    path = write_atomic(path, write)
+    try:                                    # the rename itself survives a power cut
+        dfd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+def load(path, kind: str, what: str = "file", arrays: bool = True):
+    """(meta, arrays) of a file :func:`save` wrote with this ``kind``; InputError naming the
+    file and the problem otherwise (``what``: how the message names the file). With
+    ``arrays=False`` only the metadata is read (and checked): arrays is then {}."""
+    want = arrays
+    path = os.fspath(path)
+
+    def bad(problem):
+        return InputError(f"{what} {path}: {problem}")
+
+    if not os.path.exists(path):
+        raise bad("no such file")
+    try:
+        z = zipfile.ZipFile(path, "r")
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise bad(f"not a prcl {kind} file, or truncated ({e})") from None
+    with z:
+        try:
+            head = json.loads(z.read(META))
+        except KeyError:
+            raise bad(f"not a prcl {kind} file (no {META})") from None
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error) as e:
+            raise bad(f"corrupted or truncated metadata ({e})") from None
+        if not isinstance(head, dict) or "prcl" not in head:
+            raise bad(f"not a prcl {kind} file")
+        if head["prcl"] != kind:
+            raise bad(f"a prcl {head['prcl']} file, not a {kind} file")
+        if head.get("version") != VERSION:
+            raise bad(f"format version {head.get('version')}, this prcl reads version {VERSION}")
+        arrays = {}
+        for name, crc in (head.get("crc", {}) if want else {}).items():
+            try:
+                with z.open(name + ".npy") as f:
+                    a = np.lib.format.read_array(f, allow_pickle=False)
+            except KeyError:
+                raise bad(f"truncated: array {name} is missing") from None
+            except (zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error) as e:
+                raise bad(f"corrupted or truncated array {name} ({e})") from None
+            if _crc(a) != crc:
+                raise bad(f"corrupted: the checksum of array {name} does not match")
+            arrays[name] = a
+    return head["meta"], arrays
+
+
+__all__ = ["save", "load", "encode", "decode", "fingerprint", "file_facts", "differences",
+           "register"]
