@@ -29,7 +29,7 @@ from prcl.eval.plots import plot_pr_curves
 from prcl.reference.candidates import DEFAULT_K
 from prcl.validate import as_matrix, min_max_finite
 
-from . import options
+from . import checkpoint, options
 from .eval import check_shapes, evaluate, position_gt_opts, recall_meaning, recall_opts
 
 METRICS = ("AP", "R@100P", "R@1")
@@ -366,6 +366,7 @@ def csv_text(datasets, methods, results, names=METRICS) -> str:
                    "default K 25).")
 @options.device_opt
 @options.verbosity_opts
+@checkpoint.interruptible
 @options.handle_errors
 def compare(data, methods, packaged, as_json, csv_path, plot_dir, recall_at, recall_over, positions,
             candidates, device):

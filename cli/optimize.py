@@ -12,7 +12,7 @@ from prcl import io, pairs
 from prcl.errors import InputError
 from prcl.icm.indexed import add_seqconv_candidates
 
-from . import options
+from . import checkpoint, options
 from .run_options import parse_candidates, run_opts
 
 
@@ -148,10 +148,12 @@ def index_candidates(inputs, K, index, params, device):
                    "normalisation ranges it finds, add SeqConv's K best rows from the pool its "
                    "lists span (with seq), and run the pass-free path: no M x N pass (10^6 images). "
                    "An approximate index may miss neighbours and narrow the ranges.")
+@options.option_group("ckpt", checkpoint.CHECKPOINT_OPTIONS, checkpoint._checkpoint)
 @options.device_opt
 @options.verbosity_opts
+@checkpoint.interruptible
 @options.handle_errors
-def optimize(problem, output, run, retrieval, candidates, index, device):
+def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -166,6 +168,10 @@ def optimize(problem, output, run, retrieval, candidates, index, device):
           -o S_opt.npz --pairs pairs.txt --top 20
       prcl optimize --db-desc D_db.npy --q-desc D_q.npy --candidates 25 -o S_cand.npz \\
           --pairs pairs.txt --top 10
+      prcl optimize S.npy --db S_db.npy --q S_q.npy -o S_opt.npy --checkpoint run.ckpt --resume
+
+    --checkpoint FILE saves the run every --checkpoint-every seconds and at Ctrl-C / SIGTERM;
+    the same command with --resume continues it (bit-identical to an uninterrupted run).
     """
     npz = str(output).lower().endswith(".npz")
     if isinstance(candidates, int) and not npz:
@@ -197,6 +203,11 @@ def optimize(problem, output, run, retrieval, candidates, index, device):
                                                    handle.device)
         except InputError as e:
             raise options.data_error(e, problem.files) from None
+    if ckpt:
+        if extra["candidates"] is not None:
+            raise click.UsageError("--checkpoint saves dense and descriptor-mode runs; "
+                                   "candidate runs take none yet (give --candidates none)")
+        extra.update(ckpt, checkpoint_files=checkpoint.input_files(spec))
     keywords = run.keywords()
     job = lambda progress: call(**problem.inputs, device=handle.device,  # noqa: E731
                                 progress=progress, **keywords, **extra)

@@ -19,6 +19,7 @@ from ..reference.baselines import enhanced
 from ..validate import (AsymmetryWarning, check_backend, check_inputs, min_max_finite,
                         normalization, warn_if_asymmetric)
 from .candidates import optimize_candidates
+from . import checkpoint as checkpoints
 from .loop import Result, run_stepper
 from .reduce import PATHS, DenseReducer
 from .update import OpenCLStepper
@@ -26,7 +27,8 @@ from .update import OpenCLStepper
 
 def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="opencl",
              device=None, progress=None, path=None, candidates="auto", preset="auto",
-             **overrides) -> Result:
+             checkpoint=None, checkpoint_every=checkpoints.EVERY, resume=False,
+             checkpoint_files=None, **overrides) -> Result:
     """Optimise the M x N similarity matrix S (rows = database, columns = queries) with ICM.
 
     S_db (M x M) and S_q (N x N) add their loop and exclusion factors; either may be None.
@@ -49,10 +51,18 @@ def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="o
     and the calibration (SPEC 11) that the caller does not set are chosen from the data alone
     (prcl/auto.py); the choice and its reasons are in ``result.choice``. ``preset="paper"``:
     the paper's literal configuration (SPEC 5: `mul`, raw S, uncalibrated, dense).
+
+    ``checkpoint``: a file the run's state is saved to every ``checkpoint_every`` seconds and
+    at SIGINT / SIGTERM (prcl.interrupt.Interrupted then); ``resume=True`` continues from it
+    where it exists, bit-identical to the uninterrupted run (prcl/icm/checkpoint.py);
+    ``checkpoint_files``: the input files, whose sizes and mtimes join its fingerprint.
+    Dense runs only: a candidate run (given, or chosen by "auto") with a checkpoint is an
+    InputError.
     """
     overrides, candidates, choice = configure(_shape(S), params, overrides, candidates, preset)
     params = resolve(params, overrides)
     if candidates is not None:
+        checkpoints.refuse_candidates(checkpoint)
         return finish(optimize_candidates(S, S_db, S_q, candidates, params, backend=backend,
                                           device=device, progress=progress), choice, params)
     check_backend(backend, progress)
@@ -66,12 +76,18 @@ def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="o
     for A, name in ((S_db, "S_db"), (S_q, "S_q")):
         if A is not None:
             warn_if_asymmetric(A, name, stacklevel=3)
+    ck = lambda dev: checkpoints.make(                          # noqa: E731
+        checkpoint, checkpoint_every, resume, mode="dense", inputs={"S": S, "S_db": S_db, "S_q": S_q},
+        params=params, backend=backend, device=dev, files=checkpoint_files, path=path)
     if backend == "numpy":
+        ck = ck("numpy")
         stepper = _numpy_stepper(S, S_db, S_q, params)
-        return finish(run_stepper(stepper, params, progress, backend, "numpy", t0), choice, params)
+        return finish(run_stepper(stepper, params, progress, backend, "numpy", t0, ck), choice,
+                      params)
+    ck = ck(get_handle(device).description if checkpoint is not None else "")
     stepper = opencl_stepper(S, S_db, S_q, params, device, path=path)
     return finish(run_stepper(stepper, params, progress, backend,
-                              f"{stepper.h.description}; {stepper.reducer_description}", t0),
+                              f"{stepper.h.description}; {stepper.reducer_description}", t0, ck),
                   choice, params)
 
 

@@ -41,6 +41,7 @@ from ..errors import DeviceMemoryError, InputError
 from ..memory import SLACK_FLOATS, available_host_memory, check_memory, device_matrix
 from ..params import Params, resolve
 from ..validate import as_matrix, check_backend, descriptor_pair, min_max_finite
+from . import checkpoint as checkpoints
 from .candidates import optimize_descriptors_candidates
 from .dense import optimize
 from .factors import (GRAM_BLOCK, GRAM_FLOATS, Side, gram_range, reduce_rank,  # noqa: F401
@@ -123,7 +124,8 @@ def _check_memory(handle, M, N, d, method, accelerate=False, stored_shat=False, 
 
 def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="opencl",
                          device=None, progress=None, mode="lowrank", candidates="auto",
-                         preset="auto", **overrides):
+                         preset="auto", checkpoint=None, checkpoint_every=checkpoints.EVERY,
+                         resume=False, checkpoint_files=None, **overrides):
     """ICM on the descriptors X_db (M x d, database) and X_q (N x d, queries).
 
     Rows are L2-normalised; the result equals ``prcl.optimize(S, S_db, S_q)`` on their cosine
@@ -136,11 +138,17 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
     :class:`prcl.ann.CandidateLists` (lists with normalisation ranges, e.g. from
     prcl.ann.candidate_lists' nearest-neighbour index) runs the pass-free path
     (prcl.icm.indexed): no M x N pass where its ranges are given.
+    ``checkpoint``, ``checkpoint_every``, ``resume``, ``checkpoint_files``: as in
+    prcl.optimize (dense and low-rank runs).
     """
     shape = (_rows(X_db), _rows(X_q))
     overrides, candidates, choice = configure(shape, params, overrides, candidates, preset,
                                               descriptors=True)
     params = resolve(params, overrides)
+    if candidates is not None:
+        checkpoints.refuse_candidates(checkpoint)
+    ck = dict(checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
+              checkpoint_files=checkpoint_files)
     if isinstance(candidates, CandidateLists):
         return finish(optimize_indexed(X_db, X_q, candidates, params, backend=backend,
                                        device=device, progress=progress), choice, params)
@@ -162,13 +170,16 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
         del A, B
         # optimize calibrates as params says; the defaults' choice is made here
         return finish(optimize(S, S_db, S_q, params.replace(calibrate="none"), backend=backend,
-                               device=device, progress=progress, candidates=None),
+                               device=device, progress=progress, candidates=None, **ck),
                       choice, params)
     t0 = time.perf_counter()
     handle = get_handle(device)
+    ck = checkpoints.make(checkpoint, checkpoint_every, resume, mode="descriptors",
+                          inputs={"X_db": X_db, "X_q": X_q}, params=params, backend=backend,
+                          device=handle.description, files=checkpoint_files)
     stepper = descriptor_stepper(handle, A, B, params)
     del A, B
-    return finish(run_stepper(stepper, params, progress, "opencl", handle.description, t0),
+    return finish(run_stepper(stepper, params, progress, "opencl", handle.description, t0, ck),
                   choice, params)
 
 

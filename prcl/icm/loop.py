@@ -4,15 +4,20 @@ descriptor-mode OpenCL steppers (prcl.icm.update, prcl.icm.lowrank) and the floa
 one float (max |S - P|) is read back per iteration."""
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import interrupt
 from ..errors import DivergenceError
 from ..params import DIVERGENCE_THRESHOLD, Params, backoff
 from .accelerate import Chebyshev
+
+#: The loop's variables a checkpoint holds (prcl/icm/checkpoint.py).
+LOOP_STATE = ("w", "iterations", "backoffs", "budget", "delta", "acc")
 
 
 @dataclass
@@ -40,7 +45,7 @@ class Result:
                 f"delta={self.delta:.3g}, device={self.device!r})")
 
 
-def run_icm(stepper, params: Params, progress=None):
+def run_icm(stepper, params: Params, progress=None, checkpoint=None):
     """SPEC 4, literally. Returns (iterations, converged, w, backoffs, delta).
 
     With ``params.on_stall == "backoff"`` a budget that runs out unconverged is treated like
@@ -54,6 +59,10 @@ def run_icm(stepper, params: Params, progress=None):
     run stops on SPEC's rule with that S. A divergence while extrapolated iterates were used
     restarts the same w_seq from S_hat with plain steps, so backoffs are decided by SPEC's own
     iterates.
+
+    ``checkpoint`` (a prcl.icm.checkpoint.Checkpoint): the loop's and the stepper's state are
+    saved between iterations when it is due and at SIGINT / SIGTERM (which then raise
+    prcl.interrupt.Interrupted); with its resume the loop continues from the saved state.
     """
     w = params.w_seq if params.seq else 0.0
     iterations = backoffs = budget = 0
@@ -61,54 +70,66 @@ def run_icm(stepper, params: Params, progress=None):
     delta = math.nan
     fresh = (lambda: Chebyshev()) if params.accelerate else (lambda: None)
     acc = fresh()
-    stepper.reset()
-    while True:
-        while budget < params.max_iter:
-            delta = stepper.step(w)
-            iterations += 1
-            budget += 1
-            if progress is not None:
-                progress(iterations, delta, w)
-            # NaN / inf count as divergence (the kernels turn a non-finite node into delta = inf).
-            diverged = not (delta <= DIVERGENCE_THRESHOLD)
-            if diverged and acc is not None and acc.extrapolated:
-                acc = None                      # accelerate: this w_seq again, plain, from S_hat
-                stepper.reset()
-                budget = 0
-                continue
-            if diverged and w > 0:
-                w = backoff(w)
-                backoffs += 1
-                stepper.reset()
-                budget = 0
-                acc = fresh()
-                continue
-            if not math.isfinite(delta):
-                raise DivergenceError(f"the iterate became non-finite at iteration {iterations} with "
-                                      f"w_seq = {w} and nothing left to back off; check the inputs "
-                                      "(normalize=False needs S_db, S_q in [0, 1])")
-            # the last update of a budget is kept as it is (the result is an update, as in SPEC)
-            last = delta < params.tol or budget >= params.max_iter
-            omega = 1.0 if acc is None or last else acc.next_omega(delta)
-            if omega == 1.0:
-                stepper.commit()
-            else:
-                stepper.extrapolate(omega)
-            if delta < params.tol:
-                converged = True
-                break
-        if converged or params.on_stall != "backoff" or backoff(w) <= 0:
-            return iterations, converged, w, backoffs, delta
-        w = backoff(w)                  # stalled: back off as for a divergence, restart
-        backoffs += 1
+    saved = checkpoint.restore(stepper) if checkpoint is not None else None
+    if saved is None:
         stepper.reset()
-        budget = 0
-        acc = fresh()
+    else:
+        w, iterations, backoffs, budget, delta, acc = (saved[k] for k in LOOP_STATE)
+    with interrupt.deferred() if checkpoint is not None else contextlib.nullcontext():
+        while True:
+            while budget < params.max_iter:
+                if checkpoint is not None:
+                    signum = interrupt.pending()
+                    if signum is not None or checkpoint.due():
+                        checkpoint.save(dict(zip(LOOP_STATE, (w, iterations, backoffs, budget,
+                                                              delta, acc))), stepper)
+                    if signum is not None:
+                        raise interrupt.Interrupted(signum, checkpoint.path)
+                delta = stepper.step(w)
+                iterations += 1
+                budget += 1
+                if progress is not None:
+                    progress(iterations, delta, w)
+                # NaN / inf count as divergence (the kernels turn a non-finite node into delta = inf).
+                diverged = not (delta <= DIVERGENCE_THRESHOLD)
+                if diverged and acc is not None and acc.extrapolated:
+                    acc = None                  # accelerate: this w_seq again, plain, from S_hat
+                    stepper.reset()
+                    budget = 0
+                    continue
+                if diverged and w > 0:
+                    w = backoff(w)
+                    backoffs += 1
+                    stepper.reset()
+                    budget = 0
+                    acc = fresh()
+                    continue
+                if not math.isfinite(delta):
+                    raise DivergenceError(f"the iterate became non-finite at iteration {iterations} "
+                                          f"with w_seq = {w} and nothing left to back off; check "
+                                          "the inputs (normalize=False needs S_db, S_q in [0, 1])")
+                # the last update of a budget is kept as it is (the result is an update, as in SPEC)
+                last = delta < params.tol or budget >= params.max_iter
+                omega = 1.0 if acc is None or last else acc.next_omega(delta)
+                if omega == 1.0:
+                    stepper.commit()
+                else:
+                    stepper.extrapolate(omega)
+                if delta < params.tol:
+                    converged = True
+                    break
+            if converged or params.on_stall != "backoff" or backoff(w) <= 0:
+                return iterations, converged, w, backoffs, delta
+            w = backoff(w)              # stalled: back off as for a divergence, restart
+            backoffs += 1
+            stepper.reset()
+            budget = 0
+            acc = fresh()
 
 
-def run_stepper(stepper, params, progress, backend, device_name, t0) -> Result:
+def run_stepper(stepper, params, progress, backend, device_name, t0, checkpoint=None) -> Result:
     try:
-        iterations, converged, w, backoffs, delta = run_icm(stepper, params, progress)
+        iterations, converged, w, backoffs, delta = run_icm(stepper, params, progress, checkpoint)
         out = stepper.result()
     finally:
         stepper.close()

@@ -141,6 +141,29 @@ class OpenCLStepper:
         self.extrap((n,), n, omega, self.S, self.H)
         self.H, self.P = self.P, self.H
 
+    # -- checkpoints (prcl/icm/checkpoint.py) ------------------------------------------------
+    def _state_buffers(self) -> list:
+        """The buffers a checkpoint holds: the iterate P and (accelerate) H, the iterate before."""
+        return ["P"] + (["H"] if self.H is not None else [])
+
+    def get_state(self):
+        """(small values, arrays) that set_state takes to continue exactly: the whole bytes of
+        the state buffers (their slack included)."""
+        out = {}
+        for name in self._state_buffers():
+            buf = getattr(self, name)
+            out[name] = np.empty(buf.size, dtype=np.uint8)
+            self.h.cl.enqueue_copy(self.h.queue, out[name], buf)
+        return {}, out
+
+    def set_state(self, small, arrays):
+        for name in self._state_buffers():
+            buf, host = getattr(self, name), arrays.get(name)
+            if host is None or host.size != buf.size:
+                raise InputError(f"the checkpoint's buffer {name} is missing or of another size")
+            self.h.cl.enqueue_copy(self.h.queue, buf, host)
+        self.h.queue.finish()
+
     def load(self, P):
         """Set the iterate to a given M x N matrix (tests; warm starts)."""
         P = np.ascontiguousarray(P, dtype=np.float32)
@@ -278,6 +301,18 @@ class LowRankStepper(OpenCLStepper):
     def load(self, P):
         self._pending = None
         super().load(P)
+
+    def _state_buffers(self) -> list:
+        # a pending extrapolation reads S (the last update) at the next step
+        return super()._state_buffers() + (["S"] if self._pending is not None else [])
+
+    def get_state(self):
+        _, arrays = super().get_state()
+        return {"pending": self._pending}, arrays
+
+    def set_state(self, small, arrays):
+        self._pending = small["pending"]
+        super().set_state(small, arrays)
 
     def read(self, which: str = "P") -> np.ndarray:
         self._materialize()             # S is scratch after an extrapolation

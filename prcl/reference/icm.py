@@ -139,6 +139,14 @@ class ReferenceStepper:
         iterate before P."""
         self.H, self.P = self.P, omega * self.S + (1.0 - omega) * self.H
 
+    def get_state(self):
+        """(small values, arrays) of a checkpoint: P and H (accelerate's iterate before P)."""
+        return {}, {k: v for k, v in (("P", self.P), ("H", self.H)) if v is not None}
+
+    def set_state(self, small, arrays):
+        self.P = np.array(arrays["P"], dtype=np.float64)
+        self.H = np.array(arrays["H"], dtype=np.float64) if "H" in arrays else None
+
     def result(self) -> np.ndarray:
         return self.P.astype(np.float32)
 

@@ -1,0 +1,118 @@
+"""Checkpoints of a batch ICM run (``prcl.optimize(..., checkpoint=PATH, resume=True)``): the
+host loop's state (w_seq, the backoff, iteration and budget counts, the last delta, the
+Chebyshev history of accelerate) and the stepper's (its iterate, the iterate before it where
+the update needs it, a pending extrapolation: stepper.get_state / set_state), saved every
+``checkpoint_every`` seconds between iterations and at SIGINT / SIGTERM (prcl.interrupt), in
+prcl.persist's atomic format with a fingerprint of the run: the mode, the inputs' shapes,
+dtypes and sampled values, the parameters, the backend and device. A resumed run continues
+from the saved iteration and gives the uninterrupted run's result bit for bit; a checkpoint of
+another run is refused with an error naming what differs."""
+from __future__ import annotations
+
+import os
+import time
+
+from .. import persist
+from ..errors import InputError
+from .accelerate import Chebyshev
+
+KIND = "checkpoint"
+#: Seconds between checkpoints by default.
+EVERY = 60.0
+persist.register(Chebyshev)
+
+class Checkpoint:
+    """Where a run saves (``path``), how often (``every`` seconds; 0: between every two
+    iterations) and whether it continues from an existing file (``resume``); ``fingerprint``:
+    the run's identity (:func:`fingerprint`). ``saves`` / ``seconds`` count the writes."""
+
+    def __init__(self, path, every=EVERY, resume=False, fingerprint=None, clock=time.monotonic):
+        self.path, self.every, self.resume = os.fspath(path), float(every), bool(resume)
+        self.fingerprint = fingerprint or {}
+        self.clock = clock
+        self.last = clock()
+        self.saves, self.seconds = 0, 0.0
+        self.what = f"the checkpoint {self.path}"
+
+    def check(self):
+        """With resume and an existing file: refuse a checkpoint of another run (its metadata
+        only is read here, before the run's buffers exist)."""
+        if not (self.resume and os.path.exists(self.path)):
+            return
+        meta, _ = persist.load(self.path, KIND, "the checkpoint", arrays=False)
+        diff = persist.differences(meta.get("fingerprint", {}), self.fingerprint)
+        if diff:
+            raise InputError(f"{self.what} is of another run: " + "; ".join(diff))
+
+    def restore(self, stepper):
+        """The saved loop state (dict of LOOP_STATE) after loading the stepper's, or None
+        (start afresh: no resume, or no file yet)."""
+        if not (self.resume and os.path.exists(self.path)):
+            return None
+        meta, arrays = persist.load(self.path, KIND, "the checkpoint")
+        diff = persist.differences(meta.get("fingerprint", {}), self.fingerprint)
+        if diff:
+            raise InputError(f"{self.what} is of another run: " + "; ".join(diff))
+        stepper.set_state(persist.decode(meta["stepper"], arrays),
+                          {k[8:]: v for k, v in arrays.items() if k.startswith("stepper.")})
+        self.last = self.clock()
+        return persist.decode(meta["loop"], arrays)
+
+    def due(self) -> bool:
+        return self.clock() - self.last >= self.every
+
+    def save(self, loop: dict, stepper):
+        """Write the loop state and the stepper's (atomically)."""
+        t = time.perf_counter()
+        arrays = {}
+        small, big = stepper.get_state()
+        meta = {"fingerprint": self.fingerprint, "loop": persist.encode(loop, arrays, "loop"),
+                "stepper": persist.encode(small, arrays, "small")}
+        arrays.update({f"stepper.{k}": v for k, v in big.items()})
+        persist.save(self.path, KIND, meta, arrays)
+        self.saves += 1
+        self.seconds += time.perf_counter() - t
+        self.last = self.clock()
+
+
+def fingerprint(mode: str, inputs: dict, params, backend: str, device: str = "",
+                **more) -> dict:
+    """The identity of a run: mode, each input's persist.fingerprint, the parameters (as
+    dict), the backend and device, and ``more`` (e.g. files: persist.file_facts)."""
+    out = {"mode": mode, "inputs": {k: persist.fingerprint(v) for k, v in inputs.items()},
+           "params": params.as_dict(), "backend": backend,
+           "device": device}
+    out.update(more)
+    return out
+
+
+def refuse_candidates(checkpoint):
+    """Candidate runs take no checkpoint yet (their lists and the streaming pass's sums)."""
+    if checkpoint is not None:
+        raise InputError("checkpoint= is not supported with candidates= yet (also where "
+                         "candidates='auto' chose them by size): only dense and descriptor-mode "
+                         "runs save checkpoints; pass candidates=None for a dense run")
+
+
+def make(checkpoint, checkpoint_every, resume, *, mode, inputs, params, backend, device="",
+         files=None, **more) -> Checkpoint | None:
+    """The Checkpoint of a run's keywords (None without ``checkpoint``), checked against an
+    existing file where ``resume``; InputError for bad keywords."""
+    if checkpoint is None:
+        if resume:
+            raise InputError("resume=True continues from a checkpoint: give checkpoint=PATH")
+        return None
+    if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, (int, float)) \
+            or not checkpoint_every >= 0:
+        raise InputError(f"checkpoint_every must be seconds >= 0, got {checkpoint_every!r}")
+    if os.path.isdir(checkpoint):
+        raise InputError(f"checkpoint {checkpoint} is a folder; give a file name")
+    folder = os.path.dirname(os.path.abspath(checkpoint))
+    if not os.path.isdir(folder):
+        raise InputError(f"checkpoint {checkpoint}: the folder {folder} does not exist")
+    if files:
+        more["files"] = persist.file_facts(files)
+    ck = Checkpoint(checkpoint, checkpoint_every, resume,
+                    fingerprint(mode, inputs, params, backend, device, **more))
+    ck.check()
+    return ck
