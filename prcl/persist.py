@@ -1,8 +1,8 @@
 """The files that let a run survive an interruption: one format for the online state
 (prcl.Online.save / load, the map preparation of prcl.Online.prepare) and the batch checkpoints
 (prcl.optimize(checkpoint=...)). A file is a zip archive (stored, not compressed) of .npy
-arrays and one ``meta.json``: the kind of file, its format version, the JSON metadata and a
-CRC-32 of every array's bytes; writes are atomic (a temporary file in the same folder, fsync,
+arrays and one ``meta.json``: the kind of file, its format version, the JSON metadata and the
+CRC-32 of every array's bytes (zip's own, checked again as each array is read back); writes are atomic (a temporary file in the same folder, fsync,
 rename, fsync of the folder: prcl.io.write_atomic), so a kill at any instant leaves the old file or the new one.
 Reading checks all of it and turns every problem (missing, truncated, flipped bytes, a foreign
 file, another kind) into one InputError naming the file. Live objects are never pickled: a
@@ -25,6 +25,8 @@ from .io import write_atomic
 #: The format version written; files of other versions are refused.
 VERSION = 1
 META = "meta.json"
+#: Bytes per write of an array (CRC-32 and copy while they are in cache).
+CHUNK = 1 << 22
 #: Rows (and columns) of the sample a fingerprint hashes.
 SAMPLE = 257
 #: Classes whose objects the codec stores by their attributes (registered by their modules).
@@ -146,9 +148,15 @@ def save(path, kind: str, meta: dict, arrays: dict):
         with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
             for name, a in arrays.items():
                 a = _contiguous(a)
-                crcs[name] = _crc(a)
                 with z.open(name + ".npy", "w", force_zip64=True) as out:
-                    np.lib.format.write_array(out, a, allow_pickle=False)
+                    np.lib.format.write_array_header_1_0(
+                        out, np.lib.format.header_data_from_array_1_0(a))
+                    # in chunks, from the array's own memory (a mapped device buffer too): zip
+                    # takes the CRC-32 of each chunk while it is in cache, no copy of the array
+                    data = memoryview(a.reshape(-1).view(np.uint8)) if a.size else b""
+                    for i in range(0, len(data), CHUNK):
+                        out.write(data[i:i + CHUNK])
+                crcs[name] = f"{z.getinfo(name + '.npy').CRC:08x}"
             head = {"prcl": kind, "version": VERSION, "crc": crcs, "meta": meta}
             z.writestr(META, json.dumps(head))
 
@@ -161,6 +169,10 @@ def save(path, kind: str, meta: dict, arrays: dict):
             os.close(dfd)
     except OSError:
         pass
+
+
+def _why(e: BaseException) -> str:
+    return " ".join(str(e).split())[:120] or type(e).__name__
 
 
 def load(path, kind: str, what: str = "file", arrays: bool = True):
@@ -177,15 +189,15 @@ def load(path, kind: str, what: str = "file", arrays: bool = True):
         raise bad("no such file")
     try:
         z = zipfile.ZipFile(path, "r")
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-        raise bad(f"not a prcl {kind} file, or truncated ({e})") from None
+    except Exception as e:                  # zipfile's errors of a damaged or foreign file vary
+        raise bad(f"not a prcl {kind} file, or truncated ({_why(e)})") from None
     with z:
         try:
             head = json.loads(z.read(META))
         except KeyError:
             raise bad(f"not a prcl {kind} file (no {META})") from None
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error) as e:
-            raise bad(f"corrupted or truncated metadata ({e})") from None
+        except Exception as e:
+            raise bad(f"corrupted or truncated metadata ({_why(e)})") from None
         if not isinstance(head, dict) or "prcl" not in head:
             raise bad(f"not a prcl {kind} file")
         if head["prcl"] != kind:
@@ -195,14 +207,19 @@ def load(path, kind: str, what: str = "file", arrays: bool = True):
         arrays = {}
         for name, crc in (head.get("crc", {}) if want else {}).items():
             try:
-                with z.open(name + ".npy") as f:
-                    a = np.lib.format.read_array(f, allow_pickle=False)
+                info = z.getinfo(name + ".npy")
             except KeyError:
                 raise bad(f"truncated: array {name} is missing") from None
-            except (zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error) as e:
-                raise bad(f"corrupted or truncated array {name} ({e})") from None
-            if _crc(a) != crc:
+            if f"{info.CRC:08x}" != crc:
                 raise bad(f"corrupted: the checksum of array {name} does not match")
+            try:
+                with z.open(info) as f:
+                    a = np.lib.format.read_array(f, allow_pickle=False)
+                    if f.read(1):           # to the end: zipfile checks the CRC-32 there
+                        raise ValueError("data after the array")
+            except Exception as e:          # numpy's header parser, zipfile: many kinds
+                what_ = "checksum" if "CRC" in str(e) else "array"
+                raise bad(f"corrupted or truncated {what_} of array {name} ({_why(e)})") from None
             arrays[name] = a
     return head["meta"], arrays
 

@@ -178,6 +178,8 @@ def test_bad_files_are_one_line_errors(cl_handle, tmp_path):
     persist.save(tmp_path / "ckpt.prcl", "checkpoint", {}, {})
     cases["ckpt.prcl"] = "a prcl checkpoint file, not a online state file"
     cases["missing.prcl"] = "no such file"
+    persist.save(tmp_path / "empty.prcl", "online state", {}, {})
+    cases["empty.prcl"] = "is incomplete: no params"
     for name, problem in cases.items():
         with pytest.raises(InputError) as e:
             Online.load(tmp_path / name, S_db=p["S_db"])
@@ -193,7 +195,7 @@ def test_writes_are_atomic(cl_handle, tmp_path, monkeypatch):
 
         def boom(*a, **k):
             raise KeyboardInterrupt
-        monkeypatch.setattr(np.lib.format, "write_array", boom)
+        monkeypatch.setattr(np.lib.format, "write_array_header_1_0", boom)   # mid-write
         with pytest.raises(KeyboardInterrupt):
             on.save(path)
     assert path.read_bytes() == before                  # the old state, whole
@@ -240,3 +242,28 @@ def test_replay_with_state_continues(cl_handle, tmp_path, candidates):
         online_replay(p["S"] * 0.5, p["S_db"], p["S_q"], state=path, **kw)
     with pytest.raises(InputError, match="save_every needs state"):
         online_replay(p["S"], p["S_db"], p["S_q"], save_every=3, **kw)
+
+
+def test_every_flipped_bit_is_an_error_or_harmless(tmp_path):
+    """One bit flipped at every byte of a small file: a one-line InputError naming the file, or
+    (a flip in a field nothing reads, e.g. a zip time stamp) exactly the saved contents."""
+    arrays = {"a": np.arange(300, dtype=np.float32), "b": np.ones((7, 3)), "c": np.array(3.0)}
+    meta = {"x": [1, 2.5, "s"]}
+    path, bad = tmp_path / "f.prcl", tmp_path / "bad.prcl"
+    persist.save(path, "online state", meta, arrays)
+    data = path.read_bytes()
+    rng = np.random.default_rng(0)
+    same = 0
+    for i in range(len(data)):
+        b = bytearray(data)
+        b[i] ^= 1 << int(rng.integers(8))
+        bad.write_bytes(bytes(b))
+        try:
+            m, a = persist.load(bad, "online state")
+        except InputError as e:
+            assert str(bad) in str(e) and "\n" not in str(e)
+            continue
+        assert m == meta and set(a) == set(arrays)
+        assert all(np.array_equal(a[k], arrays[k]) and a[k].dtype == arrays[k].dtype for k in a)
+        same += 1
+    assert same < len(data) // 4            # the payload and the headers that matter: caught

@@ -9,12 +9,14 @@ from the saved iteration and gives the uninterrupted run's result bit for bit; a
 another run is refused with an error naming what differs."""
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
 from .. import persist
 from ..errors import InputError
 from .accelerate import Chebyshev
+from .loop import LOOP_STATE
 
 KIND = "checkpoint"
 #: Seconds between checkpoints by default.
@@ -53,10 +55,15 @@ class Checkpoint:
         diff = persist.differences(meta.get("fingerprint", {}), self.fingerprint)
         if diff:
             raise InputError(f"{self.what} is of another run: " + "; ".join(diff))
-        stepper.set_state(persist.decode(meta["stepper"], arrays),
-                          {k[8:]: v for k, v in arrays.items() if k.startswith("stepper.")})
+        try:
+            small = persist.decode(meta["stepper"], arrays)
+            loop = persist.decode(meta["loop"], arrays)
+            loop = {k: loop[k] for k in LOOP_STATE}
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(f"{self.what} is damaged ({type(e).__name__}: {e})") from None
+        stepper.set_state(small, {k[8:]: v for k, v in arrays.items() if k.startswith("stepper.")})
         self.last = self.clock()
-        return persist.decode(meta["loop"], arrays)
+        return loop
 
     def due(self) -> bool:
         return self.clock() - self.last >= self.every
@@ -65,11 +72,13 @@ class Checkpoint:
         """Write the loop state and the stepper's (atomically)."""
         t = time.perf_counter()
         arrays = {}
-        small, big = stepper.get_state()
-        meta = {"fingerprint": self.fingerprint, "loop": persist.encode(loop, arrays, "loop"),
-                "stepper": persist.encode(small, arrays, "small")}
-        arrays.update({f"stepper.{k}": v for k, v in big.items()})
-        persist.save(self.path, KIND, meta, arrays)
+        view = getattr(stepper, "state_view", None)
+        with view() if view is not None else contextlib.nullcontext(stepper.get_state()) as (
+                small, big):
+            meta = {"fingerprint": self.fingerprint, "loop": persist.encode(loop, arrays, "loop"),
+                    "stepper": persist.encode(small, arrays, "small")}
+            arrays.update({f"stepper.{k}": v for k, v in big.items()})
+            persist.save(self.path, KIND, meta, arrays)
         self.saves += 1
         self.seconds += time.perf_counter() - t
         self.last = self.clock()

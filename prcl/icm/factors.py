@@ -119,10 +119,45 @@ class Side:
         self.c_loop = w_loop / (n - 1)
         self.c_excl = w_excl / (n - 1)
         self.a = self.c_loop * self.rowsum                        # a_loop per image, float64
-        ones = np.ones((n, 1), dtype=np.float32)
-        self.Xa = np.ascontiguousarray(np.hstack([X, ones]))      # n x (d + 1)
-        self.Lb = np.hstack([X / s, np.full((n, 1), -lo / s)])    # float64, scaled below
-        self.Le = np.hstack([X / s, np.full((n, 1), -lo / s - 1.0)])
+        self._panels = {}
+
+    # the panels, made at their first use (the online candidate mode needs none of them, the
+    # online dense mode not Le: ~0.4 s of a restart at 100k x 256)
+    def _panel(self, name, make):
+        if self._panels.get(name) is None:
+            self._panels[name] = make()
+        return self._panels[name]
+
+    @property
+    def Xa(self) -> np.ndarray:
+        """[X, 1] (float32, n x (d + 1))."""
+        return self._panel("Xa", lambda: np.ascontiguousarray(
+            np.hstack([self.X, np.ones((self.n, 1), dtype=np.float32)])))
+
+    @property
+    def Lb(self) -> np.ndarray:
+        """[X / s, -lo / s] (float64)."""
+        return self._panel("Lb", lambda: np.hstack([self.X / self.s,
+                                                    np.full((self.n, 1), -self.lo / self.s)]))
+
+    @property
+    def Le(self) -> np.ndarray:
+        """[X / s, -lo / s - 1] (float64)."""
+        return self._panel("Le", lambda: np.hstack([self.X / self.s,
+                                                    np.full((self.n, 1), -self.lo / self.s - 1.0)]))
+
+    @Xa.setter
+    def Xa(self, value):
+        self._panels["Xa"] = value
+
+    @Lb.setter
+    def Lb(self, value):
+        self._panels["Lb"] = value
+
+    @Le.setter
+    def Le(self, value):
+        self._panels["Le"] = value
+
 
 def shat_factor(A: np.ndarray, B: np.ndarray, normalize: bool) -> np.ndarray:
     """R (d + 1) x N with [A, 1] @ R = norm(A B^T) (SPEC 1; A B^T itself with normalize=False)."""

@@ -3,6 +3,8 @@ S_hat, the iterate P, S and den of one run and launches the update kernel after 
 (prcl.icm.reduce, prcl.icm.lowrank) has written num / den."""
 from __future__ import annotations
 
+import contextlib
+
 import time
 
 import numpy as np
@@ -154,7 +156,30 @@ class OpenCLStepper:
             buf = getattr(self, name)
             out[name] = np.empty(buf.size, dtype=np.uint8)
             self.h.cl.enqueue_copy(self.h.queue, out[name], buf)
-        return {}, out
+        return self._small_state(), out
+
+    @contextlib.contextmanager
+    def state_view(self):
+        """get_state's (small, arrays) without copies where the device's buffers are host
+        memory (CPU devices: mapped for reading, released after the block)."""
+        if not self.h.is_cpu:
+            yield self.get_state()
+            return
+        cl, q = self.h.cl, self.h.queue
+        views = {}
+        try:
+            for name in self._state_buffers():
+                buf = getattr(self, name)
+                views[name], _ = cl.enqueue_map_buffer(q, buf, cl.map_flags.READ, 0, (buf.size,),
+                                                       np.uint8)
+            yield self._small_state(), views
+        finally:
+            for v in views.values():
+                v.base.release(q)
+            q.finish()
+
+    def _small_state(self) -> dict:
+        return {}
 
     def set_state(self, small, arrays):
         for name in self._state_buffers():
@@ -306,9 +331,8 @@ class LowRankStepper(OpenCLStepper):
         # a pending extrapolation reads S (the last update) at the next step
         return super()._state_buffers() + (["S"] if self._pending is not None else [])
 
-    def get_state(self):
-        _, arrays = super().get_state()
-        return {"pending": self._pending}, arrays
+    def _small_state(self) -> dict:
+        return {"pending": self._pending}
 
     def set_state(self, small, arrays):
         self._pending = small["pending"]

@@ -123,8 +123,7 @@ class _XSide:
         # gram, G: X X^T's (min, max) and (G, X^T 1) where known (prcl.Online.prepare)
         self.side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize, gram)
         # the low-rank panels of the dense modes (M x (d + 1), float32 and 2 x float64: ~500 MB
-        # at 100k x 256) are not used here
-        self.side.Xa = self.side.Lb = self.side.Le = None
+        # at 100k x 256) are not used here: Side makes them only where they are read
         self.X32 = np.ascontiguousarray(X, dtype=np.float32)
         if G is not None:
             self.G, self.xsum = G

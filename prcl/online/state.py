@@ -38,6 +38,9 @@ WINDOW_BUFFERS = ("ring_p", "ring_raw", "acc", "flags", "snew", "qw", "dbv")
 #: Attributes of the host engines (reference, candidate window) that belong to the map or the
 #: run's parameters, rebuilt by the constructor.
 HOST_STATIC = ("params", "plan", "D", "D0", "W_db", "side")
+#: The metadata every state file has.
+REQUIRED = ("params", "plan", "knobs", "candidates", "backend", "map", "descriptors", "online",
+            "engine")
 
 
 def _buffers(w) -> list:
@@ -137,12 +140,17 @@ def load_state(path, S_db=None, X_db=None, params=None, plan=None, device=None,
     from .online import Online, resolve
     what = f"the online state {path}"
     meta, arrays = persist.load(path, KIND, "the online state")
+    missing = [k for k in REQUIRED if k not in meta]
+    if missing:
+        raise InputError(f"{what} is incomplete: no {', '.join(missing)}")
     meta["_arrays"] = arrays
     try:
         p_saved = Params(**persist.decode(meta["params"], arrays))
         knobs = persist.decode(meta["knobs"], arrays)
         plan_saved = Plan(**persist.decode(meta["plan"], arrays), knobs=knobs)
-    except (TypeError, KeyError) as e:
+    except InputError:
+        raise
+    except (TypeError, KeyError, ValueError) as e:
         raise InputError(f"{what}: its parameters do not fit this prcl ({e})") from None
     K = meta["candidates"]
     if candidates != "saved" and (None if candidates is None else resolve_k(candidates)) != K:
@@ -164,6 +172,12 @@ def load_state(path, S_db=None, X_db=None, params=None, plan=None, device=None,
         for k, v in persist.decode(meta["online"], arrays).items():
             setattr(on, k, v)
         _restore_engine(on, meta, arrays, what)
+    except InputError:
+        on.close()
+        raise
+    except (TypeError, KeyError, ValueError, AttributeError) as e:
+        on.close()
+        raise InputError(f"{what} is damaged ({type(e).__name__}: {e})") from None
     except BaseException:
         on.close()
         raise
