@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 import zipfile
 import zlib
 from array import array
@@ -116,14 +117,17 @@ def fingerprint(a) -> dict:
 
 
 def file_facts(paths) -> dict:
-    """{path: [size, mtime_ns]} of the given files (those that exist)."""
+    """{path: {"bytes": size, "modified": UTC time to the nanosecond}} of the given files
+    (those that exist)."""
     out = {}
     for p in paths or ():
         try:
             st = os.stat(p)
         except OSError:
             continue
-        out[str(p)] = [st.st_size, st.st_mtime_ns]
+        sec, ns = divmod(st.st_mtime_ns, 10 ** 9)
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(sec)) + f".{ns:09d}"
+        out[str(p)] = {"bytes": st.st_size, "modified": when}
     return out
 
 

@@ -103,3 +103,18 @@ def test_compare_interrupted(cl_handle, tmp_path):
         pytest.fail("compare finished before the signal; make the run longer")
     assert child.returncode == 143 and "Traceback" not in err, err
     assert "Interrupted by SIGTERM" in err.splitlines()[-1] and not csv.exists()
+
+
+def test_resume_refuses_changed_input_files(cl_handle, tmp_path):
+    data, _ = _data(tmp_path)
+    out, ck = tmp_path / "out.npy", tmp_path / "run.ckpt"
+    args = ["optimize", data, "-o", out, "--max-iter", 5, "--checkpoint", ck, "-q"]
+    run_cli(*args, "--checkpoint-every", 0)
+    st = os.stat(data)
+    os.utime(data, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))     # the file "changed"
+    r = run_cli(*args, "--resume", ok=False)
+    assert r.exit_code == 1 and f"files.{data}.modified" in r.output and "(saved) vs" in r.output
+    r = run_cli(*args, "--resume", "--max-iter", 6, ok=False)
+    assert "params.max_iter 5 (saved) vs 6 (now)" in r.output
+    r = run_cli("optimize", data, "-o", out, "--resume", ok=False)
+    assert r.exit_code == 2 and "--resume continues from a checkpoint" in r.output
