@@ -15,7 +15,8 @@ CHECKPOINT_OPTIONS = [
     click.option("--checkpoint", "checkpoint", metavar="FILE", default=None,
                  type=click.Path(dir_okay=False),
                  help="Save the run's state to FILE every --checkpoint-every seconds and when "
-                      "interrupted (SIGINT / SIGTERM): continue it with --resume."),
+                      "interrupted (SIGINT / SIGTERM): continue it with --resume (dense, "
+                      "descriptor and candidate runs; not --index)."),
     click.option("--checkpoint-every", type=click.FloatRange(min=0.0), default=60.0,
                  show_default=True, metavar="SECONDS", help="Seconds between checkpoints."),
     click.option("--resume", is_flag=True,

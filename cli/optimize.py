@@ -171,13 +171,17 @@ def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
       prcl optimize S.npy --db S_db.npy --q S_q.npy -o S_opt.npy --checkpoint run.ckpt --resume
 
     --checkpoint FILE saves the run every --checkpoint-every seconds and at Ctrl-C / SIGTERM;
-    the same command with --resume continues it (bit-identical to an uninterrupted run).
+    the same command with --resume continues it (bit-identical to an uninterrupted run; a
+    candidate run's lists and one-time sums are in the checkpoint: the pass is not run again).
     """
     npz = str(output).lower().endswith(".npz")
     if isinstance(candidates, int) and not npz:
         raise click.UsageError("--candidates writes a scipy sparse matrix: OUT must be .npz")
     if index is not None and not isinstance(candidates, int):
         raise click.UsageError("--index picks the candidates of candidate ICM: give --candidates K")
+    if index is not None and ckpt:
+        raise click.UsageError("--checkpoint saves dense, descriptor-mode and candidate runs; "
+                               "--index's pass-free path takes none")
     handle = options.resolve_device(device)
     descriptors = problem.descriptors
     if index is not None and not descriptors:
@@ -204,9 +208,6 @@ def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
         except InputError as e:
             raise options.data_error(e, problem.files) from None
     if ckpt:
-        if extra["candidates"] is not None:
-            raise click.UsageError("--checkpoint saves dense and descriptor-mode runs; "
-                                   "candidate runs take none yet (give --candidates none)")
         extra.update(ckpt, checkpoint_files=checkpoint.input_files(spec))
     keywords = run.keywords()
     job = lambda progress: call(**problem.inputs, device=handle.device,  # noqa: E731

@@ -1,6 +1,7 @@
 """Checkpoints of batch runs (prcl/icm/checkpoint.py): a run stopped at an iteration and resumed
 from its checkpoint gives the uninterrupted result bit for bit (dense and descriptor mode, both
-methods, accelerate on and off, a backoff, the float64 reference); checkpoints of other runs
+methods, accelerate on and off, a backoff, the float64 reference; candidate runs too, without
+running their streaming pass again); checkpoints of other runs
 are refused naming what differs; bad files are one-line errors; a child process SIGKILLed at
 random instants twenty times always leaves a checkpoint the next run resumes from."""
 import os
@@ -105,8 +106,8 @@ def test_mismatched_checkpoint_is_refused(cl_handle, tmp_path):
         prcl.optimize_descriptors(X_db, X_q, checkpoint=path, resume=True)
     with pytest.raises(InputError, match="resume=True continues from a checkpoint"):
         prcl.optimize(S, S_db, S_q, resume=True)
-    with pytest.raises(InputError, match="not supported with candidates"):
-        prcl.optimize(S, S_db, S_q, candidates=5, checkpoint=path)
+    with pytest.raises(InputError, match=r"mode 'dense' \(saved\) vs 'candidates'"):
+        prcl.optimize(S, S_db, S_q, candidates=5, checkpoint=path, resume=True)
     # without resume the checkpoint is overwritten by the new run's; a missing file: a fresh run
     ref = prcl.optimize(S, S_db, S_q, max_iter=50)
     out = prcl.optimize(S, S_db, S_q, max_iter=50, checkpoint=tmp_path / "new.prcl", resume=True)
@@ -181,3 +182,43 @@ def test_sigkill_at_random_instants_always_resumes(cl_handle, tmp_path):
     out = prcl.optimize(S, S_db, S_q, tol=0.0, max_iter=iters, checkpoint=path, resume=True)
     assert done_before > 0
     assert np.array_equal(out.S, ref.S) and out.iterations == ref.iterations == iters
+
+
+CAND_CASES = [("dense", "mul", False), ("dense", "mul", True), ("dense", "min", False),
+              ("descriptors", "mul", False), ("descriptors", "mul", True),
+              ("descriptors", "min", False)]
+
+
+@pytest.mark.parametrize("kind,method,accelerate", CAND_CASES)
+def test_candidate_resume_is_bit_identical_without_the_pass(cl_handle, tmp_path, monkeypatch,
+                                                            kind, method, accelerate):
+    import prcl.icm.candidates.api as api
+    run = _runner(kind, _problem(5))
+    kw = dict(method=method, accelerate=accelerate, tol=1e-6, max_iter=60, candidates=5)
+    ref = run(**kw)
+    assert ref.iterations > 6
+    for cut in (1, ref.iterations // 2, ref.iterations - 1):
+        path = tmp_path / f"ck{cut}.prcl"
+        _stopped_at(run, cut, path, **kw)
+
+        def no_pass(*a, **k):
+            raise AssertionError("the streaming pass ran again")
+        with monkeypatch.context() as m:
+            m.setattr(api, "build_dense", no_pass)
+            m.setattr(api, "build_descriptors", no_pass)
+            out = run(checkpoint=path, resume=True, **kw)
+        assert np.array_equal(out.indptr, ref.indptr) and np.array_equal(out.rows, ref.rows)
+        assert np.array_equal(out.values, ref.values)
+        assert (out.iterations, out.w_seq, out.backoffs) == (ref.iterations, ref.w_seq, ref.backoffs)
+
+
+def test_candidate_checkpoint_mismatches(cl_handle, tmp_path):
+    S, S_db, S_q = _problem(5)[:3]
+    path = tmp_path / "ck.prcl"
+    _stopped_at(_runner("dense", _problem(5)), 2, path, candidates=5)
+    with pytest.raises(InputError, match=r"candidates\.K 5 \(saved\) vs 6"):
+        prcl.optimize(S, S_db, S_q, candidates=6, checkpoint=path, resume=True)
+    with pytest.raises(InputError, match=r"mode 'candidates' \(saved\) vs 'dense'"):
+        prcl.optimize(S, S_db, S_q, candidates=None, checkpoint=path, resume=True)
+    with pytest.raises(InputError, match="not supported for the float64 reference"):
+        prcl.optimize(S, S_db, S_q, candidates=5, backend="numpy", checkpoint=path)

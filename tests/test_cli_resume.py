@@ -118,3 +118,16 @@ def test_resume_refuses_changed_input_files(cl_handle, tmp_path):
     assert "params.max_iter 5 (saved) vs 6 (now)" in r.output
     r = run_cli("optimize", data, "-o", out, "--resume", ok=False)
     assert r.exit_code == 2 and "--resume continues from a checkpoint" in r.output
+
+
+def test_candidate_run_interrupted_then_resumed(cl_handle, tmp_path):
+    data, (S, S_db, S_q) = _data(tmp_path, seed=12)
+    out, ck = tmp_path / "out.npz", tmp_path / "run.ckpt"
+    args = [data, "-o", out, "--candidates", 5, "--tol", 0, "--max-iter", 4000, "--checkpoint", ck]
+    rc, _, err = _interrupt(_prcl("optimize", *args, "--checkpoint-every", 0), signal.SIGINT, ck)
+    assert rc == 130 and str(ck) in _one_line(err) and not out.exists()
+    run_cli("optimize", *args, "--resume", "-q")
+    ref = prcl.optimize(S, S_db, S_q, candidates=5, tol=0.0, max_iter=4000)
+    z = np.load(out)
+    assert np.array_equal(z["indptr"], ref.indptr) and np.array_equal(z["indices"], ref.rows)
+    assert np.array_equal(z["data"], ref.values)

@@ -6,7 +6,9 @@ the update needs it, a pending extrapolation: stepper.get_state / set_state), sa
 prcl.persist's atomic format with a fingerprint of the run: the mode, the inputs' shapes,
 dtypes and sampled values, the parameters, the backend and device. A resumed run continues
 from the saved iteration and gives the uninterrupted run's result bit for bit; a checkpoint of
-another run is refused with an error naming what differs."""
+another run is refused with an error naming what differs. A candidate run's checkpoints also
+hold its Problem (the candidate lists, S_hat at them and every one-time sum of the streaming
+pass: Checkpoint.payload), so that a resume never runs the pass again."""
 from __future__ import annotations
 
 import contextlib
@@ -35,6 +37,31 @@ class Checkpoint:
         self.last = clock()
         self.saves, self.seconds = 0, 0.0
         self.what = f"the checkpoint {self.path}"
+        #: objects saved with every checkpoint (a candidate run's Problem: the lists and the
+        #: streaming pass's sums), read back by :meth:`saved_payload`
+        self.payload = {}
+        self._file = None
+
+    def exists(self) -> bool:
+        """resume and a checkpoint file to resume from."""
+        return self.resume and os.path.exists(self.path)
+
+    def _read(self):
+        if self._file is None:
+            meta, arrays = persist.load(self.path, KIND, "the checkpoint")
+            diff = persist.differences(meta.get("fingerprint", {}), self.fingerprint)
+            if diff:
+                raise InputError(f"{self.what} is of another run: " + "; ".join(diff))
+            self._file = meta, arrays
+        return self._file
+
+    def saved_payload(self) -> dict:
+        """The payload the checkpoint file holds ({} without one)."""
+        meta, arrays = self._read()
+        try:
+            return persist.decode(meta.get("payload", {"__d__": {}}), arrays)
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(f"{self.what} is damaged ({type(e).__name__}: {e})") from None
 
     def check(self):
         """With resume and an existing file: refuse a checkpoint of another run (its metadata
@@ -49,12 +76,10 @@ class Checkpoint:
     def restore(self, stepper):
         """The saved loop state (dict of LOOP_STATE) after loading the stepper's, or None
         (start afresh: no resume, or no file yet)."""
-        if not (self.resume and os.path.exists(self.path)):
+        if not self.exists():
             return None
-        meta, arrays = persist.load(self.path, KIND, "the checkpoint")
-        diff = persist.differences(meta.get("fingerprint", {}), self.fingerprint)
-        if diff:
-            raise InputError(f"{self.what} is of another run: " + "; ".join(diff))
+        meta, arrays = self._read()
+        self._file = None                   # its memory goes with the stepper's upload
         try:
             small = persist.decode(meta["stepper"], arrays)
             loop = persist.decode(meta["loop"], arrays)
@@ -76,7 +101,8 @@ class Checkpoint:
         with view() if view is not None else contextlib.nullcontext(stepper.get_state()) as (
                 small, big):
             meta = {"fingerprint": self.fingerprint, "loop": persist.encode(loop, arrays, "loop"),
-                    "stepper": persist.encode(small, arrays, "small")}
+                    "stepper": persist.encode(small, arrays, "small"),
+                    "payload": persist.encode(self.payload, arrays, "payload")}
             arrays.update({f"stepper.{k}": v for k, v in big.items()})
             persist.save(self.path, KIND, meta, arrays)
         self.saves += 1
@@ -95,12 +121,10 @@ def fingerprint(mode: str, inputs: dict, params, backend: str, device: str = "",
     return out
 
 
-def refuse_candidates(checkpoint):
-    """Candidate runs take no checkpoint yet (their lists and the streaming pass's sums)."""
+def refuse(checkpoint, what: str):
+    """InputError where a run that takes no checkpoint was given one."""
     if checkpoint is not None:
-        raise InputError("checkpoint= is not supported with candidates= yet (also where "
-                         "candidates='auto' chose them by size): only dense and descriptor-mode "
-                         "runs save checkpoints; pass candidates=None for a dense run")
+        raise InputError(f"checkpoint= is not supported for {what}")
 
 
 def make(checkpoint, checkpoint_every, resume, *, mode, inputs, params, backend, device="",

@@ -56,15 +56,16 @@ def optimize(S, S_db=None, S_q=None, params: Params | None = None, *, backend="o
     at SIGINT / SIGTERM (prcl.interrupt.Interrupted then); ``resume=True`` continues from it
     where it exists, bit-identical to the uninterrupted run (prcl/icm/checkpoint.py);
     ``checkpoint_files``: the input files, whose sizes and mtimes join its fingerprint.
-    Dense runs only: a candidate run (given, or chosen by "auto") with a checkpoint is an
-    InputError.
+    Candidate runs save their lists and the streaming pass's sums with it (never run twice).
     """
     overrides, candidates, choice = configure(_shape(S), params, overrides, candidates, preset)
     params = resolve(params, overrides)
     if candidates is not None:
-        checkpoints.refuse_candidates(checkpoint)
         return finish(optimize_candidates(S, S_db, S_q, candidates, params, backend=backend,
-                                          device=device, progress=progress), choice, params)
+                                          device=device, progress=progress,
+                                          checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+                                          resume=resume, checkpoint_files=checkpoint_files),
+                      choice, params)
     check_backend(backend, progress)
     if path is not None and path not in PATHS:
         raise InputError(f"path must be one of {', '.join(PATHS)} or None, got {path!r}")

@@ -453,8 +453,11 @@ class Online:
         X_db: the descriptors or their MapPrep); params / plan / overrides, where given, must
         match the saved ones (an InputError names what differs)."""
         from .state import load_state
-        return load_state(path, S_db=S_db, X_db=X_db, params=params, plan=plan, device=device,
+        return load_state(cls, path, S_db=S_db, X_db=X_db, params=params, plan=plan, device=device,
                           overrides=overrides)[0]
+
+    #: (Params, Plan) of the keywords (module function resolve)
+    resolve = staticmethod(resolve)
 
     @staticmethod
     def prepare(X_db, path=None, candidates=False) -> MapPrep:

@@ -137,7 +137,7 @@ def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None,
     extra = None
     if state is not None and os.path.exists(state):
         from .state import load_state
-        on, extra = load_state(state, **dbmap, params=params, plan=plan, device=device,
+        on, extra = load_state(Online, state, **dbmap, params=params, plan=plan, device=device,
                                overrides=overrides, candidates=candidates)
         if str(extra.get("queries")) != query_fp:
             on.close()

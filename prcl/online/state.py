@@ -133,11 +133,11 @@ def _check_map(meta, S_db, X_db, what):
     return None
 
 
-def load_state(path, S_db=None, X_db=None, params=None, plan=None, device=None,
+def load_state(cls, path, S_db=None, X_db=None, params=None, plan=None, device=None,
                overrides=None, candidates="saved"):
     """(Online, extra arrays) continued from the state at ``path`` (module docstring);
-    ``candidates``, where given, must be the saved mode's K (or None)."""
-    from .online import Online, resolve
+    ``candidates``, where given, must be the saved mode's K (or None). ``cls``: prcl.Online
+    (passed in: this module sits below it)."""
     what = f"the online state {path}"
     meta, arrays = persist.load(path, KIND, "the online state")
     missing = [k for k in REQUIRED if k not in meta]
@@ -156,7 +156,7 @@ def load_state(path, S_db=None, X_db=None, params=None, plan=None, device=None,
     if candidates != "saved" and (None if candidates is None else resolve_k(candidates)) != K:
         raise InputError(f"{what} was saved with candidates {K}, not {candidates}")
     if params is not None or plan is not None or overrides:
-        p_now, plan_now = resolve(params, plan, K, dict(overrides or {}))
+        p_now, plan_now = cls.resolve(params, plan, K, dict(overrides or {}))
         diff = persist.differences(p_saved.as_dict(), p_now.as_dict()) + persist.differences(
             plan_saved.as_dict(), plan_now.as_dict())
         if diff:
@@ -164,7 +164,7 @@ def load_state(path, S_db=None, X_db=None, params=None, plan=None, device=None,
     m = _check_map(meta, S_db, X_db, what)
     win = meta.get("window") or {}
     kw = {"X_db": m} if meta["map"] and meta["map"]["kind"] == "X_db" else {}
-    on = Online(m if not kw else None, params=p_saved, plan=plan_saved, candidates=K,
+    on = cls(m if not kw else None, params=p_saved, plan=plan_saved, candidates=K,
                 backend=meta["backend"], device=device, vector_width=win.get("V"), **kw)
     try:
         if on.params != p_saved or on.plan.as_dict() != plan_saved.as_dict():

@@ -19,15 +19,24 @@ from ...reference.candidates import (CandidateReferenceStepper, candidate_mask, 
                                      resolve_candidates)
 from ...validate import (AsymmetryWarning, check_backend, check_inputs, descriptor_pair,
                          min_max_finite, warn_if_asymmetric)
+from ... import persist
+from .. import checkpoint as checkpoints
 from ..loop import run_icm
 from .dense_inputs import build_dense
 from .descriptor_inputs import build_descriptors
+from .problem import Problem, SideData
 from .stepper import CandidateStepper
+
+persist.register(Problem)           # a checkpoint stores them by their attributes
+persist.register(SideData)
 
 
 def optimize_candidates(S, S_db, S_q, candidates, params: Params, *, backend="opencl",
-                        device=None, progress=None) -> SparseResult:
-    """SPEC 9 on dense inputs (prcl.optimize(..., candidates=...) dispatches here)."""
+                        device=None, progress=None, checkpoint=None,
+                        checkpoint_every=checkpoints.EVERY, resume=False,
+                        checkpoint_files=None) -> SparseResult:
+    """SPEC 9 on dense inputs (prcl.optimize(..., candidates=...) dispatches here); the
+    checkpoint keywords as prcl.optimize takes them (OpenCL backend)."""
     check_backend(backend, progress)
     _check_params(params)
     S, S_db, S_q, M, N = check_inputs(S, S_db, S_q)
@@ -37,16 +46,23 @@ def optimize_candidates(S, S_db, S_q, candidates, params: Params, *, backend="op
         if A is not None:
             warn_if_asymmetric(A, name, stacklevel=4)
     if backend == "numpy":
+        checkpoints.refuse(checkpoint, "the float64 reference of candidate ICM")
         return _reference_run(S, S_db, S_q, kind, value, params, progress, t0)
     handle = get_handle(device)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", AsymmetryWarning)
-        prob = build_dense(handle, S, S_db, S_q, kind, value, params)
-    return _device_run(handle, prob, params, progress, t0)
+    ck = _checkpoint(checkpoint, checkpoint_every, resume, checkpoint_files, "candidates",
+                     {"S": S, "S_db": S_db, "S_q": S_q}, params, handle, kind, value)
+    prob = _saved_problem(ck)
+    if prob is None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", AsymmetryWarning)
+            prob = build_dense(handle, S, S_db, S_q, kind, value, params)
+    return _device_run(handle, prob, params, progress, t0, ck)
 
 
 def optimize_descriptors_candidates(X_db, X_q, candidates, params: Params, *, backend="opencl",
-                                    device=None, progress=None, mode="lowrank") -> SparseResult:
+                                    device=None, progress=None, mode="lowrank", checkpoint=None,
+                                    checkpoint_every=checkpoints.EVERY, resume=False,
+                                    checkpoint_files=None) -> SparseResult:
     """SPEC 9 from descriptors X_db (M x d), X_q (N x d), rows L2-normalised: S = X_db X_q^T,
     S_db = X_db X_db^T, S_q = X_q X_q^T, never formed (prcl.optimize_descriptors dispatches
     here). mode="dense" (and backend="numpy") forms them and runs the dense-input path."""
@@ -56,14 +72,41 @@ def optimize_descriptors_candidates(X_db, X_q, candidates, params: Params, *, ba
         raise InputError(f"mode must be one of lowrank, dense, got {mode!r}")
     A, B = descriptor_pair(X_db, X_q, min_rows=2)
     M, N = A.shape[0], B.shape[0]
+    ck = dict(checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
+              checkpoint_files=checkpoint_files)
     if mode == "dense" or backend == "numpy":
         return optimize_candidates(A @ B.T, A @ A.T, B @ B.T, candidates, params, backend=backend,
-                                   device=device, progress=progress)
+                                   device=device, progress=progress, **ck)
     kind, value = resolve_candidates(candidates, M, N)
     t0 = time.perf_counter()
     handle = get_handle(device)
-    prob = build_descriptors(handle, A, B, kind, value, params)
-    return _device_run(handle, prob, params, progress, t0)
+    ck = _checkpoint(checkpoint, checkpoint_every, resume, checkpoint_files,
+                     "candidates-descriptors", {"X_db": X_db, "X_q": X_q}, params, handle, kind,
+                     value)
+    prob = _saved_problem(ck)
+    if prob is None:
+        prob = build_descriptors(handle, A, B, kind, value, params)
+    return _device_run(handle, prob, params, progress, t0, ck)
+
+
+def _checkpoint(path, every, resume, files, mode, inputs, params, handle, kind, value):
+    """The run's Checkpoint (None without a path): the candidates (K, or the given lists'
+    fingerprint) join its fingerprint."""
+    cand = {"K": int(value)} if kind == "k" else {"lists": persist.fingerprint(value)}
+    return checkpoints.make(path, every, resume, mode=mode, inputs=inputs, params=params,
+                            backend="opencl", device=handle.description, files=files,
+                            candidates=cand)
+
+
+def _saved_problem(ck):
+    """The Problem of the checkpoint to resume from (the lists and the pass's sums: the pass is
+    not run again), or None."""
+    if ck is None or not ck.exists():
+        return None
+    prob = ck.saved_payload().get("problem")
+    if not isinstance(prob, Problem):
+        raise InputError(f"{ck.what} holds no candidate problem")
+    return prob
 
 
 def _check_params(params: Params):
@@ -115,10 +158,12 @@ def run_problem(handle, prob, params, progress=None, t0=None) -> SparseResult:
     return _device_run(handle, prob, params, progress, time.perf_counter() if t0 is None else t0)
 
 
-def _device_run(handle, prob, params, progress, t0) -> SparseResult:
+def _device_run(handle, prob, params, progress, t0, checkpoint=None) -> SparseResult:
     stepper = CandidateStepper(handle, prob, params)
+    if checkpoint is not None:
+        checkpoint.payload = {"problem": prob}
     try:
-        run = run_icm(stepper, params, progress)
+        run = run_icm(stepper, params, progress, checkpoint)
         arrays = stepper.result()
     finally:
         stepper.close()

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from ...errors import DeviceMemoryError
+from ...errors import DeviceMemoryError, InputError
 from ...memory import available_host_memory
 from ...params import Params
 from .defines import KERNEL_FILE, line_defines, line_positions
@@ -119,6 +119,7 @@ class CandidateStepper:
             if params.accelerate:
                 self.k_extrap = handle.launcher(KERNEL_FILE, "prcl_cand_extrapolate", base, "ifbb")
             self.side_calls = []
+            self.orders = []                # the lowrank sides' member orders (kept across steps)
             # the first side over a node writes its sums, later ones add: the database side
             # covers every node; the query side's parts cover disjoint rows
             for k, side in enumerate(sides):
@@ -181,6 +182,7 @@ class CandidateStepper:
         X = upload(side.X, np.float32)
         gself = upload(side.gself, np.float32)
         order = upload(np.arange(count), np.int32, writable=True)
+        self.orders.append(order)
         k = h.launcher(KERNEL_FILE, "prcl_cand_lowrank", defines, "ibbbbbbbbffffbbb",
                        want=LOWRANK_GROUP if h.is_cpu else 64)
         consts = (np.float32(side.lo), np.float32(1.0 / side.s), np.float32(side.c_loop),
@@ -222,6 +224,28 @@ class CandidateStepper:
         if self.nnz:
             self.k_extrap((self.nnz,), self.nnz, np.float32(omega), self.S, self.H)
         self.H, self.P = self.P, self.H
+
+    # -- checkpoints (prcl/icm/checkpoint.py) --------------------------------------------------
+    def _state_buffers(self) -> list:
+        """(name, buffer) of what a checkpoint holds: the iterate P, accelerate's H, and the
+        lowrank sides' member orders (each step starts from the last one)."""
+        out = [("P", self.P)] + ([("H", self.H)] if self.H is not None else [])
+        return out + [(f"order{k}", b) for k, b in enumerate(self.orders)]
+
+    def get_state(self):
+        out = {}
+        for name, buf in self._state_buffers():
+            out[name] = np.empty(buf.size, dtype=np.uint8)
+            self.h.cl.enqueue_copy(self.h.queue, out[name], buf)
+        return {}, out
+
+    def set_state(self, small, arrays):
+        for name, buf in self._state_buffers():
+            host = arrays.get(name)
+            if host is None or host.size != buf.size:
+                raise InputError(f"the checkpoint's buffer {name} is missing or of another size")
+            self.h.cl.enqueue_copy(self.h.queue, buf, host)
+        self.h.queue.finish()
 
     def read(self, which="P") -> np.ndarray:
         out = np.empty(max(1, self.nnz), dtype=np.float32)
