@@ -96,6 +96,30 @@ def online(M: int, d: int, folder: str, n_before: int, fast_gram: bool, candidat
             "load": t_load, "first": t_first, "size": os.path.getsize(path)}
 
 
+def candidates(n: int, d: int, K: int, folder: str, iters: int = 3):
+    """A descriptor-mode candidate run (n x n, d): the checkpoint's size (the Problem with the
+    lists and the pass's sums, and the iterate) and the seconds per save (a save before every
+    iteration against a run without)."""
+    rng = np.random.default_rng(2)
+    X_db = rng.standard_normal((n, d), dtype=np.float32)
+    X_q = X_db[rng.integers(0, n, n)] + 0.3 * rng.standard_normal((n, d), dtype=np.float32)
+    kw = dict(candidates=K, max_iter=iters, tol=0.0, preset="paper")
+    t0 = time.perf_counter()
+    plain = prcl.optimize_descriptors(X_db, X_q, **kw)
+    t_plain = time.perf_counter() - t0
+    path = os.path.join(folder, "cand.prcl")
+    made = []
+    make = ck.make
+    ck.make = lambda *a, **k: made.append(make(*a, **k)) or made[-1]     # noqa: E731
+    try:
+        run = prcl.optimize_descriptors(X_db, X_q, checkpoint=path, checkpoint_every=0, **kw)
+    finally:
+        ck.make = make
+    assert np.array_equal(run.values, plain.values)
+    return {"n": n, "d": d, "K": K, "nnz": plain.nnz, "size": os.path.getsize(path),
+            "per_save": made[0].seconds / made[0].saves, "t_plain": t_plain}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", type=int, default=5000, help="the dense run's M = N")
@@ -109,6 +133,8 @@ def main():
     ap.add_argument("--skip-batch", action="store_true")
     ap.add_argument("--no-runs", action="store_true", help="time the saves only")
     ap.add_argument("--skip-online", action="store_true")
+    ap.add_argument("--candidates-n", type=int, default=0,
+                    help="also a candidate run of this many database and query descriptors")
     ap.add_argument("--folder", default=None, help="where the files go (default: a temp dir)")
     a = ap.parse_args()
     print(f"CPU: {common.cpu_model()} ({common.cpu_isa()}), {os.cpu_count()} cores, "
@@ -124,6 +150,14 @@ def main():
                 print(f"| {r['n']} | {acc} | {r['per_save']:.3f} | {r['size'] / 1e6:.0f} | "
                       f"{r['per_iter']:.3f} | {100 * r['per_save'] / (60 + r['per_save']):.2f} % | "
                       f"{r['t_plain']:.2f} ({r['iters']} it.) | {r['t_ck']:.2f} |", flush=True)
+        if a.candidates_n:
+            r = candidates(a.candidates_n, a.online_d, 25, folder)
+            print("\n| M = N | d | K | candidates | checkpoint (MB) | bytes / candidate | "
+                  "s / save | run of 3 iterations (s) |")
+            print("|---|---|---|---|---|---|---|---|")
+            print(f"| {r['n']} | {r['d']} | {r['K']} | {r['nnz']} | {r['size'] / 1e6:.1f} | "
+                  f"{r['size'] / r['nnz']:.0f} | {r['per_save']:.3f} | {r['t_plain']:.2f} |",
+                  flush=True)
         if not a.skip_online:
             print("\n| M | d | mode | prepare (s) | save (s) | state (MB) | load (s) | "
                   "load to first answer (s) |")
