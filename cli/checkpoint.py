@@ -26,7 +26,7 @@ CHECKPOINT_OPTIONS = [
 ]
 
 
-def _checkpoint(checkpoint, checkpoint_every, resume) -> dict:
+def checkpoint_values(checkpoint, checkpoint_every, resume) -> dict:
     if resume and checkpoint is None:
         raise click.UsageError("--resume continues from a checkpoint: give --checkpoint FILE")
     if checkpoint is None:
@@ -46,7 +46,7 @@ STATE_OPTIONS = [
 ]
 
 
-def _state(state, save_every) -> dict:
+def state_values(state, save_every) -> dict:
     if save_every is not None and state is None:
         raise click.UsageError("--save-every needs --state FILE")
     return {} if state is None else {"state": state, "save_every": save_every}

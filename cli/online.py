@@ -114,7 +114,7 @@ def _plan(warmup, start_lines, calibrate, **values) -> dict:
                    "query, on the host). OUT's columns hold the non-candidates at the column's "
                    "lowest candidate value; --eval scores the candidates only (SPEC 9) beside "
                    "batch candidate ICM.")
-@options.option_group("resume", checkpoint.STATE_OPTIONS, checkpoint._state)
+@options.option_group("resume", checkpoint.STATE_OPTIONS, checkpoint.state_values)
 @options.device_opt
 @options.verbosity_opts
 @checkpoint.interruptible

@@ -148,7 +148,7 @@ def index_candidates(inputs, K, index, params, device):
                    "normalisation ranges it finds, add SeqConv's K best rows from the pool its "
                    "lists span (with seq), and run the pass-free path: no M x N pass (10^6 images). "
                    "An approximate index may miss neighbours and narrow the ranges.")
-@options.option_group("ckpt", checkpoint.CHECKPOINT_OPTIONS, checkpoint._checkpoint)
+@options.option_group("ckpt", checkpoint.CHECKPOINT_OPTIONS, checkpoint.checkpoint_values)
 @options.device_opt
 @options.verbosity_opts
 @checkpoint.interruptible

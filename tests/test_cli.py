@@ -401,7 +401,9 @@ def test_interrupted_write_leaves_no_partial_file(files, tmp_path, monkeypatch):
 
     monkeypatch.setattr(np, "save", interrupted_save)
     r = run("optimize", files["S"], "-o", out, ok=False)
-    assert r.exit_code == 1 and "Aborted" in r.stderr
+    # cli/checkpoint.py: Ctrl-C is one line and exit 130 (128 + SIGINT), no traceback
+    assert r.exit_code == 130 and "Interrupted by SIGINT: no output written" in r.stderr
+    assert "Traceback" not in r.stderr
     assert out.read_bytes() == b"previous result"
     assert not [p.name for p in files["dir"].iterdir() if p.name.startswith(".o.npy")]
 

@@ -11,7 +11,8 @@ ROOT = Path(__file__).resolve().parent.parent
 #: Lowest first. A module may import its own layer and the layers below it.
 LAYERS = [
     ("base", ["prcl.errors", "prcl.params", "prcl.validate", "prcl.seqlines", "prcl.device",
-              "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs", "prcl.ann", "prcl.calibrate"]),
+              "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs", "prcl.ann", "prcl.calibrate",
+              "prcl.persist", "prcl.interrupt"]),
     ("eval", ["prcl.eval"]),
     ("reference", ["prcl.reference"]),
     ("baselines", ["prcl.baselines"]),

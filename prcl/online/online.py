@@ -95,6 +95,7 @@ from ..reference.online_candidates import OnlineCandidateReference
 from ..validate import as_matrix, check_backend, normalization, warn_if_asymmetric
 from .candidates import CandidateWindow, resolve_k
 from .prepare import MapPrep
+from .state import load_state, save_state
 from .window import VECTOR_WIDTHS, Window
 
 #: The largest magnitude a raw value may have on the device.
@@ -443,7 +444,6 @@ class Online:
     def save_with(self, path, extra: dict | None = None):
         """save(path) with ``extra`` arrays beside the state (Online.load ignores them;
         prcl.online.state.load_state returns them)."""
-        from .state import save_state
         save_state(self, path, extra)
 
     @classmethod
@@ -452,7 +452,6 @@ class Online:
         """The stream saved at ``path``, continued: give the map it was saved with (S_db, or
         X_db: the descriptors or their MapPrep); params / plan / overrides, where given, must
         match the saved ones (an InputError names what differs)."""
-        from .state import load_state
         return load_state(cls, path, S_db=S_db, X_db=X_db, params=params, plan=plan, device=device,
                           overrides=overrides)[0]
 

@@ -11,6 +11,7 @@ from .. import persist
 from ..errors import InputError
 from ..icm.factors import gram_range
 from ..validate import l2_normalize_rows
+from .candidates import gram_matrix
 
 KIND = "map preparation"
 
@@ -39,7 +40,6 @@ class MapPrep:
     def gram_matrix(self):
         """(X^T X, X^T 1) in float64 (the candidate mode's G)."""
         if self._G is None:
-            from .candidates import gram_matrix
             self._G = gram_matrix(self.X)
         return self._G
 

@@ -19,6 +19,7 @@ from ..icm.loop import Result
 from ..params import Params, Plan
 from ..validate import as_matrix, check_inputs
 from .online import Online
+from .state import load_state
 
 
 @dataclass(repr=False)
@@ -136,7 +137,6 @@ def online_replay(S=None, S_db=None, S_q=None, *, X_db=None, X_q=None,
     query_fp = json.dumps(query_fp, sort_keys=True)
     extra = None
     if state is not None and os.path.exists(state):
-        from .state import load_state
         on, extra = load_state(Online, state, **dbmap, params=params, plan=plan, device=device,
                                overrides=overrides, candidates=candidates)
         if str(extra.get("queries")) != query_fp:
