@@ -18,7 +18,9 @@ CHECKPOINT_OPTIONS = [
                       "interrupted (SIGINT / SIGTERM): continue it with --resume (dense, "
                       "descriptor and candidate runs; not --index)."),
     click.option("--checkpoint-every", type=click.FloatRange(min=0.0), default=60.0,
-                 show_default=True, metavar="SECONDS", help="Seconds between checkpoints."),
+                 show_default=True, metavar="SECONDS",
+                 help="Seconds between checkpoints (at least 50 times a save's own seconds: "
+                      "saving costs at most 2 % of the run; 0: before every iteration)."),
     click.option("--resume", is_flag=True,
                  help="Continue from --checkpoint FILE where it exists (the same inputs and "
                       "parameters, else an error naming what differs): the result is "

@@ -222,3 +222,21 @@ def test_candidate_checkpoint_mismatches(cl_handle, tmp_path):
         prcl.optimize(S, S_db, S_q, candidates=None, checkpoint=path, resume=True)
     with pytest.raises(InputError, match="not supported for the float64 reference"):
         prcl.optimize(S, S_db, S_q, candidates=5, backend="numpy", checkpoint=path)
+
+
+def test_slow_saves_stretch_the_interval(tmp_path):
+    from prcl.icm.checkpoint import SAVE_SHARE, Checkpoint
+    now = [0.0]
+    c = Checkpoint(tmp_path / "c.prcl", every=10.0, clock=lambda: now[0])
+    now[0] = 9.9
+    assert not c.due()
+    now[0] = 10.0
+    assert c.due()
+    c.last, c.last_save = 10.0, 1.0            # a save took 1 s: the next one 50 s later
+    now[0] = 10.0 + SAVE_SHARE * 1.0 - 0.1
+    assert not c.due()
+    now[0] = 10.0 + SAVE_SHARE * 1.0
+    assert c.due()
+    c0 = Checkpoint(tmp_path / "c.prcl", every=0, clock=lambda: now[0])
+    c0.last_save = 5.0
+    assert c0.due()                            # 0: every iteration, however slow the save

@@ -23,11 +23,14 @@ from .loop import LOOP_STATE
 KIND = "checkpoint"
 #: Seconds between checkpoints by default.
 EVERY = 60.0
+#: The interval is at least this many times the last save's duration (a 3 GB save of 8 s:
+#: 400 s apart), so that checkpoints cost at most 2 % of a run.
+SAVE_SHARE = 50.0
 persist.register(Chebyshev)
 
 class Checkpoint:
-    """Where a run saves (``path``), how often (``every`` seconds; 0: between every two
-    iterations) and whether it continues from an existing file (``resume``); ``fingerprint``:
+    """Where a run saves (``path``), how often (``every`` seconds, stretched to SAVE_SHARE
+    times a save's duration where saves are slow; 0: between every two iterations) and whether it continues from an existing file (``resume``); ``fingerprint``:
     the run's identity (:func:`fingerprint`). ``saves`` / ``seconds`` count the writes."""
 
     def __init__(self, path, every=EVERY, resume=False, fingerprint=None, clock=time.monotonic):
@@ -35,7 +38,7 @@ class Checkpoint:
         self.fingerprint = fingerprint or {}
         self.clock = clock
         self.last = clock()
-        self.saves, self.seconds = 0, 0.0
+        self.saves, self.seconds, self.last_save = 0, 0.0, 0.0
         self.what = f"the checkpoint {self.path}"
         #: objects saved with every checkpoint (a candidate run's Problem: the lists and the
         #: streaming pass's sums), read back by :meth:`saved_payload`
@@ -91,7 +94,10 @@ class Checkpoint:
         return loop
 
     def due(self) -> bool:
-        return self.clock() - self.last >= self.every
+        """``every`` seconds since the last save, and (every > 0) at least SAVE_SHARE times the
+        last save's own seconds: saving never takes more than 1 / SAVE_SHARE of the run."""
+        gap = self.every if self.every == 0 else max(self.every, SAVE_SHARE * self.last_save)
+        return self.clock() - self.last >= gap
 
     def save(self, loop: dict, stepper):
         """Write the loop state and the stepper's (atomically)."""
@@ -106,7 +112,8 @@ class Checkpoint:
             arrays.update({f"stepper.{k}": v for k, v in big.items()})
             persist.save(self.path, KIND, meta, arrays)
         self.saves += 1
-        self.seconds += time.perf_counter() - t
+        self.last_save = time.perf_counter() - t
+        self.seconds += self.last_save
         self.last = self.clock()
 
 
