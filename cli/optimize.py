@@ -12,7 +12,7 @@ from prcl import io, pairs
 from prcl.errors import InputError
 from prcl.icm.indexed import add_seqconv_candidates
 
-from . import options
+from . import checkpoint, options
 from .run_options import parse_candidates, run_opts
 
 
@@ -148,10 +148,12 @@ def index_candidates(inputs, K, index, params, device):
                    "normalisation ranges it finds, add SeqConv's K best rows from the pool its "
                    "lists span (with seq), and run the pass-free path: no M x N pass (10^6 images). "
                    "An approximate index may miss neighbours and narrow the ranges.")
+@options.option_group("ckpt", checkpoint.CHECKPOINT_OPTIONS, checkpoint.checkpoint_values)
 @options.device_opt
 @options.verbosity_opts
+@checkpoint.interruptible
 @options.handle_errors
-def optimize(problem, output, run, retrieval, candidates, index, device):
+def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
     """Optimise the similarity matrix INPUT (rows = database, columns = queries) with ICM.
 
     INPUT is .npy, .npz (arrays S, S_db, S_q; one file can carry all three), .mat or
@@ -166,12 +168,20 @@ def optimize(problem, output, run, retrieval, candidates, index, device):
           -o S_opt.npz --pairs pairs.txt --top 20
       prcl optimize --db-desc D_db.npy --q-desc D_q.npy --candidates 25 -o S_cand.npz \\
           --pairs pairs.txt --top 10
+      prcl optimize S.npy --db S_db.npy --q S_q.npy -o S_opt.npy --checkpoint run.ckpt --resume
+
+    --checkpoint FILE saves the run every --checkpoint-every seconds and at Ctrl-C / SIGTERM;
+    the same command with --resume continues it (bit-identical to an uninterrupted run; a
+    candidate run's lists and one-time sums are in the checkpoint: the pass is not run again).
     """
     npz = str(output).lower().endswith(".npz")
     if isinstance(candidates, int) and not npz:
         raise click.UsageError("--candidates writes a scipy sparse matrix: OUT must be .npz")
     if index is not None and not isinstance(candidates, int):
         raise click.UsageError("--index picks the candidates of candidate ICM: give --candidates K")
+    if index is not None and ckpt:
+        raise click.UsageError("--checkpoint saves dense, descriptor-mode and candidate runs; "
+                               "--index's pass-free path takes none")
     handle = options.resolve_device(device)
     descriptors = problem.descriptors
     if index is not None and not descriptors:
@@ -197,6 +207,8 @@ def optimize(problem, output, run, retrieval, candidates, index, device):
                                                    handle.device)
         except InputError as e:
             raise options.data_error(e, problem.files) from None
+    if ckpt:
+        extra.update(ckpt, checkpoint_files=checkpoint.input_files(spec))
     keywords = run.keywords()
     job = lambda progress: call(**problem.inputs, device=handle.device,  # noqa: E731
                                 progress=progress, **keywords, **extra)

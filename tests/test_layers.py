@@ -12,7 +12,8 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = [
     ("base", ["prcl.errors", "prcl.params", "prcl.validate", "prcl.seqlines", "prcl.drivers",
               "prcl.limits", "prcl.device",
-              "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs", "prcl.ann", "prcl.calibrate"]),
+              "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs", "prcl.ann", "prcl.calibrate",
+              "prcl.persist", "prcl.interrupt"]),
     ("eval", ["prcl.eval"]),
     ("reference", ["prcl.reference"]),
     ("baselines", ["prcl.baselines"]),

@@ -3,6 +3,8 @@ S_hat, the iterate P, S and den of one run and launches the update kernel after 
 (prcl.icm.reduce, prcl.icm.lowrank) has written num / den."""
 from __future__ import annotations
 
+import contextlib
+
 import time
 
 import numpy as np
@@ -141,6 +143,52 @@ class OpenCLStepper:
         self.extrap((n,), n, omega, self.S, self.H)
         self.H, self.P = self.P, self.H
 
+    # -- checkpoints (prcl/icm/checkpoint.py) ------------------------------------------------
+    def _state_buffers(self) -> list:
+        """The buffers a checkpoint holds: the iterate P and (accelerate) H, the iterate before."""
+        return ["P"] + (["H"] if self.H is not None else [])
+
+    def get_state(self):
+        """(small values, arrays) that set_state takes to continue exactly: the whole bytes of
+        the state buffers (their slack included)."""
+        out = {}
+        for name in self._state_buffers():
+            buf = getattr(self, name)
+            out[name] = np.empty(buf.size, dtype=np.uint8)
+            self.h.cl.enqueue_copy(self.h.queue, out[name], buf)
+        return self._small_state(), out
+
+    @contextlib.contextmanager
+    def state_view(self):
+        """get_state's (small, arrays) without copies where the device's buffers are host
+        memory (CPU devices: mapped for reading, released after the block)."""
+        if not self.h.is_cpu:
+            yield self.get_state()
+            return
+        cl, q = self.h.cl, self.h.queue
+        views = {}
+        try:
+            for name in self._state_buffers():
+                buf = getattr(self, name)
+                views[name], _ = cl.enqueue_map_buffer(q, buf, cl.map_flags.READ, 0, (buf.size,),
+                                                       np.uint8)
+            yield self._small_state(), views
+        finally:
+            for v in views.values():
+                v.base.release(q)
+            q.finish()
+
+    def _small_state(self) -> dict:
+        return {}
+
+    def set_state(self, small, arrays):
+        for name in self._state_buffers():
+            buf, host = getattr(self, name), arrays.get(name)
+            if host is None or host.size != buf.size:
+                raise InputError(f"the checkpoint's buffer {name} is missing or of another size")
+            self.h.cl.enqueue_copy(self.h.queue, buf, host)
+        self.h.queue.finish()
+
     def load(self, P):
         """Set the iterate to a given M x N matrix (tests; warm starts)."""
         P = np.ascontiguousarray(P, dtype=np.float32)
@@ -278,6 +326,17 @@ class LowRankStepper(OpenCLStepper):
     def load(self, P):
         self._pending = None
         super().load(P)
+
+    def _state_buffers(self) -> list:
+        # a pending extrapolation reads S (the last update) at the next step
+        return super()._state_buffers() + (["S"] if self._pending is not None else [])
+
+    def _small_state(self) -> dict:
+        return {"pending": self._pending}
+
+    def set_state(self, small, arrays):
+        self._pending = small["pending"]
+        super().set_state(small, arrays)
 
     def read(self, which: str = "P") -> np.ndarray:
         self._materialize()             # S is scratch after an extrapolation
