@@ -61,11 +61,11 @@ def test_candidates_auto_none_and_k(bundle, tmp_path, monkeypatch, cl_handle):
     r = run_cli("optimize", p, "-o", out)
     assert "candidates K=25" in r.stderr
     z = np.load(out)
-    assert str(z["format"]) == "csc" and int(z["candidates"]) == 25
+    assert str(z["format"]) == "csc" and int(z["fact_candidates"]) == 25
     run_cli("optimize", p, "--candidates", "none", "-o", tmp_path / "d.npy")
     assert np.load(tmp_path / "d.npy").shape == (M, N)
     run_cli("optimize", p, "--candidates", "4", "-o", tmp_path / "k.npz")
-    assert int(np.load(tmp_path / "k.npz")["candidates"]) == 4
+    assert int(np.load(tmp_path / "k.npz")["fact_candidates"]) == 4
     cli_fails(2, r"Invalid value for '--candidates': 'lots' is not auto, none or a count",
               "optimize", p, "--candidates", "lots", "-o", tmp_path / "x.npz")
     cli_fails(2, r"Invalid value for '--calibrate'", "optimize", p, "--calibrate", "mean",
