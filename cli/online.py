@@ -13,6 +13,7 @@ from prcl.errors import InputError
 from prcl.online.online import CANDIDATE_DEFAULTS
 
 from . import checkpoint, online_graph, options
+from .problem import problem_opts, result_facts
 from .eval import evaluate as evaluate_matrix, table
 
 
@@ -93,7 +94,7 @@ def _plan(warmup, start_lines, calibrate, **values) -> dict:
 
 
 @click.command("online", short_help="Replay a recorded run query by query (online ICM).")
-@options.problem_opts(q_desc_help="Query descriptors (N x d), replayed one by one; needs --db-desc.")
+@problem_opts(q_desc_help="Query descriptors (N x d), replayed one by one; needs --db-desc.")
 @options.output_opt()
 @options.option_group("factors", online_graph.factor_options(options.FACTOR_OPTIONS) + RUN_OPTIONS,
                       _factors)
@@ -194,7 +195,7 @@ def online(problem, output, factors, plan, graph, evaluate, gt, candidates, resu
         live.close()
 
     stats = prcl.online.latency_stats(result.latency, warmup=result.params["warmup"])
-    facts = options.result_facts(result, problem.sources)
+    facts = result_facts(result, problem.sources)
     facts.update({f"latency_{k}": v for k, v in stats.items()})
     facts["queries"] = int(result.S.shape[1])
     if candidates is not None:

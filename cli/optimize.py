@@ -13,6 +13,7 @@ from prcl.errors import InputError
 from prcl.icm.indexed import add_seqconv_candidates
 
 from . import checkpoint, options
+from .problem import problem_opts, result_facts
 from .run_options import parse_candidates, run_opts
 
 
@@ -130,7 +131,7 @@ def index_candidates(inputs, K, index, params, device):
 
 
 @click.command(short_help="Optimise a similarity matrix with ICM.")
-@options.problem_opts()
+@problem_opts()
 @options.output_opt()
 @run_opts
 @retrieval_opts
@@ -225,7 +226,7 @@ def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
 
     if result.choice is not None:
         options.info(result.choice.line())
-    facts = options.result_facts(result, sources)
+    facts = result_facts(result, sources)
     sparse = hasattr(result, "indptr")
     if sparse:
         facts.update(candidates=int(result.K if result.K is not None else -1), nnz=int(result.nnz))
