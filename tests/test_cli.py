@@ -665,6 +665,7 @@ def test_write_error_is_one_line(files, tmp_path, monkeypatch):
     def disk_full(*a, **k):
         raise OSError(28, "No space left on device", str(tmp_path / "o.npy"))
     monkeypatch.setattr(io, "write_atomic", disk_full)
+    monkeypatch.setattr(io.write, "write_atomic", disk_full)      # save_matrix's own lookup
     fails(1, r"Error: .*o\.npy: No space left on device", "optimize", files["S"], "--max-iter", "2",
           "-o", tmp_path / "o.npy")
     assert not (tmp_path / "o.npy").exists()
