@@ -277,12 +277,12 @@ def test_direct_moment_equals_the_sums_and_the_tensor(n, m, d):
     T = X.astype(np.float64) @ Y.astype(np.float64).T - lo          # n x m
     want = (T * T).T @ np.hstack([X.astype(np.float64), np.ones((n, 1))])
     out, last = np.zeros((m, d + 3), dtype=np.float32), np.empty(m)
-    old = indexed.DIRECT_ROW_CHUNK
+    old = moments.DIRECT_ROW_CHUNK
     try:
-        indexed.DIRECT_ROW_CHUNK = 8                                  # several row chunks
-        indexed.direct_moment(X, Y, lo, out, last)
+        moments.DIRECT_ROW_CHUNK = 8                                  # several row chunks
+        moments.direct_moment(X, Y, lo, out, last)
     finally:
-        indexed.DIRECT_ROW_CHUNK = old
+        moments.DIRECT_ROW_CHUNK = old
     np.testing.assert_allclose(out[:, :d], want[:, :d], rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(last, want[:, d], rtol=1e-5)
     assert not out[:, d:].any()
@@ -306,9 +306,9 @@ def test_mul_both_moment_routes_equal_the_pass_path(cl_handle, monkeypatch, dire
 
 
 def test_use_direct_picks_the_cheaper_and_fitting_route():
-    assert indexed.use_direct(500, 400, 256)                 # M N d << d^3 (M + N)
-    assert not indexed.use_direct(10 ** 6, 10 ** 6, 256)     # 10^6: the tensor
-    assert indexed.use_direct(10 ** 6, 10 ** 6, 2048)        # the tensor would be 34 GB
+    assert moments.use_direct(500, 400, 256)                 # M N d << d^3 (M + N)
+    assert not moments.use_direct(10 ** 6, 10 ** 6, 256)     # 10^6: the tensor
+    assert moments.use_direct(10 ** 6, 10 ** 6, 2048)        # the tensor would be 34 GB
     with pytest.raises(InputError, match="moment must be one of"):
         indexed.build_indexed(None, np.zeros((3, 2), np.float32), np.zeros((3, 2), np.float32),
                               np.zeros((3, 1), np.int64), (None, None, None), Params(), moment="x")

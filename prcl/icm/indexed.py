@@ -46,73 +46,13 @@ from ..errors import InputError
 from ..params import Params
 from ..reference.candidates import CandidateReferenceStepper, lists_mask
 from ..validate import check_backend, descriptor_pair
-from .candidates import (KERNEL_FILE as CAND_KERNELS, PAIR_BYTES, Problem, SideData, _check_params,
-                         _device_run, _lists_rows, _side_used, _sparse_result, _split_side,
-                         gram_range, line_defines, line_positions)
+from .candidates import (PAIR_BYTES, Problem, SideData, _check_params, _device_run, _lists_rows,
+                         _side_used, _sparse_result, _split_side, gram_range, line_positions)
 from .loop import run_icm
-from .moments import contract, third_moment, third_moment_flops
-
-KERNEL_FILE = "indexed.cl"
-#: Nodes per launch of prcl_idx_lines / per host chunk of the node arrays.
-NODE_CHUNK = 1 << 21
-
-
-#: The third-moment route's float64 tensor may take at most this many bytes; above it (large d:
-#: e(e+1)/2 x e doubles, 34 GB at d = 2048) or where the direct sums cost fewer flops, `mul`'s
-#: exclusion sums are formed directly (direct_moment).
-T3_BYTES = 1 << 30
-#: Floats per block of direct_moment's GEMM blocks.
-DIRECT_BLOCK_FLOATS = 1 << 24
-#: Rows of X per float32 GEMM of direct_moment (each added in float64).
-DIRECT_ROW_CHUNK = 1 << 14
-
-
-def direct_moment_flops(n_side: int, n_other: int, d: int) -> int:
-    """GEMM flops of direct_moment (T blocks and the squared blocks against [X, 1])."""
-    return 2 * n_side * n_other * d + 2 * n_side * n_other * (d + 1)
-
-
-def use_direct(n_side: int, n_other: int, d: int) -> bool:
-    """The direct sums where the tensor would not fit T3_BYTES or costs more flops."""
-    e = d + 1
-    return (8 * e * (e * (e + 1) // 2) > T3_BYTES
-            or direct_moment_flops(n_side, n_other, d) < third_moment_flops(n_side, n_other, d))
-
-
-def direct_moment(X: np.ndarray, Y: np.ndarray, lo: float, out: np.ndarray, last: np.ndarray):
-    """What contract(third_moment(X, 1.0), Y, -lo, out=out, last=last) gives, summed directly
-    in O(n_side n_other d): out[j, :d] = sum_k x_k (x_k . y_j - lo)^2 and last[j] = sum_k
-    (x_k . y_j - lo)^2, float32 GEMM blocks over Y's rows and X's row chunks, added in float64."""
-    n, d = X.shape
-    m = Y.shape[0]
-    X1 = np.hstack([X, np.ones((n, 1), dtype=np.float32)])
-    step = max(1, min(m, DIRECT_BLOCK_FLOATS // max(1, min(n, DIRECT_ROW_CHUNK))))
-    for j0 in range(0, m, step):
-        j1 = min(m, j0 + step)
-        acc = np.zeros((j1 - j0, d + 1))
-        for r0 in range(0, n, DIRECT_ROW_CHUNK):
-            r1 = min(n, r0 + DIRECT_ROW_CHUNK)
-            T = X[r0:r1] @ Y[j0:j1].T
-            T -= np.float32(lo)
-            np.square(T, out=T)
-            acc += T.T @ X1[r0:r1]
-        out[j0:j1, :d] = acc[:, :d]
-        last[j0:j1] = acc[:, d]
-    return out
-
+from .moments import contract, direct_moment, third_moment, use_direct
+from .nodes import _DeviceRows, _lines, _padded
 
 # ------------------------------------------------------------------------------ the problem
-
-
-def _padded(X: np.ndarray) -> np.ndarray:
-    """X itself where its rows are whole float8 vectors (contiguous float32), else a padded copy."""
-    d = X.shape[1]
-    if d % 8 == 0 and X.dtype == np.float32 and X.flags.c_contiguous:
-        return X
-    dv = -(-d // 8)
-    out = np.zeros((X.shape[0], 8 * dv), dtype=np.float32)
-    out[:, :d] = X
-    return out
 
 
 def _sqnorms(X) -> np.ndarray:
@@ -160,99 +100,6 @@ def _similarity_range(A, B):
 def _tick(timings, name, t):
     timings[name] = timings.get(name, 0.0) + time.perf_counter() - t
     return time.perf_counter()
-
-
-class _DeviceRows:
-    """The nodes' rows / columns and both sides' padded descriptors on the device, for the
-    per-node kernels (prcl_idx_lines, prcl_cand_dots)."""
-
-    def __init__(self, handle, rows, cols, Ap, Bp):
-        cl = handle.cl
-        self.h = handle
-        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-        self.n = int(rows.size)
-        self.dv = Ap.shape[1] // 8
-        self.bufs = []
-
-        def up(a, dtype):
-            a = np.ascontiguousarray(a, dtype=dtype)
-            buf = cl.Buffer(handle.context, ro, hostbuf=a if a.size else np.zeros(1, dtype))
-            self.bufs.append(buf)
-            return buf
-
-        try:
-            self.rows, self.cols = up(rows, np.int32), up(cols, np.int32)
-            self.A, self.B = up(Ap, np.float32), up(Bp, np.float32)
-        except BaseException:
-            self.release()
-            raise
-
-    def dots(self, by_col: bool, V: np.ndarray) -> np.ndarray:
-        """x_own . V[seg] per node (by_col: own = the node's database row, seg its column;
-        else the reverse), V float32 padded like the descriptors; float64 out."""
-        h, cl = self.h, self.h.cl
-        if self.n == 0:
-            return np.zeros(0)
-        X, xi, yi = (self.A, self.rows, self.cols) if by_col else (self.B, self.cols, self.rows)
-        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-        bv = cl.Buffer(h.context, ro, hostbuf=np.ascontiguousarray(V, dtype=np.float32))
-        out = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.n)
-        try:
-            k = h.launcher(CAND_KERNELS, "prcl_cand_dots", {"PRCL_SETUP_DV": self.dv}, "ibbbbb")
-            k((self.n,), self.n, xi, yi, X, bv, out)
-            host = np.empty(self.n, dtype=np.float32)
-            cl.enqueue_copy(h.queue, host, out)
-        finally:
-            bv.release()
-            out.release()
-        return host.astype(np.float64)
-
-    def release(self):
-        for b in self.bufs:
-            b.release()
-        self.bufs = []
-
-
-def _lines(handle, dev: _DeviceRows, M, N, params: Params, lo, sc, prob: Problem):
-    """S_hat at the nodes (prob.shat, float64) and the line sums of S_hat (prob.lsum, nnz x
-    slopes float32): prcl_idx_lines in chunks of nodes."""
-    cl = handle.cl
-    nnz = prob.nnz
-    seq = bool(params.seq)
-    defines = {"PRCL_IDX_DV": dev.dv, "PRCL_IDX_SEQ": int(seq)}
-    if seq:
-        pr, pc, pos, _ = line_positions(params.L, params.causal)
-        defines.update({k: v for k, v in line_defines(params.L, params.causal).items()
-                        if k in ("PRCL_CAND_U", "PRCL_CAND_S", "PRCL_CAND_L", "PRCL_CAND_PR",
-                                 "PRCL_CAND_PC", "PRCL_CAND_POS")})
-        defines["PRCL_IDX_U0"] = int(np.flatnonzero((pr == 0) & (pc == 0))[0])
-        S_ = pos.shape[0]
-    else:
-        defines["PRCL_IDX_U0"] = 0
-        S_ = 1
-    prob.shat = np.empty(nnz)
-    prob.lsum = np.empty((nnz, S_), dtype=np.float32) if seq else None
-    if nnz == 0:
-        return
-    k = handle.launcher(KERNEL_FILE, "prcl_idx_lines", defines, "iiiibbbbbbb")
-    step = min(nnz, NODE_CHUNK)
-    outs = [cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4 * step * s) for s in (1, S_, S_)]
-    tv = np.empty(step, dtype=np.float32)
-    ls = np.empty((step, S_), dtype=np.float32)
-    lc = np.empty((step, S_), dtype=np.float32)
-    try:
-        for n0 in range(0, nnz, step):
-            c = min(nnz, n0 + step) - n0
-            k((c,), c, n0, M, N, dev.rows, dev.cols, dev.A, dev.B, *outs)
-            cl.enqueue_copy(handle.queue, tv[:c], outs[0])
-            prob.shat[n0:n0 + c] = (tv[:c].astype(np.float64) - lo) * sc
-            if seq:
-                cl.enqueue_copy(handle.queue, ls[:c], outs[1])
-                cl.enqueue_copy(handle.queue, lc[:c], outs[2])
-                prob.lsum[n0:n0 + c] = (ls[:c].astype(np.float64) - lo * lc[:c]) * sc
-    finally:
-        for b in outs:
-            b.release()
 
 
 def _side_range(given, X, handle, normalize, name, timings):

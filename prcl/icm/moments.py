@@ -7,6 +7,9 @@ For x' = [x, 1] and y' = [y, -lo], x'_k . y'_j = T_kj - lo, so V2_j = sum_k x'_k
 form (e = d + 1): T3 = KR(X')^T X' with the Khatri-Rao rows KR(x')_{pq} = x'_p x'_q, p <= q
 (float32 GEMMs over row chunks, added in float64), and V2 = KR(Y') T3w (T3w: the rows p < q
 doubled; float32 GEMMs in row chunks): 2 e^3 (M + N) flops per side.
+
+Where the tensor would exceed T3_BYTES or cost more flops (:func:`use_direct`), the same sums
+are formed directly in GEMM blocks (:func:`direct_moment`, O(M N d)).
 """
 from __future__ import annotations
 
@@ -123,3 +126,50 @@ def third_moment_flops(n_side: int, n_other: int, d: int) -> int:
     n_other rows)."""
     e = d + 1
     return 2 * e * (e * (e + 1) // 2) * (n_side + n_other)
+
+
+# ------------------------------------------------------------------------------ the direct route
+
+
+#: The third-moment route's float64 tensor may take at most this many bytes; above it (large d:
+#: e(e+1)/2 x e doubles, 34 GB at d = 2048) or where the direct sums cost fewer flops, `mul`'s
+#: exclusion sums are formed directly (direct_moment).
+T3_BYTES = 1 << 30
+#: Floats per block of direct_moment's GEMM blocks.
+DIRECT_BLOCK_FLOATS = 1 << 24
+#: Rows of X per float32 GEMM of direct_moment (each added in float64).
+DIRECT_ROW_CHUNK = 1 << 14
+
+
+def direct_moment_flops(n_side: int, n_other: int, d: int) -> int:
+    """GEMM flops of direct_moment (T blocks and the squared blocks against [X, 1])."""
+    return 2 * n_side * n_other * d + 2 * n_side * n_other * (d + 1)
+
+
+def use_direct(n_side: int, n_other: int, d: int) -> bool:
+    """The direct sums where the tensor would not fit T3_BYTES or costs more flops."""
+    e = d + 1
+    return (8 * e * (e * (e + 1) // 2) > T3_BYTES
+            or direct_moment_flops(n_side, n_other, d) < third_moment_flops(n_side, n_other, d))
+
+
+def direct_moment(X: np.ndarray, Y: np.ndarray, lo: float, out: np.ndarray, last: np.ndarray):
+    """What contract(third_moment(X, 1.0), Y, -lo, out=out, last=last) gives, summed directly
+    in O(n_side n_other d): out[j, :d] = sum_k x_k (x_k . y_j - lo)^2 and last[j] = sum_k
+    (x_k . y_j - lo)^2, float32 GEMM blocks over Y's rows and X's row chunks, added in float64."""
+    n, d = X.shape
+    m = Y.shape[0]
+    X1 = np.hstack([X, np.ones((n, 1), dtype=np.float32)])
+    step = max(1, min(m, DIRECT_BLOCK_FLOATS // max(1, min(n, DIRECT_ROW_CHUNK))))
+    for j0 in range(0, m, step):
+        j1 = min(m, j0 + step)
+        acc = np.zeros((j1 - j0, d + 1))
+        for r0 in range(0, n, DIRECT_ROW_CHUNK):
+            r1 = min(n, r0 + DIRECT_ROW_CHUNK)
+            T = X[r0:r1] @ Y[j0:j1].T
+            T -= np.float32(lo)
+            np.square(T, out=T)
+            acc += T.T @ X1[r0:r1]
+        out[j0:j1, :d] = acc[:, :d]
+        last[j0:j1] = acc[:, d]
+    return out
