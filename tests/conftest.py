@@ -78,6 +78,22 @@ def random_problem(M, N, seed=0, db=True, q=True):
     return S, S_db, S_q
 
 
+def descriptor_route(M, N, seed):
+    """A small route (prcl compare's tests): descriptors along a random walk, the queries noisy
+    copies of their matching places; S (M x N) with a noisy true-match diagonal, S_db, S_q as
+    dot products of the descriptors, GThard the matches, GTsoft one place either side."""
+    rng = np.random.default_rng(seed)
+    walk = np.cumsum(rng.standard_normal((M, 8)), axis=0)
+    X_db = walk + 0.5 * rng.standard_normal((M, 8))
+    match = np.minimum(np.arange(N) * M // N, M - 1)
+    X_q = walk[match] + 1.5 * rng.standard_normal((N, 8))
+    GT = np.zeros((M, N), dtype=bool)
+    GT[match, np.arange(N)] = True
+    soft = GT | np.roll(GT, 1, axis=0) | np.roll(GT, -1, axis=0)
+    return dict(S=X_db @ X_q.T, S_db=X_db @ X_db.T, S_q=X_q @ X_q.T, GThard=GT, GTsoft=soft,
+                D_db=X_db, D_q=X_q)
+
+
 def load_dataset(name="gardenspoint_day_right__night_right"):
     z = np.load(DATA / f"{name}.npz")
     return {k: z[k] for k in z.files}

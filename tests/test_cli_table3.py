@@ -13,18 +13,13 @@ from prcl import baselines
 from prcl.cli.compare import ALIASES, METHODS
 from prcl.eval import metrics
 
-from conftest import run_cli
+from conftest import descriptor_route, run_cli
 
 
 def route(M, N, seed):
-    rng = np.random.default_rng(seed)
-    walk = np.cumsum(rng.standard_normal((M, 8)), axis=0)
-    X_db = walk + 0.5 * rng.standard_normal((M, 8))
-    match = np.minimum(np.arange(N) * M // N, M - 1)
-    X_q = walk[match] + 1.5 * rng.standard_normal((N, 8))
-    GT = np.zeros((M, N), dtype=bool)
-    GT[match, np.arange(N)] = True
-    return dict(S=X_db @ X_q.T, GThard=GT, D_db=X_db, D_q=X_q)
+    """conftest's route with what these files hold: S, GThard and the descriptors."""
+    d = descriptor_route(M, N, seed)
+    return {k: d[k] for k in ("S", "GThard", "D_db", "D_q")}
 
 
 @pytest.fixture

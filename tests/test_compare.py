@@ -17,7 +17,7 @@ from prcl.cli.options import Context
 
 from test_cli import FakeTTY, need_matplotlib, png_size
 
-from conftest import cli_fails, run_cli
+from conftest import cli_fails, descriptor_route as route, run_cli
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -26,20 +26,6 @@ def _device(cl_handle):
 
 
 run, fails = run_cli, cli_fails
-
-
-def route(M, N, seed):
-    """S (M x N) with a noisy true-match diagonal, S_db, S_q as dot products of descriptors."""
-    rng = np.random.default_rng(seed)
-    walk = np.cumsum(rng.standard_normal((M, 8)), axis=0)
-    X_db = walk + 0.5 * rng.standard_normal((M, 8))
-    match = np.minimum(np.arange(N) * M // N, M - 1)
-    X_q = walk[match] + 1.5 * rng.standard_normal((N, 8))
-    GT = np.zeros((M, N), dtype=bool)
-    GT[match, np.arange(N)] = True
-    soft = GT | np.roll(GT, 1, axis=0) | np.roll(GT, -1, axis=0)
-    return dict(S=X_db @ X_q.T, S_db=X_db @ X_db.T, S_q=X_q @ X_q.T, GThard=GT, GTsoft=soft,
-                D_db=X_db, D_q=X_q)
 
 
 @pytest.fixture
