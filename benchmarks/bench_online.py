@@ -336,13 +336,8 @@ def memory(M=2133, N=3000, methods=("mul", "min")):
 
 def synthetic_descriptors(M, N, d=256, seed=0):
     """Route-like unit descriptors (benchmarks/gen.py's model) without any M x M matrix."""
-    from gen import routes, _latent, _unit, DIM
-    rng = np.random.default_rng(seed)
-    db, q, n_places = routes(M, N, rng)
-    places = _latent(n_places, rng)
-    drift = rng.standard_normal(DIM)
-    Xdb = _unit(places[db] + 0.6 * rng.standard_normal((M, DIM))).astype(np.float32)
-    Xq = _unit(places[q] + 0.8 * drift[None, :] + 0.9 * rng.standard_normal((N, DIM))).astype(np.float32)
+    from gen import make_descriptors
+    Xdb, Xq, _, _ = make_descriptors(M, N, seed)
     return Xdb[:, :d], Xq[:, :d]
 
 

@@ -29,7 +29,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 from common import cpu_seconds, load, machine_line, rss_mb  # noqa: E402
-from gen import DIM, _latent, _unit, make_inputs, routes  # noqa: E402
+from gen import make_descriptors, make_inputs  # noqa: E402
 
 import prcl                                    # noqa: E402
 from prcl import io, metrics                   # noqa: E402
@@ -47,12 +47,7 @@ def table(header, rows):
 
 def oxford_inputs(M, N, seed=0):
     """make_inputs(M, N) and the unit descriptors its S is made of (same draws)."""
-    rng = np.random.default_rng(seed)
-    db, q, n_places = routes(M, N, rng)
-    places = _latent(n_places, rng)
-    drift = rng.standard_normal(DIM)
-    Xdb = _unit(places[db] + 0.6 * rng.standard_normal((M, DIM))).astype(np.float32)
-    Xq = _unit(places[q] + 0.8 * drift[None, :] + 0.9 * rng.standard_normal((N, DIM))).astype(np.float32)
+    Xdb, Xq, _, _ = make_descriptors(M, N, seed)
     S, S_db, S_q, gt = make_inputs(M, N, seed=seed)
     assert np.array_equal(S, Xdb @ Xq.T)
     return S, S_db, S_q, gt, Xdb, Xq

@@ -48,13 +48,7 @@ mcn_mod = sys.modules["prcl.baselines.mcn"]
 
 def route_descriptors(M, N, seed=0):
     """gen.make_inputs' descriptors (float32) and ground truth, by its own steps in its order."""
-    rng = np.random.default_rng(seed)
-    db, q, n_places = gen.routes(M, N, rng)
-    places = gen._latent(n_places, rng)
-    drift = rng.standard_normal(gen.DIM)
-    Xdb = gen._unit(places[db] + 0.6 * rng.standard_normal((M, gen.DIM)))
-    Xq = gen._unit(places[q] + 0.8 * drift[None, :] + 0.9 * rng.standard_normal((N, gen.DIM)))
-    return Xdb.astype(np.float32), Xq.astype(np.float32), db, q
+    return gen.make_descriptors(M, N, seed)
 
 
 def size(text):

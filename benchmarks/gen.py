@@ -54,15 +54,21 @@ def routes(M, N, rng):
     return db, q, n_places
 
 
-def make_inputs(M, N, seed=0, dtype=np.float32):
-    """(S, S_db, S_q) as float32: S is M x N (rows = database), S_db M x M, S_q N x N."""
+def make_descriptors(M, N, seed=0):
+    """(X_db, X_q, db, q): the unit descriptors (float32, M x DIM and N x DIM) make_inputs'
+    matrices are the dot products of, and each image's place."""
     rng = np.random.default_rng(seed)
     db, q, n_places = routes(M, N, rng)
     places = _latent(n_places, rng)
     drift = rng.standard_normal(DIM)                         # appearance change of the query run
     Xdb = _unit(places[db] + 0.6 * rng.standard_normal((M, DIM)))
     Xq = _unit(places[q] + 0.8 * drift[None, :] + 0.9 * rng.standard_normal((N, DIM)))
-    Xdb32, Xq32 = Xdb.astype(np.float32), Xq.astype(np.float32)
+    return Xdb.astype(np.float32), Xq.astype(np.float32), db, q
+
+
+def make_inputs(M, N, seed=0, dtype=np.float32):
+    """(S, S_db, S_q) as float32: S is M x N (rows = database), S_db M x M, S_q N x N."""
+    Xdb32, Xq32, db, q = make_descriptors(M, N, seed)
     S = (Xdb32 @ Xq32.T).astype(dtype, copy=False)
     S_db = (Xdb32 @ Xdb32.T).astype(dtype, copy=False)
     S_q = (Xq32 @ Xq32.T).astype(dtype, copy=False)
