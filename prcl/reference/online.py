@@ -306,8 +306,11 @@ class OnlineReference:
         sh = self._shift(self.t - n + 1 + j)
         return (self.dcol, self.drow) if sh == 0 else shifted_line_offsets(self.dcol, sh)
 
-    def _sweep(self, Pw, Q, act, w, S_hat):
-        """One synchronous update of the active columns act (window indices) from Pw (n x M)."""
+    def _sweep(self, Pw, Q, act, w, S_hat, masks=None):
+        """One synchronous update of the active columns act (window indices) from Pw (n x M).
+        With ``masks`` (window column -> boolean M, the candidates: SPEC 9 online) only the
+        candidates are updated (the others keep S_hat) and only candidates enter `min`'s
+        comparison sums."""
         p = self.params
         n, M = Pw.shape
         out = np.empty((len(act), M))
@@ -328,6 +331,8 @@ class OnlineReference:
                     a += e * (self.W_db @ pj ** 2)
                 else:
                     greater = pj[:, None] < pj[None, :]          # p_ij < p_kj
+                    if masks is not None:
+                        greater &= masks[j][None, :]             # candidates k only
                     a += e * (self.W_db * greater).sum(axis=1)
             if Q is not None and n > 1:             # query side: the other window columns
                 for l in range(n):
@@ -338,7 +343,8 @@ class OnlineReference:
                     if p.method == "mul":
                         a += c_eq * (1.0 - Q[j, l]) * Pw[l] ** 2
                     else:
-                        a += c_eq * (1.0 - Q[j, l]) * (pj < Pw[l])
+                        lt = pj < Pw[l]
+                        a += c_eq * (1.0 - Q[j, l]) * (lt if masks is None else lt & masks[l])
                 if self.q_far and self.n_out:       # the queries that left the window
                     a += c_lq * qbar * self.n_out
                     b += -2.0 * c_lq * qbar * self.acc1
@@ -347,7 +353,7 @@ class OnlineReference:
             if w > 0:                               # SPEC 3 lines through (i, j), truncated
                 a += w
                 b += -2.0 * w * self._line_best(Pw, j)
-            out[k] = -b / (2.0 * a)
+            out[k] = -b / (2.0 * a) if masks is None else np.where(masks[j], -b / (2.0 * a), S_hat[j])
         return out
 
     def _line_best(self, Pw, j: int) -> np.ndarray:

@@ -145,45 +145,4 @@ class OnlineCandidateReference(OnlineReference):
     def _sweep(self, Pw, Q, act, w, S_hat):
         """The dense online update of the active columns with SPEC 9's `min` exception; the
         non-candidates keep S_hat."""
-        p = self.params
-        n, M = Pw.shape
-        out = np.empty((len(act), M))
-        if Q is not None and n > 1:
-            nq = max(self.t + 1, self.q_count, 2) if self.q_far else max(self.q_count, 2)
-            c_lq, c_eq = p.w_loop_q / (nq - 1), p.w_excl_q / (nq - 1)
-            qbar = float(self.q_norm(self.q_sum / self.q_n)) if self.q_n else 0.0
-        for k, j in enumerate(act):
-            pj = Pw[j]
-            mj = self.masks[j]
-            a = np.ones(M)
-            b = -2.0 * S_hat[j]
-            if self.D is not None:
-                c = p.w_loop_db / (M - 1)
-                a += c * self.D0.sum(axis=1)
-                b += -2.0 * c * (self.D0 @ pj)
-                e = p.w_excl_db / (M - 1)
-                if p.method == "mul":
-                    a += e * (self.W_db @ pj ** 2)
-                else:
-                    greater = (pj[:, None] < pj[None, :]) & mj[None, :]   # candidates k only
-                    a += e * (self.W_db * greater).sum(axis=1)
-            if Q is not None and n > 1:
-                for l in range(n):
-                    if l == j:
-                        continue
-                    a += c_lq * Q[j, l]
-                    b += -2.0 * c_lq * Q[j, l] * Pw[l]
-                    if p.method == "mul":
-                        a += c_eq * (1.0 - Q[j, l]) * Pw[l] ** 2
-                    else:
-                        a += c_eq * (1.0 - Q[j, l]) * ((pj < Pw[l]) & self.masks[l])
-                if self.q_far and self.n_out:
-                    a += c_lq * qbar * self.n_out
-                    b += -2.0 * c_lq * qbar * self.acc1
-                    if p.method == "mul":
-                        a += c_eq * (1.0 - qbar) * self.acc2
-            if w > 0:
-                a += w
-                b += -2.0 * w * self._line_best(Pw, j)
-            out[k] = np.where(mj, -b / (2.0 * a), S_hat[j])
-        return out
+        return super()._sweep(Pw, Q, act, w, S_hat, masks=self.masks)
