@@ -50,15 +50,9 @@ def build_dense(handle, S, S_db, S_q, kind, value, params: Params, block=None,
         return (_t_block(handle, S, params, r0, r1, c0, c1) - lo) * sc
 
     if S_db is not None:
-        lo_d, s_d = _side_range(S_db, "S_db", params.normalize)
-        diag = (np.diagonal(S_db).astype(np.float64) - lo_d) / s_d
-        rowsum = (_row_sums(S_db) - M * lo_d) / s_d - diag
-        c_loop, c_excl = params.w_loop_db / (M - 1), params.w_excl_db / (M - 1)
-        prob.dbase += c_loop * rowsum[prob.rows]
-        F, E = _dense_db_sums(S_db, lo_d, s_d, diag, prob, shat_block, mul and c_excl > 0)
-        prob.nbase += c_loop * F
-        if E is not None:
-            prob.dbase += c_excl * E
+        lo_d, s_d, c_loop, c_excl = _frozen_side_sums(
+            S_db, "S_db", params.w_loop_db, params.w_excl_db, prob.rows, _dense_db_sums, params,
+            prob, shat_block, mul)
         side = SideData("db", prob.indptr, None, prob.rows, c_loop, c_excl)
         if _side_used(side):
             _check_pairs(side, "S_db")
@@ -66,15 +60,9 @@ def build_dense(handle, S, S_db, S_q, kind, value, params: Params, block=None,
             prob.db = side
         t = _tick(timings, "precompute: database side", t)
     if S_q is not None:
-        lo_q, s_q = _side_range(S_q, "S_q", params.normalize)
-        diag = (np.diagonal(S_q).astype(np.float64) - lo_q) / s_q
-        rowsum = (_row_sums(S_q) - N * lo_q) / s_q - diag
-        c_loop, c_excl = params.w_loop_q / (N - 1), params.w_excl_q / (N - 1)
-        prob.dbase += c_loop * rowsum[prob.cols]
-        F, E = _dense_q_sums(S_q, lo_q, s_q, diag, prob, shat_block, mul and c_excl > 0)
-        prob.nbase += c_loop * F
-        if E is not None:
-            prob.dbase += c_excl * E
+        lo_q, s_q, c_loop, c_excl = _frozen_side_sums(
+            S_q, "S_q", params.w_loop_q, params.w_excl_q, prob.cols, _dense_q_sums, params,
+            prob, shat_block, mul)
         segptr, order, ucols = prob.row_side_order()
         side = SideData("query", segptr, order, ucols, c_loop, c_excl)
         if _side_used(side):
@@ -84,6 +72,24 @@ def build_dense(handle, S, S_db, S_q, kind, value, params: Params, block=None,
         t = _tick(timings, "precompute: query side", t)
     prob.timings = timings
     return prob
+
+
+def _frozen_side_sums(A, name, w_loop, w_excl, at, sums, params, prob, shat_block, mul):
+    """One side's part of every node's sums from its dense matrix A (n x n, S_db or S_q): SPEC
+    1's range, the loop factor's row sums (in prob.dbase, at each node's row of A: ``at``) and
+    the frozen nodes' loop and `mul` exclusion sums (``sums``: _dense_db_sums or
+    _dense_q_sums, into prob.nbase / prob.dbase). Returns (lo, s, c_loop, c_excl)."""
+    n = A.shape[0]
+    lo, s = _side_range(A, name, params.normalize)
+    diag = (np.diagonal(A).astype(np.float64) - lo) / s
+    rowsum = (_row_sums(A) - n * lo) / s - diag
+    c_loop, c_excl = w_loop / (n - 1), w_excl / (n - 1)
+    prob.dbase += c_loop * rowsum[at]
+    F, E = sums(A, lo, s, diag, prob, shat_block, mul and c_excl > 0)
+    prob.nbase += c_loop * F
+    if E is not None:
+        prob.dbase += c_excl * E
+    return lo, s, c_loop, c_excl
 
 
 def _check_pairs(side, name):
