@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,7 +28,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from bench_descriptors import make_descriptors, sgemm_rate  # noqa: E402
-from common import cpu_seconds, load, machine_line, peak_rss_mb  # noqa: E402
+from common import add_case_options, cpu_seconds, load, machine_line, peak_rss_mb, run_cases  # noqa: E402
 
 
 def gemm_flops(M, N, d, method, tensor=False):
@@ -111,41 +109,19 @@ def report(res):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[27600])
-    ap.add_argument("--methods", nargs="+", default=["mul", "min"])
-    ap.add_argument("--K", type=int, default=25)
-    ap.add_argument("--d", type=int, default=256)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-iter", type=int, default=200)
+    add_case_options(ap, sizes=[27600], quick_size=2000)
     ap.add_argument("--accelerate", action="store_true", help="mul: accelerate=True")
     ap.add_argument("--on-stall", default=None, choices=["stop", "backoff"])
-    ap.add_argument("--quick", action="store_true", help="small sizes, a smoke run")
-    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--size", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--method", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         return child(args)
-    if args.quick:
-        args.sizes = [2000]
+
+    def extra(method):
+        return ((["--accelerate"] if args.accelerate and method == "mul" else [])
+                + (["--on-stall", args.on_stall] if args.on_stall else []))
+
     print(f"# candidate ICM at scale; {machine_line()}; {load()}")
-    for size in args.sizes:
-        for method in args.methods:
-            cmd = [sys.executable, __file__, "--child", "--size", str(size), "--method", method,
-                   "--K", str(args.K), "--d", str(args.d), "--seed", str(args.seed),
-                   "--max-iter", str(args.max_iter)]
-            if args.accelerate and method == "mul":
-                cmd.append("--accelerate")
-            if args.on_stall:
-                cmd += ["--on-stall", args.on_stall]
-            before = load()
-            p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
-            line = next((ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")), None)
-            if p.returncode != 0 or line is None:
-                print(f"\n## {size:,} {method}: failed (exit {p.returncode})\n{p.stderr[-2000:]}")
-                continue
-            report(json.loads(line[len("RESULT "):]))
-            print(f"- {before} before, {load()} after")
+    run_cases(__file__, args, extra, report)
 
 
 if __name__ == "__main__":

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,7 +28,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from bench_descriptors import make_descriptors, sgemm_rate  # noqa: E402
-from common import cpu_seconds, load, machine_line, peak_rss_mb  # noqa: E402
+from common import add_case_options, cpu_seconds, load, machine_line, peak_rss_mb, run_cases  # noqa: E402
 
 
 def lists_for(args, X_db, X_q):
@@ -176,14 +174,9 @@ def report(res, gpu_flops, gpu_bytes, gpu_mem):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1000000])
-    ap.add_argument("--methods", nargs="+", default=["mul", "min"])
-    ap.add_argument("--K", type=int, default=25)
-    ap.add_argument("--d", type=int, default=256)
+    add_case_options(ap, sizes=[1000000], quick_size=3000)
     ap.add_argument("--index", default="auto", choices=["auto", "exact", "ivf", "hnsw"])
     ap.add_argument("--nprobe", type=int, default=None)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-iter", type=int, default=200)
     ap.add_argument("--compare", action="store_true", help="also the streaming pass path")
     ap.add_argument("--seqconv", action="store_true",
                     help="add SPEC 9's SeqConv top-K from the pool (prcl.icm.indexed.add_seqconv_candidates)")
@@ -191,36 +184,19 @@ def main():
     ap.add_argument("--gpu-tflops", type=float, default=67.0)
     ap.add_argument("--gpu-tbs", type=float, default=3.35)
     ap.add_argument("--gpu-gib", type=float, default=80.0)
-    ap.add_argument("--quick", action="store_true", help="a small size, a smoke run")
-    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--size", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--method", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         return child(args)
-    if args.quick:
-        args.sizes = [3000]
+
+    def extra(method):
+        return (["--index", args.index, "--cache", args.cache]
+                + (["--nprobe", str(args.nprobe)] if args.nprobe else [])
+                + (["--compare"] if args.compare else []) + (["--seqconv"] if args.seqconv else []))
+
     print(f"# pass-free candidate ICM from an index; {machine_line()}; {load()}")
-    for size in args.sizes:
-        for method in args.methods:
-            cmd = [sys.executable, __file__, "--child", "--size", str(size), "--method", method,
-                   "--K", str(args.K), "--d", str(args.d), "--seed", str(args.seed),
-                   "--max-iter", str(args.max_iter), "--index", args.index, "--cache", args.cache]
-            if args.nprobe:
-                cmd += ["--nprobe", str(args.nprobe)]
-            if args.compare:
-                cmd.append("--compare")
-            if args.seqconv:
-                cmd.append("--seqconv")
-            before = load()
-            p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=dict(os.environ))
-            line = next((ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")), None)
-            if p.returncode != 0 or line is None:
-                print(f"\n## {size:,} {method}: failed (exit {p.returncode}; its stderr above)")
-                continue
-            report(json.loads(line[len("RESULT "):]), args.gpu_tflops * 1e12, args.gpu_tbs * 1e12,
-                   args.gpu_gib * 2**30)
-            print(f"- {before} before, {load()} after", flush=True)
+    run_cases(__file__, args, extra,
+              lambda res: report(res, args.gpu_tflops * 1e12, args.gpu_tbs * 1e12, args.gpu_gib * 2**30),
+              capture_stderr=False)
 
 
 if __name__ == "__main__":
