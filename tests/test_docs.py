@@ -127,9 +127,9 @@ def test_every_shell_block_runs_or_says_why_not(page):
             assert NOT_RUN.match(b.marker), \
                 f"{where(b)}: the comment before a shell block must be '<!-- not run: reason -->'"
         else:
-            assert b.lang in {"sh", "console"}, \
+            assert b.lang in {"sh", "bash", "console"}, \
                 f"{where(b)}: a block that runs is marked sh or console (got {b.lang or 'none'})"
-            if b.lang == "sh":
+            if b.lang in ("sh", "bash"):
                 assert b.output is not None or not any("prcl eval" in l or "prcl compare" in l
                                                        for l in b.lines), \
                     f"{where(b)}: a block that prints a table is followed by a text block with it"
@@ -156,7 +156,7 @@ def run_page(page: Path, folder: Path) -> list:
     """Run a page's blocks in order in folder; the differences from the page, one message each."""
     problems = []
     for b in to_run(page):
-        if b.lang == "sh":
+        if b.lang in ("sh", "bash"):
             r = shell("\n".join(b.lines), folder)
             if r.returncode != 0:
                 problems.append(f"{where(b)}: exit {r.returncode}\n{r.stderr[-3000:]}")
