@@ -6,13 +6,12 @@ import prcl
 from prcl import auto
 from prcl.errors import InputError
 
+from conftest import random_problem
+
 
 def problem(M, N, seed=0):
-    rng = np.random.default_rng(seed)
-    S = rng.random((M, N)).astype(np.float32)
-    A = rng.random((M, M)).astype(np.float32)
-    B = rng.random((N, N)).astype(np.float32)
-    return S, (A + A.T) / 2, (B + B.T) / 2
+    """float32 S, S_db, S_q (conftest.random_problem's)."""
+    return tuple(A.astype(np.float32) for A in random_problem(M, N, seed))
 
 
 def test_otsu_effectiveness():
