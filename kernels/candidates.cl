@@ -209,7 +209,8 @@ __kernel void prcl_cand_pairs(const int count, __global const int *restrict seg,
 
 #ifdef PRCL_DV
 /* The same sums from the side's descriptors (the weights W_ab = (u_a . u_b - lo) / s for a != b,
- * u = X[uidx]), one work-item per segment g:
+ * u = X[uidx]), one work-item per segment g = segs[id] (the short ones: a side's long segments,
+ * hub rows, run in chunks, kernels/candidates_split.cl):
  *   loop:  sum_{b != a} W_ab y_b = (u_a . Z - lo sum y) / s - g_a y_a,  Z = sum_b y_b u_b
  *   `mul`: sum_{b != a} (1 - W_ab) y2_b = (sum y2 - y2_a) - ((u_a . Z2 - lo sum y2) / s - g_a y2_a)
  *   `min`: sum_{b: p_a < p_b} (1 - W_ab) = c (1 + lo / s) - (u_a . C) / s, c the number of
@@ -218,7 +219,8 @@ __kernel void prcl_cand_pairs(const int count, __global const int *restrict seg,
  *          order: nearly sorted already), then scanned with the running sum C; a group of
  *          equal p is scored first, then added (ties add nothing).
  * gself[u] = (u . u - lo) / s. X rows hold 8 PRCL_DV floats (zero-padded). */
-__kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict segptr,
+__kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict segs,
+                                __global const int *restrict segptr,
                                 __global const int *restrict members,
                                 __global const int *restrict uidx, __global const float *restrict X,
                                 __global const float *restrict gself,
@@ -227,9 +229,10 @@ __kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict seg
                                 const float c_loop, const float c_excl, __global int *restrict order,
                                 __global float *restrict num, __global float *restrict den)
 {
-    const int g = (int)get_global_id(0);
-    if (g >= nseg)
+    const int gid = (int)get_global_id(0);
+    if (gid >= nseg)
         return;
+    const int g = segs[gid];
     const int a0 = segptr[g], a1 = segptr[g + 1];
     if (a0 == a1)
         return;

@@ -13,6 +13,7 @@ from ...memory import available_host_memory
 from ...params import Params
 from .defines import KERNEL_FILE, line_defines, line_positions
 from .problem import Problem, SideData
+from .split import initial_order, lowrank_call, split_bytes
 
 #: Work-items (segments) per work-group of prcl_cand_lowrank on CPU devices.
 LOWRANK_GROUP = 1
@@ -34,7 +35,7 @@ def stepper_bytes(prob: Problem, params: Params) -> int:
         if side.kind == "pairs":
             total += 4 * int(side.wptr[-1]) + 8 * side.wptr.size + 4 * 3 * count
         else:
-            total += side.X.nbytes + 4 * side.X.shape[0]
+            total += side.X.nbytes + 4 * side.X.shape[0] + split_bytes(side)
     return total
 
 
@@ -178,17 +179,12 @@ class CandidateStepper:
                   self.acc_num, self.acc_den)
             return call
         defines["PRCL_DV"] = side.dv
-        uidx = upload(side.uidx, np.int32)
-        X = upload(side.X, np.float32)
-        gself = upload(side.gself, np.float32)
-        order = upload(np.arange(count), np.int32, writable=True)
+        minx = side.c_excl > 0 and not self.mul       # `min` scans its segments sorted by p
+        order = upload(initial_order(side, self.prob.shat) if minx else np.arange(count),
+                       np.int32, writable=True)
         self.orders.append(order)
-        k = h.launcher(KERNEL_FILE, "prcl_cand_lowrank", defines, "ibbbbbbbbffffbbb",
-                       want=LOWRANK_GROUP if h.is_cpu else 64)
-        consts = (np.float32(side.lo), np.float32(1.0 / side.s), np.float32(side.c_loop),
-                  np.float32(side.c_excl))
-        return lambda: k((nseg,), nseg, segptr, members, uidx, X, gself, self.P, self.y, self.y2,
-                         *consts, order, self.acc_num, self.acc_den)
+        return lowrank_call(self, side, defines, upload, segptr, members, order,
+                            LOWRANK_GROUP if h.is_cpu else 64)
 
     def reset(self):
         if self.nnz:
