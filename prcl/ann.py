@@ -21,6 +21,7 @@ Base layer: faiss is imported inside the functions that use it.
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -192,6 +193,32 @@ def build_index(X, index: str, nlist: int | None = None, nprobe: int | None = No
     raise InputError(f"index must be one of {', '.join(INDEXES)}, got {index!r}")
 
 
+def search_threads(threads: int | None = None) -> int:
+    """The threads faiss's searches use: ``threads``, or every core this process may run on."""
+    if threads is None:
+        try:
+            return max(1, len(os.sched_getaffinity(0)))
+        except AttributeError:               # not Linux
+            return max(1, os.cpu_count() or 1)
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise InputError(f"threads must be a count >= 1 or None, got {threads!r}")
+    return int(threads)
+
+
+class _Threads:
+    """faiss's OpenMP threads set for a block of searches, the caller's setting restored after."""
+
+    def __init__(self, faiss, n):
+        self.faiss, self.n = faiss, n
+
+    def __enter__(self):
+        self.before = self.faiss.omp_get_max_threads()
+        self.faiss.omp_set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        self.faiss.omp_set_num_threads(self.before)
+
+
 def _search(idx, Y, K):
     """(scores, rows int64) of a faiss search in chunks of queries; missing results -1."""
     N = Y.shape[0]
@@ -213,18 +240,22 @@ def _top1_max(D, I) -> float:
 def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = True,
                     gram: bool = True, nlist: int | None = None, nprobe: int | None = None,
                     hnsw_m: int = 32, ef_search: int | None = None, timings: dict | None = None,
-                    seed: int = 0, range_nprobe: int | None = 4) -> CandidateLists:
+                    seed: int = 0, range_nprobe: int | None = 4,
+                    threads: int | None = None) -> CandidateLists:
     """CandidateLists for prcl.optimize_descriptors: the K database rows of largest cosine
     similarity for each query (rows ascending are not required: each list is best first, ties
     to the lower row in the exact mode) and, with ``ranges``, s_range from two searches (the
     queries and their negatives); with ``gram`` also db_range and q_range (a search of -X_db in
     the database index, an index on X_q searched with -X_q; max = max |x|^2). timings: a dict
     that receives each phase's seconds. range_nprobe: the ivf index's nprobe for the range
-    searches (top-1 of -X_q, -X_db, -X_q; None: as the lists' search)."""
+    searches (top-1 of -X_q, -X_db, -X_q; None: as the lists' search). threads: faiss's OpenMP
+    threads for the index builds and searches (None: every core this process may use; faiss
+    splits each search call's queries over them)."""
     if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
         raise InputError(f"K must be a count >= 1, got {K!r}")
     if index not in INDEXES:
         raise InputError(f"index must be one of {', '.join(INDEXES)}, got {index!r}")
+    threads = search_threads(threads)
     t = time.perf_counter()
     tm = {} if timings is None else timings
 
@@ -250,7 +281,16 @@ def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = 
             q_range = (-_exact_max(B, -B), float(np.max(np.einsum("ij,ij->i", B, B))))
         tick("ann: ranges")
         return CandidateLists(rows, s_range, db_range, q_range, M=M)
-    kw = dict(nlist=nlist, nprobe=nprobe, hnsw_m=hnsw_m, ef_search=ef_search, seed=seed)
+    with _Threads(_faiss(), threads):
+        return _index_lists(A, B, K, index, ranges, gram, range_nprobe, tick,
+                            dict(nlist=nlist, nprobe=nprobe, hnsw_m=hnsw_m, ef_search=ef_search,
+                                 seed=seed))
+
+
+def _index_lists(A, B, K, index, ranges, gram, range_nprobe, tick, kw) -> CandidateLists:
+    """candidate_lists' faiss part: the database index, the lists' search and the ranges."""
+    M, N = A.shape[0], B.shape[0]
+    s_range = db_range = q_range = None
     idx = build_index(A, index, **kw)
     tick("ann: database index")
     Dq, rows = _search(idx, B, min(K, M))

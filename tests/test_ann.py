@@ -126,3 +126,25 @@ def test_lists_through_optimize(cl_handle):
     assert a.iterations == b.iterations
     np.testing.assert_array_equal(a.rows, b.rows)
     assert np.abs(a.values - b.values).max() < 2e-4
+
+
+def test_search_threads_keep_the_lists_and_recall():
+    """faiss's searches on every core (threads=None) find the lists one thread finds (each
+    query's search is its own), so recall against the exact lists is unchanged; the caller's
+    OpenMP setting is restored."""
+    import faiss
+    X_db, X_q = clustered(3001, 701, 24, seed=3)
+    before = faiss.omp_get_max_threads()
+    one = ann.candidate_lists(X_db, X_q, 9, index="ivf", nprobe=8, threads=1)
+    assert faiss.omp_get_max_threads() == before
+    every = ann.candidate_lists(X_db, X_q, 9, index="ivf", nprobe=8)
+    assert ann.search_threads() >= 1 and faiss.omp_get_max_threads() == before
+    np.testing.assert_array_equal(one.rows, every.rows)
+    assert (one.s_range, one.db_range, one.q_range) == (every.s_range, every.db_range, every.q_range)
+    exact = ann.candidate_lists(X_db, X_q, 9, index="exact", gram=False)
+    sample = np.random.default_rng(0).choice(701, 200, replace=False)
+    rec = ann.candidate_recall(every.rows[sample], exact.rows[sample])
+    assert rec == ann.candidate_recall(one.rows[sample], exact.rows[sample]) and rec > 0.9
+    for bad in (0, True, 1.5):
+        with pytest.raises(InputError, match="threads must be"):
+            ann.candidate_lists(X_db, X_q, 3, index="ivf", threads=bad)
