@@ -34,7 +34,8 @@ from common import add_case_options, cpu_seconds, load, machine_line, peak_rss_m
 def lists_for(args, X_db, X_q):
     """(CandidateLists, index timings): from the cache, or built and cached."""
     import prcl
-    path = Path(args.cache) / f"lists-{args.size}-{args.index}-K{args.K}-s{args.seed}.npz"
+    thr = f"-t{args.ann_threads}" if args.ann_threads else ""
+    path = Path(args.cache) / f"lists-{args.size}-{args.index}-K{args.K}-s{args.seed}{thr}.npz"
     if path.exists():
         z = np.load(path, allow_pickle=False)
         tm = json.loads(str(z["timings"]))
@@ -44,7 +45,7 @@ def lists_for(args, X_db, X_q):
     tm = {}
     t = time.perf_counter()
     cl = prcl.ann.candidate_lists(X_db, X_q, args.K, index=args.index, nprobe=args.nprobe,
-                                  timings=tm)
+                                  timings=tm, threads=args.ann_threads)
     tm["ann: total"] = time.perf_counter() - t
     tm["ann: peak RSS MB"] = peak_rss_mb()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -55,7 +56,10 @@ def lists_for(args, X_db, X_q):
 
 def child(args):
     import prcl
+    from prcl.icm.candidates import split
     from prcl.icm.indexed import work
+    if args.split_min is not None:
+        split.SPLIT_MIN = args.split_min
     M = N = args.size
     d = args.d
     t = time.perf_counter()
@@ -88,7 +92,9 @@ def child(args):
                wall=wall, cpu=cpu,
                generate=t_gen, ann=ann_t, ann_cached=cached, iterations=r.iterations,
                converged=r.converged, backoffs=r.backoffs, w_seq=r.w_seq, delta=r.delta,
-               nnz=r.nnz, device=r.device, timings=r.timings, sgemm=[rate0, rate_mid, rate1],
+               nnz=r.nnz, device=r.device, split_min=split.SPLIT_MIN,
+               longest_list=int(np.bincount(cl.rows[cl.rows >= 0].ravel()).max()),
+               timings=r.timings, sgemm=[rate0, rate_mid, rate1],
                peak_rss_mb=peak_rss_mb(), max_iter=args.max_iter, ranges=[cl.s_range, cl.db_range,
                                                                           cl.q_range],
                work={k: list(v) for k, v in work(M, N, d, r.nnz, args.method).items()},
@@ -135,7 +141,9 @@ def report(res, gpu_flops, gpu_bytes, gpu_mem):
           f"X_q X_q^T {rg[2][0]:.4f}..{rg[2][1]:.4f}")
     print(f"- optimize_descriptors: wall {res['wall']:.1f} s (CPU {res['cpu']:.1f} s), peak RSS "
           f"{res['peak_rss_mb'] / 1024:.2f} GiB (descriptors generated in {res['generate']:.1f} s), "
-          f"nnz {res['nnz']:,} ({res['nnz'] / M:.1f} per query)")
+          f"nnz {res['nnz']:,} ({res['nnz'] / M:.1f} per query); the longest list (a database "
+          f"row in that many queries' lists) {res.get('longest_list', 0):,}, hub rows in chunks "
+          f"above {res.get('split_min', 0):,}")
     print(f"- iterations {res['iterations']}, converged {res['converged']}, backoffs {res['backoffs']}, "
           f"final w_seq {res['w_seq']}, last delta {res['delta']:.3g}; "
           f"{t.get('iterations', 0) / max(1, res['iterations']):.3f} s per iteration")
@@ -184,6 +192,11 @@ def main():
     ap.add_argument("--gpu-tflops", type=float, default=67.0)
     ap.add_argument("--gpu-tbs", type=float, default=3.35)
     ap.add_argument("--gpu-gib", type=float, default=80.0)
+    ap.add_argument("--split-min", type=int, default=None,
+                    help="hub rows: segments longer than this run in chunks (prcl.icm.candidates."
+                         "split.SPLIT_MIN; a huge value: one work-item per segment, as before)")
+    ap.add_argument("--ann-threads", type=int, default=None,
+                    help="faiss's threads for the lists (default: every core)")
     args = ap.parse_args()
     if args.child:
         return child(args)
@@ -191,7 +204,10 @@ def main():
     def extra(method):
         return (["--index", args.index, "--cache", args.cache]
                 + (["--nprobe", str(args.nprobe)] if args.nprobe else [])
-                + (["--compare"] if args.compare else []) + (["--seqconv"] if args.seqconv else []))
+                + (["--compare"] if args.compare else []) + (["--seqconv"] if args.seqconv else [])
+                + [x for flag, v in (("--split-min", args.split_min),
+                                     ("--ann-threads", args.ann_threads))
+                   if v is not None for x in (flag, str(v))])
 
     print(f"# pass-free candidate ICM from an index; {machine_line()}; {load()}")
     run_cases(__file__, args, extra,
