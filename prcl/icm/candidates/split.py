@@ -2,7 +2,8 @@
 segments of at most SPLIT_MIN members run one work-item each (prcl_cand_lowrank), the longer
 ones are cut into chunks of at most chunk_size() members, summed per chunk, reduced over each
 segment's chunks and applied per chunk (kernels/candidates_split.cl), so that no work-item's
-work grows with a row's list length beyond a chunk (or a segment's count of chunks).
+descriptor reads grow with a row's list length beyond a chunk (or a segment's count of chunks);
+`min`'s insertion sort of a long segment by p is still one work-item per segment.
 """
 from __future__ import annotations
 
