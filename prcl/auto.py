@@ -151,23 +151,26 @@ def _candidate_count(candidates):
     return -1
 
 
-def otsu_effectiveness(x) -> float:
-    """Otsu's effectiveness of a 1-D sample: the largest between-class variance of a split into
-    a lower and an upper group, over the total variance (0..1; about 0.64 for a normal sample,
-    near 1 for two well-separated groups). 0 for fewer than 8 values or no spread."""
-    x = np.sort(np.asarray(x, dtype=np.float64))
+def _otsu_split(x):
+    """(effectiveness, k, lower mean, upper mean) of Otsu's best split of the sorted sample x
+    into x[:k] and x[k:]; (0.0, 0, nan, nan) for fewer than 8 values or no spread."""
     n = x.size
-    if n < 8:
-        return 0.0
-    var = x.var()
-    if not var > 0:
-        return 0.0
+    if n < 8 or not x.var() > 0:
+        return 0.0, 0, np.nan, np.nan
     c = np.cumsum(x)
     k = np.arange(1, n)
     mu0 = c[:-1] / k
     mu1 = (c[-1] - c[:-1]) / (n - k)
     between = (k / n) * (1 - k / n) * (mu0 - mu1) ** 2
-    return float(min(between.max() / var, 1.0))
+    i = int(np.argmax(between))
+    return float(min(between[i] / x.var(), 1.0)), i + 1, mu0[i], mu1[i]
+
+
+def otsu_effectiveness(x) -> float:
+    """Otsu's effectiveness of a 1-D sample: the largest between-class variance of a split into
+    a lower and an upper group, over the total variance (0..1; about 0.64 for a normal sample,
+    near 1 for two well-separated groups). 0 for fewer than 8 values or no spread."""
+    return _otsu_split(np.sort(np.asarray(x, dtype=np.float64)))[0]
 
 
 def split_stats(maxima) -> dict:
@@ -176,15 +179,10 @@ def split_stats(maxima) -> dict:
     over the upper's)."""
     m = np.asarray(maxima, dtype=np.float64)
     x = np.sort(np.log(m[np.isfinite(m) & (m > 0)]))
-    n = x.size
-    eta = otsu_effectiveness(x)
-    if n < 8 or eta == 0.0:
+    eta, k, mu0, mu1 = _otsu_split(x)
+    if eta == 0.0:
         return {"eta": eta, "low": 0.0, "ratio": 1.0}
-    c = np.cumsum(x)
-    k = np.arange(1, n)
-    mu0, mu1 = c[:-1] / k, (c[-1] - c[:-1]) / (n - k)
-    i = int(np.argmax((k / n) * (1 - k / n) * (mu0 - mu1) ** 2))
-    return {"eta": eta, "low": (i + 1) / n, "ratio": float(np.exp(mu0[i] - mu1[i]))}
+    return {"eta": eta, "low": k / x.size, "ratio": float(np.exp(mu0 - mu1))}
 
 
 def choose_calibration(maxima) -> tuple[str, dict]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..calibrate import column_scale
 from ..errors import DivergenceError
 from ..params import CLIP, DIVERGENCE_THRESHOLD, ROBUST_K, SLOPES_TENTHS, backoff
 from ..seqlines import round_half_away
@@ -74,10 +75,8 @@ def calibrate_answer(a, calibrate: str = "max") -> np.ndarray:
     where that is positive and at least float32's smallest normal number (else it is left as
     it is); "none" leaves it. Column-local: the ranking inside the column does not change."""
     a = np.asarray(a, dtype=np.float32)
-    if calibrate == "max" and a.size:
-        m = float(np.max(a))
-        if np.isfinite(m) and m >= float(np.finfo(np.float32).tiny):
-            return (a.astype(np.float64) / m).astype(np.float32)
+    if calibrate == "max" and a.size:           # SPEC 11's rule, as batch mode's (prcl.calibrate)
+        return (a.astype(np.float64) / float(column_scale(np.max(a)))).astype(np.float32)
     return a
 
 
