@@ -5,10 +5,13 @@ from, no partial output (every output is written atomically) and exit code 130 /
 from __future__ import annotations
 
 import functools
+import os
 import signal
 
 import click
 
+import prcl
+from prcl import persist
 from prcl.interrupt import Interrupted
 
 CHECKPOINT_OPTIONS = [
@@ -16,7 +19,8 @@ CHECKPOINT_OPTIONS = [
                  type=click.Path(dir_okay=False),
                  help="Save the run's state to FILE every --checkpoint-every seconds and when "
                       "interrupted (SIGINT / SIGTERM): continue it with --resume (dense, "
-                      "descriptor and candidate runs; not --index)."),
+                      "descriptor and candidate runs; with --index the index's lists are kept "
+                      "in FILE.lists, so a resume does not search again)."),
     click.option("--checkpoint-every", type=click.FloatRange(min=0.0), default=60.0,
                  show_default=True, metavar="SECONDS",
                  help="Seconds between checkpoints (at least 50 times a save's own seconds: "
@@ -34,6 +38,26 @@ def checkpoint_values(checkpoint, checkpoint_every, resume) -> dict:
     if checkpoint is None:
         return {}
     return {"checkpoint": checkpoint, "checkpoint_every": checkpoint_every, "resume": resume}
+
+
+LISTS_KIND = "index lists"
+
+
+def index_lists(ckpt: dict, search):
+    """--index's CandidateLists: with --checkpoint FILE they are kept in FILE.lists (written
+    once, atomically, after the search), and --resume reads them from there instead of
+    searching again (the checkpoint's fingerprint then checks them against the run)."""
+    path = ckpt["checkpoint"] + ".lists" if ckpt else None
+    if path and ckpt.get("resume") and os.path.exists(path):
+        meta, arrays = persist.load(path, LISTS_KIND, "the index's lists")
+        return prcl.CandidateLists(arrays["rows"], meta["s_range"], meta["db_range"],
+                                   meta["q_range"], M=meta["M"])
+    lists = search()
+    if path:
+        persist.save(path, LISTS_KIND, {"s_range": lists.s_range, "db_range": lists.db_range,
+                                        "q_range": lists.q_range, "M": lists.M},
+                     {"rows": lists.rows})
+    return lists
 
 
 STATE_OPTIONS = [

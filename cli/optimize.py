@@ -180,9 +180,6 @@ def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
         raise click.UsageError("--candidates writes a scipy sparse matrix: OUT must be .npz")
     if index is not None and not isinstance(candidates, int):
         raise click.UsageError("--index picks the candidates of candidate ICM: give --candidates K")
-    if index is not None and ckpt:
-        raise click.UsageError("--checkpoint saves dense, descriptor-mode and candidate runs; "
-                               "--index's pass-free path takes none")
     handle = options.resolve_device(device)
     descriptors = problem.descriptors
     if index is not None and not descriptors:
@@ -204,8 +201,9 @@ def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
     extra = {"candidates": candidates}
     if index is not None:
         try:
-            extra["candidates"] = index_candidates(problem.inputs, candidates, index, params,
-                                                   handle.device)
+            extra["candidates"] = checkpoint.index_lists(
+                ckpt, lambda: index_candidates(problem.inputs, candidates, index, params,
+                                               handle.device))
         except InputError as e:
             raise options.data_error(e, problem.files) from None
     if ckpt:

@@ -208,6 +208,7 @@ __kernel void prcl_cand_pairs(const int count, __global const int *restrict seg,
 }
 
 #ifdef PRCL_DV
+#include "lowrank_apply.h"
 /* The same sums from the side's descriptors (the weights W_ab = (u_a . u_b - lo) / s for a != b,
  * u = X[uidx]), one work-item per segment g = segs[id] (the short ones: a side's long segments,
  * hub rows, run in chunks, kernels/candidates_split.cl):
@@ -236,14 +237,6 @@ __kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict seg
     const int a0 = segptr[g], a1 = segptr[g + 1];
     if (a0 == a1)
         return;
-#if PRCL_CAND_IDENTITY
-#define PRCL_NODE(m) (m)
-#else
-#define PRCL_NODE(m) members[m]
-#endif
-#define PRCL_ROW(m) (X + (size_t)uidx[m] * (8 * PRCL_DV))
-#define PRCL_MULX (PRCL_CAND_EXCL && PRCL_CAND_MUL)
-#define PRCL_MINX (PRCL_CAND_EXCL && !PRCL_CAND_MUL)
     /* pass 1 (one read of each member's descriptor): Z = sum y u (loop), Z2 = sum y2 u (mul) */
     float8 Z[PRCL_DV], Z2[PRCL_DV];
     for (int t = 0; t < PRCL_DV; ++t)
@@ -273,98 +266,17 @@ __kernel void prcl_cand_lowrank(const int nseg, __global const int *restrict seg
     }
 #endif
 #if PRCL_MINX
-    /* `min`: sort the positions a0..a1-1 of order[] by p, descending (insertion sort) */
-    for (int m = a0 + 1; m < a1; ++m) {
-        const int key = order[m];
-        const float pk = p[PRCL_NODE(key)];
-        int q = m - 1;
-        while (q >= a0 && p[PRCL_NODE(order[q])] < pk) {
-            order[q + 1] = order[q];
-            --q;
-        }
-        order[q + 1] = key;
-    }
-    /* pass 2 in that order: x . Z (loop) and x . C (C = the sum over the strictly greater
-     * members, in Z2) in one read; a member without ties is added to C in the same read, a
-     * group of equal p after all of it is scored */
-    const float base = 1.0f + lo * inv_s;
-    int r = a0;
-    while (r < a1) {
-        const float pv = p[PRCL_NODE(order[r])];
-        int r1 = r + 1;
-        while (r1 < a1 && p[PRCL_NODE(order[r1])] == pv)
-            ++r1;
-        const float cnt = (float)(r - a0);
-        const int single = r1 == r + 1;
-        for (int q = r; q < r1; ++q) {
-            const int m = order[q];
-            const int node = PRCL_NODE(m);
-            __global const float *restrict x = PRCL_ROW(m);
-            float8 dz = (float8)(0.0f), dc = (float8)(0.0f);
-            for (int t = 0; t < PRCL_DV; ++t) {
-                const float8 xv = vload8(t, x);
-#if PRCL_CAND_LOOP
-                dz = fma(xv, Z[t], dz);
-#endif
-                dc = fma(xv, Z2[t], dc);
-                if (single)
-                    Z2[t] += xv;
-            }
-            const float4 hz = dz.lo + dz.hi, hc = dc.lo + dc.hi;
-#if PRCL_CAND_LOOP
-            const float lv = ((hz.x + hz.y) + (hz.z + hz.w) - lo * sy) * inv_s - gself[uidx[m]] * y[node];
-            PRCL_CAND_PUT(num[node], c_loop * lv);
-#elif PRCL_CAND_FIRST
-            num[node] = 0.0f;
-#endif
-            const float ev = cnt * base - ((hc.x + hc.y) + (hc.z + hc.w)) * inv_s;
-            PRCL_CAND_PUT(den[node], c_excl * ev);
-        }
-        if (!single)
-            for (int q = r; q < r1; ++q) {
-                __global const float *restrict x = PRCL_ROW(order[q]);
-                for (int t = 0; t < PRCL_DV; ++t)
-                    Z2[t] += vload8(t, x);
-            }
-        r = r1;
-    }
+    /* `min`: sort the positions a0..a1-1 of order[] by p, descending (kernels/lowrank_apply.h) */
+    prcl_insertion_sort(a0, a1, members, p, order);
+    /* pass 2 in that order (kernels/lowrank_apply.h): x . Z (loop) and x . C (C = the sum
+     * over the strictly greater members, in Z2) in one read */
+    prcl_lowrank_apply_min(a0, a1, a0, a0, order, members, uidx, X, gself, p, y, lo, inv_s, sy,
+                           c_loop, c_excl, Z, Z2, Z2, num, den);
 #else
-    /* pass 2: x . Z and x . Z2 in one read */
-    for (int m = a0; m < a1; ++m) {
-        const int node = PRCL_NODE(m);
-        const int u = uidx[m];
-        __global const float *restrict x = PRCL_ROW(m);
-        float8 dz = (float8)(0.0f), d2 = (float8)(0.0f);
-        for (int t = 0; t < PRCL_DV; ++t) {
-            const float8 xv = vload8(t, x);
-#if PRCL_CAND_LOOP
-            dz = fma(xv, Z[t], dz);
+    /* pass 2: x . Z and x . Z2 in one read (kernels/lowrank_apply.h) */
+    prcl_lowrank_apply(a0, a1, members, uidx, X, gself, y, y2, lo, inv_s, sy, sy2, c_loop, c_excl,
+                       Z, Z2, num, den);
 #endif
-#if PRCL_MULX
-            d2 = fma(xv, Z2[t], d2);
-#endif
-        }
-        const float4 hz = dz.lo + dz.hi, h2 = d2.lo + d2.hi;
-#if PRCL_CAND_LOOP
-        const float lv = ((hz.x + hz.y) + (hz.z + hz.w) - lo * sy) * inv_s - gself[u] * y[node];
-        PRCL_CAND_PUT(num[node], c_loop * lv);
-#elif PRCL_CAND_FIRST
-        num[node] = 0.0f;
-#endif
-#if PRCL_MULX
-        const float v2 = y2[node];
-        const float w = ((h2.x + h2.y) + (h2.z + h2.w) - lo * sy2) * inv_s - gself[u] * v2;
-        const float ev = (sy2 - v2) - w;
-        PRCL_CAND_PUT(den[node], c_excl * ev);
-#elif PRCL_CAND_FIRST
-        den[node] = 0.0f;
-#endif
-    }
-#endif
-#undef PRCL_NODE
-#undef PRCL_ROW
-#undef PRCL_MULX
-#undef PRCL_MINX
 }
 #endif
 

@@ -16,25 +16,24 @@
  *       pass 2 with the segment's totals; `min` scans the chunk in order[] from C = E[c]. A tie
  *       group that began in an earlier chunk c' (at f = tstart[c] < c0) is scored with
  *       C = E[c'] + H[c'] (every position before f) and count f - segptr[g].
- *   prcl_split_sort (`min`, one work-item per long segment): the insertion sort of order[]
- *       (reads p only; the host's first order is sorted by s_hat) and tstart[c] = the start of
- *       the tie group holding each chunk's first position.
- * A chunk's work is at most PRCL_CH members, a scan item's at most the segment's chunks (the
- * host bounds both). part[c] holds PRCL_NC = 3 PRCL_DV + 1 float8: Z, Z2 or T/E, H, scalars.
+ *   prcl_sort_chunks, prcl_sort_merge, prcl_sort_tlast, prcl_sort_tstart (`min`, before the
+ *       above): order[] sorted by p, descending, stable (equal p keep the last iteration's
+ *       order; the host's first order is sorted by s_hat): each chunk insertion-sorts its own
+ *       positions, then merge passes (one work-item per chunk of output positions: a binary
+ *       search for its start, then a sequential merge) double the sorted runs, ping-pong between order[] and scratch[] (segment g's
+ *       position a0 + r at scratch[cb PRCL_CH + r]), an even number of passes (the last one may
+ *       only copy), so that they end in order[]; then tl[c] = the last tie-group start in each
+ *       chunk (or -1) and tstart[c] = the start of the tie group holding each chunk's first
+ *       position, one work-item per long segment over its chunks.
+ *   prcl_split_sort (`min`, one work-item per long segment; only prcl.icm.candidates.split's
+ *       SERIAL_SORT, for benchmarks/bench_hubs.py): the same order[] and tstart[] by an
+ *       insertion sort of the whole segment.
+ * A chunk's work is at most PRCL_CH members (the insertion sort: PRCL_CH^2 / 2 comparisons),
+ * a merge item's a binary search and PRCL_CH outputs, a scan item's at most the segment's chunks (the host bounds
+ * them). The apply and `min`'s scan are kernels/lowrank_apply.h's, shared with
+ * prcl_cand_lowrank. part[c] holds PRCL_NC = 3 PRCL_DV + 1 float8: Z, Z2 or T/E, H, scalars.
  */
-#if PRCL_CAND_FIRST
-#define PRCL_CAND_PUT(a, v) ((a) = (v))
-#else
-#define PRCL_CAND_PUT(a, v) ((a) += (v))
-#endif
-#if PRCL_CAND_IDENTITY
-#define PRCL_NODE(m) (m)
-#else
-#define PRCL_NODE(m) members[m]
-#endif
-#define PRCL_ROW(m) (X + (size_t)uidx[m] * (8 * PRCL_DV))
-#define PRCL_MULX (PRCL_CAND_EXCL && PRCL_CAND_MUL)
-#define PRCL_MINX (PRCL_CAND_EXCL && !PRCL_CAND_MUL)
+#include "lowrank_apply.h"
 #define PRCL_NC (3 * PRCL_DV + 1)
 #define PRCL_PART(c) (part + (size_t)(c) * PRCL_NC)
 
@@ -43,12 +42,6 @@
     const int li = cseg[c], g = lseg[li], cb = cbase[li];                                      \
     const int s0 = segptr[g], s1 = segptr[g + 1];                                              \
     const int c0 = s0 + (c - cb) * PRCL_CH, c1 = min(c0 + PRCL_CH, s1)
-
-static inline float prcl_hsum8(const float8 v)
-{
-    const float4 h = v.lo + v.hi;
-    return (h.x + h.y) + (h.z + h.w);
-}
 
 __kernel void prcl_split_chunk(const int nchunk, __global const int *restrict cseg,
                                __global const int *restrict lseg, __global const int *restrict cbase,
@@ -156,86 +149,25 @@ __kernel void prcl_split_apply(const int nchunk, __global const int *restrict cs
     PRCL_CHUNK_RANGE(c);
     __global const float8 *restrict tot = PRCL_PART(cb);
     const float8 sc = tot[3 * PRCL_DV];
-    const float sy = sc.s0, sy2 = sc.s1;
-#if PRCL_MINX
-    float8 C[PRCL_DV];
+    float8 Z[PRCL_DV];
     for (int t = 0; t < PRCL_DV; ++t)
-        C[t] = PRCL_PART(c)[PRCL_DV + t];
-    const float base = 1.0f + lo * inv_s;
+        Z[t] = tot[t];
+#if PRCL_MINX
+    float8 C[PRCL_DV], Cf[PRCL_DV];
     const int f = tstart[c];                             /* < c0: a tie group from before */
     __global const float8 *restrict pf = PRCL_PART(cb + (f - s0) / PRCL_CH);
-    int r = c0;
-    while (r < c1) {
-        const float pv = p[PRCL_NODE(order[r])];
-        int r1 = r + 1;
-        while (r1 < c1 && p[PRCL_NODE(order[r1])] == pv)
-            ++r1;
-        const int from_before = r == c0 && f < c0;
-        const float cnt = (float)((from_before ? f : r) - s0);
-        const int single = r1 == r + 1 && !from_before;
-        for (int q = r; q < r1; ++q) {
-            const int m = order[q];
-            const int node = PRCL_NODE(m);
-            __global const float *restrict x = PRCL_ROW(m);
-            float8 dz = (float8)(0.0f), dc = (float8)(0.0f);
-            for (int t = 0; t < PRCL_DV; ++t) {
-                const float8 xv = vload8(t, x);
-#if PRCL_CAND_LOOP
-                dz = fma(xv, tot[t], dz);
-#endif
-                if (from_before)
-                    dc = fma(xv, pf[PRCL_DV + t] + pf[2 * PRCL_DV + t], dc);
-                else
-                    dc = fma(xv, C[t], dc);
-                if (single)
-                    C[t] += xv;
-            }
-#if PRCL_CAND_LOOP
-            const float lv = (prcl_hsum8(dz) - lo * sy) * inv_s - gself[uidx[m]] * y[node];
-            PRCL_CAND_PUT(num[node], c_loop * lv);
-#elif PRCL_CAND_FIRST
-            num[node] = 0.0f;
-#endif
-            const float ev = cnt * base - prcl_hsum8(dc) * inv_s;
-            PRCL_CAND_PUT(den[node], c_excl * ev);
-        }
-        if (!single)
-            for (int q = r; q < r1; ++q) {
-                __global const float *restrict x = PRCL_ROW(order[q]);
-                for (int t = 0; t < PRCL_DV; ++t)
-                    C[t] += vload8(t, x);
-            }
-        r = r1;
+    for (int t = 0; t < PRCL_DV; ++t) {
+        C[t] = PRCL_PART(c)[PRCL_DV + t];
+        Cf[t] = pf[PRCL_DV + t] + pf[2 * PRCL_DV + t];
     }
+    prcl_lowrank_apply_min(c0, c1, s0, f, order, members, uidx, X, gself, p, y, lo, inv_s, sc.s0,
+                           c_loop, c_excl, Z, C, Cf, num, den);
 #else
-    for (int m = c0; m < c1; ++m) {
-        const int node = PRCL_NODE(m);
-        const int u = uidx[m];
-        __global const float *restrict x = PRCL_ROW(m);
-        float8 dz = (float8)(0.0f), d2 = (float8)(0.0f);
-        for (int t = 0; t < PRCL_DV; ++t) {
-            const float8 xv = vload8(t, x);
-#if PRCL_CAND_LOOP
-            dz = fma(xv, tot[t], dz);
-#endif
-#if PRCL_MULX
-            d2 = fma(xv, tot[PRCL_DV + t], d2);
-#endif
-        }
-#if PRCL_CAND_LOOP
-        const float lv = (prcl_hsum8(dz) - lo * sy) * inv_s - gself[u] * y[node];
-        PRCL_CAND_PUT(num[node], c_loop * lv);
-#elif PRCL_CAND_FIRST
-        num[node] = 0.0f;
-#endif
-#if PRCL_MULX
-        const float v2 = y2[node];
-        const float w = (prcl_hsum8(d2) - lo * sy2) * inv_s - gself[u] * v2;
-        PRCL_CAND_PUT(den[node], c_excl * ((sy2 - v2) - w));
-#elif PRCL_CAND_FIRST
-        den[node] = 0.0f;
-#endif
-    }
+    float8 Z2[PRCL_DV];
+    for (int t = 0; t < PRCL_DV; ++t)
+        Z2[t] = tot[PRCL_DV + t];
+    prcl_lowrank_apply(c0, c1, members, uidx, X, gself, y, y2, lo, inv_s, sc.s0, sc.s1, c_loop,
+                       c_excl, Z, Z2, num, den);
 #endif
 }
 
@@ -249,16 +181,7 @@ __kernel void prcl_split_sort(const int nlong, __global const int *restrict lseg
     if (li >= nlong)
         return;
     const int g = lseg[li], a0 = segptr[g], a1 = segptr[g + 1];
-    for (int m = a0 + 1; m < a1; ++m) {
-        const int key = order[m];
-        const float pk = p[PRCL_NODE(key)];
-        int q = m - 1;
-        while (q >= a0 && p[PRCL_NODE(order[q])] < pk) {
-            order[q + 1] = order[q];
-            --q;
-        }
-        order[q + 1] = key;
-    }
+    prcl_insertion_sort(a0, a1, members, p, order);
     /* tstart[c]: the first position of the tie group holding chunk c's first position */
     int gs = a0, c = cbase[li];
     float prev = p[PRCL_NODE(order[a0])];
@@ -269,6 +192,117 @@ __kernel void prcl_split_sort(const int nlong, __global const int *restrict lseg
         prev = pv;
         if ((q - a0) % PRCL_CH == 0)
             tstart[c++] = gs;
+    }
+}
+
+/* The tie-group start at or before position q of a sorted segment starting at a0 is q itself
+ * where q == a0 or p differs from position q - 1. */
+#define PRCL_PORD(q) p[PRCL_NODE(order[q])]
+#define PRCL_GSTART(q, a0) ((q) == (a0) || PRCL_PORD((q) - 1) != PRCL_PORD(q))
+
+/* Each chunk's own positions sorted (in place: a work-item writes only its chunk). */
+__kernel void prcl_sort_chunks(const int nchunk, __global const int *restrict cseg,
+                               __global const int *restrict lseg, __global const int *restrict cbase,
+                               __global const int *restrict segptr, __global const int *restrict members,
+                               __global const float *restrict p, __global int *restrict order)
+{
+    const int c = (int)get_global_id(0);
+    if (c >= nchunk)
+        return;
+    PRCL_CHUNK_RANGE(c);
+    prcl_insertion_sort(c0, c1, members, p, order);
+}
+
+/* One merge pass over the long segments, one work-item per chunk c (its output positions
+ * c0 .. c1 - 1): the sorted runs of `width` positions of src (order[] where from_order, else
+ * scratch[]) merged in pairs into dst, stable (left first on ties). The chunk's first output k
+ * of its pair (left run A, right run B) takes i = the number of A among the first k, the first
+ * i where A[i] >= B[k - i - 1] fails (a binary search: merge path), then merges c1 - c0 outputs
+ * from A[i], B[k - i]. Where A's last p >= B's first, the runs are in order: a copy. */
+__kernel void prcl_sort_merge(const int nchunk, __global const int *restrict cseg,
+                              __global const int *restrict lseg, __global const int *restrict cbase,
+                              __global const int *restrict segptr, __global const int *restrict members,
+                              __global const float *restrict p, const int width, const int from_order,
+                              __global const int *restrict src, __global int *restrict dst)
+{
+    const int c = (int)get_global_id(0);
+    if (c >= nchunk)
+        return;
+    PRCL_CHUNK_RANGE(c);
+    const int n = s1 - s0, r0 = c0 - s0, r1 = c1 - s0;
+    __global const int *restrict in = src + (from_order ? s0 : cb * PRCL_CH);
+    __global int *restrict out = dst + (from_order ? cb * PRCL_CH : s0);
+    const int L0 = r0 - r0 % (2 * width);
+    const int mid = L0 + min(width, n - L0), R1 = mid + min(width, n - mid);
+    if (mid == R1 || p[PRCL_NODE(in[mid - 1])] >= p[PRCL_NODE(in[mid])]) {
+        for (int r = r0; r < r1; ++r)                 /* no right run, or the runs in order */
+            out[r] = in[r];
+        return;
+    }
+    const int a = mid - L0, b = R1 - mid, k = r0 - L0;
+    int lo = max(0, k - b), hi = min(k, a);
+    while (lo < hi) {
+        const int m = (lo + hi) >> 1;
+        if (p[PRCL_NODE(in[L0 + m])] >= p[PRCL_NODE(in[mid + k - m - 1])])
+            lo = m + 1;
+        else
+            hi = m;
+    }
+    int i = lo, j = k - lo;
+    int ka = i < a ? in[L0 + i] : 0, kb = j < b ? in[mid + j] : 0;
+    float pa = i < a ? p[PRCL_NODE(ka)] : 0.0f, pb = j < b ? p[PRCL_NODE(kb)] : 0.0f;
+    for (int r = r0; r < r1; ++r) {
+        if (j >= b || (i < a && pa >= pb)) {
+            out[r] = ka;
+            if (++i < a) {
+                ka = in[L0 + i];
+                pa = p[PRCL_NODE(ka)];
+            }
+        } else {
+            out[r] = kb;
+            if (++j < b) {
+                kb = in[mid + j];
+                pb = p[PRCL_NODE(kb)];
+            }
+        }
+    }
+}
+
+/* tl[c] = the last tie-group start among chunk c's positions of the sorted order[], or -1. */
+__kernel void prcl_sort_tlast(const int nchunk, __global const int *restrict cseg,
+                              __global const int *restrict lseg, __global const int *restrict cbase,
+                              __global const int *restrict segptr, __global const int *restrict members,
+                              __global const float *restrict p, __global const int *restrict order,
+                              __global int *restrict tl)
+{
+    const int c = (int)get_global_id(0);
+    if (c >= nchunk)
+        return;
+    PRCL_CHUNK_RANGE(c);
+    int q = c1 - 1;
+    while (q >= c0 && !PRCL_GSTART(q, s0))
+        --q;
+    tl[c] = q >= c0 ? q : -1;
+}
+
+/* tstart[c] for each chunk of long segment li (one work-item per segment, over its chunks):
+ * c0 where c0 starts a tie group, else the last start in an earlier chunk. */
+__kernel void prcl_sort_tstart(const int nlong, __global const int *restrict lseg,
+                               __global const int *restrict cbase, __global const int *restrict segptr,
+                               __global const int *restrict members, __global const float *restrict p,
+                               __global const int *restrict order, __global const int *restrict tl,
+                               __global int *restrict tstart)
+{
+    const int li = (int)get_global_id(0);
+    if (li >= nlong)
+        return;
+    const int a0 = segptr[lseg[li]], cb = cbase[li], ce = cbase[li + 1];
+    int last = a0;
+    for (int c = cb; c < ce; ++c) {
+        const int c0 = a0 + (c - cb) * PRCL_CH;
+        tstart[c] = PRCL_GSTART(c0, a0) ? c0 : last;
+        if (tl[c] >= 0)
+            last = tl[c];
     }
 }
 #endif

@@ -11,7 +11,10 @@
   a search of -X_q), min of X X^T = -(the largest top-1 score of a search of -X in X's own
   index), max of X X^T = max |x|^2 (Cauchy-Schwarz). index="exact" is a blocked float32 GEMM
   (no faiss; ties to the lower row), "ivf" / "hnsw" are faiss indices (``pip install
-  prcl[ann]``, faiss-cpu), "auto" exact up to EXACT_MAX_PAIRS pairs, else ivf. An approximate
+  prcl[ann]``, faiss-cpu; "ivf" scans its lists as GEMMs, prcl.ivf, where those searches
+  are the minima over each vector's most anti-aligned lists from the same quantizer GEMMs, the
+  queries' own range in the database's lists), "auto" exact up to EXACT_MAX_PAIRS pairs, else
+  ivf. An approximate
   index may miss a true neighbour (the lists are then what it found) and its ranges may be
   narrower than the exact ones (normalisation is then by the range it found: the same affine
   map on every value, stored as the lists' ranges).
@@ -27,9 +30,12 @@ import time
 import numpy as np
 
 from .errors import InputError
+from .ivf import IVF
 from .validate import descriptor_pair
 
 INDEXES = ("auto", "exact", "ivf", "hnsw")
+#: How index="ivf" scans its lists (candidate_lists' scan=).
+SCANS = ("gemm", "faiss")
 #: index="auto": exact (blocked GEMM) up to this many M x N pairs, else ivf.
 EXACT_MAX_PAIRS = 4e9
 #: Floats per block of the exact search's GEMM blocks.
@@ -175,12 +181,8 @@ def build_index(X, index: str, nlist: int | None = None, nprobe: int | None = No
     faiss = _faiss()
     n, d = X.shape
     if index == "ivf":
-        nlist = int(nlist or max(1, min(n // 39, int(2 * math.sqrt(n)))))
-        quant = faiss.IndexFlatIP(d)
-        idx = faiss.IndexIVFFlat(quant, d, nlist, faiss.METRIC_INNER_PRODUCT)
-        rng = np.random.default_rng(seed)
-        train = X if n <= train_max else X[np.sort(rng.choice(n, train_max, replace=False))]
-        idx.train(np.ascontiguousarray(train))
+        nlist = ivf_nlist(n, nlist)
+        idx = trained_ivf(X, nlist, train_max, seed)
         idx.add(X)
         idx.nprobe = int(min(nlist, nprobe or 16))
         return idx
@@ -191,6 +193,23 @@ def build_index(X, index: str, nlist: int | None = None, nprobe: int | None = No
         idx.hnsw.efSearch = int(ef_search or 128)
         return idx
     raise InputError(f"index must be one of {', '.join(INDEXES)}, got {index!r}")
+
+
+def trained_ivf(X, nlist: int, train_max: int = 1 << 17, seed: int = 0):
+    """A faiss IndexIVFFlat (inner product, nlist lists) trained on at most train_max of the
+    rows X (a seeded sample), nothing added: the centroids of index="ivf" for both scans."""
+    faiss = _faiss()
+    n, d = X.shape
+    idx = faiss.IndexIVFFlat(faiss.IndexFlatIP(d), d, int(nlist), faiss.METRIC_INNER_PRODUCT)
+    rng = np.random.default_rng(seed)
+    train = X if n <= train_max else X[np.sort(rng.choice(n, train_max, replace=False))]
+    idx.train(np.ascontiguousarray(train))
+    return idx
+
+
+def _sq_max(X) -> float:
+    """max |x|^2 over the rows: the max of X X^T (its diagonal, Cauchy-Schwarz)."""
+    return float(np.max(np.einsum("ij,ij->i", X, X)))
 
 
 def search_threads(threads: int | None = None) -> int:
@@ -241,7 +260,7 @@ def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = 
                     gram: bool = True, nlist: int | None = None, nprobe: int | None = None,
                     hnsw_m: int = 32, ef_search: int | None = None, timings: dict | None = None,
                     seed: int = 0, range_nprobe: int | None = 4,
-                    threads: int | None = None) -> CandidateLists:
+                    threads: int | None = None, scan: str = "gemm") -> CandidateLists:
     """CandidateLists for prcl.optimize_descriptors: the K database rows of largest cosine
     similarity for each query (rows ascending are not required: each list is best first, ties
     to the lower row in the exact mode) and, with ``ranges``, s_range from two searches (the
@@ -250,11 +269,16 @@ def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = 
     that receives each phase's seconds. range_nprobe: the ivf index's nprobe for the range
     searches (top-1 of -X_q, -X_db, -X_q; None: as the lists' search). threads: faiss's OpenMP
     threads for the index builds and searches (None: every core this process may use; faiss
-    splits each search call's queries over them)."""
+    splits each search call's queries over them). scan (index="ivf"): "gemm" (prcl.ivf: the
+    inverted lists scanned one GEMM per list for a block of queries; the query side's range
+    uses the database's centroids) or "faiss" (faiss's IndexIVFFlat, query by query; a second
+    index trained on X_q for its range)."""
     if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
         raise InputError(f"K must be a count >= 1, got {K!r}")
     if index not in INDEXES:
         raise InputError(f"index must be one of {', '.join(INDEXES)}, got {index!r}")
+    if scan not in SCANS:
+        raise InputError(f"scan must be one of {', '.join(SCANS)}, got {scan!r}")
     threads = search_threads(threads)
     t = time.perf_counter()
     tm = {} if timings is None else timings
@@ -277,14 +301,54 @@ def candidate_lists(X_db, X_q, K: int = 25, index: str = "auto", ranges: bool = 
         if ranges:
             s_range = (-_exact_max(A, -B), _exact_max(A, B))
         if gram:
-            db_range = (-_exact_max(A, -A), float(np.max(np.einsum("ij,ij->i", A, A))))
-            q_range = (-_exact_max(B, -B), float(np.max(np.einsum("ij,ij->i", B, B))))
+            db_range = (-_exact_max(A, -A), _sq_max(A))
+            q_range = (-_exact_max(B, -B), _sq_max(B))
         tick("ann: ranges")
         return CandidateLists(rows, s_range, db_range, q_range, M=M)
     with _Threads(_faiss(), threads):
+        if index == "ivf" and scan == "gemm":
+            return _gemm_lists(A, B, K, ranges, gram, range_nprobe, tick, threads,
+                               nlist=nlist, nprobe=nprobe, seed=seed)
         return _index_lists(A, B, K, index, ranges, gram, range_nprobe, tick,
                             dict(nlist=nlist, nprobe=nprobe, hnsw_m=hnsw_m, ef_search=ef_search,
                                  seed=seed))
+
+
+def _gemm_lists(A, B, K, ranges, gram, range_nprobe, tick, threads, nlist, nprobe,
+                seed) -> CandidateLists:
+    """candidate_lists' ivf part with prcl.ivf's list-by-list GEMM scans: the same probes and
+    scanned pairs as faiss's IndexIVFFlat on the same centroids."""
+    M, N = A.shape[0], B.shape[0]
+    s_range = db_range = q_range = None
+    nl = ivf_nlist(M, nlist)
+    nprobe = int(min(nl, nprobe or 16))
+    rn = int(min(nl, range_nprobe or nprobe)) if (ranges or gram) else 0
+    trained = trained_ivf(A, nl, seed=seed)       # kept alive: it owns its quantizer
+    ivf = IVF(A, trained.quantizer.reconstruct_n(0, nl), threads=threads, far=rn if gram else 0)
+    del trained
+    tick("ann: database index")
+    Dq, rows, lab_q, far_q = ivf.search(B, min(K, M), nprobe, far=rn)
+    if K > M:
+        rows = np.hstack([rows, np.full((N, K - M), -1, dtype=np.int64)])
+    tick("ann: search")
+    if ranges:
+        s_range = (ivf.extreme(B, far_q), _top1_max(Dq, rows))
+        tick("ann: S range")
+    if gram:
+        db_range = (ivf.extreme(A, ivf.far_probes), _sq_max(A))
+        C = ivf.C
+        del ivf                                   # the database's sorted copy
+        # the queries in the database's lists (their first probes), searched as X_db was
+        q_range = (IVF(B, C, threads=threads, labels=lab_q).extreme(B, far_q),
+                   _sq_max(B))
+        tick("ann: Gram ranges")
+    return CandidateLists(rows, s_range, db_range, q_range, M=M)
+
+
+def ivf_nlist(n: int, nlist: int | None = None) -> int:
+    """The ivf index's list count: nlist, or ~ 2 sqrt(n) (at most n / 39: faiss's training
+    rule)."""
+    return int(nlist or max(1, min(n // 39, int(2 * math.sqrt(n)))))
 
 
 def _index_lists(A, B, K, index, ranges, gram, range_nprobe, tick, kw) -> CandidateLists:
@@ -312,11 +376,11 @@ def _index_lists(A, B, K, index, ranges, gram, range_nprobe, tick, kw) -> Candid
         tick("ann: S range")
     if gram:
         D_, I_ = _search(idx, -A, 1)
-        db_range = (-_top1_max(D_, I_), float(np.max(np.einsum("ij,ij->i", A, A))))
+        db_range = (-_top1_max(D_, I_), _sq_max(A))
         del idx
         qidx = narrow(build_index(B, index, **kw))
         D_, I_ = _search(qidx, -B, 1)
-        q_range = (-_top1_max(D_, I_), float(np.max(np.einsum("ij,ij->i", B, B))))
+        q_range = (-_top1_max(D_, I_), _sq_max(B))
         tick("ann: Gram ranges")
     # faiss may repeat a row or return -1 where lists are short: keep each row's first listing
     rows = _dedupe(rows)

@@ -11,7 +11,9 @@ name, into the archive), array.array and the few registered classes by their att
 :func:`fingerprint` names an array by its shape, dtype and a CRC of a sample of its values."""
 from __future__ import annotations
 
+import io
 import json
+import mmap as mmap_
 import os
 import time
 import zipfile
@@ -28,6 +30,8 @@ VERSION = 1
 META = "meta.json"
 #: Bytes per write of an array (CRC-32 and copy while they are in cache).
 CHUNK = 1 << 22
+#: Arrays of at least this many bytes are memory-mapped by load(..., mmap=True).
+MAP_MIN = 1 << 20
 #: Rows (and columns) of the sample a fingerprint hashes.
 SAMPLE = 257
 #: Classes whose objects the codec stores by their attributes (registered by their modules).
@@ -179,10 +183,46 @@ def _why(e: BaseException) -> str:
     return " ".join(str(e).split())[:120] or type(e).__name__
 
 
-def load(path, kind: str, what: str = "file", arrays: bool = True):
+def _mapped(mm, info, crc: str, bad):
+    """The array of a stored (uncompressed) member as a read-only view of the file's memory
+    map ``mm``, after checking the CRC-32 of the member's bytes; None where it is not one
+    :func:`save` wrote (zipfile then reads it and names the problem)."""
+    if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 1:
+        return None
+    at = info.header_offset
+    head = mm[at:at + 30]
+    if len(head) < 30 or head[:4] != b"PK\x03\x04":
+        return None
+    start = at + 30 + int.from_bytes(head[26:28], "little") + int.from_bytes(head[28:30], "little")
+    end = start + info.file_size
+    if end > len(mm):
+        raise bad(f"truncated: array {info.filename[:-4]} is cut off")
+    member = memoryview(mm)[start:end]
+    if f"{zlib.crc32(member) & 0xFFFFFFFF:08x}" != crc:
+        raise bad(f"corrupted: the checksum of array {info.filename[:-4]} does not match")
+    try:
+        f = io.BytesIO(member[:min(len(member), 1 << 16)])
+        version = np.lib.format.read_magic(f)
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read(f)
+    except Exception:
+        return None
+    if dtype.hasobject or fortran:
+        return None
+    count = int(np.prod(shape, dtype=np.int64))
+    if f.tell() + count * dtype.itemsize != len(member):
+        return None
+    return np.frombuffer(mm, dtype=dtype, count=count, offset=start + f.tell()).reshape(shape)
+
+
+def load(path, kind: str, what: str = "file", arrays: bool = True, mmap: bool = False):
     """(meta, arrays) of a file :func:`save` wrote with this ``kind``; InputError naming the
     file and the problem otherwise (``what``: how the message names the file). With
-    ``arrays=False`` only the metadata is read (and checked): arrays is then {}."""
+    ``arrays=False`` only the metadata is read (and checked): arrays is then {}. With
+    ``mmap`` the arrays of MAP_MIN bytes or more are read-only views of a memory map of the
+    file (checked by their CRC-32 like the rest; no copy is made: a map's 100 MB of
+    descriptors are then uploaded straight from the page cache)."""
     want = arrays
     path = os.fspath(path)
 
@@ -209,6 +249,11 @@ def load(path, kind: str, what: str = "file", arrays: bool = True):
         if head.get("version") != VERSION:
             raise bad(f"format version {head.get('version')}, this prcl reads version {VERSION}")
         arrays = {}
+        mm = None
+        if mmap and want and any(z.getinfo(n + ".npy").file_size >= MAP_MIN
+                                 for n in head.get("crc", {}) if n + ".npy" in z.NameToInfo):
+            with open(path, "rb") as f:
+                mm = mmap_.mmap(f.fileno(), 0, access=mmap_.ACCESS_READ)
         for name, crc in (head.get("crc", {}) if want else {}).items():
             try:
                 info = z.getinfo(name + ".npy")
@@ -216,6 +261,11 @@ def load(path, kind: str, what: str = "file", arrays: bool = True):
                 raise bad(f"truncated: array {name} is missing") from None
             if f"{info.CRC:08x}" != crc:
                 raise bad(f"corrupted: the checksum of array {name} does not match")
+            if mm is not None and info.file_size >= MAP_MIN:
+                a = _mapped(mm, info, crc, bad)
+                if a is not None:
+                    arrays[name] = a
+                    continue
             try:
                 with z.open(info) as f:
                     a = np.lib.format.read_array(f, allow_pickle=False)

@@ -240,3 +240,44 @@ def test_slow_saves_stretch_the_interval(tmp_path):
     c0 = Checkpoint(tmp_path / "c.prcl", every=0, clock=lambda: now[0])
     c0.last_save = 5.0
     assert c0.due()                            # 0: every iteration, however slow the save
+
+
+@pytest.mark.parametrize("method", ["min", "mul"])
+def test_index_lists_resume_is_bit_identical_without_the_build(cl_handle, tmp_path, monkeypatch,
+                                                               method):
+    """The pass-free path (prcl.ann.CandidateLists: the index's lists and ranges): a resume
+    takes the built problem from the checkpoint and gives the uninterrupted result bit for bit;
+    other lists or ranges are refused, naming them."""
+    import prcl.icm.indexed as indexed
+    X_db, X_q = _problem(7)[3:]
+    cl = prcl.ann.candidate_lists(X_db, X_q, 4, index="exact")
+
+    def run(**k):
+        return prcl.optimize_descriptors(X_db, X_q, candidates=cl, method=method, tol=1e-6,
+                                         max_iter=60, **k)
+    ref = run()
+    assert ref.iterations > 6
+    for cut in (1, ref.iterations // 2, ref.iterations - 1):
+        path = tmp_path / f"ck{cut}.prcl"
+        _stopped_at(run, cut, path)
+
+        def no_build(*a, **k):
+            raise AssertionError("the problem was built again")
+        with monkeypatch.context() as m:
+            m.setattr(indexed, "build_indexed", no_build)
+            out = run(checkpoint=path, resume=True)
+        assert np.array_equal(out.indptr, ref.indptr) and np.array_equal(out.rows, ref.rows)
+        assert np.array_equal(out.values, ref.values)
+        assert (out.iterations, out.w_seq, out.backoffs) == (ref.iterations, ref.w_seq, ref.backoffs)
+    path = tmp_path / f"ck1.prcl"
+    other = prcl.CandidateLists(np.roll(cl.rows, 1, axis=0), cl.s_range, cl.db_range, cl.q_range)
+    with pytest.raises(InputError, match=r"candidates\.lists"):
+        prcl.optimize_descriptors(X_db, X_q, candidates=other, method=method, tol=1e-6,
+                                  max_iter=60, checkpoint=path, resume=True)
+    wider = prcl.CandidateLists(cl.rows, (cl.s_range[0] - 0.1, cl.s_range[1]), cl.db_range,
+                                cl.q_range)
+    with pytest.raises(InputError, match=r"candidates\.ranges"):
+        prcl.optimize_descriptors(X_db, X_q, candidates=wider, method=method, tol=1e-6,
+                                  max_iter=60, checkpoint=path, resume=True)
+    with pytest.raises(InputError, match="not supported for the float64 reference"):
+        prcl.optimize_descriptors(X_db, X_q, candidates=cl, backend="numpy", checkpoint=path)

@@ -61,3 +61,30 @@ def test_index_usage_errors(desc, tmp_path):
               "--index", "exact", "-o", tmp_path / "y.npz")
     assert not (tmp_path / "y.npz").exists()
     cli_fails(2, "kd", "optimize", *d, "--candidates", 3, "--index", "kd", "-o", tmp_path / "z.npz")
+
+
+def test_index_checkpoint_resumes_without_searching_again(cl_handle, desc, monkeypatch):
+    """--index with --checkpoint FILE keeps the index's lists in FILE.lists; --resume reads
+    them (no search) and the checkpoint (no build) and writes the uninterrupted run's result;
+    a damaged lists file is a one-line error naming it."""
+    import prcl.icm.indexed as indexed
+    tmp, Xd, Xq = desc
+    ck = tmp / "run.ckpt"
+    base = ["optimize", "--db-desc", tmp / "db.npy", "--q-desc", tmp / "q.npy", "--candidates", 4,
+            "--index", "exact", "--tol", 1e-6, "--checkpoint", ck, "--checkpoint-every", 0]
+    run_cli(*base, "-o", tmp / "ref.npz")
+    assert ck.exists() and (tmp / "run.ckpt.lists").exists()
+
+    def never(*a, **k):
+        raise AssertionError("searched or built again")
+    with monkeypatch.context() as m:
+        m.setattr(prcl.ann, "candidate_lists", never)
+        m.setattr(indexed, "build_indexed", never)
+        run_cli(*base, "--resume", "-o", tmp / "again.npz")
+    a, b = scipy.sparse.load_npz(tmp / "ref.npz"), scipy.sparse.load_npz(tmp / "again.npz")
+    assert (a != b).nnz == 0
+    raw = bytearray((tmp / "run.ckpt.lists").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (tmp / "run.ckpt.lists").write_bytes(bytes(raw))
+    cli_fails(1, "the index's lists .*run.ckpt.lists", *base, "--resume", "-o", tmp / "bad.npz")
+    assert not (tmp / "bad.npz").exists()

@@ -312,3 +312,100 @@ def test_use_direct_picks_the_cheaper_and_fitting_route():
     with pytest.raises(InputError, match="moment must be one of"):
         indexed.build_indexed(None, np.zeros((3, 2), np.float32), np.zeros((3, 2), np.float32),
                               np.zeros((3, 1), np.int64), (None, None, None), Params(), moment="x")
+
+
+# ------------------------------------------- the per-row sums only for the rows owning nodes
+
+
+def test_owned_rows_maps_every_node_to_its_row():
+    rng = np.random.default_rng(4)
+    seg = rng.choice(np.arange(0, 3001, 7), 500)
+    used, seg_u = indexed.owned_rows(seg, 3001)
+    np.testing.assert_array_equal(used, np.unique(seg))
+    np.testing.assert_array_equal(used[seg_u], seg)
+    full = np.concatenate([np.arange(37), rng.integers(0, 37, 50)])
+    used, seg_u = indexed.owned_rows(full, 37)
+    assert used is None and seg_u is full                 # every row owns one: no copy
+
+
+ASYM = (3001, 37, 19)                                     # most database rows own no node
+
+
+def _asym_problem(cl_handle, monkeypatch, method, moment, restrict):
+    M, N, d = ASYM
+    X_db, X_q = descriptors(M, N, d, seed=13)
+    lists = some_lists(M, N, 6, seed=3)
+    A, B = (l2_normalize_rows(X, "X") for X in (X_db, X_q))
+    sizes = []
+    real = indexed.owned_rows
+
+    def spy(seg, n):
+        used, seg_u = real(seg, n) if restrict else (None, seg)
+        sizes.append((n, n if used is None else used.size))
+        return used, seg_u
+
+    monkeypatch.setattr(indexed, "owned_rows", spy)
+    prob = indexed.build_indexed(cl_handle, A, B, CandidateLists(lists).checked(M, N),
+                                 exact_ranges(X_db, X_q), Params(method=method), moment=moment)
+    return prob, sizes
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("moment", ["tensor", "direct"])
+def test_owned_rows_build_equals_the_build_over_every_row(cl_handle, monkeypatch, method, moment):
+    """M = 3001 x N = 37: the query side's sums for the <= 222 rows that own nodes (the
+    database side's for 36 of the 37 queries: query 1 has none) give the build over every row,
+    up to float32 rounding."""
+    got, sizes = _asym_problem(cl_handle, monkeypatch, method, moment, True)
+    want, _ = _asym_problem(cl_handle, monkeypatch, method, moment, False)
+    M, N, _ = ASYM
+    assert sizes[0] == (N, N - 1) and sizes[1][0] == M and sizes[1][1] <= 6 * N
+    assert any(("direct sums" in k) == (moment == "direct") for k in got.timings if "mul:" in k) \
+        or method == "min"
+    np.testing.assert_array_equal(got.rows, want.rows)
+    for a, b in ((got.nbase, want.nbase), (got.dbase, want.dbase)):
+        np.testing.assert_allclose(a, b, rtol=2e-6, atol=2e-6)
+    assert np.abs(got.dbase - 1.0).max() > 1e-2           # the sums are there (can fail)
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("direct", [True, False])
+def test_asymmetric_owned_rows_equal_the_reference(cl_handle, monkeypatch, method, direct):
+    """End to end at M = 3001 x N = 37 on both routes against the float64 reference; the cost
+    model weighs the routes for the rows that own nodes, not all M."""
+    M, N, d = ASYM
+    X_db, X_q = descriptors(M, N, d, seed=13)
+    lists = some_lists(M, N, 6, seed=3)
+    calls = []
+    monkeypatch.setattr(indexed, "use_direct", lambda *a: calls.append(a) or direct)
+    kw = dict(method=method, max_iter=25)
+    got = prcl.optimize_descriptors(X_db, X_q, candidates=CandidateLists(
+        lists, *exact_ranges(X_db, X_q)), **kw)
+    ref = prcl.optimize_descriptors(X_db, X_q, candidates=lists, backend="numpy", **kw)
+    compare(got, ref, method)
+    owned = np.unique(lists[lists >= 0]).size
+    if method == "mul":
+        assert calls == [(M, N - 1, d), (N, owned, d)]
+    else:
+        assert not calls                                  # `min` has no exclusion sums
+
+
+@pytest.mark.parametrize("route", ["tensor", "direct"])
+def test_moment_sums_for_a_row_subset(route):
+    rng = np.random.default_rng(8)
+    X = rng.standard_normal((61, 11)).astype(np.float32)
+    Y = rng.standard_normal((97, 11)).astype(np.float32)
+    rows = np.sort(rng.choice(97, 23, replace=False))
+    lo = 0.21
+    out, last = np.zeros((rows.size, 16), np.float32), np.empty(rows.size)
+    full, flast = np.zeros((97, 16), np.float32), np.empty(97)
+    if route == "direct":
+        moments.direct_moment(X, Y, lo, out, last, rows=rows)
+        moments.direct_moment(X, Y, lo, full, flast)
+    else:
+        T3w = moments.third_moment(X, 1.0)
+        moments.contract(T3w, Y, -lo, out=out, last=last, rows=rows, chunk=5)
+        moments.contract(T3w, Y, -lo, out=full, last=flast)
+    np.testing.assert_allclose(out, full[rows], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(last, flast[rows], rtol=1e-5)
+    assert np.abs(out).max() > 1

@@ -1,7 +1,8 @@
 """Issue 17: the package's layers. Every prcl module's imports are read from its source (ast):
 the import graph has no cycle, nothing imports from a layer above its own, every import of a
 prcl module is at the top of its file, and function-local imports are only the optional heavy
-dependencies (pyopencl behind prcl.device's clear error, matplotlib, scipy, h5py)."""
+dependencies (pyopencl behind prcl.device's clear error, matplotlib, scipy, h5py, faiss,
+threadpoolctl)."""
 import ast
 from pathlib import Path
 
@@ -12,7 +13,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = [
     ("base", ["prcl.errors", "prcl.params", "prcl.validate", "prcl.seqlines", "prcl.drivers",
               "prcl.limits", "prcl.device",
-              "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs", "prcl.ann", "prcl.calibrate",
+              "prcl.memory", "prcl.io", "prcl.hdf5", "prcl.pairs", "prcl.ann", "prcl.ivf", "prcl.calibrate",
               "prcl.persist", "prcl.interrupt"]),
     ("eval", ["prcl.eval"]),
     ("reference", ["prcl.reference"]),
@@ -24,7 +25,7 @@ LAYERS = [
     ("cli", ["prcl.cli"]),
 ]
 #: What a function may import for itself (optional or heavy, imported on first use).
-LOCAL_OK = ("pyopencl", "matplotlib", "scipy", "h5py", "faiss")
+LOCAL_OK = ("pyopencl", "matplotlib", "scipy", "h5py", "faiss", "threadpoolctl")
 
 
 def modules():

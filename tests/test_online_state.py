@@ -244,9 +244,12 @@ def test_replay_with_state_continues(cl_handle, tmp_path, candidates):
         online_replay(p["S"], p["S_db"], p["S_q"], save_every=3, **kw)
 
 
-def test_every_flipped_bit_is_an_error_or_harmless(tmp_path):
+@pytest.mark.parametrize("mmap", [False, True])
+def test_every_flipped_bit_is_an_error_or_harmless(tmp_path, monkeypatch, mmap):
     """One bit flipped at every byte of a small file: a one-line InputError naming the file, or
-    (a flip in a field nothing reads, e.g. a zip time stamp) exactly the saved contents."""
+    (a flip in a field nothing reads, e.g. a zip time stamp) exactly the saved contents; read
+    through zipfile, or memory-mapped (every array, as Online.prepare reads a map's)."""
+    monkeypatch.setattr(persist, "MAP_MIN", 0)
     arrays = {"a": np.arange(300, dtype=np.float32), "b": np.ones((7, 3)), "c": np.array(3.0)}
     meta = {"x": [1, 2.5, "s"]}
     path, bad = tmp_path / "f.prcl", tmp_path / "bad.prcl"
@@ -259,7 +262,7 @@ def test_every_flipped_bit_is_an_error_or_harmless(tmp_path):
         b[i] ^= 1 << int(rng.integers(8))
         bad.write_bytes(bytes(b))
         try:
-            m, a = persist.load(bad, "online state")
+            m, a = persist.load(bad, "online state", mmap=mmap)
         except InputError as e:
             assert str(bad) in str(e) and "\n" not in str(e)
             continue
@@ -267,3 +270,110 @@ def test_every_flipped_bit_is_an_error_or_harmless(tmp_path):
         assert all(np.array_equal(a[k], arrays[k]) and a[k].dtype == arrays[k].dtype for k in a)
         same += 1
     assert same < len(data) // 4            # the payload and the headers that matter: caught
+
+
+@pytest.mark.parametrize("method", ["mul", "min"])
+@pytest.mark.parametrize("candidates", [None, 7])
+def test_restart_from_the_map_file_makes_no_pass_over_X_db(cl_handle, tmp_path, monkeypatch,
+                                                           method, candidates):
+    """A restart with Online.prepare's file: the normalised X_db and its row sums are read
+    back (neither l2_normalize_rows nor row_moments runs) and the answers are the uncut
+    stream's, bit for bit, whether the stream was built from the file's MapPrep or X_db."""
+    p = _problem(7)
+    kw = dict(method=method, lag=LAG, candidates=candidates)
+    with Online(X_db=p["X"], **kw) as on:
+        full = _stream(on, p, "X_db", 0, N) + on.flush()
+    mpath, spath = tmp_path / "map.prep", tmp_path / "s.prcl"
+    for first in ("file", "X_db"):
+        if mpath.exists():
+            mpath.unlink()
+        src = Online.prepare(p["X"], path=mpath, candidates=candidates is not None)
+        with Online(X_db=src if first == "file" else p["X"], **kw) as on:
+            head = _stream(on, p, "X_db", 0, LAG + 4)
+            on.save(spath)
+
+        def never(*a, **k):
+            raise AssertionError("a pass over X_db at the restart")
+        import prcl.icm.factors as factors
+        import prcl.online.prepare as prepare
+        monkeypatch.setattr(prepare, "l2_normalize_rows", never)
+        monkeypatch.setattr(prepare, "row_moments", never)
+        monkeypatch.setattr(factors, "row_moments", never)
+        monkeypatch.setattr(persist, "MAP_MIN", 0)     # every array memory-mapped
+        prep = Online.prepare(p["X"], path=mpath, candidates=candidates is not None)
+        assert not prep.X.flags.writeable              # a view of the file, not a copy
+        with Online.load(spath, X_db=prep) as on2:
+            tail = _stream(on2, p, "X_db", LAG + 4, N) + on2.flush()
+        monkeypatch.undo()
+        _same(full, head + tail)
+
+
+@pytest.mark.parametrize("d", [13, 32, 37])
+@pytest.mark.parametrize("V", [1, 4, 16])
+def test_descriptor_panels_are_those_of_the_host_layout(cl_handle, V, d):
+    """The panels written in place into the mapped buffers hold what the padded host copies
+    of Side.Xa and Side.Lb held (M prime, d below, at and above a multiple of V)."""
+    from prcl.online.descriptor_side import DescriptorSide
+    from prcl.params import Params
+    rng = np.random.default_rng(d + V)
+    M = 53
+    X = prcl.validate.l2_normalize_rows(rng.standard_normal((M, d)), "X")
+    params = Params(method="min")
+    ds = DescriptorSide(cl_handle, X, params, {"PRCL_V": V, "PRCL_PADL": 16}, 4, 4, 6)
+    try:
+        ms = 16 + -(-(M + 2 * V) // 32) * 32
+        ds.allocate(X, ms, np.zeros(ms, dtype=np.float32), np.zeros(ms, dtype=np.float32))
+        side, K, kp, mp = ds.side, d + 1, ds.kp, ds.mp
+        cl, q = cl_handle.cl, cl_handle.queue
+
+        def read(buf, shape):
+            out = np.empty(shape, dtype=np.float32)
+            cl.enqueue_copy(q, out, buf)
+            return out
+        Xa = np.zeros((mp, kp), dtype=np.float32)
+        Xa[:M, :K] = side.Xa
+        want = Xa.reshape(mp, kp // V, V).transpose(1, 0, 2)
+        assert np.array_equal(read(ds.XaP, want.shape), want)
+        nb = -(-M // V)
+        Lb = np.zeros((nb * V, K), dtype=np.float32)
+        Lb[:M] = side.Lb
+        want = Lb.reshape(nb, V, K).transpose(0, 2, 1)
+        assert np.array_equal(read(ds.Lb, want.shape), want)
+        dp = ds.dp
+        Xn = np.zeros((M, dp), dtype=np.float32)
+        Xn[:, :d] = X
+        assert np.array_equal(read(ds.Xn, Xn.shape), Xn)
+        w = 8 * ds.scan_dv
+        Xs = np.zeros((M, w), dtype=np.float32)
+        Xs[:, :d] = X
+        assert np.array_equal(read(ds.scan_X, Xs.shape), Xs)
+    finally:
+        ds.release()
+
+
+def test_a_damaged_map_file_is_a_one_line_error(cl_handle, tmp_path, monkeypatch):
+    monkeypatch.setattr(persist, "MAP_MIN", 0)         # the memory-mapped reads
+    p = _problem(8)
+    path = tmp_path / "map.prep"
+    Online.prepare(p["X"], path=path)
+    data = path.read_bytes()
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo("X.npy")
+    flipped = bytearray(data)
+    flipped[info.header_offset + 30 + len(info.filename) + 150] ^= 0x10   # in X's values
+    bad = tmp_path / "flip.prep"
+    bad.write_bytes(bytes(flipped))
+    trunc = tmp_path / "trunc.prep"
+    trunc.write_bytes(data[:len(data) * 2 // 3])
+    _, spath = _saved(tmp_path)
+    for f, problem in ((bad, "corrupted: the checksum of array X"), (trunc, "truncated"),
+                       (spath, "a prcl online state file, not a map preparation file")):
+        with pytest.raises(InputError) as e:
+            Online.prepare(p["X"], path=f)
+        msg = str(e.value)
+        assert "\n" not in msg and str(f) in msg and problem in msg, msg
+    # the X of another map, under this map's fingerprint: refused by its shape
+    meta, arrays = persist.load(path, "map preparation")
+    persist.save(tmp_path / "other.prep", "map preparation", meta, dict(arrays, X=arrays["X"][:5]))
+    with pytest.raises(InputError, match="damaged: its X is"):
+        Online.prepare(p["X"], path=tmp_path / "other.prep")

@@ -148,10 +148,8 @@ def optimize_descriptors(X_db, X_q, params: Params | None = None, *, backend="op
     ck = dict(checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
               checkpoint_files=checkpoint_files)
     if isinstance(candidates, CandidateLists):
-        checkpoints.refuse(checkpoint, "the pass-free path of candidate lists with ranges "
-                           "(prcl.ann.CandidateLists): it has no streaming pass to save")
         return finish(optimize_indexed(X_db, X_q, candidates, params, backend=backend,
-                                       device=device, progress=progress), choice, params)
+                                       device=device, progress=progress, **ck), choice, params)
     if candidates is not None:
         return finish(optimize_descriptors_candidates(X_db, X_q, candidates, params,
                                                       backend=backend, device=device,

@@ -83,6 +83,14 @@ def reduce_rank(X: np.ndarray) -> np.ndarray:
     _, R = np.linalg.qr(X64.T, mode="reduced")
     return np.ascontiguousarray(R.T, dtype=np.float32)
 
+
+def row_moments(X: np.ndarray):
+    """(diag(X X^T), X X^T 1) in float64: the two O(M d) sums Side's factors come from (the
+    normalisation's lo and s are applied after, so a saved map stores these)."""
+    X64 = X.astype(np.float64)
+    return np.einsum("ij,ij->i", X64, X64), X64 @ X64.sum(axis=0)
+
+
 class Side:
     """One intra-set side (database or query) in descriptor form.
 
@@ -92,7 +100,7 @@ class Side:
     """
 
     def __init__(self, X: np.ndarray, name: str, w_loop: float, w_excl: float, normalize: bool,
-                 gram=None):
+                 gram=None, moments=None):
         # gram: (min, max) of X X^T where already known (prcl.Online.prepare: a saved map)
         n, d = X.shape
         if n < 2:
@@ -112,10 +120,10 @@ class Side:
         else:
             lo, s = 0.0, 1.0
         self.lo, self.s = lo, s
-        X64 = X.astype(np.float64)
-        diag = np.einsum("ij,ij->i", X64, X64)
+        # moments: row_moments(X) where already known (a saved map: no float64 copy of X)
+        diag, xdot = row_moments(X) if moments is None or self.reduced else moments
         self.g = (diag - lo) / s                                  # normalised diagonal, float64
-        self.rowsum = (X64 @ X64.sum(axis=0) - lo * n) / s - self.g   # sum_{k != i} D_ik
+        self.rowsum = (xdot - lo * n) / s - self.g                # sum_{k != i} D_ik
         self.c_loop = w_loop / (n - 1)
         self.c_excl = w_excl / (n - 1)
         self.a = self.c_loop * self.rowsum                        # a_loop per image, float64

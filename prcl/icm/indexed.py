@@ -19,6 +19,9 @@ descriptors, O(nnz d L + d^3 (M + N)):
   p <= q (float32 GEMMs over row chunks, added in float64), and V2 = KR(Y') T3w (T3w: the rows
   p < q doubled; float32 GEMMs in row chunks). 2 e^3 (M + N) flops per side instead of 4 M N d.
   `min` needs none of it (SPEC 9: frozen nodes add nothing to its comparison sums).
+- **Only the rows that own nodes.** V2 (and the loop sums' per-row vectors) are formed only for
+  the rows of the other set that own a candidate node (owned_rows; a 10^6-row database with
+  10^4 queries: at most N K of them), and use_direct weighs the two routes for that count.
 - **The ranges.** SPEC 1 normalises by the global min / max: s_range of S must be given (or it
   is found with one blocked GEMM pass over S, 2 M N d flops, without the accumulations). A
   missing db_range / q_range is computed exactly by a blocked pass over X X^T
@@ -40,16 +43,20 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from .. import persist
 from ..ann import CandidateLists
 from ..device import get_handle
 from ..errors import InputError
 from ..params import Params
 from ..reference.candidates import CandidateReferenceStepper, lists_mask
 from ..validate import check_backend, descriptor_pair
+from . import checkpoint as checkpoints
 from .candidates import (PAIR_BYTES, Problem, SideData, _check_params, _device_run, _lists_rows,
-                         _side_used, _sparse_result, _split_side, gram_range, line_positions)
+                         _saved_problem, _side_used, _sparse_result, _split_side, gram_range,
+                         line_positions)
 from .loop import run_icm
-from .moments import contract, direct_moment, third_moment, use_direct
+from .moments import (DIRECT_BLOCK_FLOATS, DIRECT_ROW_CHUNK, contract, direct_moment,
+                      direct_moment_flops, take_rows, third_moment, use_direct)
 from .nodes import _DeviceRows, _lines, _padded
 
 # ------------------------------------------------------------------------------ the problem
@@ -85,6 +92,21 @@ def _gram64(X) -> np.ndarray:
         c = X[r0:r0 + (1 << 16)]
         out += c.T @ c
     return out
+
+
+def owned_rows(seg: np.ndarray, n: int):
+    """(used, seg_u): the sorted distinct rows of 0..n-1 in seg (the rows that own a candidate
+    node) and each node's position among them; (None, seg) where every row owns one. The
+    per-row sums of build_indexed are formed for these rows only (at 10^6 database rows x
+    10^4 queries the query side needs them for at most N K of the 10^6)."""
+    flag = np.zeros(n, dtype=bool)
+    flag[seg] = True
+    used = np.flatnonzero(flag)
+    if used.size == n:
+        return None, seg
+    pos = np.zeros(n, dtype=np.int32)
+    pos[used] = np.arange(used.size, dtype=np.int32)
+    return used, pos[seg]
 
 
 def _similarity_range(A, B):
@@ -194,39 +216,43 @@ def build_indexed(handle, A, B, lists: np.ndarray, ranges, params: Params, sides
                 (c_loop_q > 0, mul and c_excl_q > 0, B, A, bsum, N, lo_q, s_q, g_q,
                  c_loop_q, c_excl_q, False)):
             own = r if by_col else c
-            seg = c if by_col else r
             name = "database" if by_col else "query"
+            if not (loop_on or sq_on):
+                continue
+            # the per-row sums only for the rows of Y that own a node (used; seg_u: each node's)
+            used, seg_u = owned_rows(c if by_col else r, Y.shape[0])
+            n_used = Y.shape[0] if used is None else used.size
             if loop_on:
                 # V1[k] = sum over the side of x_m (T_mk - lo) (padded float32) and its count
                 Gm = _gram64(X)
-                V = np.zeros((Y.shape[0], Ap.shape[1]), dtype=np.float32)
-                cnt1 = np.empty(Y.shape[0])
-                for r0 in range(0, Y.shape[0], 1 << 16):
-                    y = Y[r0:r0 + (1 << 16)].astype(np.float64)
+                V = np.zeros((n_used, Ap.shape[1]), dtype=np.float32)
+                cnt1 = np.empty(n_used)
+                for r0 in range(0, n_used, 1 << 16):
+                    y = take_rows(Y, used, r0, r0 + (1 << 16)).astype(np.float64)
                     V[r0:r0 + y.shape[0], :d] = y @ Gm - lo * xsum[None, :]
                     cnt1[r0:r0 + y.shape[0]] = y @ xsum - n_side * lo
-                dv = dev.dots(by_col, V)
+                dv = dev.dots(by_col, V, None if used is None else seg_u)
                 del V
-                F = (sc * dv - lo_s * sc * cnt1[seg]) / s_s - gs[own] * x
+                F = (sc * dv - lo_s * sc * cnt1[seg_u]) / s_s - gs[own] * x
                 prob.nbase += cl_ * F
                 del F, dv
                 t = _tick(timings, f"loop sums, {name} side", t)
             if sq_on:
-                V2 = np.zeros((Y.shape[0], Ap.shape[1]), dtype=np.float32)
-                c2raw = np.empty(Y.shape[0])
-                if moment == "direct" or (moment == "auto" and use_direct(X.shape[0], Y.shape[0], d)):
-                    direct_moment(X, Y, lo, V2, c2raw)
+                V2 = np.zeros((n_used, Ap.shape[1]), dtype=np.float32)
+                c2raw = np.empty(n_used)
+                if moment == "direct" or (moment == "auto" and use_direct(X.shape[0], n_used, d)):
+                    direct_moment(X, Y, lo, V2, c2raw, rows=used)
                     t = _tick(timings, f"mul: direct sums, {name} side", t)
                 else:
                     T3w = third_moment(X, 1.0)
                     t = _tick(timings, f"mul: third moment, {name} side", t)
                     dt = np.float64 if precision == "float64" else np.float32
-                    contract(T3w, Y, -lo, out=V2, dtype=dt, last=c2raw)
+                    contract(T3w, Y, -lo, out=V2, dtype=dt, last=c2raw, rows=used)
                     del T3w
                     t = _tick(timings, f"mul: contraction, {name} side", t)
-                dv2 = dev.dots(by_col, V2)
+                dv2 = dev.dots(by_col, V2, None if used is None else seg_u)
                 del V2
-                c2 = sc * sc * c2raw[seg]
+                c2 = sc * sc * c2raw[seg_u]
                 E = (c2 - x * x) - ((sc * sc * dv2 - lo_s * c2) / s_s - gs[own] * x * x)
                 prob.dbase += ce_ * E
                 del E, dv2, c2
@@ -258,13 +284,16 @@ def build_indexed(handle, A, B, lists: np.ndarray, ranges, params: Params, sides
 
 
 def optimize_indexed(X_db, X_q, candidates: CandidateLists, params: Params, *, backend="opencl",
-                     device=None, progress=None, sides="auto"):
+                     device=None, progress=None, sides="auto", checkpoint=None,
+                     checkpoint_every=checkpoints.EVERY, resume=False, checkpoint_files=None):
     """SPEC 9 from descriptors and a CandidateLists (prcl.optimize_descriptors dispatches here):
     the lists are the candidates C; S, S_db, S_q are normalised by the lists' ranges (raw
     similarities); a missing s_range is found by one blocked GEMM pass over S (2 M N d flops),
     a missing db_range / q_range has max = max |x|^2 and its min from an exact blocked pass over
     X X^T. No other M x N work. enhance= is not supported here. backend="numpy": the float64
-    reference (masked dense) normalised by the same ranges."""
+    reference (masked dense) normalised by the same ranges. The checkpoint keywords as in
+    prcl.optimize: a checkpoint holds the built problem (a resume does not build it again);
+    the lists and ranges join its fingerprint."""
     check_backend(backend, progress)
     _check_params(params)
     if not isinstance(candidates, CandidateLists):
@@ -279,11 +308,20 @@ def optimize_indexed(X_db, X_q, candidates: CandidateLists, params: Params, *, b
     lists = candidates.checked(M, N)
     ranges = (candidates.s_range, candidates.db_range, candidates.q_range)
     if backend == "numpy":
+        checkpoints.refuse(checkpoint, "the float64 reference of candidate ICM")
         return reference_indexed(A, B, lists, ranges, params, progress, t0)
     handle = get_handle(device)
-    prob = build_indexed(handle, A, B, lists, ranges, params, sides=sides)
+    ck = checkpoints.make(checkpoint, checkpoint_every, resume, mode="candidates-index",
+                          inputs={"X_db": X_db, "X_q": X_q}, params=params, backend="opencl",
+                          device=handle.description, files=checkpoint_files,
+                          candidates={"lists": persist.fingerprint(lists),
+                                      "ranges": [list(r) if r else None for r in ranges],
+                                      "sides": sides})
+    prob = _saved_problem(ck)
+    if prob is None:
+        prob = build_indexed(handle, A, B, lists, ranges, params, sides=sides)
     del A, B
-    return _device_run(handle, prob, params, progress, t0)
+    return _device_run(handle, prob, params, progress, t0, ck)
 
 
 def reference_indexed(A, B, lists, ranges, params: Params, progress=None, t0=None):
@@ -316,21 +354,34 @@ def reference_indexed(A, B, lists, ranges, params: Params, progress=None, t0=Non
 
 
 def work(M: int, N: int, d: int, nnz: int, method: str, L: int = 11, causal: bool = False,
-         seq: bool = True) -> dict:
+         seq: bool = True, owned: tuple[int, int] | None = None) -> dict:
     """Flops and bytes of each phase of build_indexed (what a GPU would need): {phase: (flops,
-    bytes)}."""
+    bytes)}. owned: (queries, database rows) that own a candidate node (default: all); each
+    side's `mul` sums take the route use_direct picks for them."""
     e = d + 1
     D2 = e * (e + 1) // 2
+    oq, odb = (N, M) if owned is None else owned
     pr, _, pos, _ = line_positions(L, causal)
     U = pr.size if seq else 1
     out = {"T and line sums (device dots)": (2 * nnz * U * d, 4 * nnz * (2 + 1 + 2 * pos.shape[0])
                                             + 4 * (M + N) * d),
-           "loop sums (Gram + dots)": (2 * 2 * (M + N) * d * d + 2 * 2 * nnz * d,
-                                       8 * (M + N) * d + 16 * nnz)}
+           "loop sums (Gram + dots)": (2 * (M + N + oq + odb) * d * d + 2 * 2 * nnz * d,
+                                       4 * (M + N + oq + odb) * d + 16 * nnz)}
     if method == "mul":
-        out["mul: third moments"] = (2 * D2 * e * (M + N), 4 * (M + N) * (d + D2))
-        out["mul: contractions"] = (2 * D2 * e * (M + N), 4 * (M + N) * (d + D2))
-        out["mul: exclusion dots"] = (2 * 2 * nnz * d, 8 * (M + N) * d + 16 * nnz)
+        for n_side, n_other in ((M, oq), (N, odb)):
+            if use_direct(n_side, n_other, d):
+                # X re-read once per block of DIRECT_BLOCK_FLOATS / DIRECT_ROW_CHUNK rows of Y
+                blocks = -(-n_other // max(1, DIRECT_BLOCK_FLOATS // min(n_side, DIRECT_ROW_CHUNK)))
+                phases = {"mul: direct sums": (direct_moment_flops(n_side, n_other, d),
+                                               4 * (blocks * n_side + n_other) * (2 * d + 1))}
+            else:
+                phases = {"mul: third moments": (2 * D2 * e * n_side, 4 * n_side * (d + D2)),
+                          "mul: contractions": (2 * D2 * e * n_other, 4 * n_other * (d + D2))}
+            for k, (f, b) in phases.items():
+                f0, b0 = out.get(k, (0, 0))
+                out[k] = (f0 + f, b0 + b)
+        out["mul: exclusion dots"] = (2 * 2 * nnz * d, 4 * (oq + odb) * d + 8 * (M + N) * d
+                                      + 16 * nnz)
     return out
 
 

@@ -46,11 +46,17 @@ def _chunk_rows(e: int) -> int:
     return max(1, KR_FLOATS // (e * (e + 1) // 2))
 
 
-def _augmented_t(Y, r0, c, col, buf):
-    """[Y[r0:r0 + c], col]^T (e x c) in buf's first c columns (contiguous)."""
+def take_rows(Y: np.ndarray, rows: np.ndarray | None, r0: int, r1: int) -> np.ndarray:
+    """Y[r0:r1], or Y[rows[r0:r1]] where a row subset is given (gathered one chunk at a time:
+    no copy of the whole subset)."""
+    return Y[r0:r1] if rows is None else Y[rows[r0:r1]]
+
+
+def _augmented_t(Y, r0, c, col, buf, rows=None):
+    """[Y[r0:r0 + c], col]^T (e x c) in buf's first c columns (contiguous); rows: take_rows'."""
     d = Y.shape[1]
     out = buf[:, :c] if c == buf.shape[1] else np.empty((buf.shape[0], c), dtype=buf.dtype)
-    out[:d] = Y[r0:r0 + c].T
+    out[:d] = take_rows(Y, rows, r0, r0 + c).T
     if col is not None:
         out[d] = col
     return out
@@ -93,16 +99,18 @@ def third_moment_dense(X: np.ndarray, col: float | None = 1.0) -> np.ndarray:
 
 
 def contract(T3w: np.ndarray, Y: np.ndarray, col: float | None, out: np.ndarray | None = None,
-             chunk: int | None = None, dtype=np.float32, last: np.ndarray | None = None) -> np.ndarray:
+             chunk: int | None = None, dtype=np.float32, last: np.ndarray | None = None,
+             rows: np.ndarray | None = None) -> np.ndarray:
     """n x e: row j = sum_k x'_k (x'_k . y'_j)^2 with y'_j = [y_j, col] (T3w: third_moment's),
     GEMMs in row chunks (dtype: of the GEMMs, float32 by default, and of out where out is
     None). With last (n floats), out gets the first e - 1 columns (its own width may be larger)
-    and last the final one."""
+    and last the final one. rows: only Y[rows] (n = rows.size; row j of out is Y[rows[j]]'s)."""
     n, d = Y.shape
+    n = n if rows is None else rows.size
     e = T3w.shape[1]
     if e != d + (col is not None):
         raise ValueError("T3w and Y do not match")
-    chunk = min(n, chunk or _chunk_rows(e))
+    chunk = max(1, min(n, chunk or _chunk_rows(e)))
     if out is None:
         out = np.empty((n, e), dtype=dtype)
     T = np.ascontiguousarray(T3w, dtype=dtype)
@@ -110,7 +118,7 @@ def contract(T3w: np.ndarray, Y: np.ndarray, col: float | None, out: np.ndarray 
     yt = np.empty((e, chunk), dtype=dtype)
     for r0 in range(0, n, chunk):
         c = min(n, r0 + chunk) - r0
-        y1t = _augmented_t(Y, r0, c, col, yt)
+        y1t = _augmented_t(Y, r0, c, col, yt, rows)
         k = khatri_rao_t(y1t, krt if c == chunk else None)
         res = k.T @ T
         if last is None:
@@ -142,32 +150,37 @@ DIRECT_ROW_CHUNK = 1 << 14
 
 
 def direct_moment_flops(n_side: int, n_other: int, d: int) -> int:
-    """GEMM flops of direct_moment (T blocks and the squared blocks against [X, 1])."""
-    return 2 * n_side * n_other * d + 2 * n_side * n_other * (d + 1)
+    """GEMM flops of direct_moment (the T - lo blocks and the squared blocks against [X, 1])."""
+    return 2 * 2 * n_side * n_other * (d + 1)
 
 
 def use_direct(n_side: int, n_other: int, d: int) -> bool:
-    """The direct sums where the tensor would not fit T3_BYTES or costs more flops."""
+    """The direct sums where the tensor would not fit T3_BYTES or costs more flops (n_other: the
+    rows of the other set the sums are formed for, those that own a candidate node)."""
     e = d + 1
     return (8 * e * (e * (e + 1) // 2) > T3_BYTES
             or direct_moment_flops(n_side, n_other, d) < third_moment_flops(n_side, n_other, d))
 
 
-def direct_moment(X: np.ndarray, Y: np.ndarray, lo: float, out: np.ndarray, last: np.ndarray):
-    """What contract(third_moment(X, 1.0), Y, -lo, out=out, last=last) gives, summed directly
-    in O(n_side n_other d): out[j, :d] = sum_k x_k (x_k . y_j - lo)^2 and last[j] = sum_k
-    (x_k . y_j - lo)^2, float32 GEMM blocks over Y's rows and X's row chunks, added in float64."""
+def direct_moment(X: np.ndarray, Y: np.ndarray, lo: float, out: np.ndarray, last: np.ndarray,
+                  rows: np.ndarray | None = None):
+    """What contract(third_moment(X, 1.0), Y, -lo, out=out, last=last, rows=rows) gives, summed
+    directly in O(n_side n_other d): out[j, :d] = sum_k x_k (x_k . y_j - lo)^2 and last[j] =
+    sum_k (x_k . y_j - lo)^2 (y_j = Y[rows[j]] where rows is given), float32 GEMM blocks over
+    Y's rows and X's row chunks, added in float64."""
     n, d = X.shape
-    m = Y.shape[0]
+    m = Y.shape[0] if rows is None else rows.size
     X1 = np.hstack([X, np.ones((n, 1), dtype=np.float32)])
     step = max(1, min(m, DIRECT_BLOCK_FLOATS // max(1, min(n, DIRECT_ROW_CHUNK))))
     for j0 in range(0, m, step):
         j1 = min(m, j0 + step)
         acc = np.zeros((j1 - j0, d + 1))
+        Yb = np.empty((j1 - j0, d + 1), dtype=np.float32)
+        Yb[:, :d] = take_rows(Y, rows, j0, j1)
+        Yb[:, d] = -lo                      # [x, 1] . [y, -lo] = T - lo in the GEMM itself
         for r0 in range(0, n, DIRECT_ROW_CHUNK):
             r1 = min(n, r0 + DIRECT_ROW_CHUNK)
-            T = X[r0:r1] @ Y[j0:j1].T
-            T -= np.float32(lo)
+            T = X1[r0:r1] @ Yb.T
             np.square(T, out=T)
             acc += T.T @ X1[r0:r1]
         out[j0:j1, :d] = acc[:, :d]

@@ -50,24 +50,32 @@ class _DeviceRows:
             self.release()
             raise
 
-    def dots(self, by_col: bool, V: np.ndarray) -> np.ndarray:
+    def dots(self, by_col: bool, V: np.ndarray, seg: np.ndarray | None = None) -> np.ndarray:
         """x_own . V[seg] per node (by_col: own = the node's database row, seg its column;
-        else the reverse), V float32 padded like the descriptors; float64 out."""
+        else the reverse), V float32 padded like the descriptors; float64 out. seg given (nnz
+        ints): V's row for each node (V holds only the rows that own nodes), else the node's
+        column (by_col) or row."""
         h, cl = self.h, self.h.cl
         if self.n == 0:
             return np.zeros(0)
         X, xi, yi = (self.A, self.rows, self.cols) if by_col else (self.B, self.cols, self.rows)
         ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-        bv = cl.Buffer(h.context, ro, hostbuf=np.ascontiguousarray(V, dtype=np.float32))
-        out = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.n)
+        bufs = []
         try:
+            if seg is not None:
+                yi = cl.Buffer(h.context, ro, hostbuf=np.ascontiguousarray(seg, dtype=np.int32))
+                bufs.append(yi)
+            bv = cl.Buffer(h.context, ro, hostbuf=np.ascontiguousarray(V, dtype=np.float32))
+            bufs.append(bv)
+            out = cl.Buffer(h.context, cl.mem_flags.READ_WRITE, 4 * self.n)
+            bufs.append(out)
             k = h.launcher(CAND_KERNELS, "prcl_cand_dots", {"PRCL_SETUP_DV": self.dv}, "ibbbbb")
             k((self.n,), self.n, xi, yi, X, bv, out)
             host = np.empty(self.n, dtype=np.float32)
             cl.enqueue_copy(h.queue, host, out)
         finally:
-            bv.release()
-            out.release()
+            for b in bufs:
+                b.release()
         return host.astype(np.float64)
 
     def release(self):

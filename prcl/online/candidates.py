@@ -119,9 +119,11 @@ class _XSide:
     once per map: O(d^2) per column, no pass over X); X^T S_hat^2 = a^2 X^T s^2 + 2 a b G x +
     b^2 X^T 1 + corrections, where X^T s^2 is one more GEMV at the arrival (`mul` only)."""
 
-    def __init__(self, X, params, gram=None, G=None):
-        # gram, G: X X^T's (min, max) and (G, X^T 1) where known (prcl.Online.prepare)
-        self.side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize, gram)
+    def __init__(self, X, params, gram=None, G=None, moments=None):
+        # gram, G, moments: X X^T's (min, max), (G, X^T 1) and the row sums where known
+        # (prcl.Online.prepare)
+        self.side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize, gram,
+                         moments)
         # the low-rank panels of the dense modes (M x (d + 1), float32 and 2 x float64: ~500 MB
         # at 100k x 256) are not used here: Side makes them only where they are read
         self.X32 = np.ascontiguousarray(X, dtype=np.float32)
@@ -220,11 +222,12 @@ class CandidateWindow(OnlineCandidateReference):
     """The host implementation: the protocol of the reference with cached S_hat columns,
     per-column database sums and vectorised sweeps over the candidates. ``D``: the normalised
     S_db (float32 or float64, M x M) or None; ``X``: the L2-normalised X_db (float32) or None;
-    ``gram``, ``G``: its prepared X X^T range and (X^T X, X^T 1), or None (computed here)."""
+    ``gram``, ``G``, ``moments``: its prepared X X^T range, (X^T X, X^T 1) and row sums
+    (prcl.icm.factors.row_moments), or None (computed here)."""
 
-    def __init__(self, params, plan, K, M, D=None, X=None, gram=None, G=None):
+    def __init__(self, params, plan, K, M, D=None, X=None, gram=None, G=None, moments=None):
         super().__init__(None, params, plan, K, M=M)
-        self.side = _XSide(X, params, gram, G) if X is not None else (
+        self.side = _XSide(X, params, gram, G, moments) if X is not None else (
             _DenseSide(D, params) if D is not None else None)
         self.shat = []              # S_hat of the window columns (oldest first)
         self.cols = []              # per column: the side's O(M d) part (None: not yet)

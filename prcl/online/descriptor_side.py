@@ -26,11 +26,11 @@ class DescriptorSide:
     query descriptors kept."""
 
     def __init__(self, h, X, params, defines: dict, capacity: int, active: int, window: int,
-                 gram=None):
+                 gram=None, moments=None):
         self.h = h
         self.bufs = Buffers(h)
         self.side = side = Side(X, "X_db", params.w_loop_db, params.w_excl_db, params.normalize,
-                                gram)
+                                gram, moments)
         self.min = params.method == "min"
         self.V = defines["PRCL_V"]
         self.Acap, self.W = capacity, window
@@ -54,41 +54,39 @@ class DescriptorSide:
         self.c_loop, self.c_excl = side.c_loop, side.c_excl
 
     def allocate(self, X, ms: int, adb, gdb):
-        """Upload the descriptor panels; adb[:M] = 1 + a, gdb[:M] = g (Side's factors)."""
+        """Upload the descriptor panels; adb[:M] = 1 + a, gdb[:M] = g (Side's factors). Each
+        panel is written once, in place into its mapped buffer (no host copy: a restart at
+        100k x 256 spent 0.25 s on the padded copies and their uploads); a panel whose layout
+        is X itself is uploaded from it."""
         h, cl, side, M, V = self.h, self.h.cl, self.side, self.M, self.V
         self.ms = ms
         K = side.d + 1
         adb[:M] = 1.0 + side.a
         gdb[:M] = side.g
-        # dbv = D~ Y = Lb (Xa^T Y) in kernels (compress, reduce, expand): Xa (M x kp) and
-        # LbT (K rows of ms floats), zero-padded
+        # dbv = D~ Y = Lb (Xa^T Y) in kernels (compress, reduce, expand): Xa = [X, 1]
+        # (M x kp) and Lb = [X / s, -lo / s] (K rows of ms floats), zero-padded
         kp = -(-K // V) * V
         self.K, self.kp = K, kp
         self.chunks = -(-M // CHUNK)
         self.mp = mp = self.chunks * CHUNK
-        XaP = np.zeros((mp, kp), dtype=np.float32)            # panels: XaP[kb, i, t] = Xa[i, kb V + t]
-        XaP[:M, :K] = side.Xa
-        self.XaP = self.bufs.upload(np.ascontiguousarray(XaP.reshape(mp, kp // V, V).transpose(1, 0, 2)))
+        Xs = side.X
+        # panels: XaP[kb, i, t] = Xa[i, kb V + t]
+        self.XaP = self.bufs.filled((kp // V, mp, V), lambda a: _xa_panels(a, Xs, M, V))
         nb = -(-M // V)
-        LbP = np.zeros((nb * V, K), dtype=np.float32)         # panels: LbP[ib, k, t] = Lb[ib V + t, k]
-        LbP[:M] = side.Lb
-        self.Lb = self.bufs.upload(np.ascontiguousarray(LbP.reshape(nb, V, K).transpose(0, 2, 1)))
+        # panels: LbP[ib, k, t] = Lb[ib V + t, k]
+        self.Lb = self.bufs.filled((nb, K, V), lambda a: _lb_panels(a, Xs, M, V, side.lo, side.s))
         self.part = self.bufs.zeros(self.chunks * 2 * self.Acap * kp)
         self.Zb = self.bufs.zeros(2 * self.Acap * kp)
         # the similarities of a new query: dots with X_db and with the window's query
         # descriptors (a device ring of W rows), zero-padded to dp
         dp = -(-X.shape[1] // V) * V
         self.dp = dp
-        Xn = np.zeros((M, dp), dtype=np.float32)
-        Xn[:, :X.shape[1]] = X
-        self.Xn = self.bufs.upload(Xn)
+        self.Xn = self._padded(X, dp)
         self.xq = self.bufs.zeros(self.W * dp)
         self.xbuf = self.bufs.zeros(dp)
         self.scan = None
         if self.min:
-            Xp = np.zeros((M, 8 * self.scan_dv), dtype=np.float32)
-            Xp[:, :side.d] = side.X
-            self.scan_X = self.bufs.upload(Xp)
+            self.scan_X = self._padded(Xs, 8 * self.scan_dv)
             self.scan_a = self.bufs.upload(side.a.astype(np.float32))
             self.scan_zero = self.bufs.upload(np.zeros(self.Acap, dtype=np.float32))
             self.keys = self.bufs.keep(cl.Buffer(
@@ -97,6 +95,17 @@ class DescriptorSide:
             self.scan = self.bufs.zeros(self.Acap * M + 16)
             self.scan_c_cnt = side.c_excl * (1.0 + side.lo / side.s)
             self.scan_c_dot = side.c_excl / side.s
+
+    def _padded(self, X, width: int):
+        """X (float32 values) with its rows zero-padded to ``width`` floats, on the device."""
+        n, d = X.shape
+        if d == width and X.dtype == np.float32 and X.flags.c_contiguous:
+            return self.bufs.upload(X)
+
+        def fill(a):
+            a[:, :d] = X
+            a[:, d:] = 0.0
+        return self.bufs.filled((n, width), fill)
 
     # ---------------------------------------------------------------- the sums of a sweep
     def sums(self, pa, na: int, dbv):
@@ -161,3 +170,33 @@ class DescriptorSide:
 
     def release(self):
         self.bufs.release()
+
+
+def _xa_panels(a, X, M: int, V: int):
+    """a[kb, i, t] = [X, 1][i, kb V + t], zero beyond (a: kp / V x mp x V, in place)."""
+    d = X.shape[1]
+    a[:, M:, :] = 0.0
+    for kb in range(a.shape[0]):
+        c0 = kb * V
+        c1 = min(c0 + V, d)
+        if c1 > c0:
+            a[kb, :M, :c1 - c0] = X[:, c0:c1]
+        a[kb, :M, max(c1 - c0, 0):] = 0.0
+        if c0 <= d < c0 + V:
+            a[kb, :M, d - c0] = 1.0
+
+
+def _lb_panels(a, X, M: int, V: int, lo, s):
+    """a[ib, k, t] = [X / s, -lo / s][ib V + t, k] in float32 (X / s divided as Side.Lb
+    divides it), zero beyond row M (a: nb x (d + 1) x V, in place)."""
+    d = X.shape[1]
+    full = M // V
+    if full:
+        np.divide(X[:full * V].reshape(full, V, d).transpose(0, 2, 1), s, out=a[:full, :d, :])
+        a[:full, d, :] = -lo / s
+    if full < a.shape[0]:
+        a[full:] = 0.0
+        r = M - full * V
+        if r:
+            np.divide(X[full * V:].T, s, out=a[full, :d, :r])
+            a[full, d, :r] = -lo / s

@@ -114,6 +114,22 @@ class Buffers:
         return self.keep(cl.Buffer(self.h.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
                                    hostbuf=np.ascontiguousarray(host, dtype=dtype)))
 
+    def filled(self, shape, fill, dtype=np.float32):
+        """A read-only buffer of ``shape`` written in place: ``fill(view)`` gets the buffer
+        mapped for writing (its own memory on CPU devices) and must set every value; no host
+        copy of the contents is made (a device-layout panel of X_db: 109 MB at 100k x 256)."""
+        h, cl = self.h, self.h.cl
+        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        b = self.keep(cl.Buffer(h.context, cl.mem_flags.READ_ONLY | (
+            cl.mem_flags.ALLOC_HOST_PTR if h.unified else 0), max(nbytes, 4)))
+        view, _ = cl.enqueue_map_buffer(h.queue, b, cl.map_flags.WRITE_INVALIDATE_REGION, 0,
+                                        tuple(shape), dtype)
+        try:
+            fill(view)
+        finally:
+            view.base.release(h.queue)
+        return b
+
     def release(self):
         for b in self.all:
             try:

@@ -262,14 +262,24 @@ class Online:
                 self._cand = CandidateWindow(
                     self.params, self.plan, self.candidates, self.M, D=Dn, X=X,
                     gram=prep.gram() if X is not None and self.params.normalize else None,
-                    G=prep.gram_matrix() if X is not None else None)
+                    G=prep.gram_matrix() if X is not None else None,
+                    moments=self._moments(prep))
             self.device = f"host (numpy), candidates K = {self.candidates}"
             return
         self.handle = get_handle(device)
         self.device = self.handle.description
         # every kernel is built here (the device buffers too once M is known), never in add()
         self._dev = Window(self.handle, self.params, self.plan, D, X, vector_width,
-                           gram=prep.gram() if X is not None and self.params.normalize else None)
+                           gram=prep.gram() if X is not None and self.params.normalize else None,
+                           moments=self._moments(prep))
+
+    @staticmethod
+    def _moments(prep):
+        """The map's row sums for its database factors (kept in its preparation and state:
+        a restart does not recompute them), None without X_db or where Side reduces X."""
+        if prep is None or prep.X.shape[1] > prep.X.shape[0]:
+            return None
+        return prep.moments()
 
     # -- the public interface ---------------------------------------------------------------
     def _check_open(self):

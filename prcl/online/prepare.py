@@ -1,15 +1,20 @@
 """A database map's one-time preparation for prcl.Online, computed once and shared by many
 streams (``prcl.Online.prepare(X_db, path=...)``): the L2-normalised X_db, the range of
-X_db X_db^T (SPEC 1's normalisation of D: one pass over every pair, O(M^2 d), 154 s at 100k)
-and, for the candidate mode, G = X^T X with X^T 1 (O(M d^2)). Saved in prcl.persist's format
-with the fingerprint of the map it belongs to; reading it for another map is an InputError."""
+X_db X_db^T (SPEC 1's normalisation of D: one pass over every pair, O(M^2 d), 154 s at 100k),
+the two O(M d) row sums the database factors come from (prcl.icm.factors.row_moments) and,
+for the candidate mode, G = X^T X with X^T 1 (O(M d^2)). Saved in prcl.persist's format with
+the fingerprint of the map it belongs to; reading it for another map is an InputError. The
+file holds the normalised X_db too, read back memory-mapped (checked by its CRC-32, never
+copied on the host), so that a robot's restart makes no pass over X_db but the upload."""
 from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from .. import persist
 from ..errors import InputError
-from ..icm.factors import gram_range
+from ..icm.factors import gram_range, row_moments
 from ..validate import l2_normalize_rows
 from .candidates import gram_matrix
 
@@ -19,16 +24,23 @@ KIND = "map preparation"
 class MapPrep:
     """X_db (M x d) prepared for prcl.Online: ``X`` (float32, rows L2-normalised),
     ``fingerprint`` (prcl.persist.fingerprint of the X_db given), :meth:`gram` (X X^T's
-    (min, max)) and :meth:`gram_matrix` ((X^T X, X^T 1)), each computed at its first use
-    unless given."""
+    (min, max)), :meth:`moments` (row_moments(X)) and :meth:`gram_matrix` ((X^T X, X^T 1)),
+    each computed at its first use unless given (``X``: the normalised rows, read back)."""
 
-    def __init__(self, X_db, gram=None, G=None, fingerprint=None):
+    def __init__(self, X_db, gram=None, G=None, fingerprint=None, X=None, moments=None):
         self.fingerprint = fingerprint or persist.fingerprint(X_db)
-        self.X = l2_normalize_rows(X_db, "X_db")
+        self.X = l2_normalize_rows(X_db, "X_db") if X is None else X
         if self.X.shape[0] < 2:
             raise InputError("X_db needs M >= 2 descriptors (the database factors divide by M - 1)")
         self._gram = None if gram is None else (float(gram[0]), float(gram[1]))
         self._G = G
+        self._moments = moments
+
+    def moments(self):
+        """(diag(X X^T), X X^T 1) in float64 (prcl.icm.factors.Side's factors)."""
+        if self._moments is None:
+            self._moments = row_moments(self.X)
+        return self._moments
 
     def gram(self):
         """(min, max) of X X^T (None where d > M: prcl.icm.descriptors.Side reduces X first)."""
@@ -43,11 +55,16 @@ class MapPrep:
             self._G = gram_matrix(self.X)
         return self._G
 
-    def state(self):
-        """(meta, arrays) of what has been computed, for a file."""
+    def state(self, with_X: bool = False):
+        """(meta, arrays) of what has been computed, for a file (``with_X``: the normalised
+        X too, as the map preparation's own file holds it; a stream's state does not)."""
         arrays = {}
         if self._G is not None:
             arrays = {"G": self._G[0], "xsum": self._G[1]}
+        if self._moments is not None:
+            arrays.update(diag=self._moments[0], xdot=self._moments[1])
+        if with_X:
+            arrays["X"] = self.X
         return {"fingerprint": self.fingerprint, "gram": self._gram}, arrays
 
     @classmethod
@@ -57,11 +74,21 @@ class MapPrep:
         if now != meta["fingerprint"]:
             diff = "; ".join(persist.differences(meta["fingerprint"], now))
             raise InputError(f"{what} was saved for another X_db ({diff})")
+        M, d = now["shape"]
+        X = arrays.get("X")
+        if X is not None and (X.shape != (M, d) or X.dtype != np.float32):
+            raise InputError(f"{what} is damaged: its X is {X.dtype} {X.shape}, not float32 "
+                             f"({M}, {d})")
+        moments = None
+        if "diag" in arrays and "xdot" in arrays:
+            moments = (arrays["diag"], arrays["xdot"])
+            if any(m.shape != (M,) or m.dtype != np.float64 for m in moments):
+                raise InputError(f"{what} is damaged: its row sums are not {M} float64 values")
         G = (arrays["G"], arrays["xsum"]) if "G" in arrays else None
-        return cls(X_db, gram=meta["gram"], G=G, fingerprint=now)
+        return cls(X_db, gram=meta["gram"], G=G, fingerprint=now, X=X, moments=moments)
 
     def save(self, path):
-        meta, arrays = self.state()
+        meta, arrays = self.state(with_X=True)
         persist.save(path, KIND, meta, arrays)
 
     @classmethod
@@ -72,13 +99,15 @@ class MapPrep:
         if isinstance(X_db, MapPrep):
             raise InputError("X_db is prepared already")
         if path is not None and os.path.exists(path):
-            meta, arrays = persist.load(path, KIND, "the map preparation")
+            meta, arrays = persist.load(path, KIND, "the map preparation", mmap=True)
             prep = cls.from_state(X_db, meta, arrays, f"the map preparation {path}")
-            if not candidates or prep._G is not None:
+            complete = "X" in arrays and prep._moments is not None
+            if complete and (not candidates or prep._G is not None):
                 return prep
         else:
             prep = cls(X_db)
             prep.gram()
+        prep.moments()
         if candidates:
             prep.gram_matrix()
         if path is not None:

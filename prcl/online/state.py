@@ -128,6 +128,10 @@ def _check_map(meta, S_db, X_db, what):
                 X_db._gram = tuple(meta["prep"]["gram"])
             if X_db._G is None and "G" in prep_arrays:
                 X_db._G = (prep_arrays["G"], prep_arrays["xsum"])
+            if X_db._moments is None and "diag" in prep_arrays and "xdot" in prep_arrays:
+                m = (prep_arrays["diag"], prep_arrays["xdot"])
+                if all(v.shape == (X_db.X.shape[0],) and v.dtype == np.float64 for v in m):
+                    X_db._moments = m
             return X_db
         return MapPrep.from_state(X_db, meta["prep"], prep_arrays, what)
     return None

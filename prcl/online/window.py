@@ -56,10 +56,11 @@ class Window:
     Every kernel is built here; the buffers once M is known (here with S_db = D or X_db = X,
     else at the first arrival: allocate()). D: (S_db, lo, scale) of its normalisation;
     X: the L2-normalised X_db (float32); vector_width: PRCL_V (None: CPU_VEC on CPUs,
-    OTHER_VEC elsewhere); gram: X X^T's (min, max) where known (a prepared map)."""
+    OTHER_VEC elsewhere); gram, moments: X X^T's (min, max) and row sums where known (a
+    prepared map)."""
 
     def __init__(self, h, params: Params, plan: Plan, D=None, X=None, vector_width=None,
-                 gram=None):
+                 gram=None, moments=None):
         self.h, self.params, self.plan = h, params, plan
         self.bufs = Buffers(h)
         self.side = None
@@ -84,7 +85,7 @@ class Window:
                                       cols=min(-(-plan.active // passes), self.Acap))
             elif X is not None:
                 self.side = DescriptorSide(h, X, params, base, self.Acap, plan.active, self.W,
-                                           gram)
+                                           gram, moments)
             defines = dict(base, PRCL_MIN=int(params.method == "min"), PRCL_DB_MODE=self.db_mode,
                            PRCL_CLIP_LO=f"{CLIP[0]!r}f", PRCL_CLIP_HI=f"{CLIP[1]!r}f",
                            **line_defines(params.L, params.causal, plan.lag,

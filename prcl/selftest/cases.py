@@ -20,7 +20,7 @@ import numpy as np
 from .. import ann, baselines
 from ..ann import CandidateLists
 from ..icm import optimize, optimize_descriptors, seqconv
-from ..icm.candidates.split import SPLIT_MIN
+from ..icm.candidates.split import CHUNK, SPLIT_MIN
 from ..online import online_replay
 from ..validate import l2_normalize_rows
 
@@ -186,8 +186,9 @@ def candidates_indexed(method):
 def candidates_parts(device, size):
     """A hub row (database row 0 among half the queries' candidates, d = 2): the query side in
     parts, pair weights for the short rows and the descriptors for the long one, in chunks
-    (at least SPLIT_MIN + 3 queries list it: prcl.icm.candidates.split)."""
-    M, N = size[0], max(size[1], 2 * SPLIT_MIN + 7)
+    (over SPLIT_MIN and 2 CHUNK queries list it: prcl.icm.candidates.split), `min`'s sort of it
+    in 3 chunks and 2 merge passes."""
+    M, N = size[0], max(size[1], 2 * max(SPLIT_MIN, 2 * CHUNK) + 7)
     rng = np.random.default_rng(8)
     X_db, X_q = rng.standard_normal((M, 2)), rng.standard_normal((N, 2))
     lists = np.stack([rng.choice(np.arange(1, M), size=3, replace=False) for _ in range(N)])

@@ -44,7 +44,7 @@ stream (the streaming pass), dense_inputs and descriptor_inputs (the two builds 
 stepper (the iterations' buffers and launches), defines (the kernels' line tables).
 """
 # the private names are re-exported for prcl.icm.indexed, which runs its problems through them
-from .api import (_check_params, _device_run, _reference_run, _sparse_result,
+from .api import (_check_params, _device_run, _reference_run, _saved_problem, _sparse_result,
                   optimize_candidates, optimize_descriptors_candidates, run_problem)
 from .defines import KERNEL_FILE, line_defines, line_positions, shared_lines
 from .dense_inputs import build_dense
