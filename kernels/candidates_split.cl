@@ -66,31 +66,45 @@ __kernel void prcl_split_chunk(const int nchunk, __global const int *restrict cs
             --lts;
     }
 #endif
-    for (int t = 0; t < PRCL_DV; ++t) {
-        /* one float8 component at a time over the chunk's members (bounded by PRCL_CH) */
-        float8 z = (float8)(0.0f), w = (float8)(0.0f), hh = (float8)(0.0f);
-        for (int q = c0; q < c1; ++q) {
+    /* one read of each member's descriptor row (contiguous), the sums in private memory */
+    float8 z[PRCL_DV], w[PRCL_DV], hh[PRCL_DV];
+    for (int t = 0; t < PRCL_DV; ++t)
+        z[t] = w[t] = hh[t] = (float8)(0.0f);
+    for (int q = c0; q < c1; ++q) {
 #if PRCL_MINX
-            const int m = order[q];
+        const int m = order[q];
 #else
-            const int m = q;
+        const int m = q;
 #endif
-            const int node = PRCL_NODE(m);
-            const float8 xv = vload8(t, PRCL_ROW(m));
+        const int node = PRCL_NODE(m);
+        __global const float *restrict x = PRCL_ROW(m);
 #if PRCL_CAND_LOOP
-            z = fma((float8)(y[node]), xv, z);
+        const float v = y[node];
 #endif
 #if PRCL_MULX
-            w = fma((float8)(y2[node]), xv, w);
+        const float v2 = y2[node];
+#endif
+        for (int t = 0; t < PRCL_DV; ++t) {
+            const float8 xv = vload8(t, x);
+#if PRCL_CAND_LOOP
+            z[t] = fma((float8)(v), xv, z[t]);
+#endif
+#if PRCL_MULX
+            w[t] = fma((float8)(v2), xv, w[t]);
 #elif PRCL_MINX
-            w += xv;
-            if (q < lts)
-                hh += xv;
+            w[t] += xv;
 #endif
         }
-        out[t] = z;
-        out[PRCL_DV + t] = w;
-        out[2 * PRCL_DV + t] = hh;
+#if PRCL_MINX
+        if (q + 1 == lts)
+            for (int t = 0; t < PRCL_DV; ++t)
+                hh[t] = w[t];
+#endif
+    }
+    for (int t = 0; t < PRCL_DV; ++t) {
+        out[t] = z[t];
+        out[PRCL_DV + t] = w[t];
+        out[2 * PRCL_DV + t] = hh[t];
     }
     for (int m = c0; m < c1; ++m) {
         const int node = PRCL_NODE(m);
