@@ -12,6 +12,9 @@ from .validate import fill_normalized
 #: Every matrix buffer gets this many zeroed floats past its end: the last column block of
 #: a kernel may load a full vector across a row end (never storing those lanes).
 SLACK_FLOATS = 16
+PAGE = 4096                     # host_buffer's alignment (PoCL wants 128 bytes or less)
+#: host_buffer's switch (benchmarks/bench_host_buffers.py compares both in one process)
+HOST_BUFFERS = True
 
 
 def check_alloc(handle, nbytes: int, what: str = "a buffer"):
@@ -98,6 +101,41 @@ def borrow_matrix(handle, A):
     try:
         return cl.Buffer(handle.context, cl.mem_flags.READ_ONLY | cl.mem_flags.USE_HOST_PTR,
                          hostbuf=A)
+    except (cl.Error, TypeError, ValueError):
+        return None
+
+
+def _aligned(n, dtype):
+    """n uninitialised elements of dtype at a page boundary."""
+    nbytes = n * np.dtype(dtype).itemsize
+    raw = np.empty(nbytes + PAGE, dtype=np.uint8)
+    off = (-raw.ctypes.data) % PAGE
+    return raw[off:off + nbytes].view(dtype)
+
+
+def host_buffer(handle, a=None, nfloats=0, writable=False):
+    """On a unified (CPU) device, a buffer on a page-aligned host array (USE_HOST_PTR): the
+    array ``a`` itself where the buffer is read-only and ``a`` page-aligned and C-contiguous,
+    else an aligned copy of it (or ``nfloats`` uninitialised float32 where ``a`` is None).
+    numpy asks the kernel for transparent huge pages on such arrays, while PoCL's own buffers
+    get 4 KiB pages: the candidate kernels' random row gathers run ~1.6x faster from them.
+    Returns (buffer, host array to keep alive while the buffer lives; nobody may write it),
+    or None on a discrete device or where the driver refuses it."""
+    if not (handle.unified and HOST_BUFFERS):
+        return None
+    cl = handle.cl
+    if a is None:
+        a = _aligned(max(1, nfloats), np.float32)
+    elif a.size == 0 or writable or not (a.flags.c_contiguous and a.flags.writeable
+                                         and a.ctypes.data % PAGE == 0):
+        b = _aligned(max(1, a.size), a.dtype)
+        b[:a.size] = a.ravel()
+        if a.size == 0:
+            b[:] = 0
+        a = b
+    flags = (cl.mem_flags.READ_WRITE if writable else cl.mem_flags.READ_ONLY) | cl.mem_flags.USE_HOST_PTR
+    try:
+        return cl.Buffer(handle.context, flags, hostbuf=a), a
     except (cl.Error, TypeError, ValueError):
         return None
 

@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from ...errors import DeviceMemoryError, InputError
-from ...memory import available_host_memory
+from ...memory import available_host_memory, host_buffer
 from ...params import Params
 from .defines import KERNEL_FILE, line_defines, line_positions
 from .problem import Problem, SideData
@@ -70,17 +70,27 @@ class CandidateStepper:
         self.seq = bool(params.seq)
         ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
 
+        self._host = {}                 # the host arrays under USE_HOST_PTR buffers (kept alive)
+
         def upload(a, dtype, writable=False):
             a = np.ascontiguousarray(a, dtype=dtype).ravel()
             if a.size == 0:
                 a = np.zeros(1, dtype=dtype)
-            flags = (cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR) if writable else ro
-            buf = cl.Buffer(handle.context, flags, hostbuf=a)
+            backed = host_buffer(handle, a, writable=writable)
+            if backed is not None:
+                buf, self._host[buf.int_ptr] = backed
+            else:
+                flags = (cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR) if writable else ro
+                buf = cl.Buffer(handle.context, flags, hostbuf=a)
             self._bufs.append(buf)
             return buf
 
         def scratch(n):
-            buf = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4 * max(1, n))
+            backed = host_buffer(handle, nfloats=n, writable=True)
+            if backed is not None:
+                buf, self._host[buf.int_ptr] = backed
+            else:
+                buf = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4 * max(1, n))
             self._bufs.append(buf)
             return buf
 
@@ -161,6 +171,7 @@ class CandidateStepper:
                     h.queue.finish()
                 for buf in (uidx, X):       # only the weights stay
                     self._bufs.remove(buf)
+                    self._host.pop(buf.int_ptr, None)
                     buf.release()
             k = h.launcher(KERNEL_FILE, "prcl_cand_pairs", defines, "ibbbbbbbbffbb")
             consts = (np.float32(side.c_loop), np.float32(side.c_excl))
@@ -256,3 +267,4 @@ class CandidateStepper:
         for buf in self._bufs:
             buf.release()
         self._bufs = []
+        self._host = {}
