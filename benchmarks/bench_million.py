@@ -178,7 +178,7 @@ def parts(res):
     """[(part, seconds, bound seconds, what the bound is)]: the lists' phases at the sgemm rate
     measured in the run (before the index), the build's flops at that rate, an iteration's
     memory traffic at the copy rate measured in the run."""
-    M, N, d, K = res["size"], res.get("queries") or res["size"], res["d"], res["K"]
+    M, N, d = res["size"], res.get("queries") or res["size"], res["d"]
     a, t = res["ann"], res["timings"]
     gf = max(res["sgemm"][0], 1e-9) * 1e9
     bw = max(res["copy_gbs"][0], 1e-9) * 1e9

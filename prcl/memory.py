@@ -129,9 +129,7 @@ def host_buffer(handle, a=None, nfloats=0, writable=False):
     elif a.size == 0 or writable or not (a.flags.c_contiguous and a.flags.writeable
                                          and a.ctypes.data % PAGE == 0):
         b = _aligned(max(1, a.size), a.dtype)
-        b[:a.size] = a.ravel()
-        if a.size == 0:
-            b[:] = 0
+        b[:] = a.ravel() if a.size else 0
         a = b
     flags = (cl.mem_flags.READ_WRITE if writable else cl.mem_flags.READ_ONLY) | cl.mem_flags.USE_HOST_PTR
     try:

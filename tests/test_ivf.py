@@ -112,7 +112,7 @@ def test_gemm_scan_finds_faiss_ivf_lists():
     assert (g.rows == f.rows).all(axis=1).mean() > 0.99
     np.testing.assert_allclose(g.s_range, f.s_range, atol=2e-6)
     np.testing.assert_allclose(g.db_range, f.db_range, atol=2e-6)
-    A, B = l2_normalize_rows(X_db, "a"), l2_normalize_rows(X_q, "b")
+    B = l2_normalize_rows(X_q, "b")
     q_exact = float((B.astype(np.float64) @ B.T.astype(np.float64)).min())
     assert q_exact - 1e-5 <= g.q_range[0] < q_exact + 0.1
     assert g.q_range[1] == pytest.approx(1.0, abs=1e-5)

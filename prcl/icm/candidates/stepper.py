@@ -72,27 +72,27 @@ class CandidateStepper:
 
         self._host = {}                 # the host arrays under USE_HOST_PTR buffers (kept alive)
 
-        def upload(a, dtype, writable=False):
-            a = np.ascontiguousarray(a, dtype=dtype).ravel()
-            if a.size == 0:
-                a = np.zeros(1, dtype=dtype)
-            backed = host_buffer(handle, a, writable=writable)
+        def make(a=None, n=0, writable=False):
+            """A buffer holding a (or n floats of scratch): on host_buffer's page-aligned
+            array where the device takes one, else the driver's own allocation."""
+            backed = host_buffer(handle, a, n, writable)
             if backed is not None:
-                buf, self._host[buf.int_ptr] = backed
-            else:
+                buf, host = backed
+                self._host[buf.int_ptr] = host
+            elif a is not None:
                 flags = (cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR) if writable else ro
                 buf = cl.Buffer(handle.context, flags, hostbuf=a)
-            self._bufs.append(buf)
-            return buf
-
-        def scratch(n):
-            backed = host_buffer(handle, nfloats=n, writable=True)
-            if backed is not None:
-                buf, self._host[buf.int_ptr] = backed
             else:
                 buf = cl.Buffer(handle.context, cl.mem_flags.READ_WRITE, 4 * max(1, n))
             self._bufs.append(buf)
             return buf
+
+        def upload(a, dtype, writable=False):
+            a = np.ascontiguousarray(a, dtype=dtype).ravel()
+            return make(a if a.size else np.zeros(1, dtype=dtype), writable=writable)
+
+        def scratch(n):
+            return make(n=n, writable=True)
 
         check_stepper_memory(handle, prob, params)
         try:
