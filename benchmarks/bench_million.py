@@ -123,6 +123,8 @@ def child(args):
         ann_t = dict(ann_t, **{"ann: SeqConv pool (this run)": time.perf_counter() - t})
     rate_mid = sgemm_rate()
     kw = dict(method=args.method, max_iter=args.max_iter)
+    if args.accelerate and args.method == "mul":
+        kw["accelerate"] = True          # mul only (prcl/icm/accelerate.py)
     trace = []
     cpu0, t0 = cpu_seconds(), time.perf_counter()
     def progress(i, delta, w):
@@ -145,6 +147,7 @@ def child(args):
                nnz=r.nnz, device=r.device, split_min=split.SPLIT_MIN, wall_total=time.perf_counter() - T0,
                longest_list=int(np.bincount(cl.rows[cl.rows >= 0].ravel()).max()),
                timings=r.timings, sgemm=[rate0, rate_mid, rate1],
+               accelerate=bool(kw.get("accelerate")),
                peak_rss_mb=peak_rss_mb(), max_iter=args.max_iter, ranges=[cl.s_range, cl.db_range,
                                                                           cl.q_range],
                owned=owned,
@@ -238,7 +241,7 @@ def report(res, gpu_flops, gpu_bytes, gpu_mem):
     print(f"\n## {M:,} x {N:,}, d = {d}, {method}, K = {res['K']} from index={res['index']}"
           f" (scan {res.get('scan', 'faiss')})"
           f"{' + SeqConv pool' if res.get('seqconv') else ''}, "
-          f"max_iter {res['max_iter']}")
+          f"max_iter {res['max_iter']}{', accelerate=True' if res.get('accelerate') else ''}")
     print(f"- device: {res['device']}")
     print(f"- end to end (lists + optimize_descriptors): **{lists_s + res['wall']:.0f} s** "
           f"(lists {lists_s:.0f} s{', cached from an earlier case' if res['ann_cached'] else ''}"
@@ -335,6 +338,8 @@ def main():
                     help="make (and cache) the lists, print their phases, and stop")
     ap.add_argument("--recall-sample", type=int, default=0,
                     help="print the lists' recall@K against exact search on this many queries")
+    ap.add_argument("--accelerate", action="store_true",
+                    help="`mul` with accelerate=True (Chebyshev steps, SPEC 4's stopping rule)")
     ap.add_argument("--ann-threads", type=int, default=None,
                     help="faiss's threads for the lists (default: every core)")
     args = ap.parse_args()
@@ -348,6 +353,7 @@ def main():
                 + (["--lists-only"] if args.lists_only else [])
                 + (["--nprobe", str(args.nprobe)] if args.nprobe else [])
                 + (["--compare"] if args.compare else []) + (["--seqconv"] if args.seqconv else [])
+                + (["--accelerate"] if args.accelerate else [])
                 + [x for flag, v in (("--split-min", args.split_min),
                                      ("--ann-threads", args.ann_threads))
                    if v is not None for x in (flag, str(v))])

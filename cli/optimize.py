@@ -235,10 +235,21 @@ def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
         M, N = result.S.shape
     tol = params.tol
     state = (f"converged (delta {result.delta:.3g} < tol {tol:g})" if result.converged
-             else f"NOT converged (delta {result.delta:.3g} >= tol {tol:g}; raise --max-iter)")
+             else f"NOT converged (delta {result.delta:.3g} >= tol {tol:g}; "
+                  f"{unconverged_hint(sparse, params.method)})")
     stored = f" ({result.nnz} candidates stored, K = {result.K})" if sparse else ""
     options.info(f"{output}: {M} x {N}{stored}, {result.iterations} iterations, {state}, "
                  f"w_seq {result.w_seq:g}, {result.backoffs} backoff{'s' if result.backoffs != 1 else ''}, "
                  f"{result.seconds:.2f} s on {result.device}")
     if retrieval.wanted:                # a candidate run: its stored entries only (SPEC 9)
         retrieval.write(result.to_scipy() if sparse else result.S, db_names, q_names, GThard)
+
+
+def unconverged_hint(sparse: bool, method: str) -> str:
+    """What to do about an unconverged run. Candidate `mul` on a large map is slow by nature
+    (docs/candidates.md, "Candidate `mul` at scale": thousands of SPEC 4 iterations at 3 x 10^4
+    queries), so a larger budget is not the only answer there."""
+    if sparse and method == "mul":
+        return ("raise --max-iter: candidate mul needs thousands of iterations on large maps, "
+                "docs/candidates.md; --method min converges in tens")
+    return "raise --max-iter"

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import prcl
-from prcl.icm.accelerate import RHO_BIAS, WARMUP, Chebyshev, omega_limit
+from prcl.icm.accelerate import RHO_BIAS, RHO_MAX, WARMUP, Chebyshev, omega_limit
 from prcl.errors import InputError
 from prcl.icm.loop import run_icm
 from prcl.params import make_params
@@ -93,11 +93,28 @@ def test_rho_is_raised_when_delta_decays_slower_than_predicted():
     assert all(1.0 <= w < 2.0 for w in omegas)
 
 
-def test_no_progress_falls_back_to_plain_steps():
+def test_no_progress_takes_plain_steps_then_a_new_cycle():
     c = Chebyshev(rho0=0.8, window=5)
     omegas = [c.next_omega(d) for d in [1.0, 0.5, 0.25] + [0.25] * 20]   # stalls after 3 updates
-    assert c.extrapolated and c.off
-    assert omegas[1] > 1.0 and all(w == 1.0 for w in omegas[8:])
+    assert c.extrapolated and c.restarts >= 1
+    assert omegas[1] > 1.0 and omegas[8] == 1.0      # the stall: a plain step
+    # a new cycle starts as for a fresh controller: omega_1 = 1 (warm-up), then omega_2
+    c = Chebyshev(window=5)
+    stall = [0.5 ** k for k in range(8)] + [0.004] * 12
+    omegas = [c.next_omega(d) for d in stall]
+    assert c.restarts >= 1 and c.extrapolated and not c.active
+    assert all(w == 1.0 for w in omegas[-WARMUP:])   # plain while delta does not decrease
+    tail = [0.004 * 0.9 ** k for k in range(1, 12)]
+    omegas = [c.next_omega(d) for d in tail]
+    assert c.active and omegas[-1] > 1.0             # extrapolating again on the tail
+
+
+def test_rho_may_reach_a_slow_tail():
+    """The tail of a large candidate `mul` run decays at ~0.999 per update: rho follows it above
+    0.99 (up to RHO_MAX)."""
+    c = Chebyshev(rho0=0.9, window=5)
+    omegas = [c.next_omega(0.9993 ** k) for k in range(400)]
+    assert 0.99 < c.rho <= RHO_MAX and all(1.0 <= w < 2.0 for w in omegas)
 
 
 def test_growing_delta_keeps_plain_steps():

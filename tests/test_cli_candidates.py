@@ -83,3 +83,17 @@ def test_compare_all_leaves_the_candidate_columns_out():
     assert parse_methods(None, None, "all") == list(METHODS)
     assert not set(METHODS) & set(CANDIDATE_METHODS)
     assert parse_methods(None, None, "raw, ICM-min/cand") == ["raw", "icm-min/cand"]
+
+
+def test_an_unconverged_candidate_mul_run_says_what_to_do(cl_handle, files, tmp_path):
+    """Candidate `mul` converges slowly on large maps (docs/candidates.md): its unconverged line
+    names `min` too; a dense run and a candidate `min` run only say raise --max-iter."""
+    path, _ = files
+    r = run_cli("optimize", path, "--candidates", 4, "--method", "mul", "--max-iter", 2,
+                "-o", tmp_path / "m.npz")
+    assert "NOT converged" in r.stderr and "--method min converges in tens" in r.stderr
+    for extra in (["--candidates", 4, "--method", "min"], ["--method", "mul"]):
+        out = tmp_path / ("c.npz" if "--candidates" in extra else "d.npy")
+        r = run_cli("optimize", path, *extra, "--max-iter", 2, "-o", out)
+        assert "NOT converged" in r.stderr and "raise --max-iter)" in r.stderr
+        assert "--method min" not in r.stderr

@@ -17,7 +17,12 @@ one), clamped to [RHO_MIN, RHO_MAX], and is raised whenever the measured decay o
 WINDOW updates is slower than the Chebyshev rate sqrt(omega - 1) predicts: the slowest mode
 lambda then follows from the measured rate r, lambda = (r^2 + omega - 1) / (omega r), the larger
 root of z^2 - omega lambda z + (omega - 1) = 0. If delta stops decreasing altogether over a
-window, the controller falls back to plain steps.
+window, the controller takes plain steps and starts a new cycle (warm-up, a measured rho) once
+delta decreases again. That matters on large candidate `mul` problems: their delta sits on a
+plateau for hundreds of updates (candidate nodes grow far above 1 and compete slowly), then
+decays at ~0.999 per update; a controller that stayed plain after the plateau gained nothing
+there (3,388 -> 3,236 updates at 3 x 10^4, benchmarks/mul_convergence.py). RHO_MAX is 0.9995
+for that tail.
 
 Measured (iterations plain -> accelerated, tol 1e-4, mul): Gardens Point 156 -> 36, 79 -> 28,
 50 -> 23, Nordland 357 43 -> 19, generated route descriptors 1200^2 35 -> 18, random problems
@@ -41,7 +46,7 @@ import math
 #: Plain updates before the first extrapolation, and the bias added to their measured rate.
 WARMUP = 4
 RHO_BIAS = 0.15
-RHO_MIN, RHO_MAX = 0.3, 0.99
+RHO_MIN, RHO_MAX = 0.3, 0.9995
 RHO_START_MAX = 0.95
 #: Updates over which the observed decay rate of delta is measured.
 WINDOW = 5
@@ -60,25 +65,33 @@ class Chebyshev:
     def __init__(self, rho0: float | None = None, window: int = WINDOW, margin: float = MARGIN,
                  warmup: int = WARMUP):
         """rho0: a fixed start (no warm-up) instead of the measured one."""
-        self.rho = rho0
+        self.rho0 = rho0
         self.window, self.margin = window, margin
         self.warmup = 1 if rho0 is not None else max(2, warmup)   # plain updates first
+        self.extrapolated = False        # has any iterate of this attempt been extrapolated?
+        self.restarts = 0                # stalls after which the weights started again
+        self.raised: list[tuple[int, float]] = []   # (update number, new rho): for reports
+        self.updates = 0                 # updates seen in this attempt (every cycle)
+        self._cycle()
+
+    def _cycle(self):
+        """A fresh cycle of weights: plain updates first, then omega_1 = 1, omega_2, ..."""
+        self.rho = self.rho0
         self.deltas: list[float] = []
         self.omega = 1.0
         self.since_change = 0
-        self.extrapolated = False        # has any iterate of this attempt been extrapolated?
-        self.off = False                 # fell back to plain steps
-        self.raised: list[tuple[int, float]] = []   # (update number, new rho): for reports
+        self.active = False              # has this cycle extrapolated yet?
 
     def next_omega(self, delta: float) -> float:
         """The weight of the next iterate, given delta of the update just made (not the last
         one of the run). 1.0 means the plain step x_{t+1} = F(x_t)."""
         self.deltas.append(delta)
+        self.updates += 1
         n = len(self.deltas)
         self.since_change += 1
-        if self.off or n <= self.warmup:
+        if n <= self.warmup:
             return 1.0
-        if not self.extrapolated:        # the first extrapolated iterate, once delta decreases
+        if not self.active:              # the first extrapolated iterate, once delta decreases
             d = self.deltas
             rate = math.sqrt(d[-1] / d[-3]) if n >= 3 and d[-3] > 0 else d[-1] / max(d[-2], 1e-300)
             if not rate < 1.0:           # growing (a divergence to come, or a transient): plain
@@ -93,15 +106,15 @@ class Chebyshev:
             old = self.deltas[-1 - self.window]
             rate = (delta / old) ** (1.0 / self.window) if old > 0 else 0.0
             lim = omega_limit(self.rho)
-            if rate >= 1.0:              # no progress over a whole window: plain from here on
-                self.off = True
-                self.omega = 1.0
+            if rate >= 1.0:              # no progress over a whole window: plain steps, then
+                self.restarts += 1       # a new cycle once delta decreases again
+                self._cycle()
                 return 1.0
             if rate > math.sqrt(lim - 1.0) * self.margin:
                 lam = (rate * rate + lim - 1.0) / (lim * rate)
                 self.rho = min(RHO_MAX, max(lam, self.rho + 0.01))
                 self.omega = omega_limit(self.rho)
                 self.since_change = 0
-                self.raised.append((n, self.rho))
-        self.extrapolated = True
+                self.raised.append((self.updates, self.rho))
+        self.extrapolated = self.active = True
         return self.omega

@@ -1,0 +1,102 @@
+"""How many iterations candidate `mul` (SPEC 9) needs to converge under SPEC 4, by map size.
+
+    python benchmarks/mul_convergence.py                                # 10^4, 3 x 10^4
+    python benchmarks/mul_convergence.py --sizes 100000 --max-iter 4000
+    python benchmarks/mul_convergence.py --sizes 30000 --accelerate     # + accelerate=True
+
+Square route-like descriptors (bench_descriptors.make_descriptors, d = 256), K = 25 lists from
+prcl.ann.candidate_lists (faiss IVF-flat; cached in --cache per size), the paper's defaults
+(w_seq 0.5, tol 1e-4), SPEC 4's loop as prcl.optimize_descriptors runs it. For every run it
+prints the iterations (and whether it converged within --max-iter), the first iteration whose
+delta fell below 1e-2 and 1e-3, the largest candidate value at the end and the share of
+candidate nodes above 1 and above 5 (ŝ is in [0, 1]), the own-place recall@1 of the result,
+the seconds per iteration, and a delta trace. This is what docs/candidates.md ("Candidate
+`mul` at scale") quotes: why `mul` at 10^6 x 10^6 cannot finish in 30 minutes here.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from bench_descriptors import make_descriptors  # noqa: E402
+from common import load, machine_line  # noqa: E402
+
+
+def lists(M, K, cache):
+    """The K-lists of the size-M problem: from the cache or built (and cached)."""
+    import prcl
+    X_db, X_q, (db, q) = make_descriptors(M, M, 256, seed=0)
+    path = Path(cache) / f"lists-{M}-ivf-K{K}-s0.npz"
+    if path.exists():
+        z = np.load(path, allow_pickle=False)
+        cl = prcl.CandidateLists(z["rows"], tuple(z["s_range"]), tuple(z["db_range"]),
+                                 tuple(z["q_range"]), M=M)
+    else:
+        cl = prcl.ann.candidate_lists(X_db, X_q, K, index="ivf")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, rows=cl.rows.astype(np.int32), s_range=cl.s_range, db_range=cl.db_range,
+                 q_range=cl.q_range, timings="{}")
+    return X_db, X_q, np.asarray(db), np.asarray(q), cl
+
+
+def recall_at_1(r, db, q):
+    """The share of queries whose largest stored value is a database row of their own place."""
+    cols = np.repeat(np.arange(r.shape[1]), np.diff(r.indptr))
+    order = np.lexsort((-r.values, cols))
+    first = np.r_[0, np.flatnonzero(np.diff(cols[order])) + 1]
+    best = np.full(r.shape[1], -1)
+    best[cols[order][first]] = r.rows[order][first]
+    place = np.append(db, -1)
+    return float((place[best] == q).mean())
+
+
+def first_below(trace, x):
+    hit = np.flatnonzero(np.asarray(trace) < x)
+    return int(hit[0]) + 1 if hit.size else None
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10000, 30000])
+    ap.add_argument("--max-iter", type=int, default=6000)
+    ap.add_argument("--K", type=int, default=25)
+    ap.add_argument("--accelerate", action="store_true", help="also accelerate=True")
+    ap.add_argument("--cache", default=str(HERE / ".cache-million"))
+    args = ap.parse_args(argv)
+    import prcl
+    print(f"# candidate `mul` to convergence (SPEC 4, tol 1e-4); {machine_line()}; {load()}")
+    rows = []
+    for M in args.sizes:
+        X_db, X_q, db, q, cl = lists(M, args.K, args.cache)
+        for acc in ([False, True] if args.accelerate else [False]):
+            trace = []
+            t = time.perf_counter()
+            r = prcl.optimize_descriptors(X_db, X_q, candidates=cl, method="mul",
+                                          max_iter=args.max_iter, accelerate=acc,
+                                          progress=lambda i, d, w: trace.append(d))
+            wall = time.perf_counter() - t
+            v = r.values
+            rows.append((M, "mul" + (" acc" if acc else ""), r.iterations, r.converged, r.delta,
+                         first_below(trace, 1e-2), first_below(trace, 1e-3), float(v.max()),
+                         float((v > 1).mean()), float((v > 5).mean()), recall_at_1(r, db, q),
+                         r.timings.get("iterations", wall) / max(1, r.iterations)))
+            step = max(1, len(trace) // 20)
+            print(f"  {M} {rows[-1][1]}: delta trace (every {step}): "
+                  + " ".join(f"{x:.2g}" for x in trace[::step]), flush=True)
+    print("\n| M = N | method | iterations | converged | last delta | delta < 1e-2 at | "
+          "delta < 1e-3 at | largest value | nodes > 1 | nodes > 5 | R@1 | s / iteration |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (M, m, it, conv, d, a, b, vmax, g1, g5, r1, spi) in rows:
+        print(f"| {M:,} | {m} | {it} | {conv} | {d:.2g} | {a} | {b} | {vmax:.1f} | {g1:.1%} | "
+              f"{g5:.1%} | {r1:.3f} | {spi:.3f} |")
+    print(f"\n{load()}")
+
+
+if __name__ == "__main__":
+    main()
