@@ -12,6 +12,14 @@ delta fell below 1e-2 and 1e-3, the largest candidate value at the end and the s
 candidate nodes above 1 and above 5 (ŝ is in [0, 1]), the own-place recall@1 of the result,
 the seconds per iteration, and a delta trace. This is what docs/candidates.md ("Candidate
 `mul` at scale") quotes: why `mul` at 10^6 x 10^6 cannot finish in 30 minutes here.
+
+    python benchmarks/mul_convergence.py --sizes 30000 --nodes 700 --every 35
+
+--nodes T instead runs T plain updates of the first size with the OpenCL stepper itself
+(prcl.icm.indexed.build_indexed, CandidateStepper: SPEC 4's loop without its stop) and prints,
+every --every updates, delta, the node that carries it (database row, query, how many queries'
+lists hold that row, its value before and after the update), how many nodes moved by more
+than half of delta, and the iterate's largest value and its shares above 1 and 5.
 """
 from __future__ import annotations
 
@@ -61,6 +69,43 @@ def first_below(trace, x):
     return int(hit[0]) + 1 if hit.size else None
 
 
+def trace_nodes(X_db, X_q, cl, updates, every):
+    """The plain updates of one problem, iterate by iterate (see the module's docstring)."""
+    from prcl.device import get_handle
+    from prcl.icm.candidates.stepper import CandidateStepper
+    from prcl.icm.indexed import build_indexed
+    from prcl.params import make_params
+    from prcl.validate import descriptor_pair
+    params = make_params(method="mul")
+    handle = get_handle(None)
+    A, B = descriptor_pair(X_db, X_q, min_rows=2)
+    lists = cl.checked(A.shape[0], B.shape[0])
+    st = CandidateStepper(handle, build_indexed(handle, A, B, lists, (cl.s_range, cl.db_range,
+                                                                      cl.q_range), params), params)
+    rows, cols = (np.empty(st.nnz, np.int32) for _ in range(2))
+    handle.cl.enqueue_copy(handle.queue, rows, st.rows)
+    handle.cl.enqueue_copy(handle.queue, cols, st.cols)
+    count = np.bincount(rows, minlength=A.shape[0])
+    print("| update | delta | database row | query | lists holding the row | P | S | nodes > delta / 2 "
+          "| largest value | > 1 | > 5 |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    st.reset()
+    for t in range(1, updates + 1):
+        delta = st.step(params.w_seq)
+        if t % every == 0 or t == 1 or t == updates:
+            P, S = st.read("P"), st.read("S")
+            moved = np.abs(S - P)
+            n = int(moved.argmax())
+            print(f"| {t} | {delta:.4g} | {rows[n]} | {cols[n]} | {count[rows[n]]} | {P[n]:.3f} | "
+                  f"{S[n]:.3f} | {int((moved > delta / 2).sum())} | {S.max():.1f} | "
+                  f"{(S > 1).mean():.1%} | {(S > 5).mean():.1%} |", flush=True)
+        if not delta <= 2:
+            print(f"delta {delta:.3g} > 2 at update {t}: SPEC 4 would back off here")
+            break
+        st.commit()
+    st.close()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[10000, 30000])
@@ -68,8 +113,16 @@ def main(argv=None):
     ap.add_argument("--K", type=int, default=25)
     ap.add_argument("--accelerate", action="store_true", help="also accelerate=True")
     ap.add_argument("--cache", default=str(HERE / ".cache-million"))
+    ap.add_argument("--nodes", type=int, default=0, metavar="T",
+                    help="trace T plain updates of the first size node by node instead")
+    ap.add_argument("--every", type=int, default=50, help="--nodes: print every this many")
     args = ap.parse_args(argv)
     import prcl
+    if args.nodes:
+        print(f"# candidate `mul`, {args.sizes[0]:,}^2, plain updates node by node; "
+              f"{machine_line()}; {load()}")
+        X_db, X_q, _, _, cl = lists(args.sizes[0], args.K, args.cache)
+        return trace_nodes(X_db, X_q, cl, args.nodes, args.every)
     print(f"# candidate `mul` to convergence (SPEC 4, tol 1e-4); {machine_line()}; {load()}")
     rows = []
     for M in args.sizes:

@@ -236,7 +236,7 @@ def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
     tol = params.tol
     state = (f"converged (delta {result.delta:.3g} < tol {tol:g})" if result.converged
              else f"NOT converged (delta {result.delta:.3g} >= tol {tol:g}; "
-                  f"{unconverged_hint(sparse, params.method)})")
+                  f"{unconverged_hint(sparse, params.method, params.accelerate)})")
     stored = f" ({result.nnz} candidates stored, K = {result.K})" if sparse else ""
     options.info(f"{output}: {M} x {N}{stored}, {result.iterations} iterations, {state}, "
                  f"w_seq {result.w_seq:g}, {result.backoffs} backoff{'s' if result.backoffs != 1 else ''}, "
@@ -245,11 +245,12 @@ def optimize(problem, output, run, retrieval, candidates, index, ckpt, device):
         retrieval.write(result.to_scipy() if sparse else result.S, db_names, q_names, GThard)
 
 
-def unconverged_hint(sparse: bool, method: str) -> str:
+def unconverged_hint(sparse: bool, method: str, accelerate: bool) -> str:
     """What to do about an unconverged run. Candidate `mul` on a large map is slow by nature
-    (docs/candidates.md, "Candidate `mul` at scale": thousands of SPEC 4 iterations at 3 x 10^4
-    queries), so a larger budget is not the only answer there."""
+    (docs/candidates.md, "Candidate `mul` at scale": 3,388 SPEC 4 iterations at 3 x 10^4,
+    557 with accelerate), so a larger budget is not the only answer there."""
     if sparse and method == "mul":
-        return ("raise --max-iter: candidate mul needs thousands of iterations on large maps, "
-                "docs/candidates.md; --method min converges in tens")
+        more = "" if accelerate else " or add --accelerate"
+        return (f"raise --max-iter{more}: candidate mul needs hundreds to thousands of "
+                "iterations on large maps, docs/candidates.md; --method min converges in tens")
     return "raise --max-iter"

@@ -92,6 +92,10 @@ def test_an_unconverged_candidate_mul_run_says_what_to_do(cl_handle, files, tmp_
     r = run_cli("optimize", path, "--candidates", 4, "--method", "mul", "--max-iter", 2,
                 "-o", tmp_path / "m.npz")
     assert "NOT converged" in r.stderr and "--method min converges in tens" in r.stderr
+    assert "add --accelerate" in r.stderr
+    r = run_cli("optimize", path, "--candidates", 4, "--method", "mul", "--accelerate",
+                "--max-iter", 2, "-o", tmp_path / "a.npz")
+    assert "--method min converges in tens" in r.stderr and "add --accelerate" not in r.stderr
     for extra in (["--candidates", 4, "--method", "min"], ["--method", "mul"]):
         out = tmp_path / ("c.npz" if "--candidates" in extra else "d.npy")
         r = run_cli("optimize", path, *extra, "--max-iter", 2, "-o", out)

@@ -21,8 +21,8 @@ window, the controller takes plain steps and starts a new cycle (warm-up, a meas
 delta decreases again. That matters on large candidate `mul` problems: their delta sits on a
 plateau for hundreds of updates (candidate nodes grow far above 1 and compete slowly), then
 decays at ~0.999 per update; a controller that stayed plain after the plateau gained nothing
-there (3,388 -> 3,236 updates at 3 x 10^4, benchmarks/mul_convergence.py). RHO_MAX is 0.9995
-for that tail.
+there (3,388 -> 3,236 updates at 3 x 10^4, benchmarks/mul_convergence.py); with the new cycles
+and RHO_MAX 0.9995 for that tail: 557 (10^4: 487 -> 90, 10^5: 1,483 -> 197; docs/candidates.md).
 
 Measured (iterations plain -> accelerated, tol 1e-4, mul): Gardens Point 156 -> 36, 79 -> 28,
 50 -> 23, Nordland 357 43 -> 19, generated route descriptors 1200^2 35 -> 18, random problems
