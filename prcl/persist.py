@@ -39,7 +39,9 @@ CLASSES: dict = {}
 
 
 def register(cls):
-    """Let :func:`encode` store objects of ``cls`` by their __dict__ (a class decorator)."""
+    """Let :func:`encode` store objects of ``cls`` by their __dict__ (a class decorator). A class
+    with a ``restore_state(state)`` method is given the stored dict instead (to read the layout
+    an older prcl wrote)."""
     CLASSES[f"{cls.__module__}.{cls.__qualname__}"] = cls
     return cls
 
@@ -91,7 +93,9 @@ def decode(tree, arrays: dict):
         return {k: decode(v, arrays) for k, v in tree["__d__"].items()}
     if "__o__" in tree:
         obj = object.__new__(CLASSES[tree["__o__"]])
-        obj.__dict__.update(decode(tree["d"], arrays))
+        state = decode(tree["d"], arrays)
+        restore = getattr(obj, "restore_state", None)     # a class may read older layouts
+        obj.__dict__.update(state) if restore is None else restore(state)
         return obj
     raise ValueError(f"unknown node {sorted(tree)}")
 

@@ -18,6 +18,7 @@ What is tested:
   fixed point (measured: 36 % of the Nordland entries differ by > 1e-3 from the plain result,
   against 12 % between two plain implementations).
 """
+import copy
 import math
 
 import numpy as np
@@ -313,3 +314,26 @@ def test_backoffs_as_spec(backend, w_seq):
     np.testing.assert_allclose([d for _, d in traces[True][:len(first)]], [d for _, d in first],
                                rtol=1e-6)
     assert acc.iterations <= plain.iterations
+
+
+def test_a_checkpoint_of_the_older_controller_resumes():
+    """A checkpoint written before the controller had cycles (``off``, no rho0 / active / updates)
+    reads back into a working controller: an active one continues its weights, one that was
+    off starts a new cycle instead of failing."""
+    from prcl import persist
+    c = Chebyshev(rho0=0.8, window=5)
+    for d in [1.0, 0.5, 0.25, 0.12]:
+        c.next_omega(d)
+    old_layout = {k: copy.deepcopy(v) for k, v in vars(c).items()
+                  if k not in ("rho0", "active", "updates", "restarts")}
+    for off in (False, True):
+        arrays = {}
+        tree = {"__o__": f"{Chebyshev.__module__}.{Chebyshev.__qualname__}",
+                "d": persist.encode(dict(old_layout, off=off), arrays)}
+        back = persist.decode(tree, arrays)
+        assert isinstance(back, Chebyshev) and back.active is not off and back.updates == 4
+        w = back.next_omega(0.06)
+        if off:
+            assert w == 1.0 and back.deltas == [0.06]        # a new cycle's first plain update
+        else:
+            assert w == copy.deepcopy(c).next_omega(0.06) > 1.0   # the same weight as before

@@ -82,6 +82,18 @@ class Chebyshev:
         self.since_change = 0
         self.active = False              # has this cycle extrapolated yet?
 
+    def restore_state(self, state: dict):
+        """From a checkpoint (prcl.persist), also one written before cycles existed: its
+        controller had ``off`` (plain for good) and no rho0 / active / updates / restarts."""
+        self.__dict__.update(state)
+        if "active" in state:
+            return
+        off = self.__dict__.pop("off", False)
+        self.rho0, self.restarts, self.updates = None, 0, len(self.deltas)
+        self.active = self.extrapolated and not off
+        if off:
+            self._cycle()
+
     def next_omega(self, delta: float) -> float:
         """The weight of the next iterate, given delta of the update just made (not the last
         one of the run). 1.0 means the plain step x_{t+1} = F(x_t)."""
