@@ -37,19 +37,13 @@ from common import load, machine_line  # noqa: E402
 
 
 def lists(M, K, cache):
-    """The K-lists of the size-M problem: from the cache or built (and cached)."""
-    import prcl
+    """The K-lists of the size-M problem: bench_million.lists_for's (the same cache files)."""
+    from types import SimpleNamespace
+    from bench_million import lists_for
     X_db, X_q, (db, q) = make_descriptors(M, M, 256, seed=0)
-    path = Path(cache) / f"lists-{M}-ivf-K{K}-s0.npz"
-    if path.exists():
-        z = np.load(path, allow_pickle=False)
-        cl = prcl.CandidateLists(z["rows"], tuple(z["s_range"]), tuple(z["db_range"]),
-                                 tuple(z["q_range"]), M=M)
-    else:
-        cl = prcl.ann.candidate_lists(X_db, X_q, K, index="ivf")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, rows=cl.rows.astype(np.int32), s_range=cl.s_range, db_range=cl.db_range,
-                 q_range=cl.q_range, timings="{}")
+    args = SimpleNamespace(size=M, queries=None, index="ivf", scan="gemm", K=K, seed=0,
+                           ann_threads=None, nprobe=None, cache=str(cache))
+    cl, _, _ = lists_for(args, X_db, X_q)
     return X_db, X_q, np.asarray(db), np.asarray(q), cl
 
 
